@@ -1,1 +1,22 @@
-//! (module under construction)
+//! Matching a query against the kept templates of all places (Eq. 2 of the design).
+//!
+//! A place's score is the max cosine over its kept templates; the answer is the best place,
+//! accepted only above a threshold and with a margin over the runner-up place
+//! ([`MatchPolicy`]), otherwise "unknown" with a reason. Templates live in one contiguous
+//! row-major buffer ([`TemplateIndex`]); large indexes are scanned in parallel by chunks of places,
+//! and very large ones can use a compact two-stage search ([`CompactConfig`]).
+
+pub mod alignment;
+pub mod compact;
+pub mod index;
+pub mod kernels;
+pub mod policy;
+
+pub use compact::CompactConfig;
+pub use index::{
+    IndexBuilder, IndexError, ScanMode, TemplateIndex, TemplateMeta, DEFAULT_PARALLEL_MIN_BYTES,
+};
+pub use policy::{Decision, MatchPolicy, PlaceScore, Recognition, UnknownReason};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,277 @@
+//! Template scan speed against a memory-read baseline, and the compact two-stage search.
+//!
+//! Run: `cargo bench --bench scan -- --warm-up-time 1 --measurement-time 3`
+//!
+//! Group `scan_10000x4096`: an exact scan (`score_places`) of 10,000 templates x 4096 f32, with
+//! `Throughput::Bytes` = the template bytes, next to a vectorised sum of the same rows read the
+//! same way (the memory-read baseline), each with one thread and with the rayon pool.
+//! Group `search_10000x3x4096`: exact scan vs `recognize_two_stage` with the default
+//! `CompactConfig` on 10,000 places x 3 templates x 4096 dims. Data are random non-negative unit
+//! vectors (descriptor-like); scan speed does not depend on their values.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use criterion::{criterion_group, criterion_main, Criterion, SamplingMode, Throughput};
+use placerec::recognize::kernels;
+use placerec::recognize::{
+    CompactConfig, IndexBuilder, MatchPolicy, ScanMode, TemplateIndex, TemplateMeta,
+    DEFAULT_PARALLEL_MIN_BYTES,
+};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
+
+const DIM: usize = 4096;
+
+/// Places in the big indexes: 10,000 under `cargo bench`; `cargo test --all-targets` runs each
+/// benchmark once without `--bench`, and there a small index keeps CI fast and light.
+fn places() -> u64 {
+    if std::env::args().any(|a| a == "--bench") {
+        10_000
+    } else {
+        300
+    }
+}
+
+fn random_row(rng: &mut StdRng, out: &mut [f32]) {
+    for x in out.iter_mut() {
+        *x = rng.random::<f32>();
+    }
+    let norm = out.iter().map(|x| x * x).sum::<f32>().sqrt();
+    for x in out.iter_mut() {
+        *x /= norm;
+    }
+}
+
+fn build_index(places: u64, templates_per_place: u64, seed: u64) -> TemplateIndex {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut builder = IndexBuilder::new(DIM);
+    builder.reserve((places * templates_per_place) as usize);
+    let mut row = vec![0.0f32; DIM];
+    for place in 0..places {
+        for template in 0..templates_per_place {
+            random_row(&mut rng, &mut row);
+            builder
+                .add(TemplateMeta { place, template }, &row)
+                .expect("valid row");
+        }
+    }
+    builder.build()
+}
+
+/// A query near template `row` of the index (so the search has a real answer).
+fn query_near(index: &TemplateIndex, row: usize, seed: u64) -> Vec<f32> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut noise = vec![0.0f32; DIM];
+    random_row(&mut rng, &mut noise);
+    let base = index.row(row).expect("row exists");
+    let q: Vec<f32> = base.iter().zip(&noise).map(|(b, n)| b + 0.3 * n).collect();
+    let norm = q.iter().map(|x| x * x).sum::<f32>().sqrt();
+    q.into_iter().map(|x| x / norm).collect()
+}
+
+/// Sum of all rows, read row by row like the scan reads them.
+fn memread_sequential(index: &TemplateIndex) -> f32 {
+    (0..index.len())
+        .map(|r| kernels::sum(index.row(r).unwrap_or(&[])))
+        .sum()
+}
+
+/// Same, over the rayon pool with the scan's chunk size (16 rows of 16 KiB = 256 KiB).
+fn memread_parallel(index: &TemplateIndex) -> f32 {
+    (0..index.len())
+        .into_par_iter()
+        .with_min_len(16)
+        .map(|r| kernels::sum(index.row(r).unwrap_or(&[])))
+        .sum()
+}
+
+/// The machine is shared, so memory bandwidth drifts between criterion's consecutive
+/// benchmarks; alternating the baseline and the scan and keeping the best of each gives a ratio
+/// that drift cannot fake.
+fn interleaved_ratio(index: &TemplateIndex, query: &[f32]) {
+    let gb = index.bytes() as f64 / 1e9;
+    let time = |f: &dyn Fn()| {
+        let start = Instant::now();
+        f();
+        start.elapsed().as_secs_f64()
+    };
+    let modes = [("1 thread", ScanMode::Sequential), ("pool", ScanMode::Auto)];
+    for (label, mode) in modes {
+        let (mut best_read, mut best_scan) = (f64::MAX, f64::MAX);
+        for _ in 0..15 {
+            best_read = best_read.min(time(&|| {
+                black_box(match mode {
+                    ScanMode::Sequential => memread_sequential(index),
+                    _ => memread_parallel(index),
+                });
+            }));
+            best_scan = best_scan.min(time(&|| {
+                black_box(index.score_places_mode(query, mode).map(|v| v.len()).ok());
+            }));
+        }
+        eprintln!(
+            "interleaved best of 15 ({label}): memread {:.2} ms = {:.2} GB/s, scan {:.2} ms = {:.2} GB/s, scan/memread = {:.3}",
+            best_read * 1e3,
+            gb / best_read,
+            best_scan * 1e3,
+            gb / best_scan,
+            best_read / best_scan
+        );
+    }
+}
+
+fn bench_scan(c: &mut Criterion) {
+    let index = build_index(places(), 1, 1);
+    let query = query_near(&index, 123, 2);
+    let threads = rayon::current_num_threads();
+    if std::env::args().any(|a| a == "--bench") {
+        interleaved_ratio(&index, &query);
+    }
+    let mut group = c.benchmark_group(format!("scan_{}x{DIM}", index.len()));
+    group.throughput(Throughput::Bytes(index.bytes() as u64));
+    group.sampling_mode(SamplingMode::Flat);
+    group.sample_size(30);
+    group.bench_function("memread_sum_1thread", |b| {
+        b.iter(|| black_box(memread_sequential(black_box(&index))))
+    });
+    group.bench_function("scan_1thread", |b| {
+        b.iter(|| {
+            black_box(
+                index
+                    .score_places_mode(black_box(&query), ScanMode::Sequential)
+                    .map(|v| v.len()),
+            )
+        })
+    });
+    group.bench_function(format!("memread_sum_{threads}threads"), |b| {
+        b.iter(|| black_box(memread_parallel(black_box(&index))))
+    });
+    group.bench_function(format!("scan_{threads}threads"), |b| {
+        b.iter(|| {
+            black_box(
+                index
+                    .score_places_mode(black_box(&query), ScanMode::Auto)
+                    .map(|v| v.len()),
+            )
+        })
+    });
+    let policy = MatchPolicy::default();
+    group.bench_function(format!("recognize_top5_{threads}threads"), |b| {
+        b.iter(|| {
+            black_box(
+                index
+                    .recognize(black_box(&query), 5, &policy)
+                    .map(|r| r.best),
+            )
+        })
+    });
+    group.finish();
+}
+
+fn bench_two_stage(c: &mut Criterion) {
+    let cfg = CompactConfig::default();
+    let index = build_index(places(), 3, 3);
+    let started = Instant::now();
+    let index = index.with_compact(cfg).expect("valid config");
+    eprintln!(
+        "compact build: {:.2} s for {} rows; config {:?}; f32 rows {} MB, compact rows {} MB",
+        started.elapsed().as_secs_f64(),
+        index.len(),
+        cfg,
+        index.bytes() / 1_000_000,
+        index.compact_bytes() / 1_000_000
+    );
+    let policy = MatchPolicy {
+        threshold: 0.0,
+        margin: 0.0,
+    };
+    let queries: Vec<Vec<f32>> = (0..16)
+        .map(|i| query_near(&index, i * 1871 % index.len(), 100 + i as u64))
+        .collect();
+    let agree = queries
+        .iter()
+        .filter(|q| {
+            let exact = index.recognize(q, 1, &policy).ok().and_then(|r| r.best);
+            let fast = index
+                .recognize_two_stage(q, 1, &policy)
+                .ok()
+                .and_then(|r| r.best);
+            exact.map(|e| e.place) == fast.map(|f| f.place)
+        })
+        .count();
+    eprintln!(
+        "two-stage vs exact best place: {agree}/{} agree",
+        queries.len()
+    );
+
+    let mut group = c.benchmark_group(format!("search_{}x3x{DIM}", index.places()));
+    group.throughput(Throughput::Elements(1));
+    group.sampling_mode(SamplingMode::Flat);
+    group.sample_size(30);
+    let mut next = 0usize;
+    group.bench_function("exact_scan", |b| {
+        b.iter(|| {
+            next = (next + 1) % queries.len();
+            black_box(index.recognize(&queries[next], 5, &policy).map(|r| r.best))
+        })
+    });
+    group.bench_function("two_stage_default_config", |b| {
+        b.iter(|| {
+            next = (next + 1) % queries.len();
+            black_box(
+                index
+                    .recognize_two_stage(&queries[next], 5, &policy)
+                    .map(|r| r.best),
+            )
+        })
+    });
+    group.bench_function("two_stage_default_config_1thread", |b| {
+        b.iter(|| {
+            next = (next + 1) % queries.len();
+            black_box(
+                index
+                    .recognize_two_stage_mode(&queries[next], 5, &policy, ScanMode::Sequential)
+                    .map(|r| r.best),
+            )
+        })
+    });
+    group.finish();
+}
+
+/// Where parallelism starts paying: an index of `DEFAULT_PARALLEL_MIN_BYTES` (2 MiB: 512 x 1024
+/// f32), scanned on one thread and forced through rayon.
+fn bench_parallel_threshold(c: &mut Criterion) {
+    let mut rng = StdRng::seed_from_u64(5);
+    let dim = 1024;
+    let mut builder = IndexBuilder::new(dim);
+    let mut row = vec![0.0f32; dim];
+    for place in 0..512 {
+        random_row(&mut rng, &mut row);
+        builder
+            .add(TemplateMeta { place, template: 0 }, &row)
+            .expect("valid row");
+    }
+    let index = builder.build();
+    assert_eq!(index.bytes(), DEFAULT_PARALLEL_MIN_BYTES);
+    let parallel = index.clone().with_parallel_min_bytes(0);
+    let query = index.row(7).expect("row exists").to_vec();
+    let mut group = c.benchmark_group("threshold_512x1024");
+    group.throughput(Throughput::Bytes(index.bytes() as u64));
+    group.bench_function("sequential", |b| {
+        b.iter(|| black_box(index.score_places_mode(black_box(&query), ScanMode::Sequential)))
+    });
+    group.bench_function("parallel_auto_chunks", |b| {
+        b.iter(|| black_box(parallel.score_places_mode(black_box(&query), ScanMode::Auto)))
+    });
+    group.finish();
+}
+
+criterion_group!(
+    benches,
+    bench_scan,
+    bench_two_stage,
+    bench_parallel_threshold
+);
+criterion_main!(benches);

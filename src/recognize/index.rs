@@ -1,0 +1,573 @@
+//! The in-memory template index: contiguous rows, one per kept template, grouped by place.
+
+use std::borrow::Cow;
+use std::collections::HashSet;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::alignment::best_alignment;
+use super::compact::{CompactConfig, CompactIndex};
+use super::kernels::dot;
+use super::policy::{MatchPolicy, PlaceScore, Recognition};
+
+/// Identifies one stored template.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct TemplateMeta {
+    pub place: u64,
+    /// Caller's id of the template (scene index or id).
+    pub template: u64,
+}
+
+/// Errors of index construction and queries.
+#[derive(thiserror::Error, Debug, Clone, PartialEq)]
+pub enum IndexError {
+    #[error("index dimension must be positive")]
+    ZeroDim,
+    #[error("vector has length {got}, expected {expected}")]
+    DimMismatch { expected: usize, got: usize },
+    #[error("vector element {position} is not finite")]
+    NonFinite { position: usize },
+    #[error("query vector has zero norm")]
+    ZeroQuery,
+    #[error("template {template} of place {place} was added twice")]
+    DuplicateTemplate { place: u64, template: u64 },
+    #[error("frame length {frame_len} does not divide the index dimension {dim}")]
+    FrameLen { dim: usize, frame_len: usize },
+    #[error("{got} query frames given; between 1 and {max} allowed")]
+    FrameCount { got: usize, max: usize },
+    #[error("invalid compact configuration: {0}")]
+    InvalidCompact(String),
+    #[error("no compact index was built (see TemplateIndex::with_compact)")]
+    NoCompact,
+}
+
+/// How a scan is spread over threads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ScanMode {
+    /// Parallel (rayon, chunks of places) when the scanned bytes reach the index's
+    /// `parallel_min_bytes`, sequential below it, where rayon's start-up would dominate.
+    #[default]
+    Auto,
+    Sequential,
+    /// Always through rayon, one place per task at minimum (for tests and benchmarks).
+    Parallel,
+}
+
+/// Default size from which [`ScanMode::Auto`] goes parallel: 2 MiB takes ~100 us to stream on
+/// one core, well above rayon's fork/join cost of a few microseconds.
+pub const DEFAULT_PARALLEL_MIN_BYTES: usize = 2 << 20;
+
+/// A rayon task should stream at least this much so that task overhead stays negligible.
+const PARALLEL_CHUNK_BYTES: usize = 256 << 10;
+
+/// Collects templates; [`IndexBuilder::build`] groups them by place into a [`TemplateIndex`].
+#[derive(Clone, Debug)]
+pub struct IndexBuilder {
+    dim: usize,
+    data: Vec<f32>,
+    metas: Vec<TemplateMeta>,
+    seen: HashSet<TemplateMeta>,
+}
+
+impl IndexBuilder {
+    /// A builder for templates of length `dim`.
+    pub fn new(dim: usize) -> Self {
+        IndexBuilder {
+            dim,
+            data: Vec::new(),
+            metas: Vec::new(),
+            seen: HashSet::new(),
+        }
+    }
+
+    /// Reserves room for `templates` more templates.
+    pub fn reserve(&mut self, templates: usize) {
+        self.data.reserve(templates.saturating_mul(self.dim));
+        self.metas.reserve(templates);
+    }
+
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Templates added so far.
+    pub fn len(&self) -> usize {
+        self.metas.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.metas.is_empty()
+    }
+
+    /// Adds one template. Vectors should be unit norm; any other non-zero vector is normalised so
+    /// that scores stay cosines, and an all-zero vector is kept (it scores 0 against everything).
+    pub fn add(&mut self, meta: TemplateMeta, vector: &[f32]) -> Result<(), IndexError> {
+        if self.dim == 0 {
+            return Err(IndexError::ZeroDim);
+        }
+        check_shape_and_finite(vector, self.dim)?;
+        if self.seen.contains(&meta) {
+            return Err(IndexError::DuplicateTemplate {
+                place: meta.place,
+                template: meta.template,
+            });
+        }
+        let norm_sq = squared_norm(vector);
+        // Leave (near-)unit vectors bit-for-bit as given; renormalise only real deviations.
+        if norm_sq > 0.0 && (norm_sq - 1.0).abs() > 1e-5 {
+            let inv = 1.0 / norm_sq.sqrt();
+            self.data
+                .extend(vector.iter().map(|x| (f64::from(*x) * inv) as f32));
+        } else {
+            self.data.extend_from_slice(vector);
+        }
+        self.seen.insert(meta);
+        self.metas.push(meta);
+        Ok(())
+    }
+
+    /// Groups the templates by place (places by ascending id, templates in insertion order).
+    pub fn build(self) -> TemplateIndex {
+        let IndexBuilder {
+            dim, data, metas, ..
+        } = self;
+        let mut order: Vec<usize> = (0..metas.len()).collect();
+        order.sort_by_key(|&i| metas[i].place); // stable: keeps insertion order within a place
+        let already_grouped = order.iter().enumerate().all(|(pos, &i)| pos == i);
+        let data = if already_grouped {
+            data
+        } else {
+            let mut grouped = Vec::with_capacity(data.len());
+            for &i in &order {
+                grouped.extend_from_slice(&data[i * dim..(i + 1) * dim]);
+            }
+            grouped
+        };
+        let mut templates = Vec::with_capacity(order.len());
+        let mut place_ids = Vec::new();
+        let mut place_starts = Vec::new();
+        for (row, &i) in order.iter().enumerate() {
+            let meta = metas[i];
+            if place_ids.last() != Some(&meta.place) {
+                place_ids.push(meta.place);
+                place_starts.push(row);
+            }
+            templates.push(meta.template);
+        }
+        place_starts.push(order.len());
+        TemplateIndex {
+            dim,
+            data,
+            templates,
+            place_ids,
+            place_starts,
+            parallel_min_bytes: DEFAULT_PARALLEL_MIN_BYTES,
+            compact: None,
+        }
+    }
+}
+
+/// Kept templates of many places in one row-major `Vec<f32>` (one row per template, the templates
+/// of a place adjacent), with parallel metadata arrays. Immutable once built; `Send + Sync`, so a
+/// snapshot can be shared behind an `Arc` and swapped atomically.
+#[derive(Clone)]
+pub struct TemplateIndex {
+    dim: usize,
+    data: Vec<f32>,
+    /// Caller's template id per row.
+    templates: Vec<u64>,
+    /// Place id per place, ascending.
+    place_ids: Vec<u64>,
+    /// Rows of place `p` are `place_starts[p]..place_starts[p + 1]`; length `places + 1`.
+    place_starts: Vec<usize>,
+    parallel_min_bytes: usize,
+    pub(super) compact: Option<CompactIndex>,
+}
+
+impl std::fmt::Debug for TemplateIndex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TemplateIndex")
+            .field("dim", &self.dim)
+            .field("templates", &self.len())
+            .field("places", &self.places())
+            .field("bytes", &self.bytes())
+            .field("compact", &self.compact.as_ref().map(|c| c.config()))
+            .finish()
+    }
+}
+
+/// Best score of a place and the row that attained it.
+pub(super) type PlaceBest = (f32, usize);
+
+impl TemplateIndex {
+    /// An index without templates (every query answers `Unknown(EmptyIndex)`).
+    pub fn empty(dim: usize) -> Self {
+        IndexBuilder::new(dim).build()
+    }
+
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Number of templates (rows).
+    pub fn len(&self) -> usize {
+        self.templates.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.templates.is_empty()
+    }
+
+    /// Number of distinct places.
+    pub fn places(&self) -> usize {
+        self.place_ids.len()
+    }
+
+    /// Bytes of the f32 template rows (what one exact scan streams).
+    pub fn bytes(&self) -> usize {
+        std::mem::size_of_val(self.data.as_slice())
+    }
+
+    /// Place ids, ascending.
+    pub fn place_ids(&self) -> &[u64] {
+        &self.place_ids
+    }
+
+    /// Template ids of `place` in insertion order, or `None` if the place is not indexed.
+    pub fn templates_of(&self, place: u64) -> Option<&[u64]> {
+        let p = self.place_ids.binary_search(&place).ok()?;
+        Some(&self.templates[self.place_starts[p]..self.place_starts[p + 1]])
+    }
+
+    /// The stored (unit) vector of row `row`.
+    pub fn row(&self, row: usize) -> Option<&[f32]> {
+        self.data.get(row * self.dim..(row + 1) * self.dim)
+    }
+
+    /// Sets the size from which [`ScanMode::Auto`] scans in parallel.
+    pub fn with_parallel_min_bytes(mut self, bytes: usize) -> Self {
+        self.parallel_min_bytes = bytes;
+        self
+    }
+
+    /// Recognises a query (a unit vector of length `dim`, e.g. a full f-frame sequence feature).
+    /// A query that is not unit norm is normalised, so scores are always cosines.
+    pub fn recognize(
+        &self,
+        query: &[f32],
+        top_k: usize,
+        policy: &MatchPolicy,
+    ) -> Result<Recognition, IndexError> {
+        let bests = self.best_per_place_exact(query, ScanMode::Auto)?;
+        Ok(self.conclude(&bests, None, top_k, policy))
+    }
+
+    /// Per-place best scores for all places, sorted by score descending (ties: smaller place id
+    /// first). For precision-recall curves.
+    pub fn score_places(&self, query: &[f32]) -> Result<Vec<PlaceScore>, IndexError> {
+        self.score_places_mode(query, ScanMode::Auto)
+    }
+
+    /// [`TemplateIndex::score_places`] with an explicit threading mode.
+    pub fn score_places_mode(
+        &self,
+        query: &[f32],
+        mode: ScanMode,
+    ) -> Result<Vec<PlaceScore>, IndexError> {
+        let bests = self.best_per_place_exact(query, mode)?;
+        Ok(self.rank(&bests, None, bests.len()))
+    }
+
+    /// [`TemplateIndex::recognize`] with an explicit threading mode.
+    pub fn recognize_mode(
+        &self,
+        query: &[f32],
+        top_k: usize,
+        policy: &MatchPolicy,
+        mode: ScanMode,
+    ) -> Result<Recognition, IndexError> {
+        let bests = self.best_per_place_exact(query, mode)?;
+        Ok(self.conclude(&bests, None, top_k, policy))
+    }
+
+    /// Recognises a burst of `1 <= k <= f` query frames, each a frame descriptor of `frame_len`
+    /// (normalised here if not unit), where `f = dim / frame_len` frames make up a template. Each
+    /// template is scored on its best alignment: the max over offsets `o in 0..=f-k` of the mean
+    /// over `j` of the cosine of query frame `j` with stored frame `o + j`. With `k == f` the score
+    /// equals [`TemplateIndex::recognize`]'s on the sequence feature of the same frames.
+    pub fn recognize_frames(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+        top_k: usize,
+        policy: &MatchPolicy,
+    ) -> Result<Recognition, IndexError> {
+        let bests = self.best_per_place_frames(frames, frame_len, ScanMode::Auto)?;
+        Ok(self.conclude(&bests, None, top_k, policy))
+    }
+
+    /// Per-place best-alignment scores of a frame burst for all places, sorted descending.
+    pub fn score_places_frames(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+    ) -> Result<Vec<PlaceScore>, IndexError> {
+        self.score_places_frames_mode(frames, frame_len, ScanMode::Auto)
+    }
+
+    /// [`TemplateIndex::score_places_frames`] with an explicit threading mode.
+    pub fn score_places_frames_mode(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+        mode: ScanMode,
+    ) -> Result<Vec<PlaceScore>, IndexError> {
+        let bests = self.best_per_place_frames(frames, frame_len, mode)?;
+        Ok(self.rank(&bests, None, bests.len()))
+    }
+
+    /// Builds (or replaces) the compact form used by [`TemplateIndex::recognize_two_stage`].
+    pub fn with_compact(mut self, cfg: CompactConfig) -> Result<Self, IndexError> {
+        let compact = CompactIndex::build(&self, cfg)?;
+        self.compact = Some(compact);
+        Ok(self)
+    }
+
+    /// The compact configuration, if a compact form was built.
+    pub fn compact_config(&self) -> Option<CompactConfig> {
+        self.compact.as_ref().map(|c| c.config())
+    }
+
+    /// Bytes of the compact rows (what stage one of a two-stage query streams); 0 without one.
+    pub fn compact_bytes(&self) -> usize {
+        self.compact.as_ref().map_or(0, |c| c.bytes())
+    }
+
+    /// Two-stage search: scan the compact form, shortlist the `shortlist` best places by their
+    /// approximate scores, re-rank those exactly with the f32 rows and decide on the exact scores.
+    /// `ranked` holds at most `min(top_k, shortlist)` places; the runner-up for the margin test is
+    /// the best other shortlisted place.
+    pub fn recognize_two_stage(
+        &self,
+        query: &[f32],
+        top_k: usize,
+        policy: &MatchPolicy,
+    ) -> Result<Recognition, IndexError> {
+        self.recognize_two_stage_mode(query, top_k, policy, ScanMode::Auto)
+    }
+
+    /// [`TemplateIndex::recognize_two_stage`] with an explicit threading mode for stage one.
+    pub fn recognize_two_stage_mode(
+        &self,
+        query: &[f32],
+        top_k: usize,
+        policy: &MatchPolicy,
+        mode: ScanMode,
+    ) -> Result<Recognition, IndexError> {
+        let compact = self.compact.as_ref().ok_or(IndexError::NoCompact)?;
+        let query = normalised_query(query, self.dim)?;
+        if self.places() == 0 {
+            return Ok(Recognition::empty_index());
+        }
+        let shortlist = compact.shortlist(self, &query, mode);
+        let exact: Vec<PlaceBest> = shortlist
+            .iter()
+            .map(|&p| self.place_best(p, |row| dot(self.row_unchecked(row), &query)))
+            .collect();
+        Ok(self.conclude(&exact, Some(&shortlist), top_k, policy))
+    }
+
+    pub(super) fn row_unchecked(&self, row: usize) -> &[f32] {
+        &self.data[row * self.dim..(row + 1) * self.dim]
+    }
+
+    pub(super) fn data(&self) -> &[f32] {
+        &self.data
+    }
+
+    fn best_per_place_exact(
+        &self,
+        query: &[f32],
+        mode: ScanMode,
+    ) -> Result<Vec<PlaceBest>, IndexError> {
+        let query = normalised_query(query, self.dim)?;
+        let query = query.as_ref();
+        Ok(self.best_per_place(mode, self.dim * 4, |row| {
+            dot(self.row_unchecked(row), query)
+        }))
+    }
+
+    fn best_per_place_frames(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+        mode: ScanMode,
+    ) -> Result<Vec<PlaceBest>, IndexError> {
+        if self.dim == 0 {
+            return Err(IndexError::ZeroDim);
+        }
+        if frame_len == 0 || self.dim % frame_len != 0 {
+            return Err(IndexError::FrameLen {
+                dim: self.dim,
+                frame_len,
+            });
+        }
+        let max_frames = self.dim / frame_len;
+        if frames.is_empty() || frames.len() > max_frames {
+            return Err(IndexError::FrameCount {
+                got: frames.len(),
+                max: max_frames,
+            });
+        }
+        let mut burst = Vec::with_capacity(frames.len() * frame_len);
+        for frame in frames {
+            burst.extend_from_slice(&normalised_query(frame, frame_len)?);
+        }
+        Ok(self.best_per_place(mode, self.dim * 4, |row| {
+            best_alignment(self.row_unchecked(row), &burst, frame_len)
+        }))
+    }
+
+    /// Max of `score_row` over the rows of place `p`; first row wins ties.
+    pub(super) fn place_best<F: Fn(usize) -> f32>(&self, p: usize, score_row: F) -> PlaceBest {
+        let (start, end) = (self.place_starts[p], self.place_starts[p + 1]);
+        let mut best = (score_row(start), start);
+        for row in start + 1..end {
+            let score = score_row(row);
+            if score > best.0 {
+                best = (score, row);
+            }
+        }
+        best
+    }
+
+    /// Per-place best over all places. Each place is scored by the same code whatever the mode,
+    /// so the parallel and sequential results are identical.
+    pub(super) fn best_per_place<F>(
+        &self,
+        mode: ScanMode,
+        bytes_per_row: usize,
+        score_row: F,
+    ) -> Vec<PlaceBest>
+    where
+        F: Fn(usize) -> f32 + Sync,
+    {
+        let places = self.places();
+        let scanned_bytes = self.len().saturating_mul(bytes_per_row);
+        let parallel = match mode {
+            ScanMode::Sequential => false,
+            ScanMode::Parallel => true,
+            ScanMode::Auto => {
+                scanned_bytes >= self.parallel_min_bytes && rayon::current_num_threads() > 1
+            }
+        };
+        if !parallel || places == 0 {
+            return (0..places)
+                .map(|p| self.place_best(p, &score_row))
+                .collect();
+        }
+        let min_places = match mode {
+            ScanMode::Parallel => 1,
+            _ => {
+                let bytes_per_place = (scanned_bytes / places).max(1);
+                (PARALLEL_CHUNK_BYTES / bytes_per_place).max(1)
+            }
+        };
+        (0..places)
+            .into_par_iter()
+            .with_min_len(min_places)
+            .map(|p| self.place_best(p, &score_row))
+            .collect()
+    }
+
+    /// Ranks places (`places[i]` = place index of `bests[i]`, or `i` when `None`) by score
+    /// descending, ties by ascending place id, keeping the first `k`.
+    fn rank(&self, bests: &[PlaceBest], places: Option<&[usize]>, k: usize) -> Vec<PlaceScore> {
+        let place_of = |i: usize| places.map_or(i, |ps| ps[i]);
+        let order_of = |a: &usize, b: &usize| {
+            bests[*b]
+                .0
+                .total_cmp(&bests[*a].0)
+                .then(place_of(*a).cmp(&place_of(*b)))
+        };
+        let mut order: Vec<usize> = (0..bests.len()).collect();
+        let k = k.min(order.len());
+        if k == 0 {
+            return Vec::new();
+        }
+        if k < order.len() {
+            order.select_nth_unstable_by(k - 1, order_of);
+            order.truncate(k);
+        }
+        order.sort_unstable_by(order_of);
+        order
+            .into_iter()
+            .map(|i| {
+                let (score, row) = bests[i];
+                PlaceScore {
+                    place: self.place_ids[place_of(i)],
+                    score,
+                    template: self.templates[row],
+                }
+            })
+            .collect()
+    }
+
+    fn conclude(
+        &self,
+        bests: &[PlaceBest],
+        places: Option<&[usize]>,
+        top_k: usize,
+        policy: &MatchPolicy,
+    ) -> Recognition {
+        if bests.is_empty() {
+            return Recognition::empty_index();
+        }
+        let mut ranked = self.rank(bests, places, top_k.max(2));
+        let best = ranked.first().copied();
+        let decision = policy.decide(best.map(|b| b.score), ranked.get(1).map(|r| r.score));
+        ranked.truncate(top_k);
+        Recognition {
+            decision,
+            best,
+            ranked,
+        }
+    }
+}
+
+fn squared_norm(v: &[f32]) -> f64 {
+    v.iter().map(|x| f64::from(*x) * f64::from(*x)).sum()
+}
+
+fn check_shape_and_finite(v: &[f32], dim: usize) -> Result<(), IndexError> {
+    if v.len() != dim {
+        return Err(IndexError::DimMismatch {
+            expected: dim,
+            got: v.len(),
+        });
+    }
+    if let Some(position) = v.iter().position(|x| !x.is_finite()) {
+        return Err(IndexError::NonFinite { position });
+    }
+    Ok(())
+}
+
+/// Validates a query of length `dim` and returns it at unit norm (borrowed when already unit).
+pub(super) fn normalised_query(query: &[f32], dim: usize) -> Result<Cow<'_, [f32]>, IndexError> {
+    if dim == 0 {
+        return Err(IndexError::ZeroDim);
+    }
+    check_shape_and_finite(query, dim)?;
+    let norm_sq = squared_norm(query);
+    if norm_sq == 0.0 {
+        return Err(IndexError::ZeroQuery);
+    }
+    if (norm_sq - 1.0).abs() <= 1e-5 {
+        return Ok(Cow::Borrowed(query));
+    }
+    let inv = 1.0 / norm_sq.sqrt();
+    Ok(Cow::Owned(
+        query.iter().map(|x| (f64::from(*x) * inv) as f32).collect(),
+    ))
+}

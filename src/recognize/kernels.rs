@@ -1,0 +1,192 @@
+//! Scan kernels: dot products and a memory-read baseline.
+//!
+//! Each kernel keeps `LANES` independent accumulators over `chunks_exact`, so LLVM turns the inner
+//! loop into packed vector code (checked in the disassembly: 4 ymm multiply/add chains with AVX2) without needing fast-math: element `i` of every chunk always goes
+//! to accumulator `i`, and the accumulators are reduced in a fixed order afterwards. That fixed
+//! order makes the result bit-identical whichever instruction set runs it, which is what lets the
+//! parallel scan and the sequential scan agree exactly.
+//!
+//! On x86-64 the same generic body is compiled a second time with AVX2 enabled and chosen at run
+//! time; the default target only guarantees SSE2.
+
+/// Independent accumulators per kernel. 32 f32 lanes = 8 SSE or 4 AVX registers, enough to hide
+/// the add latency so the loop is limited by memory, not by the dependency chain.
+const LANES: usize = 32;
+
+/// Dot product of two equally long slices (extra elements of the longer one are ignored).
+#[inline]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of `dot_avx2`.
+            return unsafe { dot_avx2(a, b) };
+        }
+    }
+    dot_portable(a, b)
+}
+
+/// Sum of all elements: reads the buffer exactly like [`dot`] reads a template row, so it is the
+/// like-for-like memory-read baseline the scan is measured against.
+#[inline]
+pub fn sum(a: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 support was checked just above.
+            return unsafe { sum_avx2(a) };
+        }
+    }
+    sum_portable(a)
+}
+
+/// Integer dot product of two equally long i8 slices, accumulated exactly in i32.
+///
+/// Exact for lengths up to 2^31 / 127^2 (about 133,000), far above any compact dimension.
+#[inline]
+pub fn dot_i8(a: &[i8], b: &[i8]) -> i32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 support was checked just above.
+            return unsafe { dot_i8_avx2(a, b) };
+        }
+    }
+    dot_i8_portable(a, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
+    dot_portable(a, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sum_avx2(a: &[f32]) -> f32 {
+    sum_portable(a)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn dot_i8_avx2(a: &[i8], b: &[i8]) -> i32 {
+    dot_i8_portable(a, b)
+}
+
+#[inline(always)]
+fn reduce_lanes(acc: &[f32; LANES]) -> f32 {
+    // A plain left-to-right sum: fixed order, and (unlike a hand-written pairwise tree, which
+    // made LLVM fall back to 2-wide code for the whole kernel) it keeps the main loop vectorised.
+    acc.iter().sum()
+}
+
+#[inline(always)]
+fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f32; LANES];
+    let chunks_a = a.chunks_exact(LANES);
+    let chunks_b = b.chunks_exact(LANES);
+    let (tail_a, tail_b) = (chunks_a.remainder(), chunks_b.remainder());
+    for (x, y) in chunks_a.zip(chunks_b) {
+        // Iterator form on purpose: LLVM's loop vectoriser turns it into full-width packed
+        // multiplies and adds, while the equivalent indexed loop was left to the SLP vectoriser,
+        // which emitted 2-wide code with register shuffles (rustc 1.95).
+        acc.iter_mut()
+            .zip(x.iter().zip(y))
+            .for_each(|(s, (p, q))| *s += p * q);
+    }
+    let mut tail = 0.0f32;
+    for (x, y) in tail_a.iter().zip(tail_b) {
+        tail += x * y;
+    }
+    reduce_lanes(&acc) + tail
+}
+
+#[inline(always)]
+fn sum_portable(a: &[f32]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let chunks = a.chunks_exact(LANES);
+    let tail_part = chunks.remainder();
+    for x in chunks {
+        acc.iter_mut().zip(x).for_each(|(s, p)| *s += p);
+    }
+    let tail: f32 = tail_part.iter().sum();
+    reduce_lanes(&acc) + tail
+}
+
+#[inline(always)]
+fn dot_i8_portable(a: &[i8], b: &[i8]) -> i32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0i32; LANES];
+    let chunks_a = a.chunks_exact(LANES);
+    let chunks_b = b.chunks_exact(LANES);
+    let (tail_a, tail_b) = (chunks_a.remainder(), chunks_b.remainder());
+    for (x, y) in chunks_a.zip(chunks_b) {
+        acc.iter_mut()
+            .zip(x.iter().zip(y))
+            .for_each(|(s, (p, q))| *s += i32::from(*p) * i32::from(*q));
+    }
+    let mut total: i32 = acc.iter().sum();
+    for (x, y) in tail_a.iter().zip(tail_b) {
+        total += i32::from(*x) * i32::from(*y);
+    }
+    total
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive_dot(a: &[f32], b: &[f32]) -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| f64::from(*x) * f64::from(*y))
+            .sum()
+    }
+
+    fn ramp(n: usize, phase: f32) -> Vec<f32> {
+        (0..n).map(|i| ((i as f32) * 0.37 + phase).sin()).collect()
+    }
+
+    #[test]
+    fn dot_matches_f64_reference_for_all_tail_lengths() {
+        for n in [0, 1, 7, 31, 32, 33, 64, 100, 4096, 4099] {
+            let (a, b) = (ramp(n, 0.1), ramp(n, 1.3));
+            let got = f64::from(dot(&a, &b));
+            let want = naive_dot(&a, &b);
+            assert!(
+                (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                "n={n}: {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn dispatched_and_portable_kernels_agree_bitwise() {
+        let (a, b) = (ramp(4133, 0.2), ramp(4133, 2.0));
+        assert_eq!(dot(&a, &b).to_bits(), dot_portable(&a, &b).to_bits());
+        assert_eq!(sum(&a).to_bits(), sum_portable(&a).to_bits());
+    }
+
+    #[test]
+    fn sum_matches_reference() {
+        let a = ramp(1000, 0.5);
+        let want: f64 = a.iter().map(|x| f64::from(*x)).sum();
+        assert!((f64::from(sum(&a)) - want).abs() < 1e-3);
+    }
+
+    #[test]
+    fn dot_i8_is_exact() {
+        let a: Vec<i8> = (0..1000).map(|i| ((i * 37) % 255 - 127) as i8).collect();
+        let b: Vec<i8> = (0..1000).map(|i| ((i * 91) % 255 - 127) as i8).collect();
+        let want: i64 = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| i64::from(*x) * i64::from(*y))
+            .sum();
+        assert_eq!(i64::from(dot_i8(&a, &b)), want);
+        assert_eq!(dot_i8(&[-128, 127], &[-128, 127]), 128 * 128 + 127 * 127);
+    }
+}
