@@ -3,5 +3,6 @@
 pub mod eval;
 pub mod keys;
 pub mod lors;
+pub mod matrix_file;
 pub mod serve;
 pub mod synth;
