@@ -1,0 +1,217 @@
+//! Decode and descriptor speed.
+//!
+//! Run: `cargo bench --bench descriptors -- --warm-up-time 1 --measurement-time 3`
+//!
+//! Two clocks: the usual wall-clock group, and a `cpu_*` group for the headline figures measured in this
+//! thread's CPU time (from /proc/thread-self/schedstat), which stays meaningful on a shared, loaded machine
+//! where wall-clock figures swing with everyone else's builds.
+//!
+//! The 640x480 test image is procedural (smooth shading, edges, texture and noise, so the JPEG has realistic
+//! entropy) and JPEG-encoded at quality 90 in the bench itself; no data files are needed.
+
+use std::hint::black_box;
+
+use criterion::measurement::{Measurement, ValueFormatter};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use image::codecs::jpeg::JpegEncoder;
+use image::{ImageEncoder, RgbImage};
+use placerec::features::{
+    self, decode_image, describe_frame, DecodeLimits, DescriptorConfig, DescriptorKind, Frame,
+    HogConfig,
+};
+
+fn procedural_rgb(width: u32, height: u32) -> RgbImage {
+    let mut state = 0x9E37_79B9_7F4A_7C15u64;
+    let mut noise = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state % 17) as f32 - 8.0
+    };
+    RgbImage::from_fn(width, height, |x, y| {
+        let (fx, fy) = (x as f32 / width as f32, y as f32 / height as f32);
+        let sky = 200.0 - 120.0 * fy;
+        let texture = 30.0 * ((x as f32 * 0.31).sin() * (y as f32 * 0.17).cos());
+        let building = if (x / 80) % 2 == 0 && fy > 0.35 {
+            -60.0
+        } else {
+            0.0
+        };
+        let windows = if fy > 0.45 && (x % 23 < 9) && (y % 31 < 12) {
+            50.0
+        } else {
+            0.0
+        };
+        let base = sky + texture + building + windows + noise();
+        let r = (base + 20.0 * fx).clamp(0.0, 255.0) as u8;
+        let g = (base - 10.0 * fy).clamp(0.0, 255.0) as u8;
+        let b = (base + 30.0 * (1.0 - fy)).clamp(0.0, 255.0) as u8;
+        image::Rgb([r, g, b])
+    })
+}
+
+fn jpeg_bytes(img: &RgbImage) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    JpegEncoder::new_with_quality(&mut bytes, 90)
+        .write_image(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .expect("encode bench JPEG");
+    bytes
+}
+
+fn bench_decode(c: &mut Criterion) {
+    let img = procedural_rgb(640, 480);
+    let jpeg = jpeg_bytes(&img);
+    let limits = DecodeLimits::default();
+    println!("bench JPEG 640x480 q90: {} bytes", jpeg.len());
+    c.bench_function("decode_jpeg_640x480_to_frame", |b| {
+        b.iter(|| decode_image(black_box(&jpeg), &limits).expect("decode"))
+    });
+    c.bench_function("decode_jpeg_640x480_image_crate_only", |b| {
+        b.iter(|| image::load_from_memory(black_box(&jpeg)).expect("decode"))
+    });
+}
+
+fn bench_hog(c: &mut Criterion) {
+    let frame = Frame::from_rgb8(&procedural_rgb(640, 480));
+    let gray = frame.to_gray();
+    let native = HogConfig {
+        working_size: None,
+        ..HogConfig::default()
+    };
+    c.bench_function("hog_native_640x480_gray", |b| {
+        b.iter(|| features::hog::hog_gray(black_box(&gray), &native))
+    });
+    let gray_320 = gray.resize(320, 240);
+    c.bench_function("hog_native_320x240_gray", |b| {
+        b.iter(|| features::hog::hog_gray(black_box(&gray_320), &native))
+    });
+    c.bench_function("hog_native_640x480_from_rgb", |b| {
+        b.iter(|| features::hog(black_box(&frame), &native))
+    });
+}
+
+fn bench_descriptors(c: &mut Criterion) {
+    let frame_640 = Frame::from_rgb8(&procedural_rgb(640, 480));
+    let frame_160 = frame_640.resize(160, 120);
+    let cfg = DescriptorConfig::with_kinds(&DescriptorKind::ALL);
+    for (name, frame) in [("160x120", &frame_160), ("640x480", &frame_640)] {
+        for kind in DescriptorKind::ALL {
+            let single = DescriptorConfig {
+                kinds: vec![kind],
+                ..cfg.clone()
+            };
+            c.bench_function(&format!("describe_{kind}_default_from_{name}_rgb"), |b| {
+                b.iter(|| describe_frame(black_box(frame), &single))
+            });
+        }
+        c.bench_function(&format!("describe_all_kinds_from_{name}_rgb"), |b| {
+            b.iter(|| describe_frame(black_box(frame), &cfg))
+        });
+    }
+    c.bench_function("resize_640x480_rgb_to_64x32", |b| {
+        b.iter(|| black_box(&frame_640).resize(64, 32))
+    });
+    c.bench_function("to_gray_640x480", |b| {
+        b.iter(|| black_box(&frame_640).to_gray())
+    });
+}
+
+/// CPU time consumed by the calling thread, in nanoseconds (Linux scheduler statistics).
+struct ThreadCpuTime;
+
+fn thread_cpu_ns() -> u64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
+        .expect("/proc/thread-self/schedstat (Linux) is needed for the cpu_* benches")
+}
+
+impl Measurement for ThreadCpuTime {
+    type Intermediate = u64;
+    type Value = u64;
+    fn start(&self) -> u64 {
+        thread_cpu_ns()
+    }
+    fn end(&self, start: u64) -> u64 {
+        thread_cpu_ns().saturating_sub(start)
+    }
+    fn add(&self, a: &u64, b: &u64) -> u64 {
+        a + b
+    }
+    fn zero(&self) -> u64 {
+        0
+    }
+    fn to_f64(&self, value: &u64) -> f64 {
+        *value as f64
+    }
+    fn formatter(&self) -> &dyn ValueFormatter {
+        &CpuNanos
+    }
+}
+
+struct CpuNanos;
+
+impl ValueFormatter for CpuNanos {
+    fn scale_values(&self, typical: f64, values: &mut [f64]) -> &'static str {
+        let (factor, unit) = if typical < 1e3 {
+            (1.0, "ns cpu")
+        } else if typical < 1e6 {
+            (1e-3, "µs cpu")
+        } else {
+            (1e-6, "ms cpu")
+        };
+        values.iter_mut().for_each(|v| *v *= factor);
+        unit
+    }
+    fn scale_throughputs(
+        &self,
+        _typical: f64,
+        _t: &Throughput,
+        values: &mut [f64],
+    ) -> &'static str {
+        values.iter_mut().for_each(|v| *v = 1e9 / *v);
+        "iter/s cpu"
+    }
+    fn scale_for_machines(&self, _values: &mut [f64]) -> &'static str {
+        "ns"
+    }
+}
+
+fn bench_cpu_time(c: &mut Criterion<ThreadCpuTime>) {
+    let img = procedural_rgb(640, 480);
+    let jpeg = jpeg_bytes(&img);
+    let limits = DecodeLimits::default();
+    c.bench_function("cpu_decode_jpeg_640x480_to_frame", |b| {
+        b.iter(|| decode_image(black_box(&jpeg), &limits).expect("decode"))
+    });
+    let gray = Frame::from_rgb8(&img).to_gray();
+    let native = HogConfig {
+        working_size: None,
+        ..HogConfig::default()
+    };
+    c.bench_function("cpu_hog_native_640x480_gray", |b| {
+        b.iter(|| features::hog::hog_gray(black_box(&gray), &native))
+    });
+    let gray_320 = gray.resize(320, 240);
+    c.bench_function("cpu_hog_native_320x240_gray", |b| {
+        b.iter(|| features::hog::hog_gray(black_box(&gray_320), &native))
+    });
+    let frame_160 = Frame::from_rgb8(&img).resize(160, 120);
+    let all = DescriptorConfig::with_kinds(&DescriptorKind::ALL);
+    c.bench_function("cpu_describe_all_kinds_from_160x120_rgb", |b| {
+        b.iter(|| describe_frame(black_box(&frame_160), &all))
+    });
+}
+
+criterion_group!(benches, bench_decode, bench_hog, bench_descriptors);
+criterion_group! {
+    name = cpu_benches;
+    config = Criterion::default().with_measurement(ThreadCpuTime);
+    targets = bench_cpu_time
+}
+criterion_main!(benches, cpu_benches);
