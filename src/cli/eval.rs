@@ -1,8 +1,160 @@
-//! `placerec eval` (under construction).
+//! `placerec eval`: the LORS evaluation protocol on a folder dataset (one sub-folder per
+//! condition, files sorted by name, the same index is the same place).
+//!
+//! Conditions with different frame counts are cut to the smallest count (a warning is printed
+//! and stored in results.json).
 
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+
+use crate::cli::synth::parse_size;
+use crate::eval::protocol::{run_eval, EvalOptions, SeqSlamOptions, SeqSlamReference};
+use crate::eval::report::{markdown, write_outputs};
+use crate::features::{DescriptorConfig, DescriptorKind};
+
+/// Arguments of `placerec eval`.
 #[derive(Debug, clap::Args)]
-pub struct EvalArgs {}
+pub struct EvalArgs {
+    /// Dataset folder with one sub-folder of images per condition.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Training conditions (comma-separated sub-folder names).
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub train: Vec<String>,
+    /// Query condition (must not be a training condition).
+    #[arg(long)]
+    pub query: String,
+    /// Sequence length f: frames per template and per query.
+    #[arg(long, default_value_t = 1)]
+    pub seq_len: usize,
+    /// LORS lambda (weight of the l2,1 penalty).
+    #[arg(long, default_value_t = 1.0)]
+    pub lambda: f64,
+    /// Representativeness thresholds to evaluate (comma-separated, each in (0, 1]).
+    #[arg(long, value_delimiter = ',', default_value = "0.5,0.7,0.9,1.0")]
+    pub gamma: Vec<f64>,
+    /// Frame descriptors (comma-separated: hog, lbp, gist, colour, seqslam).
+    #[arg(long, value_delimiter = ',', default_value = "hog")]
+    pub descriptors: Vec<String>,
+    /// Ground-truth tolerance in frames.
+    #[arg(long, default_value_t = 1)]
+    pub tolerance: usize,
+    /// Frames between consecutive places.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Use at most this many places (the first ones).
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Output folder for results.json, results.md, pr.svg and gamma.svg.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Resample frames to WIDTHxHEIGHT before describing them.
+    #[arg(long)]
+    pub size: Option<String>,
+    /// HOG working size WIDTHxHEIGHT; "auto" = 64 wide with the frames' aspect ratio (height a
+    /// multiple of 8).
+    #[arg(long, default_value = "auto")]
+    pub hog_size: String,
+    /// SeqSLAM reference traverse: "first" (the first training condition), a training condition
+    /// name, "best" (each tried, best PR-AUC reported), "all" (each reported) or "none".
+    #[arg(long, default_value = "first")]
+    pub seqslam_reference: String,
+    /// SeqSLAM line length in frames (default: the sequence length f).
+    #[arg(long)]
+    pub seqslam_len: Option<usize>,
+    /// SeqSLAM local contrast enhancement window in reference frames (0 = off).
+    #[arg(long, default_value_t = 10)]
+    pub seqslam_window: usize,
+}
 
-pub fn run(_args: EvalArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`placerec eval` is not built yet")
+/// 64 pixels wide (HOG's Nordland default) with the frame's aspect ratio, height a multiple of 8.
+fn auto_hog_size(width: u32, height: u32) -> (u32, u32) {
+    let h = (64.0 * height as f64 / width.max(1) as f64 / 8.0)
+        .round()
+        .max(2.0) as u32
+        * 8;
+    (64, h)
+}
+
+/// SeqSLAM thumbnail: 32 wide with the frame's aspect ratio.
+fn auto_seqslam_size(width: u32, height: u32) -> (u32, u32) {
+    let h = (32.0 * height as f64 / width.max(1) as f64)
+        .round()
+        .max(4.0) as u32;
+    (32, h)
+}
+
+fn first_frame_size(dataset: &std::path::Path, condition: &str) -> anyhow::Result<(u32, u32)> {
+    let ds = crate::eval::dataset::FolderDataset::open(dataset)?;
+    let folder = ds.condition(condition)?;
+    let path = folder
+        .files
+        .first()
+        .with_context(|| format!("condition {condition} has no frames"))?;
+    let (w, h) =
+        image::image_dimensions(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok((w, h))
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let kinds: Vec<DescriptorKind> = args
+        .descriptors
+        .iter()
+        .map(|k| k.parse::<DescriptorKind>())
+        .collect::<Result<_, _>>()
+        .context("bad --descriptors")?;
+    let size = args.size.as_deref().map(parse_size).transpose()?;
+    let Some(first_train) = args.train.first() else {
+        bail!("--train needs at least one condition")
+    };
+    let (width, height) = match size {
+        Some(s) => s,
+        None => first_frame_size(&args.dataset, first_train)?,
+    };
+    let mut descriptors = DescriptorConfig::with_kinds(&kinds);
+    descriptors.hog.working_size = Some(if args.hog_size == "auto" {
+        auto_hog_size(width, height)
+    } else {
+        parse_size(&args.hog_size)?
+    });
+    descriptors.seqslam.working_size = auto_seqslam_size(width, height);
+    let reference = match args.seqslam_reference.as_str() {
+        "first" => SeqSlamReference::First,
+        "best" => SeqSlamReference::Best,
+        "all" => SeqSlamReference::All,
+        "none" => SeqSlamReference::None,
+        name => SeqSlamReference::Condition(name.to_string()),
+    };
+    let opts = EvalOptions {
+        dataset: args.dataset.clone(),
+        train: args.train.iter().map(|t| t.trim().to_string()).collect(),
+        query: args.query.trim().to_string(),
+        seq_len: args.seq_len,
+        lambda: args.lambda,
+        gammas: args.gamma.clone(),
+        descriptors,
+        tolerance: args.tolerance,
+        stride: args.stride,
+        limit: args.limit,
+        size,
+        seqslam: SeqSlamOptions {
+            reference,
+            seq_len: args.seqslam_len.unwrap_or(args.seq_len),
+            enhance_window: args.seqslam_window,
+            velocities: vec![0.8, 0.9, 1.0, 1.1, 1.2],
+        },
+    };
+    let report = run_eval(&opts)?;
+    for w in &report.dataset.warnings {
+        eprintln!("warning: {w}");
+    }
+    println!("{}", markdown(&report));
+    if let Some(out) = &args.out {
+        let written = write_outputs(&report, out)?;
+        for path in written {
+            eprintln!("wrote {}", path.display());
+        }
+    }
+    Ok(())
 }

@@ -1,1 +1,15 @@
-//! (module under construction)
+//! Evaluation: the synthetic multi-condition generator ([`synthetic`]), folder datasets
+//! ([`dataset`]), metrics ([`metrics`]), the SeqSLAM baseline ([`seqslam`]) and the
+//! `placerec eval` protocol ([`protocol`]) with its reports ([`report`]) and plots ([`plots`]).
+
+pub mod dataset;
+pub mod metrics;
+pub mod plots;
+pub mod protocol;
+pub mod report;
+pub mod seqslam;
+pub mod synthetic;
+
+pub use protocol::{
+    run_eval, EvalError, EvalOptions, EvalReport, MethodResult, SeqSlamOptions, SeqSlamReference,
+};

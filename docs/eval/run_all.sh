@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Reproduces every run in docs/eval/. Needs the Nordland thumbnails at $NORDLAND
+# (default /work/shared/datasets/nordland-tiny); the synthetic data is generated into $SYNTH.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+NORDLAND=${NORDLAND:-/work/shared/datasets/nordland-tiny}
+SYNTH=${SYNTH:-/tmp/placerec-synth500}
+OUT=docs/eval
+cargo build --release
+B=target/release/placerec
+
+rm -rf "$SYNTH"
+$B synth --out "$SYNTH" --places 500 --conditions summer,autumn,winter,dusk,fog --size 160x120 --seed 1
+
+G=0.3,0.5,0.7,0.9,1.0
+for f in 1 3; do
+  $B eval --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
+    --seq-len $f --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
+    --out $OUT/synth-query-fog-f$f > /dev/null
+  $B eval --dataset "$SYNTH" --train summer,autumn,dusk,fog --query winter \
+    --seq-len $f --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
+    --out $OUT/synth-query-winter-f$f > /dev/null
+done
+# A split where the query looks like the condition LORS ranks least representative.
+$B eval --dataset "$SYNTH" --train summer,autumn,winter,fog --query dusk \
+  --seq-len 1 --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
+  --out $OUT/synth-query-dusk-f1 > /dev/null
+
+for f in 1 5; do
+  $B eval --dataset "$NORDLAND" --train summer --query winter \
+    --seq-len $f --lambda 1 --gamma 0.5,1.0 --descriptors hog --tolerance 1 --stride 1 \
+    --out $OUT/nordland-summer-to-winter-f$f > /dev/null
+done
+$B eval --dataset "$NORDLAND" --train winter --query summer \
+  --seq-len 5 --lambda 1 --gamma 0.5,1.0 --descriptors hog --tolerance 1 --stride 1 \
+  --out $OUT/nordland-winter-to-summer-f5 > /dev/null
+
+# Lambda sweep on one split (Fig. 9b of the paper varies lambda at fixed gamma).
+for l in 0.3 3; do
+  $B eval --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
+    --seq-len 1 --lambda $l --gamma $G --descriptors hog --tolerance 1 --stride 1 \
+    --out $OUT/synth-query-fog-f1-lambda$l > /dev/null
+done

@@ -1,0 +1,192 @@
+//! Writing a run's results: results.json (everything, PR points included), results.md (tables),
+//! pr.svg and gamma.svg.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use super::plots::{write_gamma_plot, write_pr_plot};
+use super::protocol::{EvalError, EvalReport};
+
+/// File names written into the output folder.
+pub const RESULTS_JSON: &str = "results.json";
+pub const RESULTS_MD: &str = "results.md";
+pub const PR_SVG: &str = "pr.svg";
+pub const GAMMA_SVG: &str = "gamma.svg";
+
+fn human_bytes(bytes: usize) -> String {
+    let b = bytes as f64;
+    if b >= 1024.0 * 1024.0 {
+        format!("{:.2} MiB", b / (1024.0 * 1024.0))
+    } else if b >= 1024.0 {
+        format!("{:.1} KiB", b / 1024.0)
+    } else {
+        format!("{bytes} B")
+    }
+}
+
+/// A short title for plots: "<dataset>: train a,b -> query c, f = F".
+pub fn run_title(report: &EvalReport) -> String {
+    let name = report
+        .options
+        .dataset
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    format!(
+        "{name}: train {} -> query {}, f = {}, lambda = {}",
+        report.options.train.join(","),
+        report.options.query,
+        report.options.seq_len,
+        report.options.lambda
+    )
+}
+
+/// The markdown tables of a run (also embedded in docs).
+pub fn markdown(report: &EvalReport) -> String {
+    let o = &report.options;
+    let d = &report.dataset;
+    let mut md = String::new();
+    let _ = writeln!(md, "# {}\n", run_title(report));
+    let _ = writeln!(
+        md,
+        "Dataset `{}` ({} frames per condition, {}x{} px), {} places (stride {}), tolerance +-{} frames, \
+         descriptors {} ({} values per frame, {} per template).\n",
+        d.root.display(),
+        d.frames,
+        d.frame_size.0,
+        d.frame_size.1,
+        d.places,
+        o.stride,
+        o.tolerance,
+        report.descriptor.kinds.join("+"),
+        report.descriptor.frame_len,
+        report.descriptor.template_len
+    );
+    for w in &d.warnings {
+        let _ = writeln!(md, "> Warning: {w}\n");
+    }
+    for n in &report.notes {
+        let _ = writeln!(md, "> Note: {n}\n");
+    }
+    let _ = writeln!(
+        md,
+        "| method | kept | kept % | bytes | R@1 | R@5 | PR-AUC | max F1 | R@100%P | train s (per place ms) | query us mean / p50 / p95 |"
+    );
+    let _ = writeln!(
+        md,
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    );
+    for m in &report.methods {
+        let _ = writeln!(
+            md,
+            "| {} | {} / {} | {:.1} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} ({:.3}) | {:.0} / {:.0} / {:.0} |",
+            m.name,
+            m.templates_kept,
+            m.templates_total,
+            m.kept_percent,
+            human_bytes(m.bytes),
+            m.metrics.recall_at_1,
+            m.metrics.recall_at_5,
+            m.metrics.pr_auc,
+            m.metrics.max_f1,
+            m.metrics.recall_at_100_precision,
+            m.train_total_s,
+            m.train_per_place_ms,
+            m.latency.mean_us,
+            m.latency.p50_us,
+            m.latency.p95_us
+        );
+    }
+    let dl = &report.descriptor.describe_frame_latency;
+    let _ = writeln!(
+        md,
+        "\nQuery latency of the template methods is the score alone (`TemplateIndex::score_places`, one query at a \
+         time); describing a frame adds {:.0} us mean / {:.0} p50 / {:.0} p95 per frame (x f frames per query). \
+         SeqSLAM latency: difference columns, enhancement and line search from ready thumbnails. SeqSLAM line \
+         length {} frames, velocities {:?}, enhancement window {}.\n",
+        dl.mean_us, dl.p50_us, dl.p95_us, o.seqslam.seq_len, o.seqslam.velocities, o.seqslam.enhance_window
+    );
+    let l = &report.lors;
+    let _ = writeln!(
+        md,
+        "LORS: lambda {}, s = {} scenes per place, mean {:.1} iterations, {:.1}% converged, solve time {:.3} s total.\n",
+        l.lambda,
+        l.scenes_per_place,
+        l.mean_iterations,
+        100.0 * l.converged_fraction,
+        l.solve_total_s
+    );
+    let shares: Vec<String> = l
+        .mean_rho_share_by_condition
+        .iter()
+        .map(|(c, v)| format!("{c} {:.3}", v))
+        .collect();
+    let _ = writeln!(
+        md,
+        "Mean share of rho per training condition: {}.\n",
+        shares.join(", ")
+    );
+    let conditions: Vec<&String> = o.train.iter().collect();
+    let _ = write!(
+        md,
+        "| gamma | templates per place (count of places keeping 0..s) |"
+    );
+    for c in &conditions {
+        let _ = write!(md, " kept {c} |");
+    }
+    let _ = writeln!(md);
+    let _ = write!(md, "|---:|---|");
+    for _ in &conditions {
+        let _ = write!(md, "---:|");
+    }
+    let _ = writeln!(md);
+    for sel in &l.selections {
+        let _ = write!(
+            md,
+            "| {} | {:?} |",
+            sel.gamma, sel.templates_per_place_histogram
+        );
+        for c in &conditions {
+            let _ = write!(
+                md,
+                " {} |",
+                sel.kept_by_condition.get(*c).copied().unwrap_or(0)
+            );
+        }
+        let _ = writeln!(md);
+    }
+    md
+}
+
+fn write_file(path: &Path, contents: &str) -> Result<(), EvalError> {
+    std::fs::write(path, contents).map_err(|e| EvalError::Write {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+/// Writes results.json, results.md, pr.svg and gamma.svg into `out` (created if needed) and
+/// returns their paths.
+pub fn write_outputs(report: &EvalReport, out: &Path) -> Result<Vec<PathBuf>, EvalError> {
+    std::fs::create_dir_all(out).map_err(|e| EvalError::Write {
+        path: out.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    // Compact: the PR points of thousands of queries make pretty-printed files needlessly large.
+    let json = serde_json::to_string(report).map_err(|e| EvalError::Write {
+        path: out.join(RESULTS_JSON),
+        message: e.to_string(),
+    })?;
+    let paths = [
+        out.join(RESULTS_JSON),
+        out.join(RESULTS_MD),
+        out.join(PR_SVG),
+        out.join(GAMMA_SVG),
+    ];
+    write_file(&paths[0], &json)?;
+    write_file(&paths[1], &markdown(report))?;
+    let title = run_title(report);
+    write_pr_plot(report, &paths[2], &format!("PR curves - {title}"))?;
+    write_gamma_plot(report, &paths[3], &format!("gamma sweep - {title}"))?;
+    Ok(paths.to_vec())
+}
