@@ -1,1 +1,741 @@
-//! (module under construction)
+//! Background training and the live template index.
+//!
+//! [`Engine`] owns the store handle, the published [`TemplateIndex`](crate::recognize::TemplateIndex)
+//! snapshot, the runtime settings (gamma, lambda, threshold, margin) and two threads:
+//! - the **worker** runs queued jobs one at a time, oldest first; the LORS solves run inside a dedicated
+//!   rayon pool of `train_threads` threads, so training never takes more than that many cores from queries;
+//! - the **debouncer** turns uploads into a `dirty` job once no upload has arrived for `debounce`.
+//!
+//! Jobs are persisted in the store. A job found `running` at start (the process died while it ran) is put
+//! back in the queue and resumes, skipping the places it had finished. Cancellation is checked between
+//! places. After each job (and every few seconds during a long one) the worker rebuilds the index from the
+//! template cache and swaps it in.
+
+pub mod demo;
+pub mod index;
+pub mod train;
+
+use std::collections::{HashSet, VecDeque};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, RwLock};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use crate::features::DescriptorConfig;
+use crate::recognize::{MatchPolicy, TemplateIndex};
+use crate::store::{now_ms, JobKind, JobRecord, JobState, PlaceFailure, Store, StoreError};
+
+pub use index::{CompactPolicy, IndexSlot, Template, TemplateCache, DEFAULT_COMPACT_MIN_TEMPLATES};
+pub use train::{TrainError, TrainParams};
+
+/// Key of the runtime settings in the store's meta tree.
+const RUNTIME_KEY: &str = "runtime_settings";
+
+/// How often a long job publishes the index it has so far.
+const PUBLISH_EVERY: Duration = Duration::from_secs(3);
+
+/// Errors of the engine.
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Train(#[from] TrainError),
+    #[error("index: {0}")]
+    Index(#[from] crate::recognize::IndexError),
+    #[error("invalid setting: {0}")]
+    Invalid(String),
+    #[error("cannot start the training pool: {0}")]
+    Pool(String),
+}
+
+/// Settings changeable at runtime (persisted in the store's meta tree).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, utoipa::ToSchema)]
+pub struct RuntimeSettings {
+    /// Coverage of total representativeness the kept templates must reach (0 < gamma <= 1).
+    pub gamma: f64,
+    /// LORS sparsity weight used by the next trainings.
+    pub lambda: f64,
+    /// Minimum cosine of an accepted place.
+    pub threshold: f32,
+    /// Minimum lead of the best place over the runner-up.
+    pub margin: f32,
+}
+
+impl RuntimeSettings {
+    /// The acceptance policy.
+    pub fn policy(&self) -> MatchPolicy {
+        MatchPolicy {
+            threshold: self.threshold,
+            margin: self.margin,
+        }
+    }
+}
+
+/// Fixed configuration of the engine.
+#[derive(Clone, Debug)]
+pub struct EngineConfig {
+    pub descriptor: DescriptorConfig,
+    pub frames_per_scene: usize,
+    pub max_iter: usize,
+    pub debounce: Duration,
+    pub train_threads: usize,
+}
+
+/// Job counts by state.
+#[derive(Serialize, Clone, Copy, Debug, Default, utoipa::ToSchema)]
+pub struct JobCounts {
+    pub queued: usize,
+    pub running: usize,
+    pub succeeded: usize,
+    pub failed: usize,
+    pub cancelled: usize,
+}
+
+#[derive(Default)]
+struct Queue {
+    queued: VecDeque<u64>,
+    last_upload: Option<Instant>,
+    shutdown: bool,
+}
+
+/// The training side of the service and the live index.
+pub struct Engine {
+    store: Arc<Store>,
+    config: EngineConfig,
+    frame_len: usize,
+    runtime: RwLock<RuntimeSettings>,
+    index: IndexSlot,
+    cache: TemplateCache,
+    queue: Mutex<Queue>,
+    wake: Condvar,
+    cancel: Mutex<HashSet<u64>>,
+    pool: rayon::ThreadPool,
+    threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    match m.lock() {
+        Ok(g) => g,
+        Err(poisoned) => poisoned.into_inner(),
+    }
+}
+
+impl Engine {
+    /// Loads the runtime settings (stored ones win over `defaults`), re-queues interrupted jobs, builds the
+    /// index from the stored models and publishes it. Call [`Engine::start`] to run jobs.
+    pub fn open(
+        store: Arc<Store>,
+        config: EngineConfig,
+        defaults: RuntimeSettings,
+    ) -> Result<Arc<Engine>, EngineError> {
+        let frame_len = config.descriptor.frame_len();
+        let dim = frame_len * config.frames_per_scene;
+        if dim == 0 {
+            return Err(EngineError::Invalid("descriptor length is 0".into()));
+        }
+        let runtime = store
+            .meta_json::<RuntimeSettings>(RUNTIME_KEY)?
+            .unwrap_or(defaults);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(config.train_threads.max(1))
+            .thread_name(|i| format!("placerec-train-{i}"))
+            .build()
+            .map_err(|e| EngineError::Pool(e.to_string()))?;
+        let engine = Engine {
+            store,
+            frame_len,
+            runtime: RwLock::new(runtime),
+            index: IndexSlot::new(dim),
+            cache: TemplateCache::new(dim),
+            queue: Mutex::new(Queue::default()),
+            wake: Condvar::new(),
+            cancel: Mutex::new(HashSet::new()),
+            pool,
+            threads: Mutex::new(Vec::new()),
+            config,
+        };
+        engine.recover_jobs()?;
+        engine.load_index()?;
+        if !engine.store.dirty_places()?.is_empty() {
+            lock(&engine.queue).last_upload = Some(Instant::now());
+        }
+        Ok(Arc::new(engine))
+    }
+
+    fn recover_jobs(&self) -> Result<(), EngineError> {
+        let mut queue = lock(&self.queue);
+        for mut job in self.store.jobs()? {
+            match job.state {
+                JobState::Running => {
+                    tracing::warn!(job = job.id, "resuming a job interrupted while running");
+                    job.state = JobState::Queued;
+                    job.resumed += 1;
+                    self.store.put_job(&job)?;
+                    queue.queued.push_back(job.id);
+                }
+                JobState::Queued => queue.queued.push_back(job.id),
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+
+    fn load_index(&self) -> Result<(), EngineError> {
+        let params = self.train_params(None);
+        for model in self.store.models()? {
+            let templates = train::model_templates(&self.store, &model, &params)?;
+            self.cache.set(model.place, templates);
+        }
+        self.index.publish(self.cache.build()?);
+        Ok(())
+    }
+
+    /// Starts the worker and debouncer threads.
+    pub fn start(self: &Arc<Self>) -> Result<(), EngineError> {
+        let mut threads = lock(&self.threads);
+        let worker = Arc::clone(self);
+        threads.push(
+            std::thread::Builder::new()
+                .name("placerec-jobs".into())
+                .spawn(move || worker.worker_loop())
+                .map_err(|e| EngineError::Pool(e.to_string()))?,
+        );
+        let debouncer = Arc::clone(self);
+        threads.push(
+            std::thread::Builder::new()
+                .name("placerec-debounce".into())
+                .spawn(move || debouncer.debounce_loop())
+                .map_err(|e| EngineError::Pool(e.to_string()))?,
+        );
+        Ok(())
+    }
+
+    /// Stops the threads after the place being trained (a running job is re-queued) and flushes.
+    pub fn shutdown(&self) {
+        lock(&self.queue).shutdown = true;
+        self.wake.notify_all();
+        let threads: Vec<_> = lock(&self.threads).drain(..).collect();
+        for thread in threads {
+            if thread.join().is_err() {
+                tracing::error!("a job thread panicked");
+            }
+        }
+        if let Err(e) = self.store.flush() {
+            tracing::error!(error = %e, "flush at shutdown failed");
+        }
+    }
+
+    /// The store.
+    pub fn store(&self) -> &Arc<Store> {
+        &self.store
+    }
+
+    /// The current index snapshot.
+    pub fn snapshot(&self) -> Arc<TemplateIndex> {
+        self.index.snapshot()
+    }
+
+    /// Length of one frame descriptor.
+    pub fn frame_len(&self) -> usize {
+        self.frame_len
+    }
+
+    /// Frames per template (f).
+    pub fn frames_per_scene(&self) -> usize {
+        self.config.frames_per_scene
+    }
+
+    /// The descriptor configuration.
+    pub fn descriptor(&self) -> &DescriptorConfig {
+        &self.config.descriptor
+    }
+
+    /// Templates in the cache (what the next published index holds).
+    pub fn template_count(&self) -> usize {
+        self.cache.template_count()
+    }
+
+    /// When published indexes get the compact two-stage form.
+    pub fn compact_policy(&self) -> CompactPolicy {
+        self.cache.compact_policy()
+    }
+
+    /// Replaces the compact policy and republishes the index under it (blocking: a compact form is
+    /// built here, on the caller's thread, when the policy applies).
+    pub fn set_compact_policy(&self, policy: CompactPolicy) -> Result<(), EngineError> {
+        self.cache.set_compact_policy(policy);
+        self.index.publish(self.cache.build()?);
+        Ok(())
+    }
+
+    /// Current runtime settings.
+    pub fn runtime(&self) -> RuntimeSettings {
+        match self.runtime.read() {
+            Ok(g) => *g,
+            Err(poisoned) => *poisoned.into_inner(),
+        }
+    }
+
+    fn train_params(&self, lambda: Option<f64>) -> TrainParams {
+        let runtime = self.runtime();
+        TrainParams {
+            lambda: lambda.unwrap_or(runtime.lambda),
+            gamma: runtime.gamma,
+            max_iter: self.config.max_iter,
+            frames_per_scene: self.config.frames_per_scene,
+            frame_len: self.frame_len,
+        }
+    }
+
+    /// Replaces the runtime settings (persisted). A gamma change re-selects every model's templates from its
+    /// stored rho (no solve) and publishes the new index; returns how many places changed templates.
+    pub fn set_runtime(&self, new: RuntimeSettings) -> Result<usize, EngineError> {
+        crate::api::settings::check_runtime(new.lambda, new.gamma, new.threshold, new.margin)
+            .map_err(EngineError::Invalid)?;
+        let old = self.runtime();
+        self.store.put_meta_json(RUNTIME_KEY, &new)?;
+        match self.runtime.write() {
+            Ok(mut g) => *g = new,
+            Err(poisoned) => *poisoned.into_inner() = new,
+        }
+        if old.gamma == new.gamma {
+            return Ok(0);
+        }
+        let params = self.train_params(None);
+        let mut models = self.store.models()?;
+        let mut reselected = 0;
+        for model in &mut models {
+            let kept = train::reselect(model, new.gamma)?;
+            model.gamma = new.gamma;
+            if kept != model.kept {
+                model.kept = kept;
+                reselected += 1;
+                self.cache.set(
+                    model.place,
+                    train::model_templates(&self.store, model, &params)?,
+                );
+            }
+        }
+        self.store.update_model_selections(&models)?;
+        self.index.publish(self.cache.build()?);
+        Ok(reselected)
+    }
+
+    /// Drops a deleted place from the index at once.
+    pub fn forget_place(&self, place: u64) -> Result<(), EngineError> {
+        self.cache.remove(place);
+        self.index.publish(self.cache.build()?);
+        Ok(())
+    }
+
+    /// Records an upload: the debouncer starts a dirty job once uploads pause.
+    pub fn note_upload(&self) {
+        lock(&self.queue).last_upload = Some(Instant::now());
+        self.wake.notify_all();
+    }
+
+    /// Queues a retraining of `places` (all places if `None`) with an optional lambda override.
+    pub fn enqueue_retrain(
+        &self,
+        places: Option<Vec<u64>>,
+        lambda: Option<f64>,
+    ) -> Result<JobRecord, EngineError> {
+        if let Some(l) = lambda {
+            if !(l.is_finite() && l >= 0.0) {
+                return Err(EngineError::Invalid(
+                    "lambda must be finite and >= 0".into(),
+                ));
+            }
+        }
+        let places = match places {
+            Some(p) => p,
+            None => self.store.place_ids()?,
+        };
+        self.enqueue(JobKind::Retrain, places, lambda)
+    }
+
+    fn enqueue(
+        &self,
+        kind: JobKind,
+        places: Vec<u64>,
+        lambda: Option<f64>,
+    ) -> Result<JobRecord, EngineError> {
+        let job = JobRecord {
+            id: self.store.new_job_id()?,
+            kind,
+            state: JobState::Queued,
+            places,
+            done_places: Vec::new(),
+            failures: Vec::new(),
+            lambda,
+            created_at_ms: now_ms(),
+            started_at_ms: None,
+            finished_at_ms: None,
+            error: None,
+            cancel_requested: false,
+            resumed: 0,
+        };
+        self.store.put_job(&job)?;
+        lock(&self.queue).queued.push_back(job.id);
+        self.wake.notify_all();
+        Ok(job)
+    }
+
+    /// Cancels a job: a queued one at once, a running one after its current place. `None` if unknown.
+    pub fn cancel_job(&self, id: u64) -> Result<Option<JobRecord>, EngineError> {
+        let mut queue = lock(&self.queue);
+        let Some(mut job) = self.store.get_job(id)? else {
+            return Ok(None);
+        };
+        match job.state {
+            JobState::Queued => {
+                queue.queued.retain(|&j| j != id);
+                job.state = JobState::Cancelled;
+                job.cancel_requested = true;
+                job.finished_at_ms = Some(now_ms());
+                self.store.put_job(&job)?;
+            }
+            JobState::Running => {
+                lock(&self.cancel).insert(id);
+                job.cancel_requested = true;
+                self.store.put_job(&job)?;
+            }
+            _ => {}
+        }
+        Ok(Some(job))
+    }
+
+    /// Job counts by state.
+    pub fn job_counts(&self) -> Result<JobCounts, EngineError> {
+        let mut counts = JobCounts::default();
+        for job in self.store.jobs()? {
+            match job.state {
+                JobState::Queued => counts.queued += 1,
+                JobState::Running => counts.running += 1,
+                JobState::Succeeded => counts.succeeded += 1,
+                JobState::Failed => counts.failed += 1,
+                JobState::Cancelled => counts.cancelled += 1,
+            }
+        }
+        Ok(counts)
+    }
+
+    fn debounce_loop(&self) {
+        let mut queue = lock(&self.queue);
+        loop {
+            if queue.shutdown {
+                return;
+            }
+            let wait = match queue.last_upload {
+                Some(at) if at.elapsed() >= self.config.debounce => {
+                    drop(queue);
+                    if let Err(e) = self.enqueue_dirty() {
+                        tracing::error!(error = %e, "cannot queue the dirty places");
+                    }
+                    queue = lock(&self.queue);
+                    // Cleared only now, so that `wait_idle` never sees "no upload pending, no job queued"
+                    // in between; a newer upload keeps its own mark.
+                    if queue.last_upload == Some(at) {
+                        queue.last_upload = None;
+                    }
+                    continue;
+                }
+                Some(at) => self.config.debounce.saturating_sub(at.elapsed()),
+                None => Duration::from_secs(3600),
+            };
+            queue = match self.wake.wait_timeout(queue, wait) {
+                Ok((g, _)) => g,
+                Err(poisoned) => poisoned.into_inner().0,
+            };
+        }
+    }
+
+    /// Queues a dirty job for the dirty places not already waiting in a queued job.
+    fn enqueue_dirty(&self) -> Result<(), EngineError> {
+        let dirty: Vec<u64> = self
+            .store
+            .dirty_places()?
+            .into_iter()
+            .map(|(p, _)| p)
+            .collect();
+        if dirty.is_empty() {
+            return Ok(());
+        }
+        let queued: Vec<u64> = lock(&self.queue).queued.iter().copied().collect();
+        let mut waiting = HashSet::new();
+        for id in queued {
+            if let Some(job) = self.store.get_job(id)? {
+                if job.state == JobState::Queued {
+                    waiting.extend(job.places);
+                }
+            }
+        }
+        let places: Vec<u64> = dirty.into_iter().filter(|p| !waiting.contains(p)).collect();
+        if !places.is_empty() {
+            let job = self.enqueue(JobKind::Dirty, places, None)?;
+            tracing::info!(
+                job = job.id,
+                places = job.places.len(),
+                "queued training of dirty places"
+            );
+        }
+        Ok(())
+    }
+
+    fn worker_loop(&self) {
+        loop {
+            let next = {
+                let mut queue = lock(&self.queue);
+                loop {
+                    if queue.shutdown {
+                        return;
+                    }
+                    if let Some(id) = queue.queued.pop_front() {
+                        break id;
+                    }
+                    queue = match self.wake.wait_timeout(queue, Duration::from_secs(3600)) {
+                        Ok((g, _)) => g,
+                        Err(poisoned) => poisoned.into_inner().0,
+                    };
+                }
+            };
+            if let Err(e) = self.run_job(next) {
+                tracing::error!(job = next, error = %e, "job failed");
+                if let Ok(Some(mut job)) = self.store.get_job(next) {
+                    job.state = JobState::Failed;
+                    job.error = Some(e.to_string());
+                    job.finished_at_ms = Some(now_ms());
+                    if let Err(e) = self.store.put_job(&job) {
+                        tracing::error!(job = next, error = %e, "cannot record the job failure");
+                    }
+                }
+            }
+        }
+    }
+
+    fn is_shutting_down(&self) -> bool {
+        lock(&self.queue).shutdown
+    }
+
+    fn run_job(&self, id: u64) -> Result<(), EngineError> {
+        let Some(mut job) = self.store.get_job(id)? else {
+            return Ok(());
+        };
+        if job.state != JobState::Queued {
+            return Ok(());
+        }
+        job.state = JobState::Running;
+        job.started_at_ms.get_or_insert(now_ms());
+        self.store.put_job(&job)?;
+        metrics::counter!("placerec_jobs_started_total").increment(1);
+        tracing::info!(job = id, places = job.places.len(), "job started");
+        let done: HashSet<u64> = job.done_places.iter().copied().collect();
+        let todo: Vec<u64> = job
+            .places
+            .iter()
+            .copied()
+            .filter(|p| !done.contains(p))
+            .collect();
+        let mut last_publish = Instant::now();
+        let mut outcome = JobState::Succeeded;
+        for place in todo {
+            if lock(&self.cancel).remove(&id) {
+                outcome = JobState::Cancelled;
+                break;
+            }
+            if self.is_shutting_down() {
+                // Leave it for the next start: queued again, finished places recorded.
+                job.state = JobState::Queued;
+                self.store.put_job(&job)?;
+                self.index.publish(self.cache.build()?);
+                return Ok(());
+            }
+            let params = self.train_params(job.lambda);
+            match train::train_place(&self.store, place, &params, &self.pool) {
+                Ok(train::Trained::Model(_, templates)) => self.cache.set(place, templates),
+                Ok(train::Trained::Nothing) => self.cache.remove(place),
+                Err(TrainError::Store(e)) => return Err(e.into()),
+                Err(e) => {
+                    tracing::warn!(job = id, place, error = %e, "place failed to train");
+                    job.failures.push(PlaceFailure {
+                        place,
+                        error: e.to_string(),
+                    });
+                }
+            }
+            job.done_places.push(place);
+            self.store.put_job(&job)?;
+            if last_publish.elapsed() >= PUBLISH_EVERY {
+                self.index.publish(self.cache.build()?);
+                last_publish = Instant::now();
+            }
+        }
+        self.index.publish(self.cache.build()?);
+        if outcome == JobState::Succeeded && !job.failures.is_empty() {
+            outcome = JobState::Failed;
+            job.error = Some(format!("{} place(s) failed to train", job.failures.len()));
+        }
+        job.state = outcome;
+        job.finished_at_ms = Some(now_ms());
+        self.store.put_job(&job)?;
+        metrics::counter!("placerec_jobs_finished_total", "state" => outcome.as_str()).increment(1);
+        tracing::info!(job = id, state = outcome.as_str(), "job finished");
+        Ok(())
+    }
+
+    /// Waits (blocking) until no job is queued or running, or `timeout` passes; `true` if idle.
+    pub fn wait_idle(&self, timeout: Duration) -> Result<bool, EngineError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let counts = self.job_counts()?;
+            let pending_upload = lock(&self.queue).last_upload.is_some();
+            if counts.queued == 0 && counts.running == 0 && !pending_upload {
+                return Ok(true);
+            }
+            if Instant::now() >= deadline {
+                return Ok(false);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::NewScene;
+
+    fn engine(debounce_ms: u64) -> Result<Arc<Engine>, EngineError> {
+        let store = Arc::new(Store::temporary()?);
+        let config = EngineConfig {
+            descriptor: DescriptorConfig::default(),
+            frames_per_scene: 1,
+            max_iter: 500,
+            debounce: Duration::from_millis(debounce_ms),
+            train_threads: 1,
+        };
+        let runtime = RuntimeSettings {
+            gamma: 0.9,
+            lambda: 1.0,
+            threshold: 0.5,
+            margin: 0.0,
+        };
+        Engine::open(store, config, runtime)
+    }
+
+    /// A deterministic pseudo-random unit descriptor.
+    fn descriptor(seed: u64, len: usize) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let mut v: Vec<f32> = (0..len)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state % 1000) as f32 / 1000.0
+            })
+            .collect();
+        crate::features::l2_normalise(&mut v);
+        v
+    }
+
+    fn seed_places(engine: &Engine, places: u64, scenes: u64) -> Result<Vec<u64>, EngineError> {
+        let len = engine.frame_len();
+        let mut ids = Vec::new();
+        for p in 0..places {
+            let id = engine.store().create_place(&format!("p{p}"), &[])?.id;
+            for s in 0..scenes {
+                engine.store().add_scene(NewScene {
+                    place: id,
+                    condition: format!("c{s}"),
+                    captured_at: None,
+                    landmarks: Vec::new(),
+                    descriptors: vec![descriptor(p * 100 + s, len)],
+                    raw_frames: Vec::new(),
+                })?;
+            }
+            ids.push(id);
+        }
+        Ok(ids)
+    }
+
+    #[test]
+    fn queued_job_cancels_and_a_later_one_trains_and_publishes() -> Result<(), EngineError> {
+        let engine = engine(60_000)?;
+        let ids = seed_places(&engine, 3, 3)?;
+        let cancelled = engine.enqueue_retrain(None, None)?;
+        let cancelled = engine.cancel_job(cancelled.id)?.map(|j| j.state);
+        assert_eq!(cancelled, Some(JobState::Cancelled));
+        let before = engine.snapshot();
+        assert!(before.is_empty());
+        let job = engine.enqueue_retrain(Some(ids[..2].to_vec()), Some(0.5))?;
+        engine.start()?;
+        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let done = engine
+            .store()
+            .get_job(job.id)?
+            .map(|j| (j.state, j.done_places.len()));
+        assert_eq!(done, Some((JobState::Succeeded, 2)));
+        // The old snapshot is untouched; the new one holds only the trained places.
+        assert!(before.is_empty());
+        let after = engine.snapshot();
+        assert_eq!(after.places(), 2);
+        assert!(engine.store().get_model(ids[2])?.is_none());
+        assert_eq!(
+            engine.store().get_model(ids[0])?.map(|m| m.lambda),
+            Some(0.5)
+        );
+        engine.shutdown();
+        Ok(())
+    }
+
+    #[test]
+    fn uploads_are_debounced_into_one_dirty_job() -> Result<(), EngineError> {
+        let engine = engine(50)?;
+        engine.start()?;
+        seed_places(&engine, 2, 2)?;
+        engine.note_upload();
+        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let jobs = engine.store().jobs()?;
+        assert_eq!(jobs.len(), 1, "{jobs:?}");
+        assert_eq!(jobs[0].kind, JobKind::Dirty);
+        assert_eq!(jobs[0].state, JobState::Succeeded);
+        assert!(engine.store().dirty_places()?.is_empty());
+        assert_eq!(engine.snapshot().places(), 2);
+        engine.shutdown();
+        Ok(())
+    }
+
+    #[test]
+    fn gamma_change_reselects_without_solving() -> Result<(), EngineError> {
+        let engine = engine(60_000)?;
+        let ids = seed_places(&engine, 2, 4)?;
+        engine.enqueue_retrain(None, None)?;
+        engine.start()?;
+        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let trained = engine
+            .store()
+            .get_model(ids[0])?
+            .ok_or(EngineError::Invalid("no model".into()))?;
+        let mut runtime = engine.runtime();
+        runtime.gamma = 0.2;
+        engine.set_runtime(runtime)?;
+        let reselected = engine
+            .store()
+            .get_model(ids[0])?
+            .ok_or(EngineError::Invalid("no model".into()))?;
+        // Same solve (W, rho, training time), fewer templates.
+        assert_eq!(reselected.w, trained.w);
+        assert_eq!(reselected.trained_at_ms, trained.trained_at_ms);
+        assert_eq!(reselected.kept.len(), 1);
+        assert_eq!(engine.snapshot().len(), 2);
+        assert!(engine
+            .set_runtime(RuntimeSettings {
+                gamma: 0.0,
+                ..runtime
+            })
+            .is_err());
+        engine.shutdown();
+        Ok(())
+    }
+}

@@ -1,1 +1,898 @@
-//! (module under construction)
+//! Durable storage on sled (embedded, one directory).
+//!
+//! # Key layout
+//! All ids are `u64` drawn from sled's `generate_id() + 1` (so 0 is never an id) and encoded big-endian, so
+//! iteration order is creation order and a place's rows form one contiguous prefix.
+//!
+//! | tree          | key                                   | value                                         |
+//! |---------------|---------------------------------------|-----------------------------------------------|
+//! | `places`      | place (8)                             | JSON [`PlaceRecord`]                          |
+//! | `annotations` | place (8) ++ annotation (8)           | JSON [`AnnotationRecord`]                     |
+//! | `scenes`      | place (8) ++ scene (8)                | JSON [`SceneRecord`]                          |
+//! | `frames`      | scene (8) ++ frame index (4, u32 BE)  | descriptor: `descriptor_len` f32 little-endian|
+//! | `blobs`       | sha256 of the raw bytes (32)          | the raw JPEG/PNG bytes as uploaded            |
+//! | `models`      | place (8)                             | JSON [`ModelRecord`]                          |
+//! | `dirty`       | place (8)                             | dirty generation (8, u64 BE)                  |
+//! | `jobs`        | job (8)                               | JSON [`JobRecord`]                            |
+//! | `keys`        | sha256 of the API key (32)            | JSON [`KeyRecord`]                            |
+//! | `meta`        | `schema_version`                      | u32 BE                                        |
+//! | `meta`        | `runtime_settings`                    | JSON (gamma, lambda, threshold, margin)       |
+//!
+//! The dirty generation changes on every upload to a place; a training run clears the mark only if the
+//! generation is still the one it read (compare-and-swap), so a scene uploaded during training is not lost.
+//! Blobs are shared by content and are not removed when a place is deleted (no reference counts yet).
+//!
+//! Every write method returns only after `Db::flush`, so a caller may acknowledge it as durable.
+//! Writes touching several trees run in one sled transaction.
+
+pub mod migrate;
+pub mod records;
+
+use std::path::Path;
+use std::sync::Mutex;
+
+use sha2::{Digest, Sha256};
+use sled::transaction::{ConflictableTransactionError, TransactionError, Transactional};
+
+pub use records::*;
+
+/// Storage errors.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("storage error: {0}")]
+    Sled(#[from] sled::Error),
+    #[error("corrupt record: {0}")]
+    Corrupt(String),
+    #[error(
+        "the database has schema version {found}, but this placerec only knows versions up to {supported}; \
+         run a newer placerec (or restore a backup) -- refusing to open it"
+    )]
+    SchemaTooNew { found: u32, supported: u32 },
+    #[error("{what} {id} not found")]
+    NotFound { what: &'static str, id: u64 },
+    #[error("invalid data: {0}")]
+    Invalid(String),
+    #[error("a store lock was poisoned by a panic")]
+    Poisoned,
+}
+
+/// The key of an entity id.
+pub fn be_u64(id: u64) -> [u8; 8] {
+    id.to_be_bytes()
+}
+
+fn pair_key(a: u64, b: u64) -> [u8; 16] {
+    let mut key = [0u8; 16];
+    key[..8].copy_from_slice(&a.to_be_bytes());
+    key[8..].copy_from_slice(&b.to_be_bytes());
+    key
+}
+
+fn frame_key(scene: u64, frame: u32) -> [u8; 12] {
+    let mut key = [0u8; 12];
+    key[..8].copy_from_slice(&scene.to_be_bytes());
+    key[8..].copy_from_slice(&frame.to_be_bytes());
+    key
+}
+
+fn decode_u64(bytes: &[u8]) -> Result<u64, StoreError> {
+    let raw: [u8; 8] = bytes
+        .try_into()
+        .map_err(|_| StoreError::Corrupt(format!("expected 8 bytes, found {}", bytes.len())))?;
+    Ok(u64::from_be_bytes(raw))
+}
+
+fn to_json<T: serde::Serialize>(value: &T) -> Result<Vec<u8>, StoreError> {
+    serde_json::to_vec(value).map_err(|e| StoreError::Corrupt(format!("encode: {e}")))
+}
+
+fn from_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, StoreError> {
+    serde_json::from_slice(bytes).map_err(|e| StoreError::Corrupt(format!("decode: {e}")))
+}
+
+/// Descriptor codec: f32 little-endian, no header (the length is in the scene record).
+pub fn encode_descriptor(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// Inverse of [`encode_descriptor`].
+pub fn decode_descriptor(bytes: &[u8]) -> Result<Vec<f32>, StoreError> {
+    if bytes.len() % 4 != 0 {
+        return Err(StoreError::Corrupt(format!(
+            "descriptor of {} bytes is not a whole number of f32",
+            bytes.len()
+        )));
+    }
+    Ok(bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect())
+}
+
+/// sha256 of `bytes`.
+pub fn sha256(bytes: &[u8]) -> [u8; 32] {
+    Sha256::digest(bytes).into()
+}
+
+/// Maps a transaction result, turning an abort into the inner error.
+fn tx_result<T>(result: Result<T, TransactionError<StoreError>>) -> Result<T, StoreError> {
+    result.map_err(|e| match e {
+        TransactionError::Abort(inner) => inner,
+        TransactionError::Storage(inner) => StoreError::Sled(inner),
+    })
+}
+
+fn abort(e: StoreError) -> ConflictableTransactionError<StoreError> {
+    ConflictableTransactionError::Abort(e)
+}
+
+/// A scene as uploaded, with descriptors computed.
+pub struct NewScene {
+    pub place: u64,
+    pub condition: String,
+    pub captured_at: Option<String>,
+    pub landmarks: Vec<Landmark>,
+    /// One descriptor per frame, all of the same length.
+    pub descriptors: Vec<Vec<f32>>,
+    /// Raw frame bytes to keep content-addressed (empty: keep none).
+    pub raw_frames: Vec<Vec<u8>>,
+}
+
+/// Counts and sizes for the stats endpoint.
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct StoreStats {
+    pub places: usize,
+    pub scenes: usize,
+    pub frames: usize,
+    pub models: usize,
+    pub dirty_places: usize,
+    pub blobs: usize,
+    pub jobs: usize,
+    pub keys: usize,
+    pub bytes_on_disk: u64,
+}
+
+/// The database. Cheap to share behind an `Arc`; all methods are blocking (call them off the async runtime).
+pub struct Store {
+    db: sled::Db,
+    places: sled::Tree,
+    annotations: sled::Tree,
+    scenes: sled::Tree,
+    frames: sled::Tree,
+    blobs: sled::Tree,
+    models: sled::Tree,
+    dirty: sled::Tree,
+    jobs: sled::Tree,
+    keys: sled::Tree,
+    meta: sled::Tree,
+    /// Serialises writes that first scan a prefix and then delete it (sled transactions cannot scan).
+    structure_lock: Mutex<()>,
+}
+
+impl Store {
+    /// Opens (creating if needed) the database in `dir` and migrates it to the latest schema.
+    pub fn open(dir: &Path) -> Result<Self, StoreError> {
+        let db = sled::Config::new().path(dir).open()?;
+        Self::from_db(db)
+    }
+
+    /// Opens a database held in memory only (tests).
+    pub fn temporary() -> Result<Self, StoreError> {
+        let db = sled::Config::new().temporary(true).open()?;
+        Self::from_db(db)
+    }
+
+    fn from_db(db: sled::Db) -> Result<Self, StoreError> {
+        migrate::migrate_to(&db, migrate::LATEST_VERSION)?;
+        Ok(Self {
+            places: db.open_tree("places")?,
+            annotations: db.open_tree("annotations")?,
+            scenes: db.open_tree("scenes")?,
+            frames: db.open_tree("frames")?,
+            blobs: db.open_tree("blobs")?,
+            models: db.open_tree("models")?,
+            dirty: db.open_tree("dirty")?,
+            jobs: db.open_tree("jobs")?,
+            keys: db.open_tree("keys")?,
+            meta: db.open_tree("meta")?,
+            structure_lock: Mutex::new(()),
+            db,
+        })
+    }
+
+    /// The schema version of the open database.
+    pub fn schema_version(&self) -> Result<u32, StoreError> {
+        migrate::schema_version(&self.db)
+    }
+
+    /// Makes every write so far durable.
+    pub fn flush(&self) -> Result<(), StoreError> {
+        self.db.flush()?;
+        Ok(())
+    }
+
+    fn next_id(&self) -> Result<u64, StoreError> {
+        Ok(self.db.generate_id()?.saturating_add(1))
+    }
+
+    fn lock(&self) -> Result<std::sync::MutexGuard<'_, ()>, StoreError> {
+        self.structure_lock.lock().map_err(|_| StoreError::Poisoned)
+    }
+
+    // ---- places -------------------------------------------------------------------------------
+
+    /// Creates a place.
+    pub fn create_place(&self, name: &str, labels: &[String]) -> Result<PlaceRecord, StoreError> {
+        let now = now_ms();
+        let record = PlaceRecord {
+            id: self.next_id()?,
+            name: name.to_string(),
+            labels: labels.to_vec(),
+            created_at_ms: now,
+            updated_at_ms: now,
+        };
+        self.places.insert(be_u64(record.id), to_json(&record)?)?;
+        self.flush()?;
+        Ok(record)
+    }
+
+    /// A place by id.
+    pub fn get_place(&self, id: u64) -> Result<Option<PlaceRecord>, StoreError> {
+        self.places
+            .get(be_u64(id))?
+            .map(|v| from_json(&v))
+            .transpose()
+    }
+
+    /// Up to `limit` places with ids above `after` (the previous page's cursor), and the cursor of the
+    /// next page if there is one.
+    pub fn list_places(
+        &self,
+        after: Option<u64>,
+        limit: usize,
+    ) -> Result<(Vec<PlaceRecord>, Option<u64>), StoreError> {
+        let start = after.map_or(0, |a| a.saturating_add(1));
+        let mut out = Vec::new();
+        let mut more = false;
+        for entry in self.places.range(be_u64(start)..) {
+            let (_, value) = entry?;
+            if out.len() == limit {
+                more = true;
+                break;
+            }
+            out.push(from_json::<PlaceRecord>(&value)?);
+        }
+        let next = if more { out.last().map(|p| p.id) } else { None };
+        Ok((out, next))
+    }
+
+    /// All place ids, in creation order.
+    pub fn place_ids(&self) -> Result<Vec<u64>, StoreError> {
+        self.places.iter().keys().map(|k| decode_u64(&k?)).collect()
+    }
+
+    /// Changes a place's name and/or labels; `None` if it does not exist.
+    pub fn update_place(
+        &self,
+        id: u64,
+        name: Option<&str>,
+        labels: Option<&[String]>,
+    ) -> Result<Option<PlaceRecord>, StoreError> {
+        let _guard = self.lock()?;
+        let Some(mut record) = self.get_place(id)? else {
+            return Ok(None);
+        };
+        if let Some(name) = name {
+            record.name = name.to_string();
+        }
+        if let Some(labels) = labels {
+            record.labels = labels.to_vec();
+        }
+        record.updated_at_ms = now_ms();
+        self.places.insert(be_u64(id), to_json(&record)?)?;
+        self.flush()?;
+        Ok(Some(record))
+    }
+
+    /// Deletes a place with its annotations, scenes, descriptors and model. `false` if it did not exist.
+    pub fn delete_place(&self, id: u64) -> Result<bool, StoreError> {
+        let _guard = self.lock()?;
+        let place_key = be_u64(id);
+        if !self.places.contains_key(place_key)? {
+            return Ok(false);
+        }
+        let annotation_keys: Vec<sled::IVec> = self
+            .annotations
+            .scan_prefix(place_key)
+            .keys()
+            .collect::<Result<_, _>>()?;
+        let mut scene_keys = Vec::new();
+        let mut frame_keys = Vec::new();
+        for entry in self.scenes.scan_prefix(place_key) {
+            let (key, value) = entry?;
+            let scene: SceneRecord = from_json(&value)?;
+            for frame in 0..scene.frames {
+                frame_keys.push(frame_key(scene.id, frame));
+            }
+            scene_keys.push(key);
+        }
+        let result = (
+            &self.places,
+            &self.annotations,
+            &self.scenes,
+            &self.frames,
+            &self.models,
+            &self.dirty,
+        )
+            .transaction(|(places, annotations, scenes, frames, models, dirty)| {
+                places.remove(&place_key)?;
+                for key in &annotation_keys {
+                    annotations.remove(key)?;
+                }
+                for key in &scene_keys {
+                    scenes.remove(key)?;
+                }
+                for key in &frame_keys {
+                    frames.remove(key)?;
+                }
+                models.remove(&place_key)?;
+                dirty.remove(&place_key)?;
+                Ok(())
+            });
+        tx_result(result)?;
+        self.flush()?;
+        Ok(true)
+    }
+
+    // ---- annotations --------------------------------------------------------------------------
+
+    /// Attaches an annotation to a place.
+    pub fn add_annotation(
+        &self,
+        place: u64,
+        text: &str,
+        payload: serde_json::Value,
+        region: Option<Region>,
+    ) -> Result<AnnotationRecord, StoreError> {
+        let record = AnnotationRecord {
+            id: self.next_id()?,
+            place,
+            text: text.to_string(),
+            payload,
+            region,
+            created_at_ms: now_ms(),
+        };
+        let value = to_json(&record)?;
+        let key = pair_key(place, record.id);
+        let result = (&self.places, &self.annotations).transaction(|(places, annotations)| {
+            if places.get(be_u64(place))?.is_none() {
+                return Err(abort(StoreError::NotFound {
+                    what: "place",
+                    id: place,
+                }));
+            }
+            annotations.insert(&key, value.as_slice())?;
+            Ok(())
+        });
+        tx_result(result)?;
+        self.flush()?;
+        Ok(record)
+    }
+
+    /// A place's annotations, oldest first.
+    pub fn annotations_of(&self, place: u64) -> Result<Vec<AnnotationRecord>, StoreError> {
+        self.annotations
+            .scan_prefix(be_u64(place))
+            .values()
+            .map(|v| from_json(&v?))
+            .collect()
+    }
+
+    /// Removes one annotation; `false` if it did not exist.
+    pub fn delete_annotation(&self, place: u64, id: u64) -> Result<bool, StoreError> {
+        let removed = self.annotations.remove(pair_key(place, id))?.is_some();
+        self.flush()?;
+        Ok(removed)
+    }
+
+    // ---- scenes -------------------------------------------------------------------------------
+
+    /// Stores a scene, its descriptors and (optionally) raw frames, and marks the place dirty, in one
+    /// transaction; returns once durable.
+    pub fn add_scene(&self, scene: NewScene) -> Result<SceneRecord, StoreError> {
+        let descriptor_len = scene.descriptors.first().map_or(0, Vec::len);
+        if scene.descriptors.is_empty() {
+            return Err(StoreError::Invalid(
+                "a scene needs at least one frame".into(),
+            ));
+        }
+        if scene.descriptors.iter().any(|d| d.len() != descriptor_len) {
+            return Err(StoreError::Invalid(
+                "frame descriptors differ in length".into(),
+            ));
+        }
+        let frame_count = u32::try_from(scene.descriptors.len())
+            .map_err(|_| StoreError::Invalid("too many frames".into()))?;
+        let blob_hashes: Vec<[u8; 32]> = scene.raw_frames.iter().map(|b| sha256(b)).collect();
+        let record = SceneRecord {
+            id: self.next_id()?,
+            place: scene.place,
+            condition: scene.condition,
+            captured_at: scene.captured_at,
+            landmarks: scene.landmarks,
+            frames: frame_count,
+            blobs: blob_hashes.iter().map(hex::encode).collect(),
+            descriptor_len: u32::try_from(descriptor_len)
+                .map_err(|_| StoreError::Invalid("descriptor too long".into()))?,
+            created_at_ms: now_ms(),
+        };
+        let generation = self.next_id()?;
+        let value = to_json(&record)?;
+        let encoded: Vec<Vec<u8>> = scene
+            .descriptors
+            .iter()
+            .map(|d| encode_descriptor(d))
+            .collect();
+        let place_key = be_u64(scene.place);
+        let scene_key = pair_key(scene.place, record.id);
+        let _guard = self.lock()?;
+        let result = (
+            &self.places,
+            &self.scenes,
+            &self.frames,
+            &self.blobs,
+            &self.dirty,
+        )
+            .transaction(|(places, scenes, frames, blobs, dirty)| {
+                if places.get(place_key)?.is_none() {
+                    return Err(abort(StoreError::NotFound {
+                        what: "place",
+                        id: scene.place,
+                    }));
+                }
+                scenes.insert(&scene_key, value.as_slice())?;
+                for (index, bytes) in (0u32..).zip(&encoded) {
+                    frames.insert(&frame_key(record.id, index), bytes.as_slice())?;
+                }
+                for (hash, bytes) in blob_hashes.iter().zip(&scene.raw_frames) {
+                    if blobs.get(hash)?.is_none() {
+                        blobs.insert(hash, bytes.as_slice())?;
+                    }
+                }
+                dirty.insert(&place_key, &be_u64(generation))?;
+                Ok(())
+            });
+        tx_result(result)?;
+        self.flush()?;
+        Ok(record)
+    }
+
+    /// A place's scenes in upload order.
+    pub fn scenes_of(&self, place: u64) -> Result<Vec<SceneRecord>, StoreError> {
+        self.scenes
+            .scan_prefix(be_u64(place))
+            .values()
+            .map(|v| from_json(&v?))
+            .collect()
+    }
+
+    /// One scene of a place.
+    pub fn get_scene(&self, place: u64, scene: u64) -> Result<Option<SceneRecord>, StoreError> {
+        self.scenes
+            .get(pair_key(place, scene))?
+            .map(|v| from_json(&v))
+            .transpose()
+    }
+
+    /// The frame descriptors of a scene, in frame order.
+    pub fn scene_descriptors(&self, scene: &SceneRecord) -> Result<Vec<Vec<f32>>, StoreError> {
+        (0..scene.frames)
+            .map(|frame| {
+                let bytes = self
+                    .frames
+                    .get(frame_key(scene.id, frame))?
+                    .ok_or_else(|| {
+                        StoreError::Corrupt(format!(
+                            "scene {} lacks frame {frame} descriptor",
+                            scene.id
+                        ))
+                    })?;
+                decode_descriptor(&bytes)
+            })
+            .collect()
+    }
+
+    /// A raw frame by its sha256.
+    pub fn blob(&self, hash: &[u8; 32]) -> Result<Option<Vec<u8>>, StoreError> {
+        Ok(self.blobs.get(hash)?.map(|v| v.to_vec()))
+    }
+
+    // ---- models and dirty marks ---------------------------------------------------------------
+
+    /// Places awaiting training with their dirty generation.
+    pub fn dirty_places(&self) -> Result<Vec<(u64, u64)>, StoreError> {
+        self.dirty
+            .iter()
+            .map(|entry| {
+                let (k, v) = entry?;
+                Ok((decode_u64(&k)?, decode_u64(&v)?))
+            })
+            .collect()
+    }
+
+    /// The dirty generation of a place, if dirty.
+    pub fn dirty_generation(&self, place: u64) -> Result<Option<u64>, StoreError> {
+        self.dirty
+            .get(be_u64(place))?
+            .map(|v| decode_u64(&v))
+            .transpose()
+    }
+
+    /// Stores a trained model; clears the place's dirty mark if its generation is still `generation`.
+    /// Fails with `NotFound` if the place was deleted meanwhile.
+    pub fn put_model(
+        &self,
+        model: &ModelRecord,
+        generation: Option<u64>,
+    ) -> Result<(), StoreError> {
+        let value = to_json(model)?;
+        let key = be_u64(model.place);
+        let result =
+            (&self.places, &self.models, &self.dirty).transaction(|(places, models, dirty)| {
+                if places.get(key)?.is_none() {
+                    return Err(abort(StoreError::NotFound {
+                        what: "place",
+                        id: model.place,
+                    }));
+                }
+                models.insert(&key, value.as_slice())?;
+                let current = dirty.get(key)?;
+                if let (Some(current), Some(generation)) = (current, generation) {
+                    if current.as_ref() == be_u64(generation) {
+                        dirty.remove(&key)?;
+                    }
+                }
+                Ok(())
+            });
+        tx_result(result)?;
+        self.flush()?;
+        Ok(())
+    }
+
+    /// Removes a place's model (e.g. when it has no scenes left) and its dirty mark if unchanged.
+    pub fn remove_model(&self, place: u64, generation: Option<u64>) -> Result<(), StoreError> {
+        let key = be_u64(place);
+        self.models.remove(key)?;
+        if let Some(generation) = generation {
+            let _ =
+                self.dirty
+                    .compare_and_swap(key, Some(&be_u64(generation)[..]), None::<&[u8]>)?;
+        }
+        self.flush()?;
+        Ok(())
+    }
+
+    /// A place's model.
+    pub fn get_model(&self, place: u64) -> Result<Option<ModelRecord>, StoreError> {
+        self.models
+            .get(be_u64(place))?
+            .map(|v| from_json(&v))
+            .transpose()
+    }
+
+    /// Every stored model.
+    pub fn models(&self) -> Result<Vec<ModelRecord>, StoreError> {
+        self.models
+            .iter()
+            .values()
+            .map(|v| from_json(&v?))
+            .collect()
+    }
+
+    /// Replaces the kept templates and gamma of many models at once (a gamma change; no solve).
+    pub fn update_model_selections(&self, models: &[ModelRecord]) -> Result<(), StoreError> {
+        let mut batch = sled::Batch::default();
+        for model in models {
+            batch.insert(&be_u64(model.place), to_json(model)?);
+        }
+        self.models.apply_batch(batch)?;
+        self.flush()?;
+        Ok(())
+    }
+
+    // ---- jobs ---------------------------------------------------------------------------------
+
+    /// A fresh job id.
+    pub fn new_job_id(&self) -> Result<u64, StoreError> {
+        self.next_id()
+    }
+
+    /// Inserts or replaces a job record (durably).
+    pub fn put_job(&self, job: &JobRecord) -> Result<(), StoreError> {
+        self.jobs.insert(be_u64(job.id), to_json(job)?)?;
+        self.flush()?;
+        Ok(())
+    }
+
+    /// A job by id.
+    pub fn get_job(&self, id: u64) -> Result<Option<JobRecord>, StoreError> {
+        self.jobs
+            .get(be_u64(id))?
+            .map(|v| from_json(&v))
+            .transpose()
+    }
+
+    /// Jobs newest first, up to `limit`, with ids below `before` (the previous page's cursor).
+    pub fn list_jobs(
+        &self,
+        before: Option<u64>,
+        limit: usize,
+    ) -> Result<(Vec<JobRecord>, Option<u64>), StoreError> {
+        let end = before.unwrap_or(u64::MAX);
+        let mut out = Vec::new();
+        let mut more = false;
+        for entry in self.jobs.range(..be_u64(end)).rev() {
+            let (_, value) = entry?;
+            if out.len() == limit {
+                more = true;
+                break;
+            }
+            out.push(from_json::<JobRecord>(&value)?);
+        }
+        let next = if more { out.last().map(|j| j.id) } else { None };
+        Ok((out, next))
+    }
+
+    /// Every job, oldest first.
+    pub fn jobs(&self) -> Result<Vec<JobRecord>, StoreError> {
+        self.jobs.iter().values().map(|v| from_json(&v?)).collect()
+    }
+
+    // ---- API keys -----------------------------------------------------------------------------
+
+    /// Creates an API key; returns the key (shown once, never stored) and its record.
+    pub fn create_key(&self, role: Role, label: &str) -> Result<(String, KeyRecord), StoreError> {
+        use rand::RngCore;
+        let mut secret = [0u8; 32];
+        rand::rng().fill_bytes(&mut secret);
+        let key = format!("prk_{}", hex::encode(secret));
+        let record = KeyRecord {
+            id: self.next_id()?,
+            role,
+            label: label.to_string(),
+            created_at_ms: now_ms(),
+            revoked: false,
+        };
+        self.keys
+            .insert(sha256(key.as_bytes()), to_json(&record)?)?;
+        self.flush()?;
+        Ok((key, record))
+    }
+
+    /// The record stored under a key hash.
+    pub fn key_by_hash(&self, hash: &[u8; 32]) -> Result<Option<KeyRecord>, StoreError> {
+        self.keys.get(hash)?.map(|v| from_json(&v)).transpose()
+    }
+
+    /// Every key record with its hash.
+    pub fn keys(&self) -> Result<Vec<([u8; 32], KeyRecord)>, StoreError> {
+        self.keys
+            .iter()
+            .map(|entry| {
+                let (k, v) = entry?;
+                let hash: [u8; 32] = k
+                    .as_ref()
+                    .try_into()
+                    .map_err(|_| StoreError::Corrupt("key hash is not 32 bytes".into()))?;
+                Ok((hash, from_json(&v)?))
+            })
+            .collect()
+    }
+
+    /// Revokes a key by id; `false` if no such key.
+    pub fn revoke_key(&self, id: u64) -> Result<bool, StoreError> {
+        let _guard = self.lock()?;
+        for (hash, mut record) in self.keys()? {
+            if record.id == id {
+                record.revoked = true;
+                self.keys.insert(hash, to_json(&record)?)?;
+                self.flush()?;
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    // ---- meta and stats -----------------------------------------------------------------------
+
+    /// A JSON value from the meta tree.
+    pub fn meta_json<T: serde::de::DeserializeOwned>(
+        &self,
+        name: &str,
+    ) -> Result<Option<T>, StoreError> {
+        self.meta
+            .get(name.as_bytes())?
+            .map(|v| from_json(&v))
+            .transpose()
+    }
+
+    /// Stores a JSON value in the meta tree (durably).
+    pub fn put_meta_json<T: serde::Serialize>(
+        &self,
+        name: &str,
+        value: &T,
+    ) -> Result<(), StoreError> {
+        self.meta.insert(name.as_bytes(), to_json(value)?)?;
+        self.flush()?;
+        Ok(())
+    }
+
+    /// Counts of every tree and the size on disk.
+    pub fn stats(&self) -> Result<StoreStats, StoreError> {
+        Ok(StoreStats {
+            places: self.places.len(),
+            scenes: self.scenes.len(),
+            frames: self.frames.len(),
+            models: self.models.len(),
+            dirty_places: self.dirty.len(),
+            blobs: self.blobs.len(),
+            jobs: self.jobs.len(),
+            keys: self.keys.len(),
+            bytes_on_disk: self.db.size_on_disk()?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scene(place: u64, condition: &str, frames: usize) -> NewScene {
+        NewScene {
+            place,
+            condition: condition.to_string(),
+            captured_at: None,
+            landmarks: Vec::new(),
+            descriptors: (0..frames).map(|i| vec![i as f32, 0.5, -1.0]).collect(),
+            raw_frames: vec![b"raw".to_vec()],
+        }
+    }
+
+    #[test]
+    fn places_round_trip_and_paginate() -> Result<(), StoreError> {
+        let store = Store::temporary()?;
+        let ids: Vec<u64> = (0..5)
+            .map(|i| store.create_place(&format!("p{i}"), &[]).map(|p| p.id))
+            .collect::<Result<_, _>>()?;
+        let (page, cursor) = store.list_places(None, 2)?;
+        assert_eq!(page.iter().map(|p| p.id).collect::<Vec<_>>(), ids[..2]);
+        let (page, cursor) = store.list_places(cursor, 2)?;
+        assert_eq!(page.iter().map(|p| p.id).collect::<Vec<_>>(), ids[2..4]);
+        let (page, cursor) = store.list_places(cursor, 2)?;
+        assert_eq!(page.iter().map(|p| p.id).collect::<Vec<_>>(), ids[4..]);
+        assert_eq!(cursor, None);
+        Ok(())
+    }
+
+    #[test]
+    fn scene_marks_dirty_and_model_clears_only_same_generation() -> Result<(), StoreError> {
+        let store = Store::temporary()?;
+        let place = store.create_place("a", &[])?.id;
+        let s = store.add_scene(scene(place, "summer", 2))?;
+        assert_eq!(store.scene_descriptors(&s)?[1], vec![1.0, 0.5, -1.0]);
+        let generation = store.dirty_generation(place)?;
+        assert!(generation.is_some());
+        store.add_scene(scene(place, "winter", 1))?;
+        let model = ModelRecord {
+            place,
+            scene_ids: vec![s.id],
+            w: vec![vec![1.0]],
+            rho: vec![1.0],
+            kept: vec![0],
+            lambda: 1.0,
+            gamma: 0.9,
+            gram_row_sums: vec![1.0],
+            objective: vec![],
+            iterations: 1,
+            converged: true,
+            trained_at_ms: 0,
+            train_ms: 0,
+        };
+        // Trained on the first generation only: a newer upload keeps the place dirty.
+        store.put_model(&model, generation)?;
+        assert!(store.dirty_generation(place)?.is_some());
+        let newest = store.dirty_generation(place)?;
+        store.put_model(&model, newest)?;
+        assert!(store.dirty_generation(place)?.is_none());
+        Ok(())
+    }
+
+    #[test]
+    fn scene_for_missing_place_is_not_found_and_writes_nothing() -> Result<(), StoreError> {
+        let store = Store::temporary()?;
+        let err = store.add_scene(scene(42, "x", 1));
+        assert!(matches!(err, Err(StoreError::NotFound { id: 42, .. })));
+        assert_eq!(store.stats()?.frames, 0);
+        assert_eq!(store.stats()?.blobs, 0);
+        Ok(())
+    }
+
+    #[test]
+    fn delete_place_removes_everything_of_it() -> Result<(), StoreError> {
+        let store = Store::temporary()?;
+        let keep = store.create_place("keep", &[])?.id;
+        let gone = store.create_place("gone", &[])?.id;
+        store.add_scene(scene(keep, "a", 2))?;
+        store.add_scene(scene(gone, "a", 3))?;
+        store.add_annotation(gone, "valve", serde_json::json!({"n": 3}), None)?;
+        assert!(store.delete_place(gone)?);
+        assert!(!store.delete_place(gone)?);
+        let stats = store.stats()?;
+        assert_eq!((stats.places, stats.scenes, stats.frames), (1, 1, 2));
+        assert!(store.annotations_of(gone)?.is_empty());
+        Ok(())
+    }
+
+    #[test]
+    fn keys_are_stored_hashed_and_revocable() -> Result<(), StoreError> {
+        let store = Store::temporary()?;
+        let (key, record) = store.create_key(Role::Robot, "r1")?;
+        let found = store.key_by_hash(&sha256(key.as_bytes()))?;
+        assert_eq!(found.as_ref().map(|r| r.role), Some(Role::Robot));
+        assert!(store.keys()?.iter().all(|(h, _)| h != key.as_bytes()));
+        assert!(store.revoke_key(record.id)?);
+        assert_eq!(
+            store
+                .key_by_hash(&sha256(key.as_bytes()))?
+                .map(|r| r.revoked),
+            Some(true)
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn version_one_database_migrates_to_two() -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        {
+            let db = sled::Config::new().path(dir.path()).open()?;
+            assert_eq!(migrate::migrate_to(&db, 1)?, vec![1]);
+            // A version-1 database: a place with a scene, no model, and no dirty tree yet.
+            let place = PlaceRecord {
+                id: 7,
+                name: "old".into(),
+                labels: vec![],
+                created_at_ms: 0,
+                updated_at_ms: 0,
+            };
+            db.open_tree("places")?
+                .insert(be_u64(7), to_json(&place)?)?;
+            db.open_tree("scenes")?
+                .insert(pair_key(7, 8), b"{}".as_slice())?;
+            db.flush()?;
+            assert_eq!(migrate::schema_version(&db)?, 1);
+        }
+        let store = Store::open(dir.path())?;
+        assert_eq!(store.schema_version()?, migrate::LATEST_VERSION);
+        assert!(store.dirty_generation(7)?.is_some());
+        Ok(())
+    }
+
+    #[test]
+    fn newer_schema_is_refused() -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        {
+            let db = sled::Config::new().path(dir.path()).open()?;
+            db.open_tree("meta")?
+                .insert(migrate::SCHEMA_VERSION_KEY, &99u32.to_be_bytes())?;
+            db.flush()?;
+        }
+        match Store::open(dir.path()) {
+            Err(e @ StoreError::SchemaTooNew { found: 99, .. }) => {
+                assert!(e.to_string().contains("refusing"));
+                Ok(())
+            }
+            Err(e) => Err(e),
+            Ok(_) => Err(StoreError::Invalid("a newer schema was accepted".into())),
+        }
+    }
+}

@@ -1,0 +1,381 @@
+//! Admin routes: retraining, runtime settings, jobs, stats and API keys.
+
+use axum::http::StatusCode;
+use axum::response::IntoResponse;
+use axum::Json;
+use serde::{Deserialize, Serialize};
+
+use super::auth::AdminRole;
+use super::places::PageParams;
+use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
+use crate::jobs::{JobCounts, RuntimeSettings};
+use crate::store::{JobKind, JobRecord, JobState, PlaceFailure, Role, StoreStats};
+
+/// A retraining request.
+#[derive(Deserialize, Debug, Default, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RetrainRequest {
+    /// Places to retrain (all places if absent).
+    #[serde(default)]
+    pub places: Option<Vec<u64>>,
+    /// Lambda for this job only (the runtime setting if absent).
+    #[serde(default)]
+    pub lambda: Option<f64>,
+}
+
+/// A job as returned.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct Job {
+    pub id: u64,
+    pub kind: JobKind,
+    pub state: JobState,
+    pub places: Vec<u64>,
+    pub progress: Progress,
+    pub failures: Vec<PlaceFailure>,
+    pub lambda: Option<f64>,
+    pub created_at_ms: i64,
+    pub started_at_ms: Option<i64>,
+    pub finished_at_ms: Option<i64>,
+    /// Wall time from start to finish (or to now while running).
+    pub duration_ms: Option<i64>,
+    pub error: Option<String>,
+    pub cancel_requested: bool,
+    pub resumed: u32,
+}
+
+/// Places done out of total.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct Progress {
+    pub done: usize,
+    pub total: usize,
+}
+
+impl From<JobRecord> for Job {
+    fn from(j: JobRecord) -> Self {
+        let duration_ms = j.started_at_ms.map(|start| {
+            j.finished_at_ms
+                .unwrap_or_else(crate::store::now_ms)
+                .saturating_sub(start)
+        });
+        Self {
+            id: j.id,
+            kind: j.kind,
+            state: j.state,
+            progress: Progress {
+                done: j.done_places.len(),
+                total: j.places.len(),
+            },
+            places: j.places,
+            failures: j.failures,
+            lambda: j.lambda,
+            created_at_ms: j.created_at_ms,
+            started_at_ms: j.started_at_ms,
+            finished_at_ms: j.finished_at_ms,
+            duration_ms,
+            error: j.error,
+            cancel_requested: j.cancel_requested,
+            resumed: j.resumed,
+        }
+    }
+}
+
+/// A page of jobs, newest first.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct JobPage {
+    pub items: Vec<Job>,
+    pub next_cursor: Option<String>,
+}
+
+/// A change of runtime settings (absent fields stay).
+#[derive(Deserialize, Debug, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SettingsUpdate {
+    pub gamma: Option<f64>,
+    pub lambda: Option<f64>,
+    pub threshold: Option<f32>,
+    pub margin: Option<f32>,
+}
+
+/// The runtime settings after a change.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct SettingsChanged {
+    pub settings: RuntimeSettings,
+    /// Places whose kept templates changed (a gamma change re-selects from stored W; no solve).
+    pub reselected_places: usize,
+    /// A lambda change takes effect at the next training; retrain to apply it now.
+    pub retrain_needed: bool,
+}
+
+/// Service statistics.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct Stats {
+    pub store: StoreStats,
+    /// Templates in the live index.
+    pub templates_kept: usize,
+    /// Scenes of trained places (what all-templates matching would hold).
+    pub templates_total: usize,
+    pub index_places: usize,
+    pub index_bytes: usize,
+    pub frame_len: usize,
+    pub frames_per_scene: usize,
+    pub jobs: JobCounts,
+}
+
+/// A new API key request.
+#[derive(Deserialize, Debug, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewKey {
+    pub role: Role,
+    #[serde(default)]
+    pub label: String,
+}
+
+/// A key record (never the key itself, except once at creation).
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct KeyInfo {
+    pub id: u64,
+    pub role: Role,
+    pub label: String,
+    pub created_at_ms: i64,
+    pub revoked: bool,
+    /// The key, shown only in the creation response.
+    pub key: Option<String>,
+}
+
+/// Queue a retraining of all or some places.
+#[utoipa::path(post, path = "/v1/admin/retrain", tag = "admin", request_body = RetrainRequest,
+    security(("bearer" = [])),
+    responses((status = 202, body = Job), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn retrain(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+    ApiJson(body): ApiJson<RetrainRequest>,
+) -> Result<impl IntoResponse, ApiError> {
+    let job = state
+        .blocking(move |engine| {
+            if let Some(places) = &body.places {
+                if places.is_empty() {
+                    return Err(ApiError::InvalidBody("places must not be empty".into()));
+                }
+                for &id in places {
+                    if engine.store().get_place(id)?.is_none() {
+                        return Err(ApiError::NotFound { what: "place", id });
+                    }
+                }
+            }
+            Ok(engine.enqueue_retrain(body.places, body.lambda)?)
+        })
+        .await?;
+    Ok((StatusCode::ACCEPTED, Json(Job::from(job))))
+}
+
+/// The runtime settings.
+#[utoipa::path(get, path = "/v1/admin/settings", tag = "admin", security(("bearer" = [])),
+    responses((status = 200, body = RuntimeSettings), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_settings(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+) -> Json<RuntimeSettings> {
+    Json(state.engine().runtime())
+}
+
+/// Change gamma, lambda, threshold or margin at runtime.
+#[utoipa::path(put, path = "/v1/admin/settings", tag = "admin", request_body = SettingsUpdate,
+    security(("bearer" = [])),
+    responses((status = 200, body = SettingsChanged), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn put_settings(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+    ApiJson(body): ApiJson<SettingsUpdate>,
+) -> Result<Json<SettingsChanged>, ApiError> {
+    let changed = state
+        .blocking(move |engine| {
+            let old = engine.runtime();
+            let new = RuntimeSettings {
+                gamma: body.gamma.unwrap_or(old.gamma),
+                lambda: body.lambda.unwrap_or(old.lambda),
+                threshold: body.threshold.unwrap_or(old.threshold),
+                margin: body.margin.unwrap_or(old.margin),
+            };
+            let reselected_places = engine.set_runtime(new)?;
+            Ok(SettingsChanged {
+                settings: new,
+                reselected_places,
+                retrain_needed: new.lambda != old.lambda,
+            })
+        })
+        .await?;
+    Ok(Json(changed))
+}
+
+/// List jobs, newest first.
+#[utoipa::path(get, path = "/v1/admin/jobs", tag = "admin", params(PageParams),
+    security(("bearer" = [])),
+    responses((status = 200, body = JobPage), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn list_jobs(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+    ApiQuery(params): ApiQuery<PageParams>,
+) -> Result<Json<JobPage>, ApiError> {
+    let limit = page_limit(params.limit, &state)?;
+    let before = parse_cursor(params.cursor.as_deref())?;
+    let page = state
+        .blocking(move |engine| {
+            let (jobs, next) = engine.store().list_jobs(before, limit)?;
+            Ok(JobPage {
+                items: jobs.into_iter().map(Job::from).collect(),
+                next_cursor: next.map(|n| n.to_string()),
+            })
+        })
+        .await?;
+    Ok(Json(page))
+}
+
+/// One job.
+#[utoipa::path(get, path = "/v1/admin/jobs/{id}", tag = "admin", params(("id" = u64, Path)),
+    security(("bearer" = [])),
+    responses((status = 200, body = Job), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_job(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<Json<Job>, ApiError> {
+    let job = state
+        .blocking(move |engine| {
+            engine
+                .store()
+                .get_job(id)?
+                .map(Job::from)
+                .ok_or(ApiError::NotFound { what: "job", id })
+        })
+        .await?;
+    Ok(Json(job))
+}
+
+/// Cancel a job (a running one stops after its current place).
+#[utoipa::path(post, path = "/v1/admin/jobs/{id}/cancel", tag = "admin", params(("id" = u64, Path)),
+    security(("bearer" = [])),
+    responses((status = 200, body = Job), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn cancel_job(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<Json<Job>, ApiError> {
+    let job = state
+        .blocking(move |engine| {
+            engine
+                .cancel_job(id)?
+                .map(Job::from)
+                .ok_or(ApiError::NotFound { what: "job", id })
+        })
+        .await?;
+    Ok(Json(job))
+}
+
+/// Counts, templates kept vs total, bytes.
+#[utoipa::path(get, path = "/v1/admin/stats", tag = "admin", security(("bearer" = [])),
+    responses((status = 200, body = Stats), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn stats(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+) -> Result<Json<Stats>, ApiError> {
+    let stats = state
+        .blocking(move |engine| {
+            let index = engine.snapshot();
+            let templates_total = engine
+                .store()
+                .models()?
+                .iter()
+                .map(|m| m.scene_ids.len())
+                .sum();
+            Ok(Stats {
+                store: engine.store().stats()?,
+                templates_kept: index.len(),
+                templates_total,
+                index_places: index.places(),
+                index_bytes: index.bytes(),
+                frame_len: engine.frame_len(),
+                frames_per_scene: engine.frames_per_scene(),
+                jobs: engine.job_counts()?,
+            })
+        })
+        .await?;
+    Ok(Json(stats))
+}
+
+/// Create an API key; the key is in this response only.
+#[utoipa::path(post, path = "/v1/admin/keys", tag = "admin", request_body = NewKey,
+    security(("bearer" = [])),
+    responses((status = 201, body = KeyInfo), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn create_key(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+    ApiJson(body): ApiJson<NewKey>,
+) -> Result<impl IntoResponse, ApiError> {
+    if body.label.len() > state.settings().limits.max_text_bytes {
+        return Err(ApiError::InvalidBody("label too long".into()));
+    }
+    let info = state
+        .blocking(move |engine| {
+            let (key, record) = engine.store().create_key(body.role, &body.label)?;
+            Ok(KeyInfo {
+                id: record.id,
+                role: record.role,
+                label: record.label,
+                created_at_ms: record.created_at_ms,
+                revoked: record.revoked,
+                key: Some(key),
+            })
+        })
+        .await?;
+    Ok((StatusCode::CREATED, Json(info)))
+}
+
+/// List API keys (without the keys).
+#[utoipa::path(get, path = "/v1/admin/keys", tag = "admin", security(("bearer" = [])),
+    responses((status = 200, body = Vec<KeyInfo>), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn list_keys(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+) -> Result<Json<Vec<KeyInfo>>, ApiError> {
+    let keys = state
+        .blocking(move |engine| {
+            let mut keys: Vec<KeyInfo> = engine
+                .store()
+                .keys()?
+                .into_iter()
+                .map(|(_, r)| KeyInfo {
+                    id: r.id,
+                    role: r.role,
+                    label: r.label,
+                    created_at_ms: r.created_at_ms,
+                    revoked: r.revoked,
+                    key: None,
+                })
+                .collect();
+            keys.sort_by_key(|k| k.id);
+            Ok(keys)
+        })
+        .await?;
+    Ok(Json(keys))
+}
+
+/// Revoke an API key.
+#[utoipa::path(delete, path = "/v1/admin/keys/{id}", tag = "admin", params(("id" = u64, Path)),
+    security(("bearer" = [])),
+    responses((status = 204), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn revoke_key(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<StatusCode, ApiError> {
+    state
+        .blocking(move |engine| {
+            if engine.store().revoke_key(id)? {
+                Ok(StatusCode::NO_CONTENT)
+            } else {
+                Err(ApiError::NotFound { what: "key", id })
+            }
+        })
+        .await
+}

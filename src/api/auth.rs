@@ -1,0 +1,91 @@
+//! Bearer API keys. Roles are ordered query < robot < admin and a higher role includes the lower ones, so an
+//! admin key may also query and upload.
+//!
+//! Keys are stored only as sha256 hashes. A presented key is hashed and compared with every stored hash in
+//! constant time (`subtle`), with no early exit, so response time does not depend on how much of a hash
+//! matched or which key it was.
+
+use axum::extract::FromRequestParts;
+use axum::http::header::AUTHORIZATION;
+use axum::http::request::Parts;
+use subtle::ConstantTimeEq;
+
+use super::error::ApiError;
+use super::AppState;
+use crate::store::{sha256, Role};
+
+/// The authenticated caller.
+#[derive(Clone, Copy, Debug)]
+pub struct Caller {
+    pub key_id: u64,
+    pub role: Role,
+}
+
+/// Checks the bearer key of a request against the store and the needed role.
+pub fn authenticate(parts: &Parts, state: &AppState, needed: Role) -> Result<Caller, ApiError> {
+    let header = parts
+        .headers
+        .get(AUTHORIZATION)
+        .ok_or(ApiError::Unauthorized(
+            "missing Authorization: Bearer <key>",
+        ))?;
+    let value = header
+        .to_str()
+        .map_err(|_| ApiError::Unauthorized("malformed Authorization header"))?;
+    let key = value
+        .strip_prefix("Bearer ")
+        .map(str::trim)
+        .filter(|k| !k.is_empty())
+        .ok_or(ApiError::Unauthorized(
+            "expected Authorization: Bearer <key>",
+        ))?;
+    let presented = sha256(key.as_bytes());
+    let keys = state.engine().store().keys()?;
+    let mut found = None;
+    for (hash, record) in keys {
+        if bool::from(hash.ct_eq(&presented)) {
+            found = Some(record);
+        }
+    }
+    let record = found.ok_or(ApiError::Unauthorized("unknown API key"))?;
+    if record.revoked {
+        return Err(ApiError::Unauthorized("this API key was revoked"));
+    }
+    if record.role < needed {
+        return Err(ApiError::Forbidden { needed });
+    }
+    Ok(Caller {
+        key_id: record.id,
+        role: record.role,
+    })
+}
+
+macro_rules! role_extractor {
+    ($name:ident, $role:expr, $doc:literal) => {
+        #[doc = $doc]
+        pub struct $name(pub Caller);
+
+        impl FromRequestParts<AppState> for $name {
+            type Rejection = ApiError;
+
+            async fn from_request_parts(
+                parts: &mut Parts,
+                state: &AppState,
+            ) -> Result<Self, Self::Rejection> {
+                authenticate(parts, state, $role).map($name)
+            }
+        }
+    };
+}
+
+role_extractor!(
+    QueryRole,
+    Role::Query,
+    "A caller with at least the query role."
+);
+role_extractor!(
+    RobotRole,
+    Role::Robot,
+    "A caller with at least the robot role."
+);
+role_extractor!(AdminRole, Role::Admin, "A caller with the admin role.");

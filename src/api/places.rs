@@ -1,0 +1,382 @@
+//! Places and their annotations.
+
+use axum::http::StatusCode;
+use axum::response::IntoResponse;
+use axum::Json;
+use serde::{Deserialize, Serialize};
+
+use super::auth::{QueryRole, RobotRole};
+use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
+use crate::jobs::Engine;
+use crate::store::{AnnotationRecord, PlaceRecord, Region};
+
+/// An annotation as returned.
+#[derive(Serialize, Debug, Clone, utoipa::ToSchema)]
+pub struct Annotation {
+    pub id: u64,
+    pub text: String,
+    /// Arbitrary JSON attached by the robot or operator.
+    #[schema(value_type = Object)]
+    pub payload: serde_json::Value,
+    pub region: Option<Region>,
+    pub created_at_ms: i64,
+}
+
+impl From<AnnotationRecord> for Annotation {
+    fn from(a: AnnotationRecord) -> Self {
+        Self {
+            id: a.id,
+            text: a.text,
+            payload: a.payload,
+            region: a.region,
+            created_at_ms: a.created_at_ms,
+        }
+    }
+}
+
+/// Training state of a place.
+#[derive(Serialize, Debug, Clone, utoipa::ToSchema)]
+pub struct ModelSummary {
+    /// Scenes the model was trained on.
+    pub scenes: usize,
+    /// Templates kept by LORS + gamma.
+    pub templates_kept: usize,
+    /// Scene ids of the kept templates.
+    pub kept_scene_ids: Vec<u64>,
+    /// Representativeness per trained scene (same order as `scene_ids`).
+    pub rho: Vec<f64>,
+    pub scene_ids: Vec<u64>,
+    pub lambda: f64,
+    pub gamma: f64,
+    pub iterations: usize,
+    pub final_objective: Option<f64>,
+    pub trained_at_ms: i64,
+}
+
+/// A place as returned.
+#[derive(Serialize, Debug, Clone, utoipa::ToSchema)]
+pub struct Place {
+    pub id: u64,
+    pub name: String,
+    pub labels: Vec<String>,
+    pub annotations: Vec<Annotation>,
+    pub scenes: usize,
+    /// New scenes await training.
+    pub dirty: bool,
+    pub model: Option<ModelSummary>,
+    pub created_at_ms: i64,
+    pub updated_at_ms: i64,
+}
+
+/// A page of places.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct PlacePage {
+    pub items: Vec<Place>,
+    /// Pass as `cursor` to get the next page; absent on the last page.
+    pub next_cursor: Option<String>,
+}
+
+/// A new annotation.
+#[derive(Deserialize, Debug, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewAnnotation {
+    pub text: String,
+    #[serde(default)]
+    #[schema(value_type = Object)]
+    pub payload: serde_json::Value,
+    #[serde(default)]
+    pub region: Option<Region>,
+}
+
+/// A new place.
+#[derive(Deserialize, Debug, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewPlace {
+    pub name: String,
+    #[serde(default)]
+    pub labels: Vec<String>,
+    #[serde(default)]
+    pub annotations: Vec<NewAnnotation>,
+}
+
+/// Changes to a place (absent fields stay).
+#[derive(Deserialize, Debug, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlaceUpdate {
+    pub name: Option<String>,
+    pub labels: Option<Vec<String>>,
+}
+
+/// Paging parameters.
+#[derive(Deserialize, Debug, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+pub struct PageParams {
+    /// Page size (default 100, at most `limits.max_page`).
+    pub limit: Option<usize>,
+    /// `next_cursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+fn check_text(what: &str, text: &str, max: usize, allow_empty: bool) -> Result<(), ApiError> {
+    if !allow_empty && text.trim().is_empty() {
+        return Err(ApiError::InvalidBody(format!("{what} must not be empty")));
+    }
+    if text.len() > max {
+        return Err(ApiError::InvalidBody(format!(
+            "{what} is longer than {max} bytes"
+        )));
+    }
+    Ok(())
+}
+
+fn check_labels(labels: &[String], max: usize) -> Result<(), ApiError> {
+    if labels.len() > 64 {
+        return Err(ApiError::InvalidBody("at most 64 labels".into()));
+    }
+    labels
+        .iter()
+        .try_for_each(|l| check_text("a label", l, max, false))
+}
+
+fn check_annotation(a: &NewAnnotation, max: usize) -> Result<(), ApiError> {
+    check_text("annotation text", &a.text, max, false)?;
+    let payload_len = serde_json::to_vec(&a.payload).map_or(usize::MAX, |v| v.len());
+    if payload_len > max.saturating_mul(16) {
+        return Err(ApiError::InvalidBody(format!(
+            "annotation payload is longer than {} bytes",
+            max.saturating_mul(16)
+        )));
+    }
+    Ok(())
+}
+
+/// Assembles the API view of a place.
+pub fn place_view(engine: &Engine, record: PlaceRecord) -> Result<Place, ApiError> {
+    let store = engine.store();
+    let annotations = store
+        .annotations_of(record.id)?
+        .into_iter()
+        .map(Annotation::from)
+        .collect();
+    let scenes = store.scenes_of(record.id)?.len();
+    let dirty = store.dirty_generation(record.id)?.is_some();
+    let model = store.get_model(record.id)?.map(|m| ModelSummary {
+        scenes: m.scene_ids.len(),
+        templates_kept: m.kept.len(),
+        kept_scene_ids: m.kept_scene_ids(),
+        final_objective: m.objective.last().copied(),
+        rho: m.rho,
+        scene_ids: m.scene_ids,
+        lambda: m.lambda,
+        gamma: m.gamma,
+        iterations: m.iterations,
+        trained_at_ms: m.trained_at_ms,
+    });
+    Ok(Place {
+        id: record.id,
+        name: record.name,
+        labels: record.labels,
+        annotations,
+        scenes,
+        dirty,
+        model,
+        created_at_ms: record.created_at_ms,
+        updated_at_ms: record.updated_at_ms,
+    })
+}
+
+/// Create a place (optionally with annotations).
+#[utoipa::path(post, path = "/v1/places", tag = "places", request_body = NewPlace,
+    security(("bearer" = [])),
+    responses((status = 201, body = Place), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn create_place(
+    _caller: RobotRole,
+    state: axum::extract::State<AppState>,
+    ApiJson(body): ApiJson<NewPlace>,
+) -> Result<impl IntoResponse, ApiError> {
+    let max = state.settings().limits.max_text_bytes;
+    check_text("name", &body.name, max, false)?;
+    check_labels(&body.labels, max)?;
+    body.annotations
+        .iter()
+        .try_for_each(|a| check_annotation(a, max))?;
+    let place = state
+        .blocking(move |engine| {
+            let store = engine.store();
+            let record = store.create_place(&body.name, &body.labels)?;
+            for a in body.annotations {
+                store.add_annotation(record.id, &a.text, a.payload, a.region)?;
+            }
+            place_view(engine, record)
+        })
+        .await?;
+    Ok((StatusCode::CREATED, Json(place)))
+}
+
+/// List places, oldest first.
+#[utoipa::path(get, path = "/v1/places", tag = "places", params(PageParams),
+    security(("bearer" = [])),
+    responses((status = 200, body = PlacePage), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn list_places(
+    _caller: QueryRole,
+    state: axum::extract::State<AppState>,
+    ApiQuery(params): ApiQuery<PageParams>,
+) -> Result<Json<PlacePage>, ApiError> {
+    let limit = page_limit(params.limit, &state)?;
+    let after = parse_cursor(params.cursor.as_deref())?;
+    let page = state
+        .blocking(move |engine| {
+            let (records, next) = engine.store().list_places(after, limit)?;
+            let items = records
+                .into_iter()
+                .map(|r| place_view(engine, r))
+                .collect::<Result<_, _>>()?;
+            Ok(PlacePage {
+                items,
+                next_cursor: next.map(|n| n.to_string()),
+            })
+        })
+        .await?;
+    Ok(Json(page))
+}
+
+/// Get one place.
+#[utoipa::path(get, path = "/v1/places/{id}", tag = "places", params(("id" = u64, Path)),
+    security(("bearer" = [])),
+    responses((status = 200, body = Place), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_place(
+    _caller: QueryRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<Json<Place>, ApiError> {
+    let place = state
+        .blocking(move |engine| {
+            let record = engine
+                .store()
+                .get_place(id)?
+                .ok_or(ApiError::NotFound { what: "place", id })?;
+            place_view(engine, record)
+        })
+        .await?;
+    Ok(Json(place))
+}
+
+/// Rename a place or replace its labels.
+#[utoipa::path(patch, path = "/v1/places/{id}", tag = "places", params(("id" = u64, Path)),
+    request_body = PlaceUpdate, security(("bearer" = [])),
+    responses((status = 200, body = Place), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn update_place(
+    _caller: RobotRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+    ApiJson(body): ApiJson<PlaceUpdate>,
+) -> Result<Json<Place>, ApiError> {
+    let max = state.settings().limits.max_text_bytes;
+    if let Some(name) = &body.name {
+        check_text("name", name, max, false)?;
+    }
+    if let Some(labels) = &body.labels {
+        check_labels(labels, max)?;
+    }
+    let place = state
+        .blocking(move |engine| {
+            let record = engine
+                .store()
+                .update_place(id, body.name.as_deref(), body.labels.as_deref())?
+                .ok_or(ApiError::NotFound { what: "place", id })?;
+            place_view(engine, record)
+        })
+        .await?;
+    Ok(Json(place))
+}
+
+/// Delete a place with its scenes, annotations and model; it leaves the index at the next publish.
+#[utoipa::path(delete, path = "/v1/places/{id}", tag = "places", params(("id" = u64, Path)),
+    security(("bearer" = [])),
+    responses((status = 204), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn delete_place(
+    _caller: RobotRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<StatusCode, ApiError> {
+    state
+        .blocking(move |engine| {
+            if engine.store().delete_place(id)? {
+                engine.forget_place(id)?;
+                Ok(StatusCode::NO_CONTENT)
+            } else {
+                Err(ApiError::NotFound { what: "place", id })
+            }
+        })
+        .await
+}
+
+/// A place's annotations.
+#[utoipa::path(get, path = "/v1/places/{id}/annotations", tag = "places", params(("id" = u64, Path)),
+    security(("bearer" = [])),
+    responses((status = 200, body = Vec<Annotation>), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn list_annotations(
+    _caller: QueryRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<Json<Vec<Annotation>>, ApiError> {
+    let list = state
+        .blocking(move |engine| {
+            let store = engine.store();
+            if store.get_place(id)?.is_none() {
+                return Err(ApiError::NotFound { what: "place", id });
+            }
+            Ok(store
+                .annotations_of(id)?
+                .into_iter()
+                .map(Annotation::from)
+                .collect())
+        })
+        .await?;
+    Ok(Json(list))
+}
+
+/// Attach an annotation to a place.
+#[utoipa::path(post, path = "/v1/places/{id}/annotations", tag = "places", params(("id" = u64, Path)),
+    request_body = NewAnnotation, security(("bearer" = [])),
+    responses((status = 201, body = Annotation), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn add_annotation(
+    _caller: RobotRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+    ApiJson(body): ApiJson<NewAnnotation>,
+) -> Result<impl IntoResponse, ApiError> {
+    check_annotation(&body, state.settings().limits.max_text_bytes)?;
+    let annotation = state
+        .blocking(move |engine| {
+            Ok(engine
+                .store()
+                .add_annotation(id, &body.text, body.payload, body.region)?)
+        })
+        .await?;
+    Ok((StatusCode::CREATED, Json(Annotation::from(annotation))))
+}
+
+/// Remove an annotation.
+#[utoipa::path(delete, path = "/v1/places/{id}/annotations/{annotation}", tag = "places",
+    params(("id" = u64, Path), ("annotation" = u64, Path)), security(("bearer" = [])),
+    responses((status = 204), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn delete_annotation(
+    _caller: RobotRole,
+    state: axum::extract::State<AppState>,
+    ApiPath((id, annotation)): ApiPath<(u64, u64)>,
+) -> Result<StatusCode, ApiError> {
+    state
+        .blocking(move |engine| {
+            if engine.store().delete_annotation(id, annotation)? {
+                Ok(StatusCode::NO_CONTENT)
+            } else {
+                Err(ApiError::NotFound {
+                    what: "annotation",
+                    id: annotation,
+                })
+            }
+        })
+        .await
+}

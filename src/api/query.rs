@@ -1,0 +1,349 @@
+//! AR queries: one frame as a raw JPEG/PNG body, or a burst of up to f frames as multipart.
+
+use std::time::Instant;
+
+use axum::extract::multipart::Multipart;
+use axum::extract::{FromRequest, Request};
+use axum::http::{header, HeaderValue};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+
+use super::auth::QueryRole;
+use super::places::Annotation;
+use super::scenes::{check_image_type, describe_all};
+use super::{ApiError, ApiQuery, AppState, Problem};
+use crate::features::sequence_feature;
+use crate::recognize::{Decision, PlaceScore, Recognition, TemplateIndex, UnknownReason};
+
+/// Query parameters.
+#[derive(Deserialize, Debug, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+pub struct QueryParams {
+    /// How many places to rank (best + alternatives).
+    pub top_k: Option<usize>,
+}
+
+/// The multipart form of a burst query (for the OpenAPI document).
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+pub struct QueryForm {
+    /// 1..f parts named `frame`, in sequence order.
+    #[schema(content_media_type = "image/jpeg")]
+    frame: Vec<Vec<u8>>,
+}
+
+/// The template that matched best.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct MatchedTemplate {
+    pub scene: u64,
+    /// Condition label of that scene.
+    pub condition: Option<String>,
+}
+
+/// A place in an answer.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct MatchedPlace {
+    pub id: u64,
+    pub name: String,
+    /// Cosine similarity of the best template (mean per-frame cosine over the best alignment).
+    pub score: f32,
+    /// In [0, 1]: 0 at the threshold or with no lead over the runner-up, 1 with a lead of twice the margin
+    /// at a score halfway between the threshold and 1 or above.
+    pub confidence: f32,
+    pub template: MatchedTemplate,
+}
+
+/// An alternative place.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct Alternative {
+    pub id: u64,
+    pub name: String,
+    pub score: f32,
+}
+
+/// Server-side timing of a query, in milliseconds, and how the index was scanned.
+#[derive(Serialize, Debug, Default, utoipa::ToSchema)]
+pub struct Timing {
+    pub decode_ms: f64,
+    pub match_ms: f64,
+    pub total_ms: f64,
+    /// `exact` (every template, f32), `two_stage` (compact scan, exact re-ranking of a shortlist;
+    /// large indexes, full-length queries only) or `none` (empty index or featureless query).
+    pub scan: String,
+}
+
+/// Which scan answers a query of `frames` frame descriptors against `index`: the two-stage search
+/// needs a compact form and a full-length query (`frames_per_scene` frames, all with a descriptor,
+/// so that their sequence feature scores like the aligned mean of cosines); everything else,
+/// notably a shorter burst that must be aligned, is scanned exactly.
+pub fn uses_two_stage(
+    index: &TemplateIndex,
+    descriptors: &[Vec<f32>],
+    frames_per_scene: usize,
+) -> bool {
+    index.compact_config().is_some()
+        && descriptors.len() == frames_per_scene
+        && descriptors.iter().all(|d| d.iter().any(|&v| v != 0.0))
+}
+
+/// The answer to a query: `status` is `match` or `unknown`.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct QueryAnswer {
+    /// `match` or `unknown`.
+    pub status: String,
+    /// Why the answer is unknown: `below_threshold` (also for a featureless image, which has no
+    /// descriptor to compare), `below_margin` or `empty_index`.
+    pub reason: Option<String>,
+    /// The recognised place (absent when unknown).
+    pub place: Option<MatchedPlace>,
+    /// Annotations of the recognised place.
+    pub annotations: Vec<Annotation>,
+    /// The closest place even when unknown.
+    pub closest: Option<Alternative>,
+    /// The other ranked places, best first.
+    pub alternatives: Vec<Alternative>,
+    pub frames: usize,
+    pub timing: Timing,
+}
+
+fn ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1000.0
+}
+
+async fn read_frames(state: &AppState, request: Request) -> Result<Vec<bytes::Bytes>, ApiError> {
+    let max_frames = state.settings().limits.frames_per_query;
+    let content_type = request
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .map(|v| {
+            v.split(';')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_ascii_lowercase()
+        })
+        .unwrap_or_default();
+    match content_type.as_str() {
+        "image/jpeg" | "image/png" => {
+            let body = bytes::Bytes::from_request(request, state).await?;
+            Ok(vec![body])
+        }
+        "multipart/form-data" => {
+            let mut multipart = Multipart::from_request(request, state).await?;
+            let mut frames = Vec::new();
+            while let Some(field) = multipart.next_field().await? {
+                let name = field.name().unwrap_or("").to_string();
+                if !name.starts_with("frame") {
+                    return Err(ApiError::BadRequest(format!(
+                        "unexpected multipart part {name:?} (expected frame)"
+                    )));
+                }
+                check_image_type(field.content_type())?;
+                if frames.len() == max_frames {
+                    return Err(ApiError::TooManyFrames {
+                        got: frames.len() + 1,
+                        max: max_frames,
+                    });
+                }
+                frames.push(field.bytes().await?);
+            }
+            if frames.is_empty() {
+                return Err(ApiError::InvalidBody("no frame part".into()));
+            }
+            Ok(frames)
+        }
+        "" => Err(ApiError::UnsupportedMediaType(
+            "send image/jpeg, image/png or multipart/form-data".into(),
+        )),
+        other => Err(ApiError::UnsupportedMediaType(format!(
+            "{other} is not accepted; send image/jpeg, image/png or multipart/form-data"
+        ))),
+    }
+}
+
+fn confidence(best: f32, runner_up: Option<f32>, threshold: f32, margin: f32) -> f32 {
+    let above = ((best - threshold) / ((1.0 - threshold) / 2.0).max(1e-6)).clamp(0.0, 1.0);
+    let lead = match runner_up {
+        None => 1.0,
+        Some(second) => ((best - second) / (2.0 * margin).max(1e-6)).clamp(0.0, 1.0),
+    };
+    above * lead
+}
+
+/// Recognise the place in one frame (raw `image/jpeg`/`image/png` body) or a burst (multipart `frame`
+/// parts). Returns the place with its annotations, or `status: unknown`. 503 with `Retry-After` when the
+/// query queue is full.
+#[utoipa::path(post, path = "/v1/query", tag = "query", params(QueryParams),
+    request_body(content(
+        ("image/jpeg"),
+        ("image/png"),
+        (QueryForm = "multipart/form-data"),
+    )),
+    security(("bearer" = [])),
+    responses((status = 200, body = QueryAnswer),
+        (status = "4XX", body = Problem, content_type = "application/problem+json"),
+        (status = 503, body = Problem, content_type = "application/problem+json")))]
+pub async fn query(
+    _caller: QueryRole,
+    state: axum::extract::State<AppState>,
+    ApiQuery(params): ApiQuery<QueryParams>,
+    request: Request,
+) -> Result<Response, ApiError> {
+    let started = Instant::now();
+    let matching = &state.settings().matching;
+    let top_k = params.top_k.unwrap_or(matching.default_top_k);
+    if top_k == 0 || top_k > matching.max_top_k {
+        return Err(ApiError::BadRequest(format!(
+            "top_k must be in 1..={}",
+            matching.max_top_k
+        )));
+    }
+    let _admitted = state
+        .inner
+        .query_admission
+        .clone()
+        .try_acquire_owned()
+        .map_err(|_| ApiError::Overloaded)?;
+    let frames = read_frames(&state, request).await?;
+    let _computing = state
+        .inner
+        .query_compute
+        .clone()
+        .acquire_owned()
+        .await
+        .map_err(|_| ApiError::Unavailable("shutting down".into()))?;
+    let limits = state.settings().decode_limits();
+    let mut answer = state
+        .blocking(move |engine| {
+            let decode_started = Instant::now();
+            let descriptors = describe_all(&frames, &limits, engine.descriptor())?;
+            let decode_ms = ms(decode_started);
+            let match_started = Instant::now();
+            let index = engine.snapshot();
+            let runtime = engine.runtime();
+            let refs: Vec<&[f32]> = descriptors.iter().map(Vec::as_slice).collect();
+            let featureless = descriptors.iter().all(|d| d.iter().all(|&v| v == 0.0));
+            let query_error =
+                |e: &dyn std::fmt::Display| ApiError::InvalidBody(format!("query: {e}"));
+            let (recognition, scan): (Option<Recognition>, &str) =
+                if index.is_empty() || featureless {
+                    (None, "none")
+                } else if uses_two_stage(&index, &descriptors, engine.frames_per_scene()) {
+                    let feature = sequence_feature(&descriptors).map_err(|e| query_error(&e))?;
+                    let recognition = index
+                        .recognize_two_stage(&feature, top_k, &runtime.policy())
+                        .map_err(|e| query_error(&e))?;
+                    (Some(recognition), "two_stage")
+                } else {
+                    let recognition = index
+                        .recognize_frames(&refs, engine.frame_len(), top_k, &runtime.policy())
+                        .map_err(|e| query_error(&e))?;
+                    (Some(recognition), "exact")
+                };
+            let match_ms = ms(match_started);
+            let store = engine.store();
+            let name_of = |place: u64| -> Result<String, ApiError> {
+                Ok(store.get_place(place)?.map(|p| p.name).unwrap_or_default())
+            };
+            let alternative = |s: &PlaceScore| -> Result<Alternative, ApiError> {
+                Ok(Alternative {
+                    id: s.place,
+                    name: name_of(s.place)?,
+                    score: s.score,
+                })
+            };
+            let (decision, best, ranked) = match recognition {
+                None if featureless && !index.is_empty() => (
+                    Decision::Unknown {
+                        reason: UnknownReason::BelowThreshold,
+                    },
+                    None,
+                    Vec::new(),
+                ),
+                None => (
+                    Decision::Unknown {
+                        reason: UnknownReason::EmptyIndex,
+                    },
+                    None,
+                    Vec::new(),
+                ),
+                Some(r) => (r.decision, r.best, r.ranked),
+            };
+            let others: Vec<Alternative> = ranked
+                .iter()
+                .filter(|s| Some(s.place) != best.map(|b| b.place))
+                .map(alternative)
+                .collect::<Result<_, _>>()?;
+            let mut answer = QueryAnswer {
+                status: "unknown".into(),
+                reason: None,
+                place: None,
+                annotations: Vec::new(),
+                closest: best.as_ref().map(alternative).transpose()?,
+                alternatives: others,
+                frames: descriptors.len(),
+                timing: Timing {
+                    decode_ms,
+                    match_ms,
+                    total_ms: 0.0,
+                    scan: scan.into(),
+                },
+            };
+            match (decision, best) {
+                (Decision::Accepted, Some(best)) => {
+                    let runner_up = ranked.get(1).map(|s| s.score);
+                    let condition = store
+                        .get_scene(best.place, best.template)?
+                        .map(|s| s.condition);
+                    answer.status = "match".into();
+                    answer.place = Some(MatchedPlace {
+                        id: best.place,
+                        name: name_of(best.place)?,
+                        score: best.score,
+                        confidence: confidence(
+                            best.score,
+                            runner_up,
+                            runtime.threshold,
+                            runtime.margin,
+                        ),
+                        template: MatchedTemplate {
+                            scene: best.template,
+                            condition,
+                        },
+                    });
+                    answer.annotations = store
+                        .annotations_of(best.place)?
+                        .into_iter()
+                        .map(Annotation::from)
+                        .collect();
+                }
+                (Decision::Unknown { reason }, _) => {
+                    answer.reason = Some(
+                        match reason {
+                            UnknownReason::BelowThreshold => "below_threshold",
+                            UnknownReason::BelowMargin => "below_margin",
+                            UnknownReason::EmptyIndex => "empty_index",
+                        }
+                        .into(),
+                    );
+                }
+                (Decision::Accepted, None) => answer.reason = Some("empty_index".into()),
+            }
+            Ok(answer)
+        })
+        .await?;
+    answer.timing.total_ms = ms(started);
+    metrics::counter!("placerec_queries_total", "status" => answer.status.clone()).increment(1);
+    let timing = format!(
+        "decode;dur={:.2}, match;dur={:.2}, total;dur={:.2}",
+        answer.timing.decode_ms, answer.timing.match_ms, answer.timing.total_ms
+    );
+    let mut response = Json(answer).into_response();
+    if let Ok(value) = HeaderValue::from_str(&timing) {
+        response.headers_mut().insert("server-timing", value);
+    }
+    Ok(response)
+}

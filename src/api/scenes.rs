@@ -1,0 +1,251 @@
+//! Robot uploads: a labelled scene (1..f frames) of a place.
+
+use axum::extract::multipart::{Multipart, MultipartRejection};
+use axum::http::StatusCode;
+use axum::response::IntoResponse;
+use axum::Json;
+use serde::{Deserialize, Serialize};
+
+use super::auth::{QueryRole, RobotRole};
+use super::{ApiError, ApiPath, AppState, Problem};
+use crate::features::{decode_image, describe_frame, DecodeLimits, DescriptorConfig};
+use crate::store::{Landmark, NewScene, SceneRecord};
+
+/// The JSON `meta` part of an upload.
+#[derive(Deserialize, Debug, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SceneMeta {
+    /// Condition label, e.g. `2026-01 snow`.
+    pub condition: String,
+    /// Capture time as the robot states it (e.g. RFC 3339).
+    #[serde(default)]
+    pub captured_at: Option<String>,
+    #[serde(default)]
+    pub landmarks: Vec<Landmark>,
+}
+
+/// The multipart form of an upload (for the OpenAPI document).
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+pub struct SceneUploadForm {
+    /// JSON [`SceneMeta`].
+    meta: String,
+    /// One part per frame (JPEG or PNG), named `frame`, in sequence order.
+    #[schema(content_media_type = "image/jpeg")]
+    frame: Vec<Vec<u8>>,
+}
+
+/// A stored scene.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct Scene {
+    pub id: u64,
+    pub place: u64,
+    pub condition: String,
+    pub captured_at: Option<String>,
+    pub landmarks: Vec<Landmark>,
+    pub frames: u32,
+    /// sha256 of each raw frame kept (empty when raw frames are not kept).
+    pub blobs: Vec<String>,
+    pub descriptor_len: u32,
+    pub created_at_ms: i64,
+}
+
+impl From<SceneRecord> for Scene {
+    fn from(s: SceneRecord) -> Self {
+        Self {
+            id: s.id,
+            place: s.place,
+            condition: s.condition,
+            captured_at: s.captured_at,
+            landmarks: s.landmarks,
+            frames: s.frames,
+            blobs: s.blobs,
+            descriptor_len: s.descriptor_len,
+            created_at_ms: s.created_at_ms,
+        }
+    }
+}
+
+/// Checks a part's declared content type: JPEG, PNG, octet-stream or none (the bytes are sniffed anyway).
+pub fn check_image_type(content_type: Option<&str>) -> Result<(), ApiError> {
+    match content_type.map(|c| {
+        c.split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase()
+    }) {
+        None => Ok(()),
+        Some(c)
+            if matches!(
+                c.as_str(),
+                "image/jpeg" | "image/png" | "application/octet-stream"
+            ) =>
+        {
+            Ok(())
+        }
+        Some(c) => Err(ApiError::UnsupportedMediaType(format!(
+            "frame parts must be image/jpeg or image/png, not {c}"
+        ))),
+    }
+}
+
+/// Decodes and describes frames (CPU work: call from a blocking thread).
+pub fn describe_all(
+    frames: &[bytes::Bytes],
+    limits: &DecodeLimits,
+    cfg: &DescriptorConfig,
+) -> Result<Vec<Vec<f32>>, ApiError> {
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, bytes)| {
+            let frame = decode_image(bytes, limits).map_err(|e| match ApiError::from(e) {
+                ApiError::InvalidImage(m) => ApiError::InvalidImage(format!("frame {i}: {m}")),
+                other => other,
+            })?;
+            Ok(describe_frame(&frame, cfg))
+        })
+        .collect()
+}
+
+/// Upload a scene of a place: multipart with a JSON `meta` part and 1..f `frame` parts. Answers 201 once
+/// the scene is durable; the place is then retrained by a debounced job.
+#[utoipa::path(post, path = "/v1/places/{id}/scenes", tag = "scenes", params(("id" = u64, Path)),
+    request_body(content = SceneUploadForm, content_type = "multipart/form-data"),
+    security(("bearer" = [])),
+    responses((status = 201, body = Scene), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn upload_scene(
+    _caller: RobotRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+    multipart: Result<Multipart, MultipartRejection>,
+) -> Result<impl IntoResponse, ApiError> {
+    let mut multipart = multipart?;
+    let limits = state.settings().limits.clone();
+    let mut meta: Option<SceneMeta> = None;
+    let mut frames: Vec<bytes::Bytes> = Vec::new();
+    while let Some(field) = multipart.next_field().await? {
+        let name = field.name().unwrap_or("").to_string();
+        if name == "meta" {
+            let bytes = field.bytes().await?;
+            if bytes.len() > limits.json_bytes {
+                return Err(ApiError::PayloadTooLarge(
+                    "the meta part is too large".into(),
+                ));
+            }
+            let parsed: SceneMeta = serde_json::from_slice(&bytes).map_err(|e| {
+                if e.is_data() {
+                    ApiError::InvalidBody(format!("meta: {e}"))
+                } else {
+                    ApiError::MalformedJson(format!("meta: {e}"))
+                }
+            })?;
+            meta = Some(parsed);
+        } else if name.starts_with("frame") {
+            check_image_type(field.content_type())?;
+            if frames.len() == limits.frames_per_upload {
+                return Err(ApiError::TooManyFrames {
+                    got: frames.len() + 1,
+                    max: limits.frames_per_upload,
+                });
+            }
+            frames.push(field.bytes().await?);
+        } else {
+            return Err(ApiError::BadRequest(format!(
+                "unexpected multipart part {name:?} (expected meta and frame)"
+            )));
+        }
+    }
+    let meta = meta.ok_or_else(|| ApiError::InvalidBody("missing the JSON meta part".into()))?;
+    let max_text = limits.max_text_bytes;
+    if meta.condition.trim().is_empty() || meta.condition.len() > max_text {
+        return Err(ApiError::InvalidBody(format!(
+            "condition must be 1..={max_text} bytes"
+        )));
+    }
+    if frames.is_empty() {
+        return Err(ApiError::InvalidBody(
+            "at least one frame part is needed".into(),
+        ));
+    }
+    let decode_limits = state.settings().decode_limits();
+    let keep_raw = state.settings().keep_raw_frames;
+    let _decoding = state
+        .inner
+        .upload_compute
+        .clone()
+        .acquire_owned()
+        .await
+        .map_err(|_| ApiError::Unavailable("shutting down".into()))?;
+    let scene = state
+        .blocking(move |engine| {
+            if engine.store().get_place(id)?.is_none() {
+                return Err(ApiError::NotFound { what: "place", id });
+            }
+            let descriptors = describe_all(&frames, &decode_limits, engine.descriptor())?;
+            let raw_frames = if keep_raw {
+                frames.iter().map(|b| b.to_vec()).collect()
+            } else {
+                Vec::new()
+            };
+            let record = engine.store().add_scene(NewScene {
+                place: id,
+                condition: meta.condition,
+                captured_at: meta.captured_at,
+                landmarks: meta.landmarks,
+                descriptors,
+                raw_frames,
+            })?;
+            engine.note_upload();
+            Ok(record)
+        })
+        .await?;
+    metrics::counter!("placerec_scenes_uploaded_total").increment(1);
+    Ok((StatusCode::CREATED, Json(Scene::from(scene))))
+}
+
+/// A place's scenes.
+#[utoipa::path(get, path = "/v1/places/{id}/scenes", tag = "scenes", params(("id" = u64, Path)),
+    security(("bearer" = [])),
+    responses((status = 200, body = Vec<Scene>), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn list_scenes(
+    _caller: QueryRole,
+    state: axum::extract::State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<Json<Vec<Scene>>, ApiError> {
+    let scenes = state
+        .blocking(move |engine| {
+            let store = engine.store();
+            if store.get_place(id)?.is_none() {
+                return Err(ApiError::NotFound { what: "place", id });
+            }
+            Ok(store.scenes_of(id)?.into_iter().map(Scene::from).collect())
+        })
+        .await?;
+    Ok(Json(scenes))
+}
+
+/// One scene of a place.
+#[utoipa::path(get, path = "/v1/places/{id}/scenes/{scene}", tag = "scenes",
+    params(("id" = u64, Path), ("scene" = u64, Path)), security(("bearer" = [])),
+    responses((status = 200, body = Scene), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_scene(
+    _caller: QueryRole,
+    state: axum::extract::State<AppState>,
+    ApiPath((id, scene)): ApiPath<(u64, u64)>,
+) -> Result<Json<Scene>, ApiError> {
+    let scene = state
+        .blocking(move |engine| {
+            engine
+                .store()
+                .get_scene(id, scene)?
+                .map(Scene::from)
+                .ok_or(ApiError::NotFound {
+                    what: "scene",
+                    id: scene,
+                })
+        })
+        .await?;
+    Ok(Json(scene))
+}

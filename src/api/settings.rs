@@ -1,0 +1,531 @@
+//! Service settings: defaults, overridden by a TOML file, then by `PLACEREC_*` environment variables, then
+//! by command-line flags (flags > env > file > defaults).
+//!
+//! Environment variables name a setting by its path, sections separated by a double underscore:
+//! `PLACEREC_LISTEN=127.0.0.1:9000`, `PLACEREC_LIMITS__BODY_BYTES=1000000`, `PLACEREC_LORS__GAMMA=0.8`,
+//! `PLACEREC_DESCRIPTOR__KINDS='["hog","colour"]'`. A value is read as a TOML value when it parses as one
+//! (numbers, booleans, arrays), else as a string. Unknown settings are an error, not silently ignored.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::features::{DecodeLimits, DescriptorConfig};
+use crate::jobs::{CompactPolicy, DEFAULT_COMPACT_MIN_TEMPLATES};
+use crate::recognize::CompactConfig;
+
+/// Prefix of the environment variables read by [`Settings::load`].
+pub const ENV_PREFIX: &str = "PLACEREC_";
+
+/// Errors while assembling the settings.
+#[derive(Debug, thiserror::Error)]
+pub enum SettingsError {
+    #[error("cannot read settings file {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("settings file {path} is not valid TOML: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("invalid setting {name}: {message}")]
+    Override { name: String, message: String },
+    #[error("invalid settings: {0}")]
+    Invalid(String),
+}
+
+/// Everything `placerec serve` can be told.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Settings {
+    /// Address to listen on (loopback by default).
+    pub listen: SocketAddr,
+    /// Directory of the sled database.
+    pub data_dir: PathBuf,
+    /// Keep uploaded frames (content-addressed) so that descriptors can be recomputed later.
+    pub keep_raw_frames: bool,
+    /// Frames per scene template (f). Uploads carry 1..=f frames; shorter scenes are padded by repeating
+    /// their frames cyclically so that every template has f frames.
+    pub frames_per_scene: usize,
+    /// Descriptor configuration (see `placerec::features`).
+    pub descriptor: DescriptorConfig,
+    pub lors: LorsSettings,
+    pub matching: MatchSettings,
+    pub limits: LimitSettings,
+    pub jobs: JobSettings,
+    pub index: IndexSettings,
+    pub log: LogSettings,
+}
+
+/// LORS training settings (lambda and gamma are also changeable at runtime).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct LorsSettings {
+    pub lambda: f64,
+    /// Fraction of a place's total representativeness the kept templates must cover (0 < gamma <= 1).
+    pub gamma: f64,
+    pub max_iter: usize,
+}
+
+/// Acceptance policy of queries (changeable at runtime).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct MatchSettings {
+    pub threshold: f32,
+    pub margin: f32,
+    /// `top_k` when a query does not say.
+    pub default_top_k: usize,
+    pub max_top_k: usize,
+}
+
+/// Every input limit; exceeding one answers 413 or 422, never a crash.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct LimitSettings {
+    /// Largest request body (uploads and queries).
+    pub body_bytes: usize,
+    /// Largest JSON body of the non-upload routes.
+    pub json_bytes: usize,
+    pub max_width: u32,
+    pub max_height: u32,
+    pub max_pixels: u64,
+    pub max_decode_alloc_bytes: u64,
+    /// Frames per uploaded scene (at most `frames_per_scene`).
+    pub frames_per_upload: usize,
+    /// Frames per query burst (at most `frames_per_scene`).
+    pub frames_per_query: usize,
+    /// Whole-request deadline, body included (a client trickling bytes gets 408).
+    pub request_timeout_ms: u64,
+    /// Queries computed at once (decode + describe + scan on the blocking pool).
+    pub query_concurrency: usize,
+    /// Queries allowed to wait for a slot; beyond that the server answers 503 with Retry-After.
+    pub query_queue: usize,
+    /// Uploads decoded and described at once (the rest wait), so uploads cannot take every core from
+    /// queries.
+    pub upload_concurrency: usize,
+    /// Largest page of a list.
+    pub max_page: usize,
+    /// Longest place name, label, annotation text or condition label (bytes).
+    pub max_text_bytes: usize,
+}
+
+/// Background training.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct JobSettings {
+    /// Wait this long after the last upload before retraining dirty places.
+    pub debounce_ms: u64,
+    /// Threads of the training pool (kept small so queries are never starved).
+    pub train_threads: usize,
+}
+
+/// The compact two-stage search of large indexes (see `placerec::recognize::CompactConfig`).
+///
+/// Each published index with at least `compact_min_templates` templates also gets a compact form
+/// (built by the job thread, never on a query): single-frame and full-length (f-frame) queries then
+/// scan the compact rows and re-rank a shortlist of places exactly; shorter bursts always use the exact
+/// aligned scan. `compact_min_templates = 0` uses the compact form for every non-empty index; a value
+/// larger than any index (e.g. 1000000000) disables it.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct IndexSettings {
+    /// Templates from which the compact form is built (default 20000: below it the exact scan is cheap).
+    pub compact_min_templates: usize,
+    /// Random projection of the compact rows to this dimension; 0 keeps the full dimension (then
+    /// `compact_int8` must be true). Default 512.
+    pub compact_projection_dim: usize,
+    /// Store the compact rows as int8 with a per-row scale. Default true.
+    pub compact_int8: bool,
+    /// Places re-ranked exactly after the compact scan (at least 2, so that the margin test has a
+    /// runner-up; at least `matching.max_top_k` keeps every requested rank exact). Default 50.
+    pub compact_shortlist: usize,
+}
+
+/// Logging.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct LogSettings {
+    /// `json` (structured, the default) or `pretty`.
+    pub format: String,
+    /// An `EnvFilter` directive, e.g. `info` or `placerec=debug,tower_http=info`; `RUST_LOG` wins.
+    pub level: String,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            data_dir: PathBuf::from("./placerec-data"),
+            keep_raw_frames: true,
+            frames_per_scene: 3,
+            descriptor: DescriptorConfig::default(),
+            lors: LorsSettings::default(),
+            matching: MatchSettings::default(),
+            limits: LimitSettings::default(),
+            jobs: JobSettings::default(),
+            index: IndexSettings::default(),
+            log: LogSettings::default(),
+        }
+    }
+}
+
+impl Default for LorsSettings {
+    fn default() -> Self {
+        LorsSettings {
+            lambda: 1.0,
+            gamma: 0.9,
+            max_iter: 2000,
+        }
+    }
+}
+
+impl Default for MatchSettings {
+    fn default() -> Self {
+        // Stricter than MatchPolicy::default(): on the synthetic demo, HOG cosines of unrelated images reach
+        // ~0.6 while held-out matches score ~0.9 (see tests/service_api.rs).
+        MatchSettings {
+            threshold: 0.7,
+            margin: 0.02,
+            default_top_k: 5,
+            max_top_k: 50,
+        }
+    }
+}
+
+impl Default for LimitSettings {
+    fn default() -> Self {
+        let decode = DecodeLimits::default();
+        LimitSettings {
+            body_bytes: 32 * 1024 * 1024,
+            json_bytes: 256 * 1024,
+            max_width: decode.max_width,
+            max_height: decode.max_height,
+            max_pixels: 16_000_000,
+            max_decode_alloc_bytes: decode.max_alloc_bytes,
+            frames_per_upload: 3,
+            frames_per_query: 3,
+            request_timeout_ms: 30_000,
+            query_concurrency: 2,
+            query_queue: 64,
+            upload_concurrency: 1,
+            max_page: 1000,
+            max_text_bytes: 4096,
+        }
+    }
+}
+
+impl Default for JobSettings {
+    fn default() -> Self {
+        JobSettings {
+            debounce_ms: 2000,
+            train_threads: 1,
+        }
+    }
+}
+
+impl Default for IndexSettings {
+    fn default() -> Self {
+        let compact = CompactConfig::default();
+        IndexSettings {
+            compact_min_templates: DEFAULT_COMPACT_MIN_TEMPLATES,
+            compact_projection_dim: compact.projection_dim.unwrap_or(0),
+            compact_int8: compact.int8,
+            compact_shortlist: compact.shortlist,
+        }
+    }
+}
+
+impl IndexSettings {
+    /// The engine's compact policy (centering and the projection seed keep the recognize defaults).
+    pub fn compact_policy(&self) -> CompactPolicy {
+        CompactPolicy {
+            min_templates: self.compact_min_templates,
+            config: CompactConfig {
+                projection_dim: (self.compact_projection_dim > 0)
+                    .then_some(self.compact_projection_dim),
+                int8: self.compact_int8,
+                shortlist: self.compact_shortlist,
+                ..CompactConfig::default()
+            },
+        }
+    }
+}
+
+impl Default for LogSettings {
+    fn default() -> Self {
+        LogSettings {
+            format: "json".to_string(),
+            level: "info".to_string(),
+        }
+    }
+}
+
+impl Settings {
+    /// Defaults < `file` (if given) < environment (`PLACEREC_*` from `env`) < `overrides` (`path=value`
+    /// pairs from flags, e.g. `("lors.gamma", "0.8")`). Validated.
+    pub fn load(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+        overrides: &[(String, String)],
+    ) -> Result<Settings, SettingsError> {
+        let mut merged = toml::Table::new();
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path).map_err(|source| SettingsError::Read {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            merged = toml::from_str(&text).map_err(|e| SettingsError::Parse {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })?;
+        }
+        let mut env_pairs: Vec<(String, String)> = env
+            .into_iter()
+            .filter_map(|(name, value)| {
+                let rest = name.strip_prefix(ENV_PREFIX)?;
+                Some((rest.to_ascii_lowercase().replace("__", "."), value))
+            })
+            .collect();
+        env_pairs.sort();
+        for (path, value) in env_pairs.iter().chain(overrides) {
+            set_path(&mut merged, path, value)?;
+        }
+        let settings: Settings = toml::Value::Table(merged)
+            .try_into()
+            .map_err(|e: toml::de::Error| SettingsError::Invalid(e.message().to_string()))?;
+        settings.validate()?;
+        Ok(settings)
+    }
+
+    /// Checks ranges and consistency.
+    pub fn validate(&self) -> Result<(), SettingsError> {
+        let invalid = |m: String| Err(SettingsError::Invalid(m));
+        self.descriptor
+            .validate()
+            .map_err(|e| SettingsError::Invalid(e.to_string()))?;
+        if self.frames_per_scene == 0 {
+            return invalid("frames_per_scene must be at least 1".into());
+        }
+        if self.limits.frames_per_upload == 0
+            || self.limits.frames_per_upload > self.frames_per_scene
+        {
+            return invalid(format!(
+                "limits.frames_per_upload must be in 1..={} (frames_per_scene)",
+                self.frames_per_scene
+            ));
+        }
+        if self.limits.frames_per_query == 0 || self.limits.frames_per_query > self.frames_per_scene
+        {
+            return invalid(format!(
+                "limits.frames_per_query must be in 1..={} (frames_per_scene)",
+                self.frames_per_scene
+            ));
+        }
+        check_runtime(
+            self.lors.lambda,
+            self.lors.gamma,
+            self.matching.threshold,
+            self.matching.margin,
+        )
+        .map_err(SettingsError::Invalid)?;
+        if self.limits.query_concurrency == 0 || self.jobs.train_threads == 0 {
+            return invalid(
+                "limits.query_concurrency and jobs.train_threads must be at least 1".into(),
+            );
+        }
+        if self.matching.default_top_k == 0 || self.matching.default_top_k > self.matching.max_top_k
+        {
+            return invalid("matching.default_top_k must be in 1..=matching.max_top_k".into());
+        }
+        if self.limits.max_page == 0 || self.limits.request_timeout_ms == 0 {
+            return invalid(
+                "limits.max_page and limits.request_timeout_ms must be positive".into(),
+            );
+        }
+        if self.index.compact_shortlist < 2 {
+            return invalid("index.compact_shortlist must be at least 2".into());
+        }
+        let dim = self.descriptor.frame_len() * self.frames_per_scene;
+        if self.index.compact_projection_dim > dim {
+            return invalid(format!(
+                "index.compact_projection_dim must be in 0..={dim} (the template length)"
+            ));
+        }
+        if self.index.compact_projection_dim == 0 && !self.index.compact_int8 {
+            return invalid(
+                "index.compact_projection_dim = 0 needs index.compact_int8 = true (else the compact \
+                 form is no smaller)"
+                    .into(),
+            );
+        }
+        if !matches!(self.log.format.as_str(), "json" | "pretty") {
+            return invalid("log.format must be \"json\" or \"pretty\"".into());
+        }
+        Ok(())
+    }
+
+    /// The decode limits of uploads and queries.
+    pub fn decode_limits(&self) -> DecodeLimits {
+        DecodeLimits {
+            max_width: self.limits.max_width,
+            max_height: self.limits.max_height,
+            max_pixels: self.limits.max_pixels,
+            max_alloc_bytes: self.limits.max_decode_alloc_bytes,
+        }
+    }
+}
+
+/// Range checks shared by the settings file and the runtime settings endpoint.
+pub fn check_runtime(lambda: f64, gamma: f64, threshold: f32, margin: f32) -> Result<(), String> {
+    if !(lambda.is_finite() && lambda >= 0.0) {
+        return Err("lambda must be finite and >= 0".into());
+    }
+    if !(gamma > 0.0 && gamma <= 1.0) {
+        return Err("gamma must be in (0, 1]".into());
+    }
+    if !(threshold.is_finite() && (-1.0..=1.0).contains(&threshold)) {
+        return Err("threshold must be in [-1, 1]".into());
+    }
+    if !(margin.is_finite() && (0.0..=2.0).contains(&margin)) {
+        return Err("margin must be in [0, 2]".into());
+    }
+    Ok(())
+}
+
+/// Parses a flag or environment value: a TOML value when it is one, else a string.
+fn parse_value(raw: &str) -> toml::Value {
+    let probe = format!("v = {raw}");
+    match toml::from_str::<toml::Table>(&probe) {
+        Ok(mut table) => table
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+/// Sets `a.b.c = value` in `table`, creating sub-tables.
+fn set_path(table: &mut toml::Table, path: &str, raw: &str) -> Result<(), SettingsError> {
+    let parts: Vec<&str> = path.split('.').collect();
+    let Some((last, sections)) = parts.split_last() else {
+        return Err(SettingsError::Override {
+            name: path.to_string(),
+            message: "empty name".into(),
+        });
+    };
+    let mut current = table;
+    for section in sections {
+        let entry = current
+            .entry(section.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        current = match entry {
+            toml::Value::Table(t) => t,
+            _ => {
+                return Err(SettingsError::Override {
+                    name: path.to_string(),
+                    message: format!("{section} is not a section"),
+                })
+            }
+        };
+    }
+    // Paths and addresses must stay strings even if they look like something else.
+    let value = if matches!(*last, "data_dir" | "listen" | "format" | "level") {
+        toml::Value::String(raw.to_string())
+    } else {
+        parse_value(raw)
+    };
+    current.insert(last.to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect()
+    }
+
+    #[test]
+    fn defaults_are_valid_and_loopback() -> Result<(), SettingsError> {
+        let s = Settings::load(None, Vec::new(), &[])?;
+        assert_eq!(s, Settings::default());
+        assert!(s.listen.ip().is_loopback());
+        Ok(())
+    }
+
+    #[test]
+    fn flags_beat_env_beat_file() -> Result<(), Box<dyn std::error::Error>> {
+        let dir = tempfile::tempdir()?;
+        let path = dir.path().join("placerec.toml");
+        std::fs::write(
+            &path,
+            "data_dir = \"/from/file\"\n[lors]\ngamma = 0.5\nlambda = 2.0\n[limits]\nbody_bytes = 10\n",
+        )?;
+        let s = Settings::load(
+            Some(&path),
+            env(&[
+                ("PLACEREC_LORS__GAMMA", "0.6"),
+                ("PLACEREC_LIMITS__BODY_BYTES", "20"),
+                ("OTHER_THING", "x"),
+            ]),
+            &[("limits.body_bytes".to_string(), "30".to_string())],
+        )?;
+        assert_eq!(s.data_dir, PathBuf::from("/from/file"));
+        assert_eq!(s.lors.lambda, 2.0);
+        assert_eq!(s.lors.gamma, 0.6);
+        assert_eq!(s.limits.body_bytes, 30);
+        Ok(())
+    }
+
+    #[test]
+    fn unknown_and_invalid_settings_are_errors() {
+        assert!(Settings::load(None, env(&[("PLACEREC_LORS__GAMMMA", "0.5")]), &[]).is_err());
+        assert!(Settings::load(None, env(&[("PLACEREC_LORS__GAMMA", "1.5")]), &[]).is_err());
+        assert!(Settings::load(None, env(&[("PLACEREC_LISTEN", "nonsense")]), &[]).is_err());
+        assert!(Settings::load(
+            None,
+            env(&[("PLACEREC_INDEX__COMPACT_SHORTLIST", "1")]),
+            &[]
+        )
+        .is_err());
+        assert!(Settings::load(
+            None,
+            env(&[("PLACEREC_INDEX__COMPACT_PROJECTION_DIM", "100000000")]),
+            &[]
+        )
+        .is_err());
+        let exact_compact = env(&[
+            ("PLACEREC_INDEX__COMPACT_PROJECTION_DIM", "0"),
+            ("PLACEREC_INDEX__COMPACT_INT8", "false"),
+        ]);
+        assert!(Settings::load(None, exact_compact, &[]).is_err());
+        let kinds = env(&[("PLACEREC_DESCRIPTOR__KINDS", "[\"hog\", \"colour\"]")]);
+        let s = Settings::load(None, kinds, &[]);
+        assert!(s.is_ok_and(|s| s.descriptor.kinds.len() == 2));
+    }
+
+    #[test]
+    fn index_settings_default_to_the_recognize_defaults() -> Result<(), SettingsError> {
+        let s = Settings::load(None, Vec::new(), &[])?;
+        let policy = s.index.compact_policy();
+        assert_eq!(policy.config, CompactConfig::default());
+        assert_eq!(policy.min_templates, DEFAULT_COMPACT_MIN_TEMPLATES);
+        let always = Settings::load(
+            None,
+            env(&[
+                ("PLACEREC_INDEX__COMPACT_MIN_TEMPLATES", "0"),
+                ("PLACEREC_INDEX__COMPACT_PROJECTION_DIM", "0"),
+            ]),
+            &[],
+        )?
+        .index
+        .compact_policy();
+        assert_eq!(always.min_templates, 0);
+        assert_eq!(always.config.projection_dim, None);
+        assert!(always.applies_to(1) && !always.applies_to(0));
+        Ok(())
+    }
+}

@@ -1,0 +1,115 @@
+//! Schema migrations, applied in order at open. Each one is described in `migrations/NNNN_*.md`.
+//!
+//! The schema version lives in the `meta` tree under `schema_version` (u32 big-endian). Migrations are
+//! idempotent: the version is bumped (and flushed) only after a migration's writes are flushed, so a crash
+//! in the middle re-runs that migration at the next open.
+
+use super::{be_u64, StoreError};
+
+/// The newest schema version this binary understands.
+pub const LATEST_VERSION: u32 = 2;
+
+/// Key of the schema version in the `meta` tree.
+pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
+
+/// One numbered migration.
+pub struct Migration {
+    pub version: u32,
+    pub name: &'static str,
+    apply: fn(&sled::Db) -> Result<(), StoreError>,
+}
+
+/// All migrations, in order; `MIGRATIONS[i].version == i + 1`.
+pub const MIGRATIONS: &[Migration] = &[
+    Migration {
+        version: 1,
+        name: "0001_initial",
+        apply: initial,
+    },
+    Migration {
+        version: 2,
+        name: "0002_dirty_tree",
+        apply: dirty_tree,
+    },
+];
+
+/// The schema version recorded in `db` (0 for a new, empty database).
+pub fn schema_version(db: &sled::Db) -> Result<u32, StoreError> {
+    let meta = db.open_tree("meta")?;
+    match meta.get(SCHEMA_VERSION_KEY)? {
+        None => Ok(0),
+        Some(bytes) => {
+            let raw: [u8; 4] = bytes.as_ref().try_into().map_err(|_| {
+                StoreError::Corrupt("meta/schema_version is not 4 bytes".to_string())
+            })?;
+            Ok(u32::from_be_bytes(raw))
+        }
+    }
+}
+
+/// Applies every migration above the current version up to `target` (at most [`LATEST_VERSION`]).
+/// Returns the versions applied. Refuses a database newer than this binary.
+pub fn migrate_to(db: &sled::Db, target: u32) -> Result<Vec<u32>, StoreError> {
+    let found = schema_version(db)?;
+    if found > LATEST_VERSION {
+        return Err(StoreError::SchemaTooNew {
+            found,
+            supported: LATEST_VERSION,
+        });
+    }
+    let target = target.min(LATEST_VERSION);
+    let meta = db.open_tree("meta")?;
+    let mut applied = Vec::new();
+    for migration in MIGRATIONS
+        .iter()
+        .filter(|m| m.version > found && m.version <= target)
+    {
+        tracing::info!(
+            version = migration.version,
+            name = migration.name,
+            "applying migration"
+        );
+        (migration.apply)(db)?;
+        db.flush()?;
+        meta.insert(SCHEMA_VERSION_KEY, &migration.version.to_be_bytes())?;
+        db.flush()?;
+        applied.push(migration.version);
+    }
+    Ok(applied)
+}
+
+/// 0001: the trees of the first schema.
+fn initial(db: &sled::Db) -> Result<(), StoreError> {
+    for name in [
+        "places",
+        "annotations",
+        "scenes",
+        "frames",
+        "blobs",
+        "models",
+        "jobs",
+        "keys",
+        "meta",
+    ] {
+        db.open_tree(name)?;
+    }
+    Ok(())
+}
+
+/// 0002: the `dirty` tree (places awaiting training). Places that already have scenes but no model are
+/// marked dirty so that a database from version 1 gets trained after the upgrade.
+fn dirty_tree(db: &sled::Db) -> Result<(), StoreError> {
+    let dirty = db.open_tree("dirty")?;
+    let scenes = db.open_tree("scenes")?;
+    let models = db.open_tree("models")?;
+    let places = db.open_tree("places")?;
+    for entry in places.iter() {
+        let (key, _) = entry?;
+        let has_scene = scenes.scan_prefix(&key).next().transpose()?.is_some();
+        if has_scene && !models.contains_key(&key)? {
+            let generation = db.generate_id()?;
+            dirty.insert(&key, &be_u64(generation))?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,249 @@
+//! Values stored in the sled trees (serialised as JSON, except descriptor vectors; see the module doc of
+//! [`crate::store`]).
+
+use serde::{Deserialize, Serialize};
+
+/// Milliseconds since the Unix epoch (0 if the clock is before 1970).
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| i64::try_from(d.as_millis()).unwrap_or(i64::MAX))
+        .unwrap_or(0)
+}
+
+/// A place: somewhere robots visit repeatedly and AR users ask about.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct PlaceRecord {
+    pub id: u64,
+    pub name: String,
+    #[serde(default)]
+    pub labels: Vec<String>,
+    pub created_at_ms: i64,
+    pub updated_at_ms: i64,
+}
+
+/// A rectangle in one frame of one scene (pixels of the uploaded frame).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Region {
+    /// The scene whose frame the region refers to (none: any template image of the place).
+    #[serde(default)]
+    pub scene: Option<u64>,
+    #[serde(default)]
+    pub frame: u32,
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// Information attached to a place, returned with every match of it.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct AnnotationRecord {
+    pub id: u64,
+    pub place: u64,
+    pub text: String,
+    #[serde(default)]
+    pub payload: serde_json::Value,
+    #[serde(default)]
+    pub region: Option<Region>,
+    pub created_at_ms: i64,
+}
+
+/// A labelled landmark box in one frame of an uploaded scene.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Landmark {
+    pub label: String,
+    #[serde(default)]
+    pub frame: u32,
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// One visit of a place in one condition: a short sequence of frames.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct SceneRecord {
+    pub id: u64,
+    pub place: u64,
+    pub condition: String,
+    #[serde(default)]
+    pub captured_at: Option<String>,
+    #[serde(default)]
+    pub landmarks: Vec<Landmark>,
+    /// Number of frames (descriptors stored in the `frames` tree under this scene id).
+    pub frames: u32,
+    /// sha256 (hex) of each raw frame in the `blobs` tree; empty when raw frames are not kept.
+    #[serde(default)]
+    pub blobs: Vec<String>,
+    pub descriptor_len: u32,
+    pub created_at_ms: i64,
+}
+
+/// A place's trained LORS model.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct ModelRecord {
+    pub place: u64,
+    /// Scene ids in the order of W's rows and columns.
+    pub scene_ids: Vec<u64>,
+    /// W, s x s, row-major rows.
+    pub w: Vec<Vec<f64>>,
+    /// Representativeness rho_i = ||row i of W||_1.
+    pub rho: Vec<f64>,
+    /// Indices into `scene_ids` of the kept templates, by rho descending.
+    pub kept: Vec<usize>,
+    pub lambda: f64,
+    pub gamma: f64,
+    /// Row sums of the Gram matrix (picks the one kept scene when every row of W vanished).
+    #[serde(default)]
+    pub gram_row_sums: Vec<f64>,
+    pub objective: Vec<f64>,
+    pub iterations: usize,
+    pub converged: bool,
+    pub trained_at_ms: i64,
+    pub train_ms: u64,
+}
+
+impl ModelRecord {
+    /// Scene ids of the kept templates.
+    pub fn kept_scene_ids(&self) -> Vec<u64> {
+        self.kept
+            .iter()
+            .filter_map(|&i| self.scene_ids.get(i).copied())
+            .collect()
+    }
+}
+
+/// Lifecycle of a background job.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Hash, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobState {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobState {
+    /// Whether the job will not change any more.
+    pub fn is_final(self) -> bool {
+        matches!(self, Self::Succeeded | Self::Failed | Self::Cancelled)
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Queued => "queued",
+            Self::Running => "running",
+            Self::Succeeded => "succeeded",
+            Self::Failed => "failed",
+            Self::Cancelled => "cancelled",
+        }
+    }
+}
+
+/// Why a job exists.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Hash, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobKind {
+    /// Requested by an admin (all or some places).
+    Retrain,
+    /// Started by the debouncer for places with new scenes.
+    Dirty,
+}
+
+/// A place that failed to train inside a job.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, utoipa::ToSchema)]
+pub struct PlaceFailure {
+    pub place: u64,
+    pub error: String,
+}
+
+/// A persisted training job.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct JobRecord {
+    pub id: u64,
+    pub kind: JobKind,
+    pub state: JobState,
+    /// Places to train, in order.
+    pub places: Vec<u64>,
+    /// Places finished (trained or failed); a resumed job skips them.
+    #[serde(default)]
+    pub done_places: Vec<u64>,
+    #[serde(default)]
+    pub failures: Vec<PlaceFailure>,
+    /// Lambda override for this job (none: the runtime setting).
+    #[serde(default)]
+    pub lambda: Option<f64>,
+    pub created_at_ms: i64,
+    #[serde(default)]
+    pub started_at_ms: Option<i64>,
+    #[serde(default)]
+    pub finished_at_ms: Option<i64>,
+    #[serde(default)]
+    pub error: Option<String>,
+    #[serde(default)]
+    pub cancel_requested: bool,
+    /// How often the job was resumed after a crash or restart.
+    #[serde(default)]
+    pub resumed: u32,
+}
+
+/// API key roles; a higher role includes every lower one (admin may query and upload).
+#[derive(
+    Serialize,
+    Deserialize,
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    utoipa::ToSchema,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    Query,
+    Robot,
+    Admin,
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Query => "query",
+            Self::Robot => "robot",
+            Self::Admin => "admin",
+        })
+    }
+}
+
+impl std::str::FromStr for Role {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "query" => Ok(Self::Query),
+            "robot" => Ok(Self::Robot),
+            "admin" => Ok(Self::Admin),
+            other => Err(format!(
+                "unknown role {other:?} (expected query, robot or admin)"
+            )),
+        }
+    }
+}
+
+/// An API key; the key itself is never stored, only its sha256 (the tree key).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct KeyRecord {
+    pub id: u64,
+    pub role: Role,
+    #[serde(default)]
+    pub label: String,
+    pub created_at_ms: i64,
+    #[serde(default)]
+    pub revoked: bool,
+}

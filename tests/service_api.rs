@@ -1,0 +1,1176 @@
+//! Integration tests of the service: the real router and store on a loopback port with a temporary data
+//! directory, driven over HTTP with reqwest.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use placerec::api::server::{open_engine, Server};
+use placerec::api::settings::Settings;
+use placerec::eval::synthetic::{render_frame, standard_conditions, Condition, SynthConfig};
+use placerec::jobs::demo::{encode_jpeg, encode_png};
+use placerec::store::{JobKind, JobRecord, JobState, NewScene, Role, Store};
+use reqwest::multipart::{Form, Part};
+use reqwest::{Method, StatusCode};
+use serde_json::{json, Value};
+use std::io::{Read, Write};
+
+type TestResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
+type AnyError = Box<dyn std::error::Error + Send + Sync>;
+
+const PROBLEM: &str = "https://placerec.dev/problems/";
+
+fn test_settings(dir: &Path) -> Settings {
+    let mut s = Settings::default();
+    s.listen = "127.0.0.1:0".parse().unwrap_or(s.listen);
+    s.data_dir = dir.to_path_buf();
+    s.frames_per_scene = 2;
+    s.limits.frames_per_upload = 2;
+    s.limits.frames_per_query = 2;
+    s.limits.body_bytes = 2 * 1024 * 1024;
+    s.limits.json_bytes = 64 * 1024;
+    s.limits.max_pixels = 1_000_000;
+    s.limits.request_timeout_ms = 5_000;
+    s.jobs.debounce_ms = 100;
+    s
+}
+
+struct Keys {
+    admin: String,
+    robot: String,
+    query: String,
+    revoked: String,
+}
+
+struct TestServer {
+    server: Server,
+    base: String,
+    http: reqwest::Client,
+}
+
+impl TestServer {
+    async fn start(settings: Settings) -> Result<(TestServer, Option<Keys>), AnyError> {
+        let opened = settings.clone();
+        let engine = tokio::task::spawn_blocking(move || open_engine(&opened)).await??;
+        let store = engine.store();
+        let keys = if store.keys()?.is_empty() {
+            let (admin, _) = store.create_key(Role::Admin, "admin")?;
+            let (robot, _) = store.create_key(Role::Robot, "robot")?;
+            let (query, _) = store.create_key(Role::Query, "query")?;
+            let (revoked, record) = store.create_key(Role::Admin, "revoked")?;
+            store.revoke_key(record.id)?;
+            Some(Keys {
+                admin,
+                robot,
+                query,
+                revoked,
+            })
+        } else {
+            None
+        };
+        let server = Server::start_with(engine, settings).await?;
+        let base = format!("http://{}", server.addr());
+        let http = reqwest::Client::builder()
+            .timeout(Duration::from_secs(30))
+            // The server closes a connection whose request body it rejected unread (e.g. a 401 before an
+            // upload); a pooled client could race that close, so every request gets its own connection.
+            .pool_max_idle_per_host(0)
+            .build()?;
+        Ok((TestServer { server, base, http }, keys))
+    }
+
+    fn req(&self, method: Method, path: &str, key: Option<&str>) -> reqwest::RequestBuilder {
+        let mut builder = self.http.request(method, format!("{}{}", self.base, path));
+        if let Some(key) = key {
+            builder = builder.bearer_auth(key);
+        }
+        builder
+    }
+
+    async fn json(
+        &self,
+        method: Method,
+        path: &str,
+        key: &str,
+        body: Value,
+    ) -> Result<(StatusCode, Value), AnyError> {
+        let response = self.req(method, path, Some(key)).json(&body).send().await?;
+        let status = response.status();
+        let text = response.text().await?;
+        Ok((status, serde_json::from_str(&text).unwrap_or(Value::Null)))
+    }
+
+    async fn get(&self, path: &str, key: &str) -> Result<(StatusCode, Value), AnyError> {
+        let response = self.req(Method::GET, path, Some(key)).send().await?;
+        let status = response.status();
+        let text = response.text().await?;
+        Ok((status, serde_json::from_str(&text).unwrap_or(Value::Null)))
+    }
+
+    async fn assert_alive(&self) -> TestResult {
+        let response = self.req(Method::GET, "/healthz", None).send().await?;
+        assert_eq!(response.status(), StatusCode::OK);
+        Ok(())
+    }
+
+    /// Waits until no place is dirty and no job is queued or running.
+    async fn wait_trained(&self, admin: &str) -> TestResult {
+        let deadline = Instant::now() + Duration::from_secs(40);
+        loop {
+            let (status, stats) = self.get("/v1/admin/stats", admin).await?;
+            assert_eq!(status, StatusCode::OK);
+            let idle = stats["store"]["dirty_places"] == 0
+                && stats["jobs"]["queued"] == 0
+                && stats["jobs"]["running"] == 0;
+            if idle {
+                return Ok(());
+            }
+            assert!(
+                Instant::now() < deadline,
+                "training did not finish: {stats}"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    async fn stop(self) -> TestResult {
+        self.server.shutdown().await?;
+        Ok(())
+    }
+}
+
+fn synth() -> SynthConfig {
+    SynthConfig::default()
+}
+
+fn conditions() -> Vec<Condition> {
+    standard_conditions()
+}
+
+fn png_frame(place: u64, condition: &Condition, frame: u32) -> Result<Vec<u8>, AnyError> {
+    Ok(encode_png(&render_frame(
+        place,
+        condition,
+        frame,
+        &synth(),
+    ))?)
+}
+
+fn jpeg_frame(place: u64, condition: &Condition, frame: u32) -> Result<Vec<u8>, AnyError> {
+    Ok(encode_jpeg(&render_frame(
+        place,
+        condition,
+        frame,
+        &synth(),
+    ))?)
+}
+
+fn image_part(bytes: Vec<u8>, mime: &str) -> Result<Part, AnyError> {
+    Ok(Part::bytes(bytes).file_name("frame").mime_str(mime)?)
+}
+
+fn scene_form(meta: &str, frames: Vec<Vec<u8>>) -> Result<Form, AnyError> {
+    let mut form = Form::new().part("meta", Part::text(meta.to_string()));
+    for frame in frames {
+        form = form.part("frame", image_part(frame, "image/png")?);
+    }
+    Ok(form)
+}
+
+async fn problem_type(response: reqwest::Response) -> Result<(StatusCode, String), AnyError> {
+    let status = response.status();
+    let content_type = response
+        .headers()
+        .get("content-type")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    let body: Value = serde_json::from_str(&response.text().await?).unwrap_or(Value::Null);
+    assert_eq!(
+        content_type, "application/problem+json",
+        "status {status}: {body}"
+    );
+    let kind = body["type"].as_str().unwrap_or("").to_string();
+    Ok((status, kind.trim_start_matches(PROBLEM).to_string()))
+}
+
+async fn create_place(ts: &TestServer, key: &str, name: &str) -> Result<u64, AnyError> {
+    let (status, body) = ts
+        .json(
+            Method::POST,
+            "/v1/places",
+            key,
+            json!({"name": name, "labels": ["t"]}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::CREATED, "{body}");
+    body["id"].as_u64().ok_or_else(|| "no id".into())
+}
+
+/// Uploads places 0..n under the given conditions (2 frames each); returns their ids by synthetic index.
+async fn seed(ts: &TestServer, keys: &Keys, n: u64, train: &[&str]) -> Result<Vec<u64>, AnyError> {
+    let all = conditions();
+    let mut ids = Vec::new();
+    for place in 0..n {
+        let id = create_place(ts, &keys.robot, &format!("place {place}")).await?;
+        let (status, _) = ts
+            .json(
+                Method::POST,
+                &format!("/v1/places/{id}/annotations"),
+                &keys.robot,
+                json!({"text": format!("valve {place} leaks"), "payload": {"valve": place}}),
+            )
+            .await?;
+        assert_eq!(status, StatusCode::CREATED);
+        for name in train {
+            let condition = all.iter().find(|c| c.name == *name).ok_or("condition")?;
+            let frames = vec![
+                png_frame(place, condition, 0)?,
+                png_frame(place, condition, 1)?,
+            ];
+            let meta =
+                json!({"condition": name, "captured_at": "2026-01-01T00:00:00Z"}).to_string();
+            let response = ts
+                .req(
+                    Method::POST,
+                    &format!("/v1/places/{id}/scenes"),
+                    Some(&keys.robot),
+                )
+                .multipart(scene_form(&meta, frames)?)
+                .send()
+                .await?;
+            assert_eq!(response.status(), StatusCode::CREATED);
+        }
+        ids.push(id);
+    }
+    Ok(ids)
+}
+
+async fn query_jpeg(
+    ts: &TestServer,
+    key: &str,
+    bytes: Vec<u8>,
+) -> Result<(StatusCode, Value), AnyError> {
+    let response = ts
+        .req(Method::POST, "/v1/query?top_k=3", Some(key))
+        .header("content-type", "image/jpeg")
+        .body(bytes)
+        .send()
+        .await?;
+    let status = response.status();
+    Ok((
+        status,
+        serde_json::from_str(&response.text().await?).unwrap_or(Value::Null),
+    ))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn places_crud_pagination_and_annotations() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    let mut ids = Vec::new();
+    for i in 0..5 {
+        ids.push(create_place(&ts, &keys.robot, &format!("p{i}")).await?);
+    }
+    let (status, page) = ts.get("/v1/places?limit=2", &keys.query).await?;
+    assert_eq!(status, StatusCode::OK);
+    let first: Vec<u64> = page["items"]
+        .as_array()
+        .ok_or("items")?
+        .iter()
+        .filter_map(|p| p["id"].as_u64())
+        .collect();
+    assert_eq!(first, ids[..2]);
+    let cursor = page["next_cursor"].as_str().ok_or("cursor")?.to_string();
+    let (_, page) = ts
+        .get(&format!("/v1/places?limit=2&cursor={cursor}"), &keys.query)
+        .await?;
+    let second: Vec<u64> = page["items"]
+        .as_array()
+        .ok_or("items")?
+        .iter()
+        .filter_map(|p| p["id"].as_u64())
+        .collect();
+    assert_eq!(second, ids[2..4]);
+    let (_, page) = ts
+        .get(
+            &format!(
+                "/v1/places?limit=2&cursor={}",
+                page["next_cursor"].as_str().ok_or("c")?
+            ),
+            &keys.query,
+        )
+        .await?;
+    assert_eq!(page["items"].as_array().map(Vec::len), Some(1));
+    assert!(page["next_cursor"].is_null());
+
+    let id = ids[0];
+    let (status, place) = ts
+        .json(
+            Method::PATCH,
+            &format!("/v1/places/{id}"),
+            &keys.robot,
+            json!({"name": "renamed", "labels": ["a", "b"]}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(place["name"], "renamed");
+    assert_eq!(place["labels"], json!(["a", "b"]));
+
+    let region = json!({"x": 1, "y": 2, "width": 3, "height": 4});
+    let (status, annotation) = ts
+        .json(
+            Method::POST,
+            &format!("/v1/places/{id}/annotations"),
+            &keys.robot,
+            json!({"text": "valve 3 leaks", "payload": {"severity": 2, "tags": ["x"]}, "region": region}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::CREATED);
+    let (_, place) = ts.get(&format!("/v1/places/{id}"), &keys.query).await?;
+    assert_eq!(place["annotations"][0]["text"], "valve 3 leaks");
+    assert_eq!(place["annotations"][0]["payload"]["tags"], json!(["x"]));
+    assert_eq!(place["annotations"][0]["region"]["width"], 3);
+    let aid = annotation["id"].as_u64().ok_or("aid")?;
+    let response = ts
+        .req(
+            Method::DELETE,
+            &format!("/v1/places/{id}/annotations/{aid}"),
+            Some(&keys.robot),
+        )
+        .send()
+        .await?;
+    assert_eq!(response.status(), StatusCode::NO_CONTENT);
+    let (_, list) = ts
+        .get(&format!("/v1/places/{id}/annotations"), &keys.query)
+        .await?;
+    assert_eq!(list, json!([]));
+
+    let response = ts
+        .req(
+            Method::DELETE,
+            &format!("/v1/places/{id}"),
+            Some(&keys.robot),
+        )
+        .send()
+        .await?;
+    assert_eq!(response.status(), StatusCode::NO_CONTENT);
+    let response = ts
+        .req(Method::GET, &format!("/v1/places/{id}"), Some(&keys.query))
+        .send()
+        .await?;
+    assert_eq!(
+        problem_type(response).await?,
+        (StatusCode::NOT_FOUND, "not-found".to_string())
+    );
+    ts.stop().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upload_train_query_unknown_gamma_and_restart() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    let ids = seed(&ts, &keys, 6, &["summer", "winter", "dusk"]).await?;
+    ts.wait_trained(&keys.admin).await?;
+    let all = conditions();
+    let held_out = all.iter().find(|c| c.name == "autumn").ok_or("autumn")?;
+
+    // Held-out condition, single JPEG frame: every place is recognised as itself.
+    for (place, &id) in ids.iter().enumerate() {
+        let (status, answer) =
+            query_jpeg(&ts, &keys.query, jpeg_frame(place as u64, held_out, 0)?).await?;
+        assert_eq!(status, StatusCode::OK);
+        eprintln!(
+            "held-out query place {place}: best {} runner-up {}",
+            answer["closest"]["score"], answer["alternatives"][0]["score"]
+        );
+        assert_eq!(answer["status"], "match", "place {place}: {answer}");
+        assert_eq!(answer["place"]["id"].as_u64(), Some(id), "{answer}");
+        assert_eq!(
+            answer["annotations"][0]["text"],
+            format!("valve {place} leaks")
+        );
+        assert!(answer["place"]["template"]["condition"].is_string());
+        assert!(answer["alternatives"]
+            .as_array()
+            .is_some_and(|a| a.len() == 2));
+        assert!(answer["timing"]["total_ms"].as_f64().is_some());
+    }
+    // A two-frame burst as multipart.
+    let form = Form::new()
+        .part(
+            "frame",
+            image_part(jpeg_frame(2, held_out, 0)?, "image/jpeg")?,
+        )
+        .part(
+            "frame",
+            image_part(jpeg_frame(2, held_out, 1)?, "image/jpeg")?,
+        );
+    let response = ts
+        .req(Method::POST, "/v1/query", Some(&keys.query))
+        .multipart(form)
+        .send()
+        .await?;
+    assert_eq!(response.status(), StatusCode::OK);
+    let answer: Value = serde_json::from_str(&response.text().await?)?;
+    assert_eq!(answer["place"]["id"].as_u64(), Some(ids[2]), "{answer}");
+    assert_eq!(answer["frames"], 2);
+
+    // Unrelated images (flat grey; random noise) are unknown, not a forced guess.
+    let flat = image::RgbImage::from_pixel(160, 120, image::Rgb([128, 128, 128]));
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let noise = image::RgbImage::from_fn(160, 120, |_, _| {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let [a, b, c, ..] = state.to_le_bytes();
+        image::Rgb([a, b, c])
+    });
+    for (name, img) in [("flat", flat), ("noise", noise)] {
+        let (status, answer) = query_jpeg(&ts, &keys.query, encode_jpeg(&img)?).await?;
+        assert_eq!(status, StatusCode::OK, "{name}: {answer}");
+        assert_eq!(answer["status"], "unknown", "{name}: {answer}");
+        assert!(answer["place"].is_null());
+    }
+
+    // Gamma change re-selects from stored W without a solve; the model records the new gamma.
+    let (status, changed) = ts
+        .json(
+            Method::PUT,
+            "/v1/admin/settings",
+            &keys.admin,
+            json!({"gamma": 0.3}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::OK, "{changed}");
+    assert_eq!(changed["settings"]["gamma"], 0.3);
+    let (_, place) = ts
+        .get(&format!("/v1/places/{}", ids[0]), &keys.query)
+        .await?;
+    assert_eq!(place["model"]["gamma"], 0.3);
+    let kept_low = place["model"]["templates_kept"].as_u64().ok_or("kept")?;
+    let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
+    assert_eq!(stats["templates_total"], 18);
+    // The top rho is at least the mean (a third of the total), so gamma = 0.3 keeps exactly one scene.
+    assert_eq!(kept_low, 1, "{place}");
+    assert_eq!(stats["templates_kept"], 6, "{stats}");
+    assert_eq!(changed["reselected_places"], 6, "{changed}");
+    let (status, _) = ts
+        .json(
+            Method::PUT,
+            "/v1/admin/settings",
+            &keys.admin,
+            json!({"gamma": 1.0}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::OK);
+    let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
+    assert_eq!(stats["templates_kept"], 18, "{stats}");
+
+    // Admin retrain of some places with a lambda override runs as a job to success.
+    let (status, job) = ts
+        .json(
+            Method::POST,
+            "/v1/admin/retrain",
+            &keys.admin,
+            json!({"places": [ids[0], ids[1]], "lambda": 0.5}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::ACCEPTED, "{job}");
+    let job_id = job["id"].as_u64().ok_or("job id")?;
+    ts.wait_trained(&keys.admin).await?;
+    let (_, job) = ts
+        .get(&format!("/v1/admin/jobs/{job_id}"), &keys.admin)
+        .await?;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["progress"], json!({"done": 2, "total": 2}));
+    let (_, place) = ts
+        .get(&format!("/v1/places/{}", ids[0]), &keys.query)
+        .await?;
+    assert_eq!(place["model"]["lambda"], 0.5);
+
+    // Metrics show per-route latency histograms and index size.
+    let metrics = ts
+        .req(Method::GET, "/metrics", None)
+        .send()
+        .await?
+        .text()
+        .await?;
+    assert!(
+        metrics.contains("placerec_http_request_duration_seconds_bucket"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("route=\"/v1/query\""));
+    assert!(metrics.contains("placerec_index_templates"));
+
+    // Restart on the same directory: data, keys, settings and the index survive.
+    ts.stop().await?;
+    let (ts, no_new_keys) = TestServer::start(test_settings(dir.path())).await?;
+    assert!(no_new_keys.is_none());
+    let (status, page) = ts.get("/v1/places?limit=100", &keys.query).await?;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(page["items"].as_array().map(Vec::len), Some(6));
+    let (_, runtime) = ts.get("/v1/admin/settings", &keys.admin).await?;
+    assert_eq!(runtime["gamma"], 1.0);
+    let (status, answer) = query_jpeg(&ts, &keys.query, jpeg_frame(4, held_out, 0)?).await?;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(answer["place"]["id"].as_u64(), Some(ids[4]), "{answer}");
+    let response = ts
+        .req(Method::GET, "/v1/places", Some(&keys.revoked))
+        .send()
+        .await?;
+    assert_eq!(response.status(), StatusCode::UNAUTHORIZED);
+    ts.stop().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn job_left_running_by_a_crash_resumes() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let summer = conditions().into_iter().next().ok_or("summer")?;
+    let settings = test_settings(dir.path());
+    let job_id;
+    let place;
+    {
+        // What a crash mid-training leaves: scenes, a job marked running with one place done.
+        let store = Store::open(dir.path())?;
+        let engine_cfg = settings.descriptor.clone();
+        let decode = placerec::features::DecodeLimits::default();
+        let mut places = Vec::new();
+        for p in 0..2 {
+            let record = store.create_place(&format!("p{p}"), &[])?;
+            let frame = placerec::features::decode_image(&png_frame(p, &summer, 0)?, &decode)?;
+            store.add_scene(NewScene {
+                place: record.id,
+                condition: "summer".into(),
+                captured_at: None,
+                landmarks: Vec::new(),
+                descriptors: vec![placerec::features::describe_frame(&frame, &engine_cfg)],
+                raw_frames: Vec::new(),
+            })?;
+            places.push(record.id);
+        }
+        job_id = store.new_job_id()?;
+        place = places[1];
+        store.put_job(&JobRecord {
+            id: job_id,
+            kind: JobKind::Retrain,
+            state: JobState::Running,
+            places: places.clone(),
+            done_places: vec![places[0]],
+            failures: Vec::new(),
+            lambda: None,
+            created_at_ms: 0,
+            started_at_ms: Some(0),
+            finished_at_ms: None,
+            error: None,
+            cancel_requested: false,
+            resumed: 0,
+        })?;
+    }
+    let (ts, keys) = TestServer::start(settings).await?;
+    let keys = keys.ok_or("keys")?;
+    ts.wait_trained(&keys.admin).await?;
+    let (_, job) = ts
+        .get(&format!("/v1/admin/jobs/{job_id}"), &keys.admin)
+        .await?;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["resumed"], 1);
+    assert_eq!(job["progress"]["done"], 2);
+    let (_, trained) = ts.get(&format!("/v1/places/{place}"), &keys.query).await?;
+    assert!(trained["model"].is_object(), "{trained}");
+    ts.stop().await
+}
+
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut crc = 0xffff_ffffu32;
+    for &b in bytes {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0xedb8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+/// A PNG signature and IHDR claiming `width x height`, followed by a tiny (bogus) IDAT.
+fn png_bomb(width: u32, height: u32) -> Vec<u8> {
+    let mut out = vec![0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a];
+    let mut chunk = |kind: &[u8; 4], data: &[u8]| {
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        let mut body = kind.to_vec();
+        body.extend_from_slice(data);
+        out.extend_from_slice(&body);
+        out.extend_from_slice(&crc32(&body).to_be_bytes());
+    };
+    let mut ihdr = Vec::new();
+    ihdr.extend_from_slice(&width.to_be_bytes());
+    ihdr.extend_from_slice(&height.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+    chunk(b"IHDR", &ihdr);
+    chunk(b"IDAT", &[0x78, 0x9c, 0x03, 0x00]);
+    chunk(b"IEND", &[]);
+    out
+}
+
+/// A baseline JPEG header claiming `width x height` (SOF0 up to SOS, no real scan data).
+fn jpeg_bomb(width: u16, height: u16) -> Vec<u8> {
+    let mut out = vec![0xff, 0xd8];
+    out.extend_from_slice(&[0xff, 0xdb, 0x00, 0x43, 0x00]);
+    out.extend_from_slice(&[1u8; 64]);
+    out.extend_from_slice(&[0xff, 0xc0, 0x00, 0x0b, 0x08]);
+    out.extend_from_slice(&height.to_be_bytes());
+    out.extend_from_slice(&width.to_be_bytes());
+    out.extend_from_slice(&[0x01, 0x01, 0x11, 0x00]);
+    out.extend_from_slice(&[0xff, 0xda, 0x00, 0x08, 0x01, 0x01, 0x00, 0x00, 0x3f, 0x00]);
+    out.extend_from_slice(&[0u8; 16]);
+    out.extend_from_slice(&[0xff, 0xd9]);
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_requests_get_problems_and_the_server_stays_up() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    let id = create_place(&ts, &keys.robot, "target").await?;
+    let summer = conditions().into_iter().next().ok_or("summer")?;
+    let good_png = png_frame(0, &summer, 0)?;
+    let q = Some(keys.query.as_str());
+    let r = Some(keys.robot.as_str());
+    let scenes = format!("/v1/places/{id}/scenes");
+
+    let raw = |content_type: &str, body: Vec<u8>| {
+        ts.req(Method::POST, "/v1/query", q)
+            .header("content-type", content_type)
+            .body(body)
+    };
+    let non_utf8 = b"{\"name\": \"bad \xff\xfe label\"}".to_vec();
+    let cases: Vec<(&str, reqwest::RequestBuilder, StatusCode, &str)> = vec![
+        (
+            "empty image",
+            raw("image/jpeg", Vec::new()),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-image",
+        ),
+        (
+            "truncated png",
+            raw("image/png", good_png[..good_png.len() / 3].to_vec()),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-image",
+        ),
+        (
+            "corrupt bytes",
+            raw("image/png", vec![0x5a; 4000]),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-image",
+        ),
+        (
+            "png bomb",
+            raw("image/png", png_bomb(100_000, 100_000)),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "image-too-large",
+        ),
+        (
+            "jpeg bomb",
+            raw("image/jpeg", jpeg_bomb(65_000, 65_000)),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "image-too-large",
+        ),
+        (
+            "body over limit",
+            raw("image/png", vec![0u8; 3 * 1024 * 1024]),
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "payload-too-large",
+        ),
+        (
+            "wrong content type",
+            raw("text/plain", b"hello".to_vec()),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported-media-type",
+        ),
+        (
+            "no content type",
+            ts.req(Method::POST, "/v1/query", q).body(good_png.clone()),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported-media-type",
+        ),
+        (
+            "too many query frames",
+            ts.req(Method::POST, "/v1/query", q).multipart(
+                Form::new()
+                    .part("frame", image_part(good_png.clone(), "image/png")?)
+                    .part("frame", image_part(good_png.clone(), "image/png")?)
+                    .part("frame", image_part(good_png.clone(), "image/png")?),
+            ),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "too-many-frames",
+        ),
+        (
+            "too many upload frames",
+            ts.req(Method::POST, &scenes, r).multipart(scene_form(
+                "{\"condition\": \"x\"}",
+                vec![good_png.clone(), good_png.clone(), good_png.clone()],
+            )?),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "too-many-frames",
+        ),
+        (
+            "upload with corrupt frame",
+            ts.req(Method::POST, &scenes, r)
+                .multipart(scene_form("{\"condition\": \"x\"}", vec![vec![1, 2, 3]])?),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-image",
+        ),
+        (
+            "upload without meta",
+            ts.req(Method::POST, &scenes, r)
+                .multipart(Form::new().part("frame", image_part(good_png.clone(), "image/png")?)),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "upload with malformed meta",
+            ts.req(Method::POST, &scenes, r)
+                .multipart(scene_form("{\"condition\": ", vec![good_png.clone()])?),
+            StatusCode::BAD_REQUEST,
+            "malformed-json",
+        ),
+        (
+            "upload meta with unknown field",
+            ts.req(Method::POST, &scenes, r).multipart(scene_form(
+                "{\"condition\": \"x\", \"weather\": 1}",
+                vec![good_png.clone()],
+            )?),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "upload meta not UTF-8",
+            ts.req(Method::POST, &scenes, r).multipart(
+                Form::new()
+                    .part(
+                        "meta",
+                        Part::bytes(b"{\"condition\": \"\xff\xfe\"}".to_vec()),
+                    )
+                    .part("frame", image_part(good_png.clone(), "image/png")?),
+            ),
+            StatusCode::BAD_REQUEST,
+            "malformed-json",
+        ),
+        (
+            "upload frame of wrong type",
+            ts.req(Method::POST, &scenes, r).multipart(
+                Form::new()
+                    .part("meta", Part::text("{\"condition\": \"x\"}"))
+                    .part("frame", image_part(good_png.clone(), "text/html")?),
+            ),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported-media-type",
+        ),
+        (
+            "upload not multipart",
+            ts.req(Method::POST, &scenes, r)
+                .header("content-type", "image/png")
+                .body(good_png.clone()),
+            StatusCode::BAD_REQUEST,
+            "bad-request",
+        ),
+        (
+            "upload to unknown place",
+            ts.req(Method::POST, "/v1/places/987654321/scenes", r)
+                .multipart(scene_form(
+                    "{\"condition\": \"x\"}",
+                    vec![good_png.clone()],
+                )?),
+            StatusCode::NOT_FOUND,
+            "not-found",
+        ),
+        (
+            "malformed json",
+            ts.req(Method::POST, "/v1/places", r)
+                .header("content-type", "application/json")
+                .body("{\"name\": "),
+            StatusCode::BAD_REQUEST,
+            "malformed-json",
+        ),
+        (
+            "non-UTF-8 label",
+            ts.req(Method::POST, "/v1/places", r)
+                .header("content-type", "application/json")
+                .body(non_utf8),
+            StatusCode::BAD_REQUEST,
+            "malformed-json",
+        ),
+        (
+            "oversized json",
+            ts.req(Method::POST, "/v1/places", r)
+                .json(&json!({"name": "x".repeat(100 * 1024)})),
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "payload-too-large",
+        ),
+        (
+            "json wrong content type",
+            ts.req(Method::POST, "/v1/places", r)
+                .header("content-type", "text/plain")
+                .body("{\"name\": \"x\"}"),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported-media-type",
+        ),
+        (
+            "unknown field",
+            ts.req(Method::POST, "/v1/places", r)
+                .json(&json!({"name": "x", "colour": "red"})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "empty name",
+            ts.req(Method::POST, "/v1/places", r)
+                .json(&json!({"name": "  "})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "unknown id",
+            ts.req(Method::GET, "/v1/places/987654321", q),
+            StatusCode::NOT_FOUND,
+            "not-found",
+        ),
+        (
+            "malformed id",
+            ts.req(Method::GET, "/v1/places/abc", q),
+            StatusCode::BAD_REQUEST,
+            "invalid-id",
+        ),
+        (
+            "negative id",
+            ts.req(Method::GET, "/v1/places/-1", q),
+            StatusCode::BAD_REQUEST,
+            "invalid-id",
+        ),
+        (
+            "malformed cursor",
+            ts.req(Method::GET, "/v1/places?cursor=zz", q),
+            StatusCode::BAD_REQUEST,
+            "bad-request",
+        ),
+        (
+            "unknown query parameter",
+            ts.req(Method::GET, "/v1/places?colour=1", q),
+            StatusCode::BAD_REQUEST,
+            "bad-request",
+        ),
+        (
+            "top_k zero",
+            raw("image/png", good_png.clone()).query(&[("top_k", "0")]),
+            StatusCode::BAD_REQUEST,
+            "bad-request",
+        ),
+        (
+            "unknown job",
+            ts.req(Method::GET, "/v1/admin/jobs/987654321", Some(&keys.admin)),
+            StatusCode::NOT_FOUND,
+            "not-found",
+        ),
+        (
+            "bad gamma",
+            ts.req(Method::PUT, "/v1/admin/settings", Some(&keys.admin))
+                .json(&json!({"gamma": 1.5})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "no route",
+            ts.req(Method::GET, "/v2/nothing", q),
+            StatusCode::NOT_FOUND,
+            "no-route",
+        ),
+        (
+            "wrong method",
+            ts.req(Method::PUT, "/v1/query", q),
+            StatusCode::METHOD_NOT_ALLOWED,
+            "method-not-allowed",
+        ),
+    ];
+    for (name, request, status, kind) in cases {
+        let response = request.send().await?;
+        let got = problem_type(response).await?;
+        assert_eq!(got, (status, kind.to_string()), "case {name}");
+        ts.assert_alive().await?;
+    }
+    // Nothing was stored by the rejected uploads.
+    let (_, scenes) = ts
+        .get(&format!("/v1/places/{id}/scenes"), &keys.query)
+        .await?;
+    assert_eq!(scenes, json!([]));
+    ts.stop().await
+}
+
+/// Sends a request head and one body byte, then stalls; returns the (blocking) stream.
+fn trickle(addr: std::net::SocketAddr, key: &str) -> Result<std::net::TcpStream, AnyError> {
+    let mut stream = std::net::TcpStream::connect(addr)?;
+    let head = format!(
+        "POST /v1/query HTTP/1.1\r\nHost: localhost\r\nAuthorization: Bearer {key}\r\nContent-Type: image/png\r\nContent-Length: 100000\r\n\r\n"
+    );
+    stream.write_all(head.as_bytes())?;
+    stream.write_all(&[0x89])?;
+    stream.set_read_timeout(Some(Duration::from_secs(10)))?;
+    Ok(stream)
+}
+
+/// Reads a response head from a blocking stream.
+fn read_head(mut stream: std::net::TcpStream) -> Result<String, AnyError> {
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 1024];
+    loop {
+        let n = stream.read(&mut chunk)?;
+        if n == 0 {
+            break;
+        }
+        buf.extend_from_slice(&chunk[..n]);
+        if buf.windows(4).any(|w| w == b"\r\n\r\n") {
+            break;
+        }
+    }
+    Ok(String::from_utf8_lossy(&buf).into_owned())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_client_times_out_and_full_queue_sheds_load() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let mut settings = test_settings(dir.path());
+    settings.limits.request_timeout_ms = 1_000;
+    settings.limits.query_concurrency = 1;
+    settings.limits.query_queue = 0;
+    let (ts, keys) = TestServer::start(settings).await?;
+    let keys = keys.ok_or("keys")?;
+    let started = Instant::now();
+    let stream = trickle(ts.server.addr(), &keys.query)?;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    // The trickling query holds the only query slot: the next one is shed with 503 + Retry-After.
+    let summer = conditions().into_iter().next().ok_or("summer")?;
+    let response = ts
+        .req(Method::POST, "/v1/query", Some(&keys.query))
+        .header("content-type", "image/png")
+        .body(png_frame(0, &summer, 0)?)
+        .send()
+        .await?;
+    assert_eq!(
+        response
+            .headers()
+            .get("retry-after")
+            .and_then(|v| v.to_str().ok()),
+        Some("1")
+    );
+    assert_eq!(
+        problem_type(response).await?,
+        (StatusCode::SERVICE_UNAVAILABLE, "overloaded".to_string())
+    );
+    let head = tokio::task::spawn_blocking(move || read_head(stream)).await??;
+    assert!(head.starts_with("HTTP/1.1 408"), "{head}");
+    assert!(started.elapsed() < Duration::from_secs(5));
+    // The slot is free again.
+    let response = ts
+        .req(Method::POST, "/v1/query", Some(&keys.query))
+        .header("content-type", "image/png")
+        .body(png_frame(0, &summer, 0)?)
+        .send()
+        .await?;
+    assert_eq!(response.status(), StatusCode::OK);
+    ts.stop().await
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Debug)]
+enum Need {
+    Public,
+    Query,
+    Robot,
+    Admin,
+}
+
+/// Every route: method, OpenAPI path, needed role.
+const ROUTES: &[(&str, &str, Need)] = &[
+    ("get", "/healthz", Need::Public),
+    ("get", "/readyz", Need::Public),
+    ("get", "/metrics", Need::Public),
+    ("get", "/openapi.json", Need::Public),
+    ("get", "/v1/places", Need::Query),
+    ("post", "/v1/places", Need::Robot),
+    ("get", "/v1/places/{id}", Need::Query),
+    ("patch", "/v1/places/{id}", Need::Robot),
+    ("delete", "/v1/places/{id}", Need::Robot),
+    ("get", "/v1/places/{id}/annotations", Need::Query),
+    ("post", "/v1/places/{id}/annotations", Need::Robot),
+    (
+        "delete",
+        "/v1/places/{id}/annotations/{annotation}",
+        Need::Robot,
+    ),
+    ("get", "/v1/places/{id}/scenes", Need::Query),
+    ("post", "/v1/places/{id}/scenes", Need::Robot),
+    ("get", "/v1/places/{id}/scenes/{scene}", Need::Query),
+    ("post", "/v1/query", Need::Query),
+    ("post", "/v1/admin/retrain", Need::Admin),
+    ("get", "/v1/admin/settings", Need::Admin),
+    ("put", "/v1/admin/settings", Need::Admin),
+    ("get", "/v1/admin/jobs", Need::Admin),
+    ("get", "/v1/admin/jobs/{id}", Need::Admin),
+    ("post", "/v1/admin/jobs/{id}/cancel", Need::Admin),
+    ("get", "/v1/admin/stats", Need::Admin),
+    ("get", "/v1/admin/keys", Need::Admin),
+    ("post", "/v1/admin/keys", Need::Admin),
+    ("delete", "/v1/admin/keys/{id}", Need::Admin),
+];
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    let summer = conditions().into_iter().next().ok_or("summer")?;
+    let png = png_frame(1, &summer, 0)?;
+    let place = create_place(&ts, &keys.admin, "matrix").await?;
+    let response = ts
+        .req(
+            Method::POST,
+            &format!("/v1/places/{place}/scenes"),
+            Some(&keys.admin),
+        )
+        .multipart(scene_form(
+            "{\"condition\": \"summer\"}",
+            vec![png.clone()],
+        )?)
+        .send()
+        .await?;
+    let scene: Value = serde_json::from_str(&response.text().await?)?;
+    let scene = scene["id"].as_u64().ok_or("scene id")?;
+    let (_, job) = ts
+        .json(Method::POST, "/v1/admin/retrain", &keys.admin, json!({}))
+        .await?;
+    let job = job["id"].as_u64().ok_or("job id")?;
+
+    let callers: [(&str, Option<&str>, Option<Need>); 6] = [
+        ("no key", None, None),
+        (
+            "wrong key",
+            Some("prk_0000000000000000000000000000000000000000000000000000000000000000"),
+            None,
+        ),
+        ("revoked key", Some(keys.revoked.as_str()), None),
+        ("query", Some(keys.query.as_str()), Some(Need::Query)),
+        ("robot", Some(keys.robot.as_str()), Some(Need::Robot)),
+        ("admin", Some(keys.admin.as_str()), Some(Need::Admin)),
+    ];
+    for &(method, path, need) in ROUTES {
+        for &(caller, key, role) in &callers {
+            // Fresh targets for destructive routes, so every allowed call can succeed.
+            let victim = create_place(&ts, &keys.admin, "victim").await?;
+            let (_, annotation) = ts
+                .json(
+                    Method::POST,
+                    &format!("/v1/places/{victim}/annotations"),
+                    &keys.admin,
+                    json!({"text": "t"}),
+                )
+                .await?;
+            let annotation = annotation["id"].as_u64().ok_or("annotation id")?;
+            let (_, spare_key) = ts
+                .json(
+                    Method::POST,
+                    "/v1/admin/keys",
+                    &keys.admin,
+                    json!({"role": "query"}),
+                )
+                .await?;
+            let spare_key = spare_key["id"].as_u64().ok_or("key id")?;
+            let concrete = match path {
+                "/v1/places/{id}" if method == "get" || method == "patch" => {
+                    format!("/v1/places/{place}")
+                }
+                "/v1/places/{id}" => format!("/v1/places/{victim}"),
+                "/v1/places/{id}/annotations/{annotation}" => {
+                    format!("/v1/places/{victim}/annotations/{annotation}")
+                }
+                "/v1/places/{id}/scenes/{scene}" => format!("/v1/places/{place}/scenes/{scene}"),
+                "/v1/admin/jobs/{id}" | "/v1/admin/jobs/{id}/cancel" => {
+                    path.replace("{id}", &job.to_string())
+                }
+                "/v1/admin/keys/{id}" => format!("/v1/admin/keys/{spare_key}"),
+                other => other.replace("{id}", &place.to_string()),
+            };
+            let http_method = Method::from_bytes(method.to_uppercase().as_bytes())?;
+            let mut request = ts.req(http_method, &concrete, key);
+            request = match (method, path) {
+                ("post", "/v1/places") => request.json(&json!({"name": "new"})),
+                ("patch", _) => request.json(&json!({"labels": ["x"]})),
+                ("post", "/v1/places/{id}/annotations") => request.json(&json!({"text": "note"})),
+                ("post", "/v1/places/{id}/scenes") => request.multipart(scene_form(
+                    "{\"condition\": \"summer\"}",
+                    vec![png.clone()],
+                )?),
+                ("post", "/v1/query") => request
+                    .header("content-type", "image/png")
+                    .body(png.clone()),
+                ("post", "/v1/admin/retrain") => request.json(&json!({"places": [place]})),
+                ("put", "/v1/admin/settings") => request.json(&json!({"threshold": 0.5})),
+                ("post", "/v1/admin/keys") => request.json(&json!({"role": "robot", "label": "m"})),
+                _ => request,
+            };
+            let status = request.send().await?.status();
+            let expected = match (need, role) {
+                (Need::Public, _) => "2xx",
+                (_, None) => "401",
+                (need, Some(role)) if role < need => "403",
+                _ => "2xx",
+            };
+            let got = if status.is_success() {
+                "2xx".to_string()
+            } else {
+                status.as_str().to_string()
+            };
+            assert_eq!(got, expected, "{method} {path} as {caller}: {status}");
+        }
+    }
+
+    // The OpenAPI document: served == openapi/openapi.json, and it lists exactly these routes.
+    let served = ts
+        .req(Method::GET, "/openapi.json", None)
+        .send()
+        .await?
+        .text()
+        .await?;
+    let file_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("openapi/openapi.json");
+    if std::env::var_os("UPDATE_OPENAPI").is_some() {
+        std::fs::write(&file_path, &served)?;
+    }
+    let file = std::fs::read_to_string(&file_path).map_err(|e| {
+        format!(
+            "{}: {e} (regenerate: UPDATE_OPENAPI=1 cargo test --test service_api)",
+            file_path.display()
+        )
+    })?;
+    assert!(
+        file == served,
+        "openapi/openapi.json differs from /openapi.json; regenerate with UPDATE_OPENAPI=1"
+    );
+    let doc: Value = serde_json::from_str(&served)?;
+    assert_eq!(doc["openapi"], "3.1.0");
+    let mut documented = BTreeSet::new();
+    for (path, item) in doc["paths"].as_object().ok_or("paths")? {
+        for method in item.as_object().ok_or("item")?.keys() {
+            documented.insert((method.clone(), path.clone()));
+        }
+    }
+    let routed: BTreeSet<(String, String)> = ROUTES
+        .iter()
+        .map(|(m, p, _)| (m.to_string(), p.to_string()))
+        .collect();
+    assert_eq!(documented, routed);
+    ts.stop().await
+}

@@ -1,0 +1,390 @@
+//! The real binary: `placerec keys create`, `placerec serve` (graceful SIGTERM) and `placerec serve --demo`.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+use serde_json::Value;
+
+type TestResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
+type AnyError = Box<dyn std::error::Error + Send + Sync>;
+
+const BIN: &str = env!("CARGO_BIN_EXE_placerec");
+
+/// Forwards every line of a child's pipe to a channel (so reads can time out).
+fn lines_of(pipe: impl std::io::Read + Send + 'static) -> mpsc::Receiver<String> {
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(pipe).lines() {
+            let Ok(line) = line else { break };
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    rx
+}
+
+/// Waits for the first line for which `pick` returns something.
+fn wait_for<T>(
+    rx: &mpsc::Receiver<String>,
+    seen: &mut Vec<String>,
+    pick: impl Fn(&str) -> Option<T>,
+) -> Result<T, AnyError> {
+    loop {
+        let line = rx
+            .recv_timeout(Duration::from_secs(120))
+            .map_err(|e| format!("{e}; output so far:\n{}", seen.join("\n")))?;
+        if let Some(found) = pick(&line) {
+            return Ok(found);
+        }
+        seen.push(line);
+    }
+}
+
+fn listening_addr(line: &str) -> Option<String> {
+    let v: Value = serde_json::from_str(line).ok()?;
+    (v["message"] == "listening").then(|| v["addr"].as_str().map(str::to_string))?
+}
+
+/// SIGTERM through kill(1) (no libc dependency); waits for a clean exit.
+fn terminate(mut child: Child) -> TestResult {
+    let status = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()?;
+    assert!(status.success());
+    for _ in 0..200 {
+        if let Some(exit) = child.try_wait()? {
+            assert!(exit.success(), "serve exited with {exit}");
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.kill()?;
+    Err("serve did not stop within 10 s of SIGTERM".into())
+}
+
+fn serve(dir: &Path, extra: &[&str]) -> Result<Child, AnyError> {
+    Ok(Command::new(BIN)
+        .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
+        .arg(dir)
+        .args(["--set", "jobs.debounce_ms=100"])
+        .args(extra)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()?)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn keys_cli_then_serve_then_sigterm_drains() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let out = Command::new(BIN)
+        .args([
+            "keys",
+            "create",
+            "--role",
+            "admin",
+            "--label",
+            "ops",
+            "--data-dir",
+        ])
+        .arg(dir.path())
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let key = String::from_utf8(out.stdout)?.trim().to_string();
+    assert!(key.starts_with("prk_") && key.len() > 40, "{key}");
+    let list = Command::new(BIN)
+        .args(["keys", "list", "--data-dir"])
+        .arg(dir.path())
+        .output()?;
+    let listed = String::from_utf8(list.stdout)?;
+    assert!(listed.contains("admin") && listed.contains("ops"));
+    assert!(!listed.contains(&key), "keys list must never print a key");
+
+    let mut child = serve(dir.path(), &[])?;
+    let stderr = lines_of(child.stderr.take().ok_or("stderr")?);
+    let mut seen = Vec::new();
+    let addr = wait_for(&stderr, &mut seen, listening_addr)?;
+    let http = reqwest::Client::new();
+    let response = http
+        .get(format!("http://{addr}/v1/admin/stats"))
+        .bearer_auth(&key)
+        .send()
+        .await?;
+    assert_eq!(response.status(), reqwest::StatusCode::OK);
+    assert!(response.headers().contains_key("x-request-id"));
+    terminate(child)?;
+    let rest: Vec<String> = stderr.try_iter().collect();
+    let all = seen
+        .iter()
+        .chain(&rest)
+        .cloned()
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert!(all.contains("\"stopped\""), "{all}");
+    // Structured logs carry request ids, and never the key.
+    assert!(all.contains("request_id"), "{all}");
+    assert!(!all.contains(&key));
+    for line in seen.iter().chain(&rest).filter(|l| l.starts_with('{')) {
+        serde_json::from_str::<Value>(line)?;
+    }
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn demo_prints_a_key_and_a_query_that_matches() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let mut child = serve(dir.path(), &["--demo", "--demo-places", "8"])?;
+    let stdout = lines_of(child.stdout.take().ok_or("stdout")?);
+    let _stderr = lines_of(child.stderr.take().ok_or("stderr")?);
+    let mut seen = Vec::new();
+    let base = wait_for(&stdout, &mut seen, |l| {
+        l.strip_prefix("placerec demo is up on ")
+            .map(str::to_string)
+    })?;
+    let key = wait_for(&stdout, &mut seen, |l| {
+        l.strip_prefix("admin key (shown once): ")
+            .map(str::to_string)
+    })?;
+    let curl = wait_for(&stdout, &mut seen, |l| {
+        l.contains("demo-query.jpg").then(|| l.to_string())
+    })?;
+    assert!(curl.contains("/v1/query"), "{curl}");
+    let image = std::fs::read(dir.path().join("demo-query.jpg"))?;
+    let response = reqwest::Client::new()
+        .post(format!("{base}/v1/query"))
+        .bearer_auth(&key)
+        .header("content-type", "image/jpeg")
+        .body(image)
+        .send()
+        .await?;
+    assert_eq!(response.status(), reqwest::StatusCode::OK);
+    let answer: Value = serde_json::from_str(&response.text().await?)?;
+    assert_eq!(answer["status"], "match", "{answer}");
+    assert_eq!(answer["place"]["name"], "Demo place 5", "{answer}");
+    assert!(answer["annotations"][0]["text"].is_string());
+    terminate(child)
+}
+
+/// Starts `placerec serve` and returns it with its address.
+fn start_serving(dir: &Path) -> Result<(Child, String, mpsc::Receiver<String>), AnyError> {
+    let mut child = serve(dir, &[])?;
+    let stderr = lines_of(child.stderr.take().ok_or("stderr")?);
+    let mut seen = Vec::new();
+    let addr = wait_for(&stderr, &mut seen, listening_addr)?;
+    Ok((child, format!("http://{addr}"), stderr))
+}
+
+fn tiny_png(seed: u8) -> Result<Vec<u8>, AnyError> {
+    let img = image::RgbImage::from_fn(64, 48, |x, y| {
+        image::Rgb([
+            (x as u8).wrapping_mul(seed),
+            (y as u8).wrapping_mul(3),
+            seed,
+        ])
+    });
+    Ok(placerec::jobs::demo::encode_png(&img)?)
+}
+
+/// kill -9 while a client uploads in a loop: every scene acknowledged with 201 is there after restart, and
+/// the database opens every time. Then kill -9 right after queuing a retrain: the job finishes after restart.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
+    const ROUNDS: u64 = 6;
+    let dir = tempfile::tempdir()?;
+    let out = Command::new(BIN)
+        .args(["keys", "create", "--role", "admin", "--data-dir"])
+        .arg(dir.path())
+        .output()?;
+    let key = String::from_utf8(out.stdout)?.trim().to_string();
+    let http = reqwest::Client::builder()
+        .pool_max_idle_per_host(0)
+        .build()?;
+    let (child, base, mut logs) = start_serving(dir.path())?;
+    // Several places, so that no place collects so many scenes that its LORS solve gets slow.
+    let mut places = Vec::new();
+    for p in 0..6 {
+        let place: Value = http
+            .post(format!("{base}/v1/places"))
+            .bearer_auth(&key)
+            .json(&serde_json::json!({"name": format!("crash site {p}")}))
+            .send()
+            .await?
+            .json()
+            .await?;
+        places.push(place["id"].as_u64().ok_or("place id")?);
+    }
+    let mut child = Some(child);
+    let mut base = base;
+    let mut acknowledged = Vec::new();
+    let frames: Vec<Vec<u8>> = (1..=4).map(tiny_png).collect::<Result<_, _>>()?;
+    for round in 0..ROUNDS {
+        let uploader = {
+            let http = http.clone();
+            let key = key.clone();
+            let base = base.clone();
+            let places = places.clone();
+            let frames = frames.clone();
+            tokio::spawn(async move {
+                let mut ids = Vec::new();
+                for i in 0.. {
+                    let place = places[i % places.len()];
+                    let url = format!("{base}/v1/places/{place}/scenes");
+                    let form = reqwest::multipart::Form::new()
+                        .part(
+                            "meta",
+                            reqwest::multipart::Part::text(format!(
+                                "{{\"condition\": \"r{round} #{i}\"}}"
+                            )),
+                        )
+                        .part(
+                            "frame",
+                            reqwest::multipart::Part::bytes(frames[i % frames.len()].clone())
+                                .file_name("f.png")
+                                .mime_str("image/png")
+                                .map_err(|e| e.to_string())?,
+                        );
+                    let sent = http
+                        .post(&url)
+                        .bearer_auth(&key)
+                        .multipart(form)
+                        .send()
+                        .await;
+                    let Ok(response) = sent else { break };
+                    if response.status() != reqwest::StatusCode::CREATED {
+                        break;
+                    }
+                    let Ok(body) = response.json::<Value>().await else {
+                        break;
+                    };
+                    if let Some(id) = body["id"].as_u64() {
+                        ids.push((place, id));
+                    }
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                }
+                Ok::<Vec<(u64, u64)>, String>(ids)
+            })
+        };
+        // Kill at a varying moment (deterministic per round).
+        tokio::time::sleep(Duration::from_millis(150 + (round * 97) % 400)).await;
+        let mut running = child.take().ok_or("child")?;
+        running.kill()?; // SIGKILL
+        running.wait()?;
+        let ids = uploader.await??;
+        acknowledged.extend(ids);
+        let (next, next_base, next_logs) = start_serving(dir.path())?;
+        drop(std::mem::replace(&mut logs, next_logs));
+        child = Some(next);
+        base = next_base;
+        let mut stored = std::collections::HashSet::new();
+        for &place in &places {
+            let response = http
+                .get(format!("{base}/v1/places/{place}/scenes"))
+                .bearer_auth(&key)
+                .send()
+                .await;
+            let scenes: Value = match response {
+                Ok(response) => response.json().await?,
+                Err(e) => {
+                    let log: Vec<String> = logs.try_iter().collect();
+                    return Err(
+                        format!("round {round}: {e}; server log:\n{}", log.join("\n")).into(),
+                    );
+                }
+            };
+            for scene in scenes.as_array().ok_or("scenes")? {
+                if let Some(id) = scene["id"].as_u64() {
+                    stored.insert((place, id));
+                }
+            }
+        }
+        let lost: Vec<(u64, u64)> = acknowledged
+            .iter()
+            .copied()
+            .filter(|id| !stored.contains(id))
+            .collect();
+        assert!(
+            lost.is_empty(),
+            "round {round}: acknowledged scenes lost: {lost:?}"
+        );
+    }
+    assert!(
+        acknowledged.len() as u64 >= ROUNDS,
+        "too few uploads to mean anything: {}",
+        acknowledged.len()
+    );
+
+    // Kill while a retrain job is `running` (polled until seen running; retried if a job finished
+    // before it was seen); after the restart the same job resumes and succeeds.
+    let job_of = |base: String, job: u64| {
+        let http = http.clone();
+        let key = key.clone();
+        async move {
+            let record: Value = http
+                .get(format!("{base}/v1/admin/jobs/{job}"))
+                .bearer_auth(&key)
+                .send()
+                .await?
+                .json()
+                .await?;
+            Ok::<Value, AnyError>(record)
+        }
+    };
+    let mut caught = None;
+    for _attempt in 0..20 {
+        let job: Value = http
+            .post(format!("{base}/v1/admin/retrain"))
+            .bearer_auth(&key)
+            .json(&serde_json::json!({}))
+            .send()
+            .await?
+            .json()
+            .await?;
+        let job = job["id"].as_u64().ok_or("job id")?;
+        loop {
+            let record = job_of(base.clone(), job).await?;
+            if record["state"] == "running" {
+                caught = Some(job);
+                break;
+            }
+            if record["state"] == "succeeded" {
+                break;
+            }
+        }
+        if caught.is_some() {
+            break;
+        }
+    }
+    let job = caught.ok_or("never saw a retrain job running")?;
+    let mut running = child.take().ok_or("child")?;
+    running.kill()?;
+    running.wait()?;
+    let (last, base, _last_logs) = start_serving(dir.path())?;
+    let mut record = Value::Null;
+    for _ in 0..400 {
+        record = job_of(base.clone(), job).await?;
+        if record["state"] == "succeeded" {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(record["state"], "succeeded", "{record}");
+    assert_eq!(record["resumed"], 1, "{record}");
+    assert_eq!(
+        record["progress"]["done"], record["progress"]["total"],
+        "{record}"
+    );
+    eprintln!(
+        "kill -9 rounds during uploads: {ROUNDS}, acknowledged uploads checked: {}; \
+         kill -9 during training: job {job} resumed and succeeded",
+        acknowledged.len()
+    );
+    terminate(last)
+}
