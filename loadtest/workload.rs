@@ -1,0 +1,175 @@
+//! What the load generator sends: synthetic places seeded under several conditions, and 640x480 JPEG
+//! queries of held-out conditions, rendered and encoded once up front.
+
+use std::time::Instant;
+
+use anyhow::{anyhow, Context};
+use placerec::eval::synthetic::{render_frame, standard_conditions, Condition, SynthConfig};
+use placerec::features::{describe_frame, Frame};
+use placerec::jobs::demo::encode_jpeg;
+use placerec::jobs::Engine;
+use placerec::store::NewScene;
+use rayon::prelude::*;
+
+/// A query image and the synthetic place it shows.
+pub struct QueryImage {
+    pub synth_place: u64,
+    pub jpeg: bytes::Bytes,
+}
+
+/// Looks up standard conditions by name.
+pub fn conditions(names: &[String]) -> anyhow::Result<Vec<Condition>> {
+    let all = standard_conditions();
+    names
+        .iter()
+        .map(|n| {
+            all.iter().find(|c| &c.name == n).cloned().ok_or_else(|| {
+                anyhow!(
+                    "unknown condition {n:?} (known: {:?})",
+                    all.iter().map(|c| c.name.as_str()).collect::<Vec<_>>()
+                )
+            })
+        })
+        .collect()
+}
+
+/// A small deterministic generator (splitmix64) so that runs are repeatable.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Rng {
+        Rng(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    pub fn below(&mut self, n: u64) -> u64 {
+        self.next_u64() % n.max(1)
+    }
+}
+
+/// What the query images look like.
+pub struct QueryShape {
+    pub count: usize,
+    pub size: (u32, u32),
+    /// Frame index along the route is drawn from 0..frames.
+    pub frames: u32,
+    pub jitter_px: f32,
+}
+
+/// `shape.count` JPEG queries of random places under the held-out `query` conditions, each with its
+/// own viewpoint jitter (the per-frame jitter hash differs from the seeded frames' by condition).
+pub fn query_images(
+    places: u64,
+    query: &[Condition],
+    shape: &QueryShape,
+    seed: u64,
+) -> anyhow::Result<Vec<QueryImage>> {
+    let cfg = SynthConfig {
+        width: shape.size.0,
+        height: shape.size.1,
+        jitter_px: shape.jitter_px,
+        ..SynthConfig::default()
+    };
+    let mut rng = Rng::new(seed);
+    let picks: Vec<(u64, usize, u32)> = (0..shape.count)
+        .map(|_| {
+            (
+                rng.below(places),
+                rng.below(query.len() as u64) as usize,
+                rng.below(u64::from(shape.frames)) as u32,
+            )
+        })
+        .collect();
+    picks
+        .par_iter()
+        .map(|&(place, condition, frame)| {
+            let img = render_frame(place, &query[condition], frame, &cfg);
+            let jpeg = encode_jpeg(&img).map_err(|e| anyhow!("encode: {e}"))?;
+            Ok(QueryImage {
+                synth_place: place,
+                jpeg: bytes::Bytes::from(jpeg),
+            })
+        })
+        .collect()
+}
+
+/// Renders synthetic place `place` under `condition` as `frames` frames at `size`.
+pub fn scene_frames(
+    place: u64,
+    condition: &Condition,
+    frames: u32,
+    size: (u32, u32),
+) -> Vec<image::RgbImage> {
+    let cfg = SynthConfig {
+        width: size.0,
+        height: size.1,
+        ..SynthConfig::default()
+    };
+    (0..frames)
+        .map(|f| render_frame(place, condition, f, &cfg))
+        .collect()
+}
+
+/// Seeds `places` places with one scene per condition directly through the library (the same
+/// render -> describe -> `Store::add_scene` path as an upload minus HTTP, JPEG and raw-frame storage).
+/// Returns the store's place id of each synthetic place, in order.
+pub fn seed_direct(
+    engine: &Engine,
+    places: u64,
+    conditions: &[Condition],
+    frames: u32,
+    size: (u32, u32),
+) -> anyhow::Result<Vec<u64>> {
+    let started = Instant::now();
+    let store = engine.store();
+    let mut ids = Vec::with_capacity(places as usize);
+    for p in 0..places {
+        let record = store
+            .create_place(&format!("Load place {}", p + 1), &["loadtest".to_string()])
+            .context("create place")?;
+        store
+            .add_annotation(
+                record.id,
+                &format!("synthetic place {p}"),
+                serde_json::json!({ "synthetic_place": p }),
+                None,
+            )
+            .context("add annotation")?;
+        ids.push(record.id);
+    }
+    let done = std::sync::atomic::AtomicU64::new(0);
+    ids.par_iter().enumerate().try_for_each(|(p, &id)| {
+        for condition in conditions {
+            let descriptors: Vec<Vec<f32>> = scene_frames(p as u64, condition, frames, size)
+                .iter()
+                .map(|img| describe_frame(&Frame::from_rgb8(img), engine.descriptor()))
+                .collect();
+            store
+                .add_scene(NewScene {
+                    place: id,
+                    condition: condition.name.clone(),
+                    captured_at: None,
+                    landmarks: Vec::new(),
+                    descriptors,
+                    raw_frames: Vec::new(),
+                })
+                .context("add scene")?;
+        }
+        let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if n % 1000 == 0 {
+            eprintln!(
+                "  seeded {n}/{places} places ({:.0} s)",
+                started.elapsed().as_secs_f64()
+            );
+        }
+        anyhow::Ok(())
+    })?;
+    Ok(ids)
+}
