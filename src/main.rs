@@ -4,7 +4,11 @@ use clap::{Parser, Subcommand};
 use placerec::cli;
 
 #[derive(Parser)]
-#[command(name = "placerec", version, about = "Long-term visual place recognition")]
+#[command(
+    name = "placerec",
+    version,
+    about = "Long-term visual place recognition"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

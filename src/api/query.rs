@@ -74,10 +74,10 @@ pub struct Timing {
     pub scan: String,
 }
 
-/// Which scan answers a query of `frames` frame descriptors against `index`: the two-stage search
-/// needs a compact form and a full-length query (`frames_per_scene` frames, all with a descriptor,
-/// so that their sequence feature scores like the aligned mean of cosines); everything else,
-/// notably a shorter burst that must be aligned, is scanned exactly.
+/// Whether a query of these frame `descriptors` is answered by the two-stage search of `index`:
+/// that needs a compact form and a full-length query (`frames_per_scene` frames, all with a
+/// descriptor, so that their sequence feature scores like the aligned mean of cosines); everything
+/// else, notably a shorter burst that must be aligned, is scanned exactly.
 pub fn uses_two_stage(
     index: &TemplateIndex,
     descriptors: &[Vec<f32>],

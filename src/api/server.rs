@@ -88,7 +88,12 @@ pub fn open_engine(settings: &Settings) -> Result<Arc<Engine>, ServerError> {
         source,
     })?;
     let (config, runtime) = engine_config(settings);
-    Ok(Engine::open(Arc::new(store), config, runtime)?)
+    Ok(Engine::open_with_compact(
+        Arc::new(store),
+        config,
+        runtime,
+        settings.index.compact_policy(),
+    )?)
 }
 
 fn panic_response(_: Box<dyn std::any::Any + Send + 'static>) -> Response<axum::body::Body> {

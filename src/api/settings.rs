@@ -129,7 +129,7 @@ pub struct JobSettings {
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct IndexSettings {
-    /// Templates from which the compact form is built (default 20000: below it the exact scan is cheap).
+    /// Templates from which the compact form is built (default 2000: below it the exact scan is cheap).
     pub compact_min_templates: usize,
     /// Random projection of the compact rows to this dimension; 0 keeps the full dimension (then
     /// `compact_int8` must be true). Default 512.

@@ -10,9 +10,11 @@ use std::sync::{Arc, Mutex, RwLock};
 
 use crate::recognize::{CompactConfig, IndexBuilder, IndexError, TemplateIndex, TemplateMeta};
 
-/// Default of [`CompactPolicy::min_templates`]: below this many templates the exact f32 scan is cheap
-/// enough that the approximate first stage would only add risk.
-pub const DEFAULT_COMPACT_MIN_TEMPLATES: usize = 20_000;
+/// Default of [`CompactPolicy::min_templates`]. The exact scan streams every f32 row: 2,000
+/// templates of 3 HOG frames (11,340 values) are 91 MB, about 4 ms at the ~21 GB/s the scan bench
+/// measured on 2 cores, already a large share of a 150 queries/s budget; below that the exact scan
+/// is cheap and the approximate first stage would only add risk.
+pub const DEFAULT_COMPACT_MIN_TEMPLATES: usize = 2_000;
 
 /// When a published index gets the compact form used by
 /// [`TemplateIndex::recognize_two_stage`](crate::recognize::TemplateIndex::recognize_two_stage).
@@ -138,14 +140,21 @@ impl TemplateCache {
     }
 
     /// Builds an index of every cached template, with the compact form when the
-    /// [`CompactPolicy`] says so.
+    /// [`CompactPolicy`] says so (without it, logged, if the compact configuration is invalid).
     pub fn build(&self) -> Result<TemplateIndex, IndexError> {
         let index = self.build_exact()?;
         let policy = self.compact_policy();
-        if policy.applies_to(index.len()) {
-            index.with_compact(policy.config)
-        } else {
-            Ok(index)
+        if !policy.applies_to(index.len()) {
+            return Ok(index);
+        }
+        match index.with_compact(policy.config) {
+            Ok(index) => Ok(index),
+            // A bad compact configuration must not stop training from publishing: queries fall
+            // back to the exact scan, which is always correct.
+            Err(e) => {
+                tracing::warn!(error = %e, "compact index not built; using the exact scan");
+                self.build_exact()
+            }
         }
     }
 

@@ -129,6 +129,16 @@ impl Engine {
         config: EngineConfig,
         defaults: RuntimeSettings,
     ) -> Result<Arc<Engine>, EngineError> {
+        Self::open_with_compact(store, config, defaults, CompactPolicy::default())
+    }
+
+    /// [`Engine::open`] with the given compact policy applied from the first published index on.
+    pub fn open_with_compact(
+        store: Arc<Store>,
+        config: EngineConfig,
+        defaults: RuntimeSettings,
+        compact: CompactPolicy,
+    ) -> Result<Arc<Engine>, EngineError> {
         let frame_len = config.descriptor.frame_len();
         let dim = frame_len * config.frames_per_scene;
         if dim == 0 {
@@ -155,6 +165,7 @@ impl Engine {
             threads: Mutex::new(Vec::new()),
             config,
         };
+        engine.cache.set_compact_policy(compact);
         engine.recover_jobs()?;
         engine.load_index()?;
         if !engine.store.dirty_places()?.is_empty() {
