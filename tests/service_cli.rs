@@ -337,54 +337,68 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
             Ok::<Value, AnyError>(record)
         }
     };
-    let mut caught = None;
-    for _attempt in 0..20 {
-        let job: Value = http
-            .post(format!("{base}/v1/admin/retrain"))
-            .bearer_auth(&key)
-            .json(&serde_json::json!({}))
-            .send()
-            .await?
-            .json()
-            .await?;
-        let job = job["id"].as_u64().ok_or("job id")?;
-        loop {
-            let record = job_of(base.clone(), job).await?;
-            if record["state"] == "running" {
-                caught = Some(job);
+    // A job can finish between the poll that saw it running and the kill landing; then it shows
+    // `resumed = 0` after the restart and the whole kill is tried again on the restarted server.
+    // The server's stderr must stay drained while it runs, or its logging fails on a closed pipe.
+    let mut _restarted_logs = None;
+    let mut resumed_job = None;
+    for _kill in 0..5 {
+        let mut caught = None;
+        for _attempt in 0..20 {
+            let job: Value = http
+                .post(format!("{base}/v1/admin/retrain"))
+                .bearer_auth(&key)
+                .json(&serde_json::json!({}))
+                .send()
+                .await?
+                .json()
+                .await?;
+            let job = job["id"].as_u64().ok_or("job id")?;
+            loop {
+                let record = job_of(base.clone(), job).await?;
+                if record["state"] == "running" {
+                    caught = Some(job);
+                    break;
+                }
+                if record["state"] == "succeeded" {
+                    break;
+                }
+            }
+            if caught.is_some() {
                 break;
             }
+        }
+        let job = caught.ok_or("never saw a retrain job running")?;
+        let mut running = child.take().ok_or("child")?;
+        running.kill()?;
+        running.wait()?;
+        let (restarted, restarted_base, logs) = start_serving(dir.path())?;
+        child = Some(restarted);
+        _restarted_logs = Some(logs);
+        base = restarted_base;
+        let mut record = Value::Null;
+        for _ in 0..400 {
+            record = job_of(base.clone(), job).await?;
             if record["state"] == "succeeded" {
                 break;
             }
+            tokio::time::sleep(Duration::from_millis(50)).await;
         }
-        if caught.is_some() {
+        assert_eq!(record["state"], "succeeded", "{record}");
+        assert_eq!(
+            record["progress"]["done"], record["progress"]["total"],
+            "{record}"
+        );
+        if record["resumed"] == 1 {
+            resumed_job = Some(job);
             break;
         }
     }
-    let job = caught.ok_or("never saw a retrain job running")?;
-    let mut running = child.take().ok_or("child")?;
-    running.kill()?;
-    running.wait()?;
-    let (last, base, _last_logs) = start_serving(dir.path())?;
-    let mut record = Value::Null;
-    for _ in 0..400 {
-        record = job_of(base.clone(), job).await?;
-        if record["state"] == "succeeded" {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    assert_eq!(record["state"], "succeeded", "{record}");
-    assert_eq!(record["resumed"], 1, "{record}");
-    assert_eq!(
-        record["progress"]["done"], record["progress"]["total"],
-        "{record}"
-    );
+    let job = resumed_job.ok_or("no kill landed while a job was still running in 5 tries")?;
     eprintln!(
         "kill -9 rounds during uploads: {ROUNDS}, acknowledged uploads checked: {}; \
          kill -9 during training: job {job} resumed and succeeded",
         acknowledged.len()
     );
-    terminate(last)
+    terminate(child.take().ok_or("child")?)
 }
