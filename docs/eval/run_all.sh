@@ -41,3 +41,10 @@ for l in 0.3 3; do
     --seq-len 1 --lambda $l --gamma $G --descriptors hog --tolerance 1 --stride 1 \
     --out $OUT/synth-query-fog-f1-lambda$l > /dev/null
 done
+
+# The library's default HOG working size (128x64, 3780 values) instead of eval's automatic 64-px-wide one.
+for f in 1 5; do
+  $B eval --dataset "$NORDLAND" --train summer --query winter \
+    --seq-len $f --lambda 1 --gamma 0.5,1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
+    --out $OUT/nordland-summer-to-winter-f$f-hog128x64 > /dev/null
+done
