@@ -51,6 +51,22 @@ impl Frame {
         })
     }
 
+    /// A one-channel frame whose sample at (x, y) is `sample(x, y)`; handy for synthetic patterns.
+    pub fn gray_from_fn(width: u32, height: u32, mut sample: impl FnMut(u32, u32) -> f32) -> Frame {
+        let mut data = Vec::with_capacity(width as usize * height as usize);
+        for y in 0..height {
+            for x in 0..width {
+                data.push(sample(x, y));
+            }
+        }
+        Frame {
+            width,
+            height,
+            channels: 1,
+            data,
+        }
+    }
+
     /// A frame of zeros (black).
     pub fn zeros(width: u32, height: u32, channels: u8) -> Frame {
         Frame {

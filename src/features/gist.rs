@@ -313,14 +313,8 @@ fn grid_means(values: &[f32], width: u32, height: u32, grid: (u32, u32)) -> Vec<
 mod tests {
     use super::*;
 
-    fn image(width: u32, height: u32, mut f: impl FnMut(u32, u32) -> f32) -> Frame {
-        let mut data = Vec::with_capacity((width * height) as usize);
-        for y in 0..height {
-            for x in 0..width {
-                data.push(f(x, y));
-            }
-        }
-        Frame::new(width, height, 1, data).unwrap()
+    fn image(width: u32, height: u32, f: impl FnMut(u32, u32) -> f32) -> Frame {
+        Frame::gray_from_fn(width, height, f)
     }
 
     /// Per (scale, orientation) mean energy over all cells.
