@@ -79,97 +79,61 @@ impl Frame {
 
     /// RGB 8-bit image -> 3-channel frame, samples / 255.
     pub fn from_rgb8(img: &RgbImage) -> Frame {
-        Frame {
-            width: img.width(),
-            height: img.height(),
-            channels: 3,
-            data: img.as_raw().iter().map(|&v| f32::from(v) / 255.0).collect(),
-        }
+        Frame::from_samples(img.width(), img.height(), img.as_raw(), 3, 3, 255.0)
     }
 
     /// Gray 8-bit image -> 1-channel frame, samples / 255.
     pub fn from_gray8(img: &GrayImage) -> Frame {
-        Frame {
-            width: img.width(),
-            height: img.height(),
-            channels: 1,
-            data: img.as_raw().iter().map(|&v| f32::from(v) / 255.0).collect(),
-        }
+        Frame::from_samples(img.width(), img.height(), img.as_raw(), 1, 1, 255.0)
     }
 
     /// Gray 16-bit image (e.g. a depth frame) -> 1-channel frame, samples / 65535.
     pub fn from_gray16(img: &ImageBuffer<Luma<u16>, Vec<u16>>) -> Frame {
+        Frame::from_samples(img.width(), img.height(), img.as_raw(), 1, 1, 65535.0)
+    }
+
+    /// Interleaved integer samples with `stored` channels per pixel -> a frame of the first `kept` of them
+    /// (so alpha is dropped), each divided by `full_scale`.
+    fn from_samples<T: Copy + Into<f32>>(
+        width: u32,
+        height: u32,
+        raw: &[T],
+        stored: usize,
+        kept: u8,
+        full_scale: f32,
+    ) -> Frame {
+        // Without a channel to drop, a flat pass keeps the conversion vectorisable (it is on the query path).
+        let data = if stored == usize::from(kept) {
+            raw.iter().map(|&v| v.into() / full_scale).collect()
+        } else {
+            raw.chunks_exact(stored)
+                .flat_map(|pixel| pixel[..usize::from(kept)].iter())
+                .map(|&v| v.into() / full_scale)
+                .collect()
+        };
         Frame {
-            width: img.width(),
-            height: img.height(),
-            channels: 1,
-            data: img
-                .as_raw()
-                .iter()
-                .map(|&v| f32::from(v) / 65535.0)
-                .collect(),
+            width,
+            height,
+            channels: kept,
+            data,
         }
     }
 
     /// Any decoded image -> frame. Alpha is dropped; 16-bit and float samples are scaled to [0,1]; gray stays
     /// 1 channel, everything else becomes RGB.
     pub fn from_dynamic(img: &DynamicImage) -> Frame {
+        let (w, h) = (img.width(), img.height());
         match img {
             DynamicImage::ImageLuma8(g) => Frame::from_gray8(g),
             DynamicImage::ImageLuma16(g) => Frame::from_gray16(g),
             DynamicImage::ImageRgb8(rgb) => Frame::from_rgb8(rgb),
-            DynamicImage::ImageLumaA8(la) => Frame {
-                width: la.width(),
-                height: la.height(),
-                channels: 1,
-                data: la
-                    .as_raw()
-                    .chunks_exact(2)
-                    .map(|p| f32::from(p[0]) / 255.0)
-                    .collect(),
-            },
-            DynamicImage::ImageLumaA16(la) => Frame {
-                width: la.width(),
-                height: la.height(),
-                channels: 1,
-                data: la
-                    .as_raw()
-                    .chunks_exact(2)
-                    .map(|p| f32::from(p[0]) / 65535.0)
-                    .collect(),
-            },
-            DynamicImage::ImageRgba8(rgba) => Frame {
-                width: rgba.width(),
-                height: rgba.height(),
-                channels: 3,
-                data: rgba
-                    .as_raw()
-                    .chunks_exact(4)
-                    .flat_map(|p| [p[0], p[1], p[2]])
-                    .map(|v| f32::from(v) / 255.0)
-                    .collect(),
-            },
-            DynamicImage::ImageRgb16(rgb) => Frame {
-                width: rgb.width(),
-                height: rgb.height(),
-                channels: 3,
-                data: rgb
-                    .as_raw()
-                    .iter()
-                    .map(|&v| f32::from(v) / 65535.0)
-                    .collect(),
-            },
-            DynamicImage::ImageRgba16(rgba) => Frame {
-                width: rgba.width(),
-                height: rgba.height(),
-                channels: 3,
-                data: rgba
-                    .as_raw()
-                    .chunks_exact(4)
-                    .flat_map(|p| [p[0], p[1], p[2]])
-                    .map(|v| f32::from(v) / 65535.0)
-                    .collect(),
-            },
+            DynamicImage::ImageLumaA8(la) => Frame::from_samples(w, h, la.as_raw(), 2, 1, 255.0),
+            DynamicImage::ImageLumaA16(la) => Frame::from_samples(w, h, la.as_raw(), 2, 1, 65535.0),
+            DynamicImage::ImageRgba8(rgba) => Frame::from_samples(w, h, rgba.as_raw(), 4, 3, 255.0),
+            DynamicImage::ImageRgb16(rgb) => Frame::from_samples(w, h, rgb.as_raw(), 3, 3, 65535.0),
+            DynamicImage::ImageRgba16(rgba) => {
+                Frame::from_samples(w, h, rgba.as_raw(), 4, 3, 65535.0)
+            }
             other => Frame::from_rgb_f32_image(other),
         }
     }
