@@ -1,7 +1,7 @@
-//! The compact two-stage scan in the service: with `index.compact_min_templates = 0` every full-length
-//! query goes through the compact first stage (a deliberately small one, so that the shortlist is
-//! smaller than the index) and must still find held-out views of the right place and reject unrelated
-//! images; shorter bursts and indexes below the threshold use the exact scan.
+//! The compact two-stage scan in the service: with `index.compact_min_templates = 0` every query of
+//! 1..=f frames goes through the compact first stage (a deliberately small one, so that the shortlist
+//! is smaller than the index) and must still find held-out views of the right place and reject
+//! unrelated images; indexes below the threshold use the exact scan and give the same best scores.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -205,11 +205,17 @@ async fn compact_scan_finds_held_out_places_and_rejects_unrelated_images() -> Te
         assert_eq!(answer["status"], "unknown", "noise {seed}: {answer}");
         assert!(answer["place"].is_null());
     }
-    // A burst shorter than f needs the aligned scan, which only the exact path has.
-    let single = burst(3)?.swap_remove(0);
-    let answer = client.query(&query, vec![single]).await?;
-    assert_eq!(answer["timing"]["scan"], "exact", "{answer}");
-    assert_eq!(answer["place"]["id"].as_u64(), Some(ids[3]), "{answer}");
+    // A burst shorter than f is aligned in the compact space (one compact row per frame).
+    let single = |place: u64| -> Result<Vec<Vec<u8>>, AnyError> {
+        Ok(vec![burst(place)?.swap_remove(FRAMES - 1)])
+    };
+    let mut single_scores = Vec::new();
+    for (place, &id) in ids.iter().enumerate() {
+        let answer = client.query(&query, single(place as u64)?).await?;
+        assert_eq!(answer["timing"]["scan"], "two_stage", "{answer}");
+        assert_eq!(answer["place"]["id"].as_u64(), Some(id), "{answer}");
+        single_scores.push(answer["place"]["score"].as_f64().ok_or("score")?);
+    }
 
     // Below the threshold the index has no compact form and the same queries are scanned exactly,
     // with the same best scores (the two-stage answer is re-ranked on the exact f32 rows).
@@ -229,6 +235,14 @@ async fn compact_scan_finds_held_out_places_and_rejects_unrelated_images() -> Te
             (score - two_stage_scores[place]).abs() < 1e-4,
             "place {place}: exact {score} vs two-stage {}",
             two_stage_scores[place]
+        );
+        let answer = client.query(&query, single(place as u64)?).await?;
+        assert_eq!(answer["timing"]["scan"], "exact", "{answer}");
+        let score = answer["place"]["score"].as_f64().ok_or("score")?;
+        assert!(
+            (score - single_scores[place]).abs() < 1e-4,
+            "place {place}, one frame: exact {score} vs two-stage {}",
+            single_scores[place]
         );
     }
     server.shutdown().await?;

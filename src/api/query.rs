@@ -13,7 +13,6 @@ use super::auth::QueryRole;
 use super::places::Annotation;
 use super::scenes::{check_image_type, describe_all};
 use super::{ApiError, ApiQuery, AppState, Problem};
-use crate::features::sequence_feature;
 use crate::recognize::{Decision, PlaceScore, Recognition, TemplateIndex, UnknownReason};
 
 /// Query parameters.
@@ -70,22 +69,24 @@ pub struct Timing {
     pub match_ms: f64,
     pub total_ms: f64,
     /// `exact` (every template, f32), `two_stage` (compact scan, exact re-ranking of a shortlist;
-    /// large indexes, full-length queries only) or `none` (empty index or featureless query).
+    /// large indexes) or `none` (empty index or featureless query).
     pub scan: String,
 }
 
-/// Whether a query of these frame `descriptors` is answered by the two-stage search of `index`:
-/// that needs a compact form and a full-length query (`frames_per_scene` frames, all with a
-/// descriptor, so that their sequence feature scores like the aligned mean of cosines); everything
-/// else, notably a shorter burst that must be aligned, is scanned exactly.
+/// Whether a burst of frame `descriptors` is answered by the two-stage search of `index`: that
+/// needs a compact form that can align it (one compact row per frame, or a full-length burst) and a
+/// descriptor in every frame; everything else is scanned exactly.
 pub fn uses_two_stage(
     index: &TemplateIndex,
     descriptors: &[Vec<f32>],
+    frame_len: usize,
     frames_per_scene: usize,
 ) -> bool {
-    index.compact_config().is_some()
-        && descriptors.len() == frames_per_scene
-        && descriptors.iter().all(|d| d.iter().any(|&v| v != 0.0))
+    let aligned = match index.compact_frame_len() {
+        Some(segment) => segment == frame_len || descriptors.len() == frames_per_scene,
+        None => false,
+    };
+    aligned && descriptors.iter().all(|d| d.iter().any(|&v| v != 0.0))
 }
 
 /// The answer to a query: `status` is `match` or `unknown`.
@@ -228,21 +229,26 @@ pub async fn query(
             let featureless = descriptors.iter().all(|d| d.iter().all(|&v| v == 0.0));
             let query_error =
                 |e: &dyn std::fmt::Display| ApiError::InvalidBody(format!("query: {e}"));
-            let (recognition, scan): (Option<Recognition>, &str) =
-                if index.is_empty() || featureless {
-                    (None, "none")
-                } else if uses_two_stage(&index, &descriptors, engine.frames_per_scene()) {
-                    let feature = sequence_feature(&descriptors).map_err(|e| query_error(&e))?;
-                    let recognition = index
-                        .recognize_two_stage(&feature, top_k, &runtime.policy())
-                        .map_err(|e| query_error(&e))?;
-                    (Some(recognition), "two_stage")
-                } else {
-                    let recognition = index
-                        .recognize_frames(&refs, engine.frame_len(), top_k, &runtime.policy())
-                        .map_err(|e| query_error(&e))?;
-                    (Some(recognition), "exact")
-                };
+            let (recognition, scan): (Option<Recognition>, &str) = if index.is_empty()
+                || featureless
+            {
+                (None, "none")
+            } else if uses_two_stage(
+                &index,
+                &descriptors,
+                engine.frame_len(),
+                engine.frames_per_scene(),
+            ) {
+                let recognition = index
+                    .recognize_frames_two_stage(&refs, engine.frame_len(), top_k, &runtime.policy())
+                    .map_err(|e| query_error(&e))?;
+                (Some(recognition), "two_stage")
+            } else {
+                let recognition = index
+                    .recognize_frames(&refs, engine.frame_len(), top_k, &runtime.policy())
+                    .map_err(|e| query_error(&e))?;
+                (Some(recognition), "exact")
+            };
             let match_ms = ms(match_started);
             let store = engine.store();
             let name_of = |place: u64| -> Result<String, ApiError> {

@@ -122,17 +122,17 @@ pub struct JobSettings {
 /// The compact two-stage search of large indexes (see `placerec::recognize::CompactConfig`).
 ///
 /// Each published index with at least `compact_min_templates` templates also gets a compact form
-/// (built by the job thread, never on a query): single-frame and full-length (f-frame) queries then
-/// scan the compact rows and re-rank a shortlist of places exactly; shorter bursts always use the exact
-/// aligned scan. `compact_min_templates = 0` uses the compact form for every non-empty index; a value
+/// (built by the job thread, never on a query) with one compact row per template *frame*: queries of
+/// 1..=f frames then scan the compact rows (best alignment, as the exact scan scores them) and re-rank
+/// a shortlist of places exactly. `compact_min_templates = 0` uses the compact form for every non-empty index; a value
 /// larger than any index (e.g. 1000000000) disables it.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct IndexSettings {
     /// Templates from which the compact form is built (default 2000: below it the exact scan is cheap).
     pub compact_min_templates: usize,
-    /// Random projection of the compact rows to this dimension; 0 keeps the full dimension (then
-    /// `compact_int8` must be true). Default 512.
+    /// Random projection of each frame's compact row to this dimension; 0 keeps the frame length
+    /// (then `compact_int8` must be true). Default 512.
     pub compact_projection_dim: usize,
     /// Store the compact rows as int8 with a per-row scale. Default true.
     pub compact_int8: bool,
@@ -345,10 +345,10 @@ impl Settings {
         if self.index.compact_shortlist < 2 {
             return invalid("index.compact_shortlist must be at least 2".into());
         }
-        let dim = self.descriptor.frame_len() * self.frames_per_scene;
-        if self.index.compact_projection_dim > dim {
+        let frame_len = self.descriptor.frame_len();
+        if self.index.compact_projection_dim > frame_len {
             return invalid(format!(
-                "index.compact_projection_dim must be in 0..={dim} (the template length)"
+                "index.compact_projection_dim must be in 0..={frame_len} (the frame descriptor length)"
             ));
         }
         if self.index.compact_projection_dim == 0 && !self.index.compact_int8 {

@@ -82,15 +82,31 @@ impl IndexSlot {
 /// Kept templates per place: the source of every published index.
 pub struct TemplateCache {
     dim: usize,
+    /// Segment length of the compact form: one frame, so that bursts of 1..=f frames are
+    /// shortlisted by their best alignment (`dim` would serve only full-length queries).
+    frame_len: usize,
     places: Mutex<BTreeMap<u64, Vec<Template>>>,
     compact: RwLock<CompactPolicy>,
 }
 
 impl TemplateCache {
-    /// An empty cache of `dim`-long templates with the default [`CompactPolicy`].
+    /// An empty cache of `dim`-long templates with the default [`CompactPolicy`] and a compact
+    /// form over whole rows.
     pub fn new(dim: usize) -> Self {
+        Self::per_frame(dim, dim)
+    }
+
+    /// An empty cache of templates of `dim / frame_len` frames whose compact form has one row
+    /// per frame (a `frame_len` that does not divide `dim` falls back to whole rows).
+    pub fn per_frame(dim: usize, frame_len: usize) -> Self {
+        let frame_len = if frame_len > 0 && dim % frame_len == 0 {
+            frame_len
+        } else {
+            dim
+        };
         Self {
             dim,
+            frame_len,
             places: Mutex::new(BTreeMap::new()),
             compact: RwLock::new(CompactPolicy::default()),
         }
@@ -147,7 +163,7 @@ impl TemplateCache {
         if !policy.applies_to(index.len()) {
             return Ok(index);
         }
-        match index.with_compact(policy.config) {
+        match index.with_compact_frames(policy.config, self.frame_len) {
             Ok(index) => Ok(index),
             // A bad compact configuration must not stop training from publishing: queries fall
             // back to the exact scan, which is always correct.

@@ -157,7 +157,7 @@ impl Engine {
             frame_len,
             runtime: RwLock::new(runtime),
             index: IndexSlot::new(dim),
-            cache: TemplateCache::new(dim),
+            cache: TemplateCache::per_frame(dim, frame_len),
             queue: Mutex::new(Queue::default()),
             wake: Condvar::new(),
             cancel: Mutex::new(HashSet::new()),

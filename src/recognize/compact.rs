@@ -1,7 +1,9 @@
 //! Compact form of an index for the first stage of a two-stage search.
 //!
 //! Stage one must read far fewer bytes than the f32 rows, so each row is stored as a random
-//! projection to a smaller dimension and/or as int8 with a per-row scale. Descriptors such as HOG
+//! projection to a smaller dimension and/or as int8 with a per-row scale. Rows are compressed in
+//! segments (one per frame of a sequence template, or the whole row), so that a burst of fewer
+//! frames than a template holds is aligned in the compact space just as the exact scan aligns it. Descriptors such as HOG
 //! are non-negative, so all their cosines crowd near a common high value and the projection error
 //! would swamp the differences. Centering fixes that without changing the ranking:
 //! `<q, x> = <q - m, x - m> + <m, x> + (<q, m> - |m|^2)`, where `m` is the mean row. The first
@@ -173,28 +175,47 @@ enum CompactRows {
     I8 { codes: Vec<i8>, scales: Vec<f32> },
 }
 
-/// The compact form: one compressed row per template row of the owning index.
+/// The compact form: one compressed row per *segment* of the owning index's rows. A segment is
+/// `segment_len` consecutive values of a row (one frame of a sequence template, or the whole
+/// row), so a burst of fewer frames than a template holds can be aligned in the compact space.
 #[derive(Clone, Debug)]
 pub(crate) struct CompactIndex {
     cfg: CompactConfig,
-    /// Compressed dimension.
+    segment_len: usize,
+    /// Segments per template row (`dim / segment_len`).
+    segments_per_row: usize,
+    /// Compressed dimension of one segment.
     cdim: usize,
+    /// Mean of the unit-scale segments `sqrt(f) * s` (f = segments per row).
     mean: Option<Vec<f32>>,
-    /// `<m, x>` per row (zeros without centering).
-    row_offsets: Vec<f32>,
+    /// `<m, sqrt(f) * s>` per segment (zeros without centering).
+    segment_offsets: Vec<f32>,
     projection: Option<SparseProjection>,
     rows: CompactRows,
 }
 
-/// A query in the compact space.
-enum CompactQuery {
+/// The segments of a query in the compact space, with the weight that turns their summed
+/// estimates into the score being approximated.
+struct CompactQuery {
+    segments: usize,
+    /// Per query segment: its x-independent constant (see the module docs).
+    constants: Vec<f32>,
+    weight: f32,
+    codes: QueryCodes,
+}
+
+enum QueryCodes {
     F32(Vec<f32>),
-    I8 { codes: Vec<i8>, scale: f32 },
+    I8 { codes: Vec<i8>, scales: Vec<f32> },
 }
 
 impl CompactIndex {
     pub(crate) fn config(&self) -> CompactConfig {
         self.cfg
+    }
+
+    pub(crate) fn segment_len(&self) -> usize {
+        self.segment_len
     }
 
     pub(crate) fn bytes(&self) -> usize {
@@ -204,40 +225,64 @@ impl CompactIndex {
                 codes.len() + std::mem::size_of_val(scales.as_slice())
             }
         };
-        rows + std::mem::size_of_val(self.row_offsets.as_slice())
+        rows + std::mem::size_of_val(self.segment_offsets.as_slice())
     }
 
-    pub(crate) fn build(index: &TemplateIndex, cfg: CompactConfig) -> Result<Self, IndexError> {
+    /// Compresses every `segment_len`-long segment of every row of `index`.
+    pub(crate) fn build(
+        index: &TemplateIndex,
+        cfg: CompactConfig,
+        segment_len: usize,
+    ) -> Result<Self, IndexError> {
         cfg.validate()?;
         let dim = index.dim();
         if dim == 0 {
             return Err(IndexError::ZeroDim);
         }
-        let rows = index.len();
-        let mean = (cfg.center && rows > 0).then(|| mean_row(index.data(), dim, rows));
-        let row_offsets: Vec<f32> = match &mean {
-            Some(m) => (0..rows).map(|r| dot(m, index.row_unchecked(r))).collect(),
-            None => vec![0.0; rows],
+        if segment_len == 0 || dim % segment_len != 0 {
+            return Err(IndexError::FrameLen {
+                dim,
+                frame_len: segment_len,
+            });
+        }
+        let segments_per_row = dim / segment_len;
+        let segments = index.len() * segments_per_row;
+        let data = index.data();
+        // Segments are compressed at the scale of a unit frame (see `unit_scale`), so that the
+        // mean centers unit query frames as well as stored segments.
+        let unit_scale = (segments_per_row as f32).sqrt();
+        let mean = (cfg.center && segments > 0).then(|| {
+            let m = mean_row(data, segment_len, segments);
+            m.into_iter().map(|x| x * unit_scale).collect::<Vec<f32>>()
+        });
+        let segment_offsets: Vec<f32> = match &mean {
+            Some(m) => data
+                .par_chunks(segment_len)
+                .map(|s| dot(m, s) * unit_scale)
+                .collect(),
+            None => vec![0.0; segments],
         };
         let projection = cfg
             .projection_dim
-            .map(|p| SparseProjection::new(dim, p, cfg.seed));
-        let cdim = cfg.projection_dim.unwrap_or(dim);
+            .map(|p| SparseProjection::new(segment_len, p, cfg.seed));
+        let cdim = cfg.projection_dim.unwrap_or(segment_len);
         let mut compact = CompactIndex {
             cfg,
+            segment_len,
+            segments_per_row,
             cdim,
             mean,
-            row_offsets,
+            segment_offsets,
             projection,
             rows: CompactRows::F32(Vec::new()),
         };
-        let mut reduced = vec![0.0f32; rows * cdim];
+        let mut reduced = vec![0.0f32; segments * cdim];
         reduced
             .par_chunks_mut(cdim)
-            .enumerate()
-            .for_each(|(r, out)| compact.reduce_into(index.row_unchecked(r), out));
+            .zip(data.par_chunks(segment_len))
+            .for_each(|(out, segment)| compact.reduce_into(segment, unit_scale, out));
         compact.rows = if cfg.int8 {
-            let mut codes = vec![0i8; rows * cdim];
+            let mut codes = vec![0i8; segments * cdim];
             let scales: Vec<f32> = codes
                 .par_chunks_mut(cdim)
                 .zip(reduced.par_chunks(cdim))
@@ -250,10 +295,11 @@ impl CompactIndex {
         Ok(compact)
     }
 
-    /// Centers (if configured) and projects (if configured) a full-dimension vector.
-    fn reduce_into(&self, x: &[f32], out: &mut [f32]) {
+    /// Scales by `factor`, centers (if configured) and projects (if configured) one segment.
+    fn reduce_into(&self, x: &[f32], factor: f32, out: &mut [f32]) {
         let centered: Cow<'_, [f32]> = match &self.mean {
-            Some(m) => Cow::Owned(x.iter().zip(m).map(|(a, b)| a - b).collect()),
+            Some(m) => Cow::Owned(x.iter().zip(m).map(|(a, b)| a * factor - b).collect()),
+            None if factor != 1.0 => Cow::Owned(x.iter().map(|a| a * factor).collect()),
             None => Cow::Borrowed(x),
         };
         match &self.projection {
@@ -262,53 +308,127 @@ impl CompactIndex {
         }
     }
 
-    fn compress_query(&self, query: &[f32]) -> (CompactQuery, f32) {
-        let mut reduced = vec![0.0f32; self.cdim];
-        self.reduce_into(query, &mut reduced);
-        // The x-independent part of the decomposition, so estimates approximate real cosines.
-        let constant = self
-            .mean
-            .as_ref()
-            .map_or(0.0, |m| dot(query, m) - dot(m, m));
-        let q = if self.cfg.int8 {
-            let mut codes = vec![0i8; self.cdim];
-            let scale = quantise_into(&reduced, &mut codes);
-            CompactQuery::I8 { codes, scale }
+    /// Compresses `query` (a whole number of segments, each brought to unit-frame scale by
+    /// `factor`) whose score is `weight` times the sum of the unit-scale segment inner products.
+    fn compress_query(&self, query: &[f32], factor: f32, weight: f32) -> CompactQuery {
+        let segments = query.len() / self.segment_len;
+        let mut reduced = vec![0.0f32; segments * self.cdim];
+        let mut constants = Vec::with_capacity(segments);
+        let mean_sq = self.mean.as_ref().map_or(0.0, |m| dot(m, m));
+        for (segment, out) in query
+            .chunks_exact(self.segment_len)
+            .zip(reduced.chunks_exact_mut(self.cdim))
+        {
+            self.reduce_into(segment, factor, out);
+            // The x-independent part of the decomposition, so estimates approximate real cosines.
+            constants.push(
+                self.mean
+                    .as_ref()
+                    .map_or(0.0, |m| dot(segment, m) * factor - mean_sq),
+            );
+        }
+        let codes = if self.cfg.int8 {
+            let mut codes = vec![0i8; reduced.len()];
+            let scales = codes
+                .chunks_exact_mut(self.cdim)
+                .zip(reduced.chunks_exact(self.cdim))
+                .map(|(c, v)| quantise_into(v, c))
+                .collect();
+            QueryCodes::I8 { codes, scales }
         } else {
-            CompactQuery::F32(reduced)
+            QueryCodes::F32(reduced)
         };
-        (q, constant)
+        CompactQuery {
+            segments,
+            constants,
+            weight,
+            codes,
+        }
     }
 
-    /// Approximate cosine of `query` with every row, maximised per place; returns the place
-    /// indices of the `shortlist` best places.
+    /// Estimated inner product of query segment `j` with stored segment `s`.
+    #[inline]
+    fn estimate(&self, q: &CompactQuery, j: usize, s: usize) -> f32 {
+        let cdim = self.cdim;
+        let raw = match (&self.rows, &q.codes) {
+            (
+                CompactRows::I8 { codes, scales },
+                QueryCodes::I8 {
+                    codes: qc,
+                    scales: qs,
+                },
+            ) => {
+                let d = dot_i8(
+                    &codes[s * cdim..(s + 1) * cdim],
+                    &qc[j * cdim..(j + 1) * cdim],
+                );
+                d as f32 * scales[s] * qs[j]
+            }
+            (CompactRows::F32(rows), QueryCodes::F32(qv)) => dot(
+                &rows[s * cdim..(s + 1) * cdim],
+                &qv[j * cdim..(j + 1) * cdim],
+            ),
+            // Rows and query are compressed by the same config, so the kinds always match.
+            _ => 0.0,
+        };
+        raw + self.segment_offsets[s] + q.constants[j]
+    }
+
+    /// Approximate score of template row `row`: the best alignment of the query's segments.
+    fn estimate_row(&self, q: &CompactQuery, row: usize) -> f32 {
+        let first = row * self.segments_per_row;
+        let mut best = f32::NEG_INFINITY;
+        for offset in 0..=self.segments_per_row - q.segments {
+            let total: f32 = (0..q.segments)
+                .map(|j| self.estimate(q, j, first + offset + j))
+                .sum();
+            best = best.max(total * q.weight);
+        }
+        best
+    }
+
+    /// Shortlist for a full-length (unit) query: its segments at offset 0 estimate
+    /// `<query, row> = sum_j <q_j, s_j> = (1/f) sum_j <sqrt(f) q_j, sqrt(f) s_j>`.
     pub(crate) fn shortlist(
         &self,
         index: &TemplateIndex,
         query: &[f32],
         mode: ScanMode,
     ) -> Vec<usize> {
-        let (q, constant) = self.compress_query(query);
-        let cdim = self.cdim;
-        let bests: Vec<PlaceBest> = match (&self.rows, &q) {
-            (
-                CompactRows::I8 { codes, scales },
-                CompactQuery::I8 {
-                    codes: qc,
-                    scale: qs,
-                },
-            ) => index.best_per_place(mode, cdim, |r| {
-                let raw = dot_i8(&codes[r * cdim..(r + 1) * cdim], qc) as f32;
-                raw * scales[r] * qs + self.row_offsets[r] + constant
-            }),
-            (CompactRows::F32(rows), CompactQuery::F32(qv)) => {
-                index.best_per_place(mode, cdim * 4, |r| {
-                    dot(&rows[r * cdim..(r + 1) * cdim], qv) + self.row_offsets[r] + constant
-                })
-            }
-            // Rows and query are compressed by the same config, so the kinds always match.
-            _ => Vec::new(),
-        };
+        let f = self.segments_per_row as f32;
+        let q = self.compress_query(query, f.sqrt(), 1.0 / f);
+        self.shortlist_compressed(index, &q, mode)
+    }
+
+    /// Shortlist for a burst of `k <= segments_per_row` unit frames of `segment_len`
+    /// (concatenated): estimates the best-alignment score of
+    /// [`best_alignment`](super::alignment::best_alignment), the mean over the burst of the
+    /// cosines of query frame and unit-scale stored frame.
+    pub(crate) fn shortlist_burst(
+        &self,
+        index: &TemplateIndex,
+        burst: &[f32],
+        mode: ScanMode,
+    ) -> Vec<usize> {
+        let k = burst.len() / self.segment_len;
+        let q = self.compress_query(burst, 1.0, 1.0 / k.max(1) as f32);
+        self.shortlist_compressed(index, &q, mode)
+    }
+
+    /// Approximate score of every row, maximised per place; returns the place indices of the
+    /// `shortlist` best places.
+    fn shortlist_compressed(
+        &self,
+        index: &TemplateIndex,
+        q: &CompactQuery,
+        mode: ScanMode,
+    ) -> Vec<usize> {
+        if q.segments == 0 || q.segments > self.segments_per_row {
+            return Vec::new();
+        }
+        let bytes_per_row = self.bytes() / index.len().max(1);
+        let bests: Vec<PlaceBest> =
+            index.best_per_place(mode, bytes_per_row, |r| self.estimate_row(q, r));
         let n = self.cfg.shortlist.min(bests.len());
         let mut order: Vec<usize> = (0..bests.len()).collect();
         let by_score = |a: &usize, b: &usize| bests[*b].0.total_cmp(&bests[*a].0).then(a.cmp(b));
@@ -320,13 +440,29 @@ impl CompactIndex {
     }
 }
 
+/// Mean of the `rows` consecutive `dim`-long rows of `data` (f64 accumulation: millions of rows
+/// may be summed).
 fn mean_row(data: &[f32], dim: usize, rows: usize) -> Vec<f32> {
-    let mut acc = vec![0.0f64; dim];
-    for row in data.chunks_exact(dim) {
-        for (a, x) in acc.iter_mut().zip(row) {
-            *a += f64::from(*x);
-        }
-    }
+    let acc = data
+        .par_chunks(dim)
+        .fold(
+            || vec![0.0f64; dim],
+            |mut acc, row| {
+                for (a, x) in acc.iter_mut().zip(row) {
+                    *a += f64::from(*x);
+                }
+                acc
+            },
+        )
+        .reduce(
+            || vec![0.0f64; dim],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x += y;
+                }
+                a
+            },
+        );
     acc.into_iter().map(|a| (a / rows as f64) as f32).collect()
 }
 

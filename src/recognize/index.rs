@@ -40,6 +40,11 @@ pub enum IndexError {
     InvalidCompact(String),
     #[error("no compact index was built (see TemplateIndex::with_compact)")]
     NoCompact,
+    #[error(
+        "the compact form has segments of {compact}; a burst of {frame_len}-long frames needs \
+             TemplateIndex::with_compact_frames with that frame length (or a full burst)"
+    )]
+    CompactFrameLen { compact: usize, frame_len: usize },
 }
 
 /// How a scan is spread over threads.
@@ -327,9 +332,24 @@ impl TemplateIndex {
         Ok(self.rank(&bests, None, bests.len()))
     }
 
-    /// Builds (or replaces) the compact form used by [`TemplateIndex::recognize_two_stage`].
-    pub fn with_compact(mut self, cfg: CompactConfig) -> Result<Self, IndexError> {
-        let compact = CompactIndex::build(&self, cfg)?;
+    /// Builds (or replaces) the compact form used by [`TemplateIndex::recognize_two_stage`], one
+    /// compact row per template row.
+    pub fn with_compact(self, cfg: CompactConfig) -> Result<Self, IndexError> {
+        let dim = self.dim;
+        self.with_compact_frames(cfg, dim)
+    }
+
+    /// Builds (or replaces) the compact form with one compact row per `frame_len`-long frame of
+    /// every template (`frame_len` must divide `dim`), so that
+    /// [`TemplateIndex::recognize_frames_two_stage`] serves bursts of any 1..=f frames; full-length
+    /// queries ([`TemplateIndex::recognize_two_stage`]) are served too, at f compact dot products
+    /// per template.
+    pub fn with_compact_frames(
+        mut self,
+        cfg: CompactConfig,
+        frame_len: usize,
+    ) -> Result<Self, IndexError> {
+        let compact = CompactIndex::build(&self, cfg, frame_len)?;
         self.compact = Some(compact);
         Ok(self)
     }
@@ -337,6 +357,12 @@ impl TemplateIndex {
     /// The compact configuration, if a compact form was built.
     pub fn compact_config(&self) -> Option<CompactConfig> {
         self.compact.as_ref().map(|c| c.config())
+    }
+
+    /// Segment length of the compact form (`dim` for [`TemplateIndex::with_compact`], the frame
+    /// length for [`TemplateIndex::with_compact_frames`]), if one was built.
+    pub fn compact_frame_len(&self) -> Option<usize> {
+        self.compact.as_ref().map(|c| c.segment_len())
     }
 
     /// Bytes of the compact rows (what stage one of a two-stage query streams); 0 without one.
@@ -365,17 +391,109 @@ impl TemplateIndex {
         policy: &MatchPolicy,
         mode: ScanMode,
     ) -> Result<Recognition, IndexError> {
+        let (exact, shortlist) = self.two_stage_exact(query, mode)?;
+        Ok(self.conclude(&exact, Some(&shortlist), top_k, policy))
+    }
+
+    /// The shortlisted places of a two-stage search of a full-length query with their exact
+    /// scores, sorted descending; places that stage one did not shortlist are absent.
+    pub fn score_places_two_stage(&self, query: &[f32]) -> Result<Vec<PlaceScore>, IndexError> {
+        let (exact, shortlist) = self.two_stage_exact(query, ScanMode::Auto)?;
+        Ok(self.rank(&exact, Some(&shortlist), exact.len()))
+    }
+
+    /// Two-stage search of a burst of `1 <= k <= f` frames (see
+    /// [`TemplateIndex::recognize_frames`] for the scoring). Needs a compact form built by
+    /// [`TemplateIndex::with_compact_frames`] with the same `frame_len`; a whole-row compact form
+    /// serves only full bursts (`k == f`).
+    pub fn recognize_frames_two_stage(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+        top_k: usize,
+        policy: &MatchPolicy,
+    ) -> Result<Recognition, IndexError> {
+        self.recognize_frames_two_stage_mode(frames, frame_len, top_k, policy, ScanMode::Auto)
+    }
+
+    /// [`TemplateIndex::recognize_frames_two_stage`] with an explicit threading mode for stage one.
+    pub fn recognize_frames_two_stage_mode(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+        top_k: usize,
+        policy: &MatchPolicy,
+        mode: ScanMode,
+    ) -> Result<Recognition, IndexError> {
+        let (exact, shortlist) = self.two_stage_frames_exact(frames, frame_len, mode)?;
+        Ok(self.conclude(&exact, Some(&shortlist), top_k, policy))
+    }
+
+    /// The shortlisted places of a two-stage burst search with their exact best-alignment scores,
+    /// sorted descending; places that stage one did not shortlist are absent.
+    pub fn score_places_frames_two_stage(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+    ) -> Result<Vec<PlaceScore>, IndexError> {
+        let (exact, shortlist) = self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto)?;
+        Ok(self.rank(&exact, Some(&shortlist), exact.len()))
+    }
+
+    /// Stage one and the exact re-ranking of a full-length query: exact bests of the shortlisted
+    /// places, and their place indices.
+    fn two_stage_exact(
+        &self,
+        query: &[f32],
+        mode: ScanMode,
+    ) -> Result<(Vec<PlaceBest>, Vec<usize>), IndexError> {
         let compact = self.compact.as_ref().ok_or(IndexError::NoCompact)?;
         let query = normalised_query(query, self.dim)?;
-        if self.places() == 0 {
-            return Ok(Recognition::empty_index());
-        }
-        let shortlist = compact.shortlist(self, &query, mode);
-        let exact: Vec<PlaceBest> = shortlist
+        let shortlist = if self.places() == 0 {
+            Vec::new()
+        } else {
+            compact.shortlist(self, &query, mode)
+        };
+        let exact = shortlist
             .iter()
             .map(|&p| self.place_best(p, |row| dot(self.row_unchecked(row), &query)))
             .collect();
-        Ok(self.conclude(&exact, Some(&shortlist), top_k, policy))
+        Ok((exact, shortlist))
+    }
+
+    fn two_stage_frames_exact(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+        mode: ScanMode,
+    ) -> Result<(Vec<PlaceBest>, Vec<usize>), IndexError> {
+        let compact = self.compact.as_ref().ok_or(IndexError::NoCompact)?;
+        let burst = self.burst(frames, frame_len)?;
+        let shortlist = if self.places() == 0 {
+            Vec::new()
+        } else if compact.segment_len() == frame_len {
+            compact.shortlist_burst(self, &burst, mode)
+        } else if frames.len() * frame_len == self.dim {
+            // A full burst scores as the cosine of its sequence feature (see `best_alignment`),
+            // so a whole-row compact form can shortlist it.
+            let scale = 1.0 / (frames.len() as f32).sqrt();
+            let sequence: Vec<f32> = burst.iter().map(|x| x * scale).collect();
+            compact.shortlist(self, &sequence, mode)
+        } else {
+            return Err(IndexError::CompactFrameLen {
+                compact: compact.segment_len(),
+                frame_len,
+            });
+        };
+        let exact = shortlist
+            .iter()
+            .map(|&p| {
+                self.place_best(p, |row| {
+                    best_alignment(self.row_unchecked(row), &burst, frame_len)
+                })
+            })
+            .collect();
+        Ok((exact, shortlist))
     }
 
     pub(super) fn row_unchecked(&self, row: usize) -> &[f32] {
@@ -404,6 +522,14 @@ impl TemplateIndex {
         frame_len: usize,
         mode: ScanMode,
     ) -> Result<Vec<PlaceBest>, IndexError> {
+        let burst = self.burst(frames, frame_len)?;
+        Ok(self.best_per_place(mode, self.dim * 4, |row| {
+            best_alignment(self.row_unchecked(row), &burst, frame_len)
+        }))
+    }
+
+    /// Validates a burst of `1..=f` frames and concatenates them at unit norm each.
+    fn burst(&self, frames: &[&[f32]], frame_len: usize) -> Result<Vec<f32>, IndexError> {
         if self.dim == 0 {
             return Err(IndexError::ZeroDim);
         }
@@ -424,9 +550,7 @@ impl TemplateIndex {
         for frame in frames {
             burst.extend_from_slice(&normalised_query(frame, frame_len)?);
         }
-        Ok(self.best_per_place(mode, self.dim * 4, |row| {
-            best_alignment(self.row_unchecked(row), &burst, frame_len)
-        }))
+        Ok(burst)
     }
 
     /// Max of `score_row` over the rows of place `p`; first row wins ties.

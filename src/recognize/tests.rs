@@ -730,3 +730,203 @@ fn two_stage_parallel_equals_sequential() {
         );
     }
 }
+
+/// Sequence templates of `frames` frames per place: frame `j` of place `p` is drawn around
+/// centre `p * frames + j` of `data`, each frame unit, the whole scaled by `1/sqrt(frames)`.
+fn sequence_index(
+    data: &ClusteredData,
+    rng: &mut SplitMix64,
+    places: usize,
+    frames: usize,
+    templates: usize,
+    noise: f32,
+) -> TemplateIndex {
+    let scale = 1.0 / (frames as f32).sqrt();
+    let mut b = IndexBuilder::new(data.dim * frames);
+    for p in 0..places {
+        for t in 0..templates {
+            let row: Vec<f32> = (0..frames)
+                .flat_map(|j| data.sample(rng, p * frames + j, noise))
+                .map(|x| x * scale)
+                .collect();
+            b.add(meta(p as u64, t as u64), &row).unwrap();
+        }
+    }
+    b.build()
+}
+
+#[test]
+fn frame_compact_serves_every_burst_length_like_the_exact_scan() {
+    let (places, frames, frame_len) = (150, 3, 128);
+    let mut rng = SplitMix64::new(21);
+    let data = ClusteredData::new(&mut rng, places * frames, frame_len);
+    let idx = sequence_index(&data, &mut rng, places, frames, 2, 0.3);
+    let policy = MatchPolicy {
+        threshold: 0.5,
+        margin: 0.0,
+    };
+    for cfg in compact_configs() {
+        let two = idx.clone().with_compact_frames(cfg, frame_len).unwrap();
+        assert_eq!(two.compact_frame_len(), Some(frame_len));
+        assert!(two.compact_bytes() < two.bytes());
+        for k in 1..=frames {
+            for _ in 0..15 {
+                let place = rng.below(places);
+                let first = rng.below(frames - k + 1);
+                let burst: Vec<Vec<f32>> = (0..k)
+                    .map(|j| data.sample(&mut rng, place * frames + first + j, 0.3))
+                    .collect();
+                let refs: Vec<&[f32]> = burst.iter().map(Vec::as_slice).collect();
+                let exact = idx.recognize_frames(&refs, frame_len, 5, &policy).unwrap();
+                let fast = two
+                    .recognize_frames_two_stage(&refs, frame_len, 5, &policy)
+                    .unwrap();
+                assert_eq!(exact.best.map(|b| b.place), Some(place as u64));
+                assert_eq!(fast.best, exact.best, "config {cfg:?}, k = {k}");
+                assert_eq!(fast.decision, exact.decision, "config {cfg:?}, k = {k}");
+                let all = idx.score_places_frames(&refs, frame_len).unwrap();
+                let shortlisted = two.score_places_frames_two_stage(&refs, frame_len).unwrap();
+                assert_eq!(shortlisted.len(), cfg.shortlist);
+                for s in &shortlisted {
+                    assert!(all.contains(s), "{s:?} is not an exact place score");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn frame_compact_with_a_shortlist_of_every_place_is_exact() {
+    let (places, frames, frame_len) = (40, 3, 64);
+    let mut rng = SplitMix64::new(22);
+    let data = ClusteredData::new(&mut rng, places * frames, frame_len);
+    let idx = sequence_index(&data, &mut rng, places, frames, 3, 1.0);
+    let cfg = CompactConfig {
+        shortlist: places,
+        ..compact_configs()[0]
+    };
+    let two = idx.clone().with_compact_frames(cfg, frame_len).unwrap();
+    // 120 templates x 3 frames, each 64 int8 codes + an f32 scale + an f32 offset.
+    assert_eq!(two.compact_bytes(), 360 * (64 + 8));
+    let policy = accept_all();
+    for k in 1..=frames {
+        let burst: Vec<Vec<f32>> = (0..k).map(|_| random_unit(&mut rng, frame_len)).collect();
+        let refs: Vec<&[f32]> = burst.iter().map(Vec::as_slice).collect();
+        assert_eq!(
+            two.score_places_frames_two_stage(&refs, frame_len).unwrap(),
+            idx.score_places_frames(&refs, frame_len).unwrap(),
+            "k = {k}"
+        );
+    }
+    // A full-length query is served by the per-frame form too.
+    let q = random_unit(&mut rng, frames * frame_len);
+    assert_eq!(
+        two.score_places_two_stage(&q).unwrap(),
+        idx.score_places(&q).unwrap()
+    );
+    assert_eq!(
+        two.recognize_two_stage(&q, 4, &policy).unwrap(),
+        idx.recognize(&q, 4, &policy).unwrap()
+    );
+}
+
+#[test]
+fn frame_compact_agreement_on_noisy_single_frames() {
+    // The service's common case: one query frame against 3-frame templates, noisy enough that
+    // the exact scan misses some. Counts how much of the exact recall stage one keeps.
+    let (places, frames, frame_len) = (300, 3, 256);
+    let mut rng = SplitMix64::new(23);
+    let data = ClusteredData::new(&mut rng, places * frames, frame_len);
+    let idx = sequence_index(&data, &mut rng, places, frames, 3, 1.5);
+    let policy = accept_all();
+    // (config, least share of the exact recall it must keep): the projection is what costs
+    // recall (measured here: 128 of 256 dimensions keeps ~0.95 with a shortlist of 50); int8
+    // codes alone keep it all.
+    let projected = CompactConfig {
+        projection_dim: Some(128),
+        int8: true,
+        shortlist: 50,
+        center: true,
+        seed: 5,
+    };
+    let codes_only = CompactConfig {
+        projection_dim: None,
+        shortlist: 20,
+        ..projected
+    };
+    for (cfg, least) in [(projected, 0.9), (codes_only, 0.99)] {
+        let two = idx.clone().with_compact_frames(cfg, frame_len).unwrap();
+        let trials = 200;
+        let (mut exact_right, mut both_right) = (0, 0);
+        for _ in 0..trials {
+            let place = rng.below(places);
+            let frame = rng.below(frames);
+            let q = data.sample(&mut rng, place * frames + frame, 1.5);
+            let right = |r: Recognition| r.best.map(|b| b.place) == Some(place as u64);
+            let exact = right(idx.recognize_frames(&[&q], frame_len, 1, &policy).unwrap());
+            let fast = right(
+                two.recognize_frames_two_stage(&[&q], frame_len, 1, &policy)
+                    .unwrap(),
+            );
+            exact_right += usize::from(exact);
+            both_right += usize::from(exact && fast);
+        }
+        // Of the queries the exact scan answers right, the share the shortlist keeps.
+        let kept = both_right as f64 / exact_right.max(1) as f64;
+        eprintln!(
+            "{cfg:?}: single-frame exact R@1 {:.3}, two-stage keeps {kept:.3} of it",
+            exact_right as f64 / trials as f64
+        );
+        assert!(
+            exact_right >= trials / 2,
+            "exact R@1 too low: {exact_right}"
+        );
+        assert!(kept >= least, "{cfg:?} keeps {kept}");
+    }
+}
+
+#[test]
+fn frame_compact_errors() {
+    let mut rng = SplitMix64::new(24);
+    let data = ClusteredData::new(&mut rng, 30, 32);
+    let idx = sequence_index(&data, &mut rng, 10, 3, 1, 0.5);
+    let cfg = compact_configs()[0];
+    assert_eq!(
+        idx.clone().with_compact_frames(cfg, 40).err(),
+        Some(IndexError::FrameLen {
+            dim: 96,
+            frame_len: 40
+        })
+    );
+    let q = random_unit(&mut rng, 32);
+    let whole = idx.clone().with_compact(cfg).unwrap();
+    assert_eq!(
+        whole.recognize_frames_two_stage(&[&q], 32, 1, &accept_all()),
+        Err(IndexError::CompactFrameLen {
+            compact: 96,
+            frame_len: 32
+        })
+    );
+    // A full burst needs no per-frame form: it scores as its sequence feature.
+    let burst: Vec<Vec<f32>> = (0..3).map(|_| random_unit(&mut rng, 32)).collect();
+    let refs: Vec<&[f32]> = burst.iter().map(Vec::as_slice).collect();
+    let full = whole
+        .recognize_frames_two_stage(&refs, 32, 2, &accept_all())
+        .unwrap();
+    assert_eq!(
+        full.best.map(|b| b.place),
+        idx.recognize_frames(&refs, 32, 2, &accept_all())
+            .unwrap()
+            .best
+            .map(|b| b.place)
+    );
+    let per_frame = idx.clone().with_compact_frames(cfg, 32).unwrap();
+    assert_eq!(
+        per_frame.recognize_frames_two_stage(&[], 32, 1, &accept_all()),
+        Err(IndexError::FrameCount { got: 0, max: 3 })
+    );
+    assert_eq!(
+        idx.recognize_frames_two_stage(&[&q], 32, 1, &accept_all()),
+        Err(IndexError::NoCompact)
+    );
+}
