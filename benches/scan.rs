@@ -6,8 +6,15 @@
 //! `Throughput::Bytes` = the template bytes, next to a vectorised sum of the same rows read the
 //! same way (the memory-read baseline), each with one thread and with the rayon pool.
 //! Group `search_10000x3x4096`: exact scan vs `recognize_two_stage` with the default
-//! `CompactConfig` on 10,000 places x 3 templates x 4096 dims. Data are random non-negative unit
-//! vectors (descriptor-like); scan speed does not depend on their values.
+//! `CompactConfig` on 10,000 places x 3 templates x 4096 dims.
+//! Group `frames_10000x4x3x3780`: the service's shape -- one query frame against templates of 3 HOG
+//! frames (3780 values each), 4 templates per place -- scanned exactly (`recognize_frames`, the
+//! baseline) and two-stage with per-frame compact rows (`recognize_frames_two_stage`) at 512 and 256
+//! projected int8 dimensions.
+//! Group `int8_dot_512`: the general int8 kernel against the symmetric-code kernel the compact scan
+//! uses.
+//! Data are random non-negative unit vectors (descriptor-like); scan speed does not depend on their
+//! values.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -268,10 +275,124 @@ fn bench_parallel_threshold(c: &mut Criterion) {
     group.finish();
 }
 
+const FRAME: usize = 3780;
+const FRAMES: usize = 3;
+
+/// Templates of `FRAMES` unit frames scaled by 1/sqrt(FRAMES), as the service stores them.
+fn build_frame_index(places: u64, templates_per_place: u64, seed: u64) -> TemplateIndex {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut builder = IndexBuilder::new(FRAME * FRAMES);
+    builder.reserve((places * templates_per_place) as usize);
+    let mut frame = vec![0.0f32; FRAME];
+    let mut row = Vec::with_capacity(FRAME * FRAMES);
+    let scale = 1.0 / (FRAMES as f32).sqrt();
+    for place in 0..places {
+        for template in 0..templates_per_place {
+            row.clear();
+            for _ in 0..FRAMES {
+                random_row(&mut rng, &mut frame);
+                row.extend(frame.iter().map(|x| x * scale));
+            }
+            builder
+                .add(TemplateMeta { place, template }, &row)
+                .expect("valid row");
+        }
+    }
+    builder.build()
+}
+
+fn bench_frames_two_stage(c: &mut Criterion) {
+    let exact = build_frame_index(places(), 4, 4);
+    let mut rng = StdRng::seed_from_u64(40);
+    // One stored frame plus noise: a single-frame query with a real answer.
+    let queries: Vec<Vec<f32>> = (0..16)
+        .map(|i| {
+            let row = exact.row(i * 2477 % exact.len()).expect("row exists");
+            let frame = &row[(i % FRAMES) * FRAME..(i % FRAMES + 1) * FRAME];
+            let mut noise = vec![0.0f32; FRAME];
+            random_row(&mut rng, &mut noise);
+            frame.iter().zip(&noise).map(|(f, n)| f + 0.2 * n).collect()
+        })
+        .collect();
+    let policy = MatchPolicy {
+        threshold: 0.0,
+        margin: 0.0,
+    };
+    let mut group = c.benchmark_group(format!("frames_{}x4x{FRAMES}x{FRAME}", exact.places()));
+    group.throughput(Throughput::Elements(1));
+    group.sampling_mode(SamplingMode::Flat);
+    group.sample_size(20);
+    let mut next = 0usize;
+    group.bench_function("exact_aligned_scan", |b| {
+        b.iter(|| {
+            next = (next + 1) % queries.len();
+            black_box(
+                exact
+                    .recognize_frames(&[&queries[next]], FRAME, 5, &policy)
+                    .map(|r| r.best),
+            )
+        })
+    });
+    for projection in [512usize, 256] {
+        let cfg = CompactConfig {
+            projection_dim: Some(projection),
+            ..CompactConfig::default()
+        };
+        let started = Instant::now();
+        let index = exact
+            .clone()
+            .with_compact_frames(cfg, FRAME)
+            .expect("valid config");
+        let agree = queries
+            .iter()
+            .filter(|q| {
+                let e = exact.recognize_frames(&[q], FRAME, 1, &policy);
+                let f = index.recognize_frames_two_stage(&[q], FRAME, 1, &policy);
+                matches!((e, f), (Ok(e), Ok(f)) if e.best == f.best)
+            })
+            .count();
+        eprintln!(
+            "per-frame compact {projection}: built in {:.2} s; f32 rows {} MB, compact rows {} MB; \
+             best place agrees with the exact scan on {agree}/{} queries",
+            started.elapsed().as_secs_f64(),
+            index.bytes() / 1_000_000,
+            index.compact_bytes() / 1_000_000,
+            queries.len()
+        );
+        group.bench_function(format!("two_stage_int8_{projection}"), |b| {
+            b.iter(|| {
+                next = (next + 1) % queries.len();
+                black_box(
+                    index
+                        .recognize_frames_two_stage(&[&queries[next]], FRAME, 5, &policy)
+                        .map(|r| r.best),
+                )
+            })
+        });
+    }
+    group.finish();
+}
+
+fn bench_int8_kernels(c: &mut Criterion) {
+    let a: Vec<i8> = (0..512).map(|i| (i * 37 % 255 - 127) as i8).collect();
+    let b: Vec<i8> = (0..512).map(|i| (i * 91 % 255 - 127) as i8).collect();
+    let mut group = c.benchmark_group("int8_dot_512");
+    group.throughput(Throughput::Elements(1));
+    group.bench_function("dot_i8", |bench| {
+        bench.iter(|| black_box(kernels::dot_i8(black_box(&a), black_box(&b))))
+    });
+    group.bench_function("dot_i8_symmetric", |bench| {
+        bench.iter(|| black_box(kernels::dot_i8_symmetric(black_box(&a), black_box(&b))))
+    });
+    group.finish();
+}
+
 criterion_group!(
     benches,
     bench_scan,
     bench_two_stage,
+    bench_frames_two_stage,
+    bench_int8_kernels,
     bench_parallel_threshold
 );
 criterion_main!(benches);

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::index::{IndexError, PlaceBest, ScanMode, TemplateIndex};
-use super::kernels::{dot, dot_i8};
+use super::kernels::{dot, dot_i8_symmetric};
 
 /// Configuration of the compact first stage.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
@@ -358,7 +358,7 @@ impl CompactIndex {
                     scales: qs,
                 },
             ) => {
-                let d = dot_i8(
+                let d = dot_i8_symmetric(
                     &codes[s * cdim..(s + 1) * cdim],
                     &qc[j * cdim..(j + 1) * cdim],
                 );

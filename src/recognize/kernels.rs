@@ -55,6 +55,62 @@ pub fn dot_i8(a: &[i8], b: &[i8]) -> i32 {
     dot_i8_portable(a, b)
 }
 
+/// Integer dot product of two equally long slices of *symmetric* int8 codes (every value in
+/// `-127..=127`, as [`quantise`](super::compact) produces), accumulated exactly in i32.
+///
+/// The restriction buys a kernel several times faster than [`dot_i8`] on AVX2: it multiplies 32
+/// byte pairs per instruction with `maddubs`, whose 16-bit pair sums cannot saturate when no
+/// value is -128. Outside the range the result is unspecified (but no panic occurs).
+#[inline]
+pub fn dot_i8_symmetric(a: &[i8], b: &[i8]) -> i32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 support was checked just above.
+            return unsafe { dot_i8_symmetric_avx2(a, b) };
+        }
+    }
+    dot_i8_portable(a, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn dot_i8_symmetric_avx2(a: &[i8], b: &[i8]) -> i32 {
+    use std::arch::x86_64::{
+        __m256i, _mm256_add_epi32, _mm256_castsi256_si128, _mm256_extracti128_si256,
+        _mm256_loadu_si256, _mm256_madd_epi16, _mm256_maddubs_epi16, _mm256_set1_epi16,
+        _mm256_setzero_si256, _mm256_sign_epi8, _mm_add_epi32, _mm_cvtsi128_si32,
+        _mm_shuffle_epi32,
+    };
+    const STEP: usize = 32;
+    let n = a.len().min(b.len());
+    let blocks = n / STEP;
+    let ones = _mm256_set1_epi16(1);
+    let mut acc = _mm256_setzero_si256();
+    for i in 0..blocks {
+        // SAFETY: `i * STEP + STEP <= n` bytes are in bounds of both slices; unaligned loads.
+        let (va, vb) = unsafe {
+            (
+                _mm256_loadu_si256(a.as_ptr().add(i * STEP).cast::<__m256i>()),
+                _mm256_loadu_si256(b.as_ptr().add(i * STEP).cast::<__m256i>()),
+            )
+        };
+        // a * b = |a| * (b * sign(a)): an unsigned times a signed byte, as maddubs needs.
+        let magnitude = _mm256_sign_epi8(va, va);
+        let signed = _mm256_sign_epi8(vb, va);
+        let pairs = _mm256_maddubs_epi16(magnitude, signed);
+        acc = _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, ones));
+    }
+    let half = _mm_add_epi32(
+        _mm256_castsi256_si128(acc),
+        _mm256_extracti128_si256::<1>(acc),
+    );
+    let quarter = _mm_add_epi32(half, _mm_shuffle_epi32::<0b01_00_11_10>(half));
+    let lane = _mm_add_epi32(quarter, _mm_shuffle_epi32::<0b10_11_00_01>(quarter));
+    let tail = dot_i8_portable(&a[blocks * STEP..n], &b[blocks * STEP..n]);
+    _mm_cvtsi128_si32(lane) + tail
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
@@ -175,6 +231,31 @@ mod tests {
         let a = ramp(1000, 0.5);
         let want: f64 = a.iter().map(|x| f64::from(*x)).sum();
         assert!((f64::from(sum(&a)) - want).abs() < 1e-3);
+    }
+
+    #[test]
+    fn symmetric_int8_kernel_is_exact_for_every_length_and_extreme_values() {
+        for len in [0usize, 1, 31, 32, 33, 64, 100, 512, 1000] {
+            let a: Vec<i8> = (0..len)
+                .map(|i| (((i * 37) % 255) as i32 - 127) as i8)
+                .collect();
+            let b: Vec<i8> = (0..len)
+                .map(|i| (((i * 91 + 5) % 255) as i32 - 127) as i8)
+                .collect();
+            let want: i64 = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| i64::from(*x) * i64::from(*y))
+                .sum();
+            assert_eq!(i64::from(dot_i8_symmetric(&a, &b)), want, "len {len}");
+            assert_eq!(dot_i8_symmetric(&a, &b), dot_i8_portable(&a, &b));
+        }
+        // All pairs at the extremes: the largest 16-bit pair sums maddubs forms.
+        for (x, y) in [(127i8, 127i8), (-127, -127), (127, -127), (-127, 127)] {
+            let a = vec![x; 96];
+            let b = vec![y; 96];
+            assert_eq!(dot_i8_symmetric(&a, &b), 96 * i32::from(x) * i32::from(y));
+        }
     }
 
     #[test]
