@@ -8,7 +8,9 @@
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, RwLock};
 
-use crate::recognize::{CompactConfig, IndexBuilder, IndexError, TemplateIndex, TemplateMeta};
+use crate::recognize::{
+    CompactConfig, FrameProjector, IndexBuilder, IndexError, TemplateIndex, TemplateMeta,
+};
 
 /// Default of [`CompactPolicy::min_templates`]. The exact scan streams every f32 row: 2,000
 /// templates of 3 HOG frames (11,340 values) are 91 MB, about 4 ms at the ~21 GB/s the scan bench
@@ -79,14 +81,34 @@ impl IndexSlot {
     }
 }
 
+/// A place's kept templates and, when the compact policy projects, their projections (see
+/// [`FrameProjector`]), made by the projector of generation `generation`.
+struct CachedPlace {
+    templates: Vec<Template>,
+    projected: Vec<Vec<f32>>,
+    generation: u64,
+}
+
+/// The projector of the current compact policy; `generation` changes whenever it does, so a
+/// build can tell whether every cached projection is current.
+struct ProjectorSlot {
+    projector: Option<Arc<FrameProjector>>,
+    generation: u64,
+}
+
 /// Kept templates per place: the source of every published index.
+///
+/// Each template's compact projection is computed once, when its place is set (on the training
+/// thread), not at every rebuild: a rebuild of the compact form then only centers and quantises,
+/// which keeps the periodic republishing of a long job cheap even at 10,000 places.
 pub struct TemplateCache {
     dim: usize,
     /// Segment length of the compact form: one frame, so that bursts of 1..=f frames are
     /// shortlisted by their best alignment (`dim` would serve only full-length queries).
     frame_len: usize,
-    places: Mutex<BTreeMap<u64, Vec<Template>>>,
+    places: Mutex<BTreeMap<u64, CachedPlace>>,
     compact: RwLock<CompactPolicy>,
+    projector: RwLock<ProjectorSlot>,
 }
 
 impl TemplateCache {
@@ -104,11 +126,16 @@ impl TemplateCache {
         } else {
             dim
         };
+        let policy = CompactPolicy::default();
         Self {
             dim,
             frame_len,
             places: Mutex::new(BTreeMap::new()),
-            compact: RwLock::new(CompactPolicy::default()),
+            compact: RwLock::new(policy),
+            projector: RwLock::new(ProjectorSlot {
+                projector: FrameProjector::new(&policy.config, frame_len).map(Arc::new),
+                generation: 0,
+            }),
         }
     }
 
@@ -120,29 +147,71 @@ impl TemplateCache {
         }
     }
 
-    /// Replaces the policy applied by the next [`TemplateCache::build`].
+    /// Replaces the policy applied by the next [`TemplateCache::build`]; a new projection
+    /// re-projects every cached template (blocking, on the caller's thread).
     pub fn set_compact_policy(&self, policy: CompactPolicy) {
         match self.compact.write() {
             Ok(mut guard) => *guard = policy,
             Err(poisoned) => *poisoned.into_inner() = policy,
         }
+        let unchanged = self
+            .current_projector()
+            .0
+            .map_or(policy.config.projection_dim.is_none(), |p| {
+                p.matches(&policy.config, self.frame_len)
+            });
+        if unchanged {
+            return;
+        }
+        let projector = FrameProjector::new(&policy.config, self.frame_len).map(Arc::new);
+        let generation = {
+            let mut slot = match self.projector.write() {
+                Ok(guard) => guard,
+                Err(poisoned) => poisoned.into_inner(),
+            };
+            slot.projector = projector.clone();
+            slot.generation += 1;
+            slot.generation
+        };
+        let mut places = self.lock();
+        for place in places.values_mut() {
+            place.projected = project_all(projector.as_deref(), &place.templates);
+            place.generation = generation;
+        }
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<u64, Vec<Template>>> {
+    fn current_projector(&self) -> (Option<Arc<FrameProjector>>, u64) {
+        let slot = match self.projector.read() {
+            Ok(guard) => guard,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+        (slot.projector.clone(), slot.generation)
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<u64, CachedPlace>> {
         match self.places.lock() {
             Ok(guard) => guard,
             Err(poisoned) => poisoned.into_inner(),
         }
     }
 
-    /// Sets a place's templates (an empty list removes the place).
+    /// Sets a place's templates (an empty list removes the place). Projects them first, outside
+    /// the lock.
     pub fn set(&self, place: u64, templates: Vec<Template>) {
-        let mut places = self.lock();
         if templates.is_empty() {
-            places.remove(&place);
-        } else {
-            places.insert(place, templates);
+            self.remove(place);
+            return;
         }
+        let (projector, generation) = self.current_projector();
+        let projected = project_all(projector.as_deref(), &templates);
+        self.lock().insert(
+            place,
+            CachedPlace {
+                templates,
+                projected,
+                generation,
+            },
+        );
     }
 
     /// Removes a place.
@@ -152,34 +221,58 @@ impl TemplateCache {
 
     /// Total templates held.
     pub fn template_count(&self) -> usize {
-        self.lock().values().map(Vec::len).sum()
+        self.lock().values().map(|p| p.templates.len()).sum()
     }
 
     /// Builds an index of every cached template, with the compact form when the
     /// [`CompactPolicy`] says so (without it, logged, if the compact configuration is invalid).
     pub fn build(&self) -> Result<TemplateIndex, IndexError> {
-        let index = self.build_exact()?;
         let policy = self.compact_policy();
+        let (index, projected) = self.build_exact(true)?;
         if !policy.applies_to(index.len()) {
             return Ok(index);
         }
-        match index.with_compact_frames(policy.config, self.frame_len) {
+        let built = match projected {
+            Some(projected) => {
+                index.with_compact_frames_projected(policy.config, self.frame_len, &projected)
+            }
+            None => index.with_compact_frames(policy.config, self.frame_len),
+        };
+        match built {
             Ok(index) => Ok(index),
             // A bad compact configuration must not stop training from publishing: queries fall
             // back to the exact scan, which is always correct.
             Err(e) => {
                 tracing::warn!(error = %e, "compact index not built; using the exact scan");
-                self.build_exact()
+                Ok(self.build_exact(false)?.0)
             }
         }
     }
 
-    fn build_exact(&self) -> Result<TemplateIndex, IndexError> {
+    /// The exact index and, if asked and every cached projection is current, the projections
+    /// of its rows in index order.
+    fn build_exact(
+        &self,
+        with_projections: bool,
+    ) -> Result<(TemplateIndex, Option<Vec<f32>>), IndexError> {
+        let (projector, generation) = self.current_projector();
         let places = self.lock();
+        let current = with_projections
+            && projector.is_some()
+            && places.values().all(|p| p.generation == generation);
+        let mut projected = current.then(|| {
+            let values = places
+                .values()
+                .flat_map(|p| p.projected.iter().map(Vec::len))
+                .sum();
+            Vec::with_capacity(values)
+        });
         let mut builder = IndexBuilder::new(self.dim);
-        builder.reserve(places.values().map(Vec::len).sum());
-        for (&place, templates) in places.iter() {
-            for (scene, vector) in templates {
+        builder.reserve(places.values().map(|p| p.templates.len()).sum());
+        // BTreeMap order is ascending place id and the builder keeps insertion order within a
+        // place, so the concatenated projections line up with the index rows.
+        for (&place, cached) in places.iter() {
+            for (scene, vector) in &cached.templates {
                 builder.add(
                     TemplateMeta {
                         place,
@@ -188,7 +281,129 @@ impl TemplateCache {
                     vector,
                 )?;
             }
+            if let Some(all) = projected.as_mut() {
+                for p in &cached.projected {
+                    all.extend_from_slice(p);
+                }
+            }
         }
-        Ok(builder.build())
+        Ok((builder.build(), projected))
+    }
+}
+
+fn project_all(projector: Option<&FrameProjector>, templates: &[Template]) -> Vec<Vec<f32>> {
+    let Some(projector) = projector else {
+        return Vec::new();
+    };
+    templates
+        .iter()
+        .map(|(_, v)| {
+            // The index stores a template renormalised when it is off unit norm (as
+            // `IndexBuilder::add` does); project what it stores.
+            let norm_sq: f64 = v.iter().map(|x| f64::from(*x) * f64::from(*x)).sum();
+            if norm_sq > 0.0 && (norm_sq - 1.0).abs() > 1e-5 {
+                let inv = 1.0 / norm_sq.sqrt();
+                let unit: Vec<f32> = v.iter().map(|x| (f64::from(*x) * inv) as f32).collect();
+                projector.project(&unit)
+            } else {
+                projector.project(v)
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::recognize::{MatchPolicy, ScanMode};
+
+    /// A deterministic non-negative template of `frames` frames of `frame_len`, of norm `scale`.
+    fn template(seed: u64, frames: usize, frame_len: usize, scale: f32) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let raw: Vec<f32> = (0..frames * frame_len)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 40) as f32 / (1u64 << 24) as f32
+            })
+            .collect();
+        let norm = raw.iter().map(|x| x * x).sum::<f32>().sqrt();
+        raw.into_iter().map(|x| x / norm * scale).collect()
+    }
+
+    fn same_two_stage(
+        cache: &TemplateCache,
+        policy: CompactPolicy,
+        frame_len: usize,
+    ) -> Result<(), IndexError> {
+        let built = cache.build()?;
+        assert_eq!(built.compact_config(), Some(policy.config));
+        let (exact, _) = cache.build_exact(false)?;
+        let direct = exact.with_compact_frames(policy.config, frame_len)?;
+        for seed in 0..20 {
+            let q = template(1000 + seed, 1, frame_len, 1.0);
+            assert_eq!(
+                built.score_places_frames_two_stage(&[&q], frame_len)?,
+                direct.score_places_frames_two_stage(&[&q], frame_len)?
+            );
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn cached_projections_build_the_same_compact_form_as_a_direct_build() -> Result<(), IndexError>
+    {
+        let (frames, frame_len) = (3, 40);
+        let cache = TemplateCache::per_frame(frames * frame_len, frame_len);
+        let mut policy = CompactPolicy {
+            min_templates: 0,
+            ..CompactPolicy::default()
+        };
+        policy.config.projection_dim = Some(16);
+        policy.config.shortlist = 4;
+        cache.set_compact_policy(policy);
+        for place in 0..30u64 {
+            // One template off unit norm: the cache must project what the index stores.
+            let scale = if place == 7 { 2.0 } else { 1.0 };
+            cache.set(
+                place,
+                vec![
+                    (1, template(place * 2, frames, frame_len, scale)),
+                    (2, template(place * 2 + 1, frames, frame_len, 1.0)),
+                ],
+            );
+        }
+        assert!(
+            cache.build_exact(true)?.1.is_some(),
+            "projections are current"
+        );
+        same_two_stage(&cache, policy, frame_len)?;
+        // A new projection re-projects every cached template.
+        policy.config.seed = 77;
+        policy.config.projection_dim = Some(24);
+        cache.set_compact_policy(policy);
+        same_two_stage(&cache, policy, frame_len)?;
+        assert_eq!(cache.template_count(), 60);
+        let built = cache.build()?;
+        let q = template(5, 1, frame_len, 1.0);
+        let policy = MatchPolicy::default();
+        assert_eq!(
+            built.recognize_frames_two_stage_mode(
+                &[&q],
+                frame_len,
+                3,
+                &policy,
+                ScanMode::Sequential
+            )?,
+            built.recognize_frames_two_stage_mode(
+                &[&q],
+                frame_len,
+                3,
+                &policy,
+                ScanMode::Parallel
+            )?
+        );
+        Ok(())
     }
 }

@@ -169,6 +169,66 @@ impl SparseProjection {
     }
 }
 
+/// The projection of a compact configuration, applied to template rows ahead of time: a caller
+/// that keeps templates across index rebuilds (the service's template cache) projects each row
+/// once and passes the results to
+/// [`TemplateIndex::with_compact_frames_projected`](super::TemplateIndex::with_compact_frames_projected),
+/// so rebuilding the compact form costs a subtraction and a quantisation per segment instead of a
+/// projection.
+#[derive(Clone, Debug)]
+pub struct FrameProjector {
+    projection_dim: usize,
+    seed: u64,
+    frame_len: usize,
+    projection: SparseProjection,
+}
+
+impl FrameProjector {
+    /// The projector of `cfg` for frames of `frame_len`; `None` when `cfg` has no projection (or
+    /// `frame_len` is 0).
+    pub fn new(cfg: &CompactConfig, frame_len: usize) -> Option<Self> {
+        let projection_dim = cfg.projection_dim.filter(|&p| p > 0)?;
+        (frame_len > 0).then(|| FrameProjector {
+            projection_dim,
+            seed: cfg.seed,
+            frame_len,
+            projection: SparseProjection::new(frame_len, projection_dim, cfg.seed),
+        })
+    }
+
+    /// Whether this projector is the one `cfg` uses for frames of `frame_len`.
+    pub fn matches(&self, cfg: &CompactConfig, frame_len: usize) -> bool {
+        cfg.projection_dim == Some(self.projection_dim)
+            && cfg.seed == self.seed
+            && frame_len == self.frame_len
+    }
+
+    /// Values per frame of [`FrameProjector::project`]'s output.
+    pub fn projection_dim(&self) -> usize {
+        self.projection_dim
+    }
+
+    /// The uncentered projection of every frame of `row` at unit-frame scale (`sqrt(f)` times
+    /// the stored frame, f = frames in the row): `f * projection_dim` values. A trailing partial
+    /// frame is ignored.
+    pub fn project(&self, row: &[f32]) -> Vec<f32> {
+        let frames = row.len() / self.frame_len;
+        let unit_scale = (frames.max(1) as f32).sqrt();
+        let mut out = vec![0.0f32; frames * self.projection_dim];
+        let mut scaled = vec![0.0f32; self.frame_len];
+        for (frame, o) in row
+            .chunks_exact(self.frame_len)
+            .zip(out.chunks_exact_mut(self.projection_dim))
+        {
+            for (d, x) in scaled.iter_mut().zip(frame) {
+                *d = x * unit_scale;
+            }
+            self.projection.apply(&scaled, o);
+        }
+        out
+    }
+}
+
 #[derive(Clone, Debug)]
 enum CompactRows {
     F32(Vec<f32>),
@@ -228,11 +288,14 @@ impl CompactIndex {
         rows + std::mem::size_of_val(self.segment_offsets.as_slice())
     }
 
-    /// Compresses every `segment_len`-long segment of every row of `index`.
+    /// Compresses every `segment_len`-long segment of every row of `index`. `projected`, if
+    /// given, holds [`FrameProjector::project`] of every row in index order, so the projection
+    /// (the costly part) is not recomputed: by linearity `P(t - m) = Pt - Pm`.
     pub(crate) fn build(
         index: &TemplateIndex,
         cfg: CompactConfig,
         segment_len: usize,
+        projected: Option<&[f32]>,
     ) -> Result<Self, IndexError> {
         cfg.validate()?;
         let dim = index.dim();
@@ -276,11 +339,35 @@ impl CompactIndex {
             projection,
             rows: CompactRows::F32(Vec::new()),
         };
-        let mut reduced = vec![0.0f32; segments * cdim];
-        reduced
-            .par_chunks_mut(cdim)
-            .zip(data.par_chunks(segment_len))
-            .for_each(|(out, segment)| compact.reduce_into(segment, unit_scale, out));
+        let reduced = match (projected, &compact.projection) {
+            (Some(projected), Some(projection)) => {
+                if projected.len() != segments * cdim {
+                    return Err(IndexError::InvalidCompact(format!(
+                        "{} precomputed projection values for {segments} segments of {cdim}",
+                        projected.len()
+                    )));
+                }
+                match &compact.mean {
+                    Some(m) => {
+                        let mut projected_mean = vec![0.0f32; cdim];
+                        projection.apply(m, &mut projected_mean);
+                        projected
+                            .par_chunks(cdim)
+                            .flat_map_iter(|p| p.iter().zip(&projected_mean).map(|(a, b)| a - b))
+                            .collect()
+                    }
+                    None => projected.to_vec(),
+                }
+            }
+            _ => {
+                let mut reduced = vec![0.0f32; segments * cdim];
+                reduced
+                    .par_chunks_mut(cdim)
+                    .zip(data.par_chunks(segment_len))
+                    .for_each(|(out, segment)| compact.reduce_into(segment, unit_scale, out));
+                reduced
+            }
+        };
         compact.rows = if cfg.int8 {
             let mut codes = vec![0i8; segments * cdim];
             let scales: Vec<f32> = codes

@@ -349,7 +349,23 @@ impl TemplateIndex {
         cfg: CompactConfig,
         frame_len: usize,
     ) -> Result<Self, IndexError> {
-        let compact = CompactIndex::build(&self, cfg, frame_len)?;
+        let compact = CompactIndex::build(&self, cfg, frame_len, None)?;
+        self.compact = Some(compact);
+        Ok(self)
+    }
+
+    /// [`TemplateIndex::with_compact_frames`] from projections computed ahead of time:
+    /// `projected` concatenates [`FrameProjector::project`](super::compact::FrameProjector) of
+    /// every row in index order (ascending place, then insertion order). The result equals
+    /// `with_compact_frames` up to float rounding; a length mismatch is an
+    /// [`IndexError::InvalidCompact`]. Without a projection in `cfg`, `projected` is ignored.
+    pub fn with_compact_frames_projected(
+        mut self,
+        cfg: CompactConfig,
+        frame_len: usize,
+        projected: &[f32],
+    ) -> Result<Self, IndexError> {
+        let compact = CompactIndex::build(&self, cfg, frame_len, Some(projected))?;
         self.compact = Some(compact);
         Ok(self)
     }

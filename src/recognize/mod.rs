@@ -12,7 +12,7 @@ pub mod index;
 pub mod kernels;
 pub mod policy;
 
-pub use compact::CompactConfig;
+pub use compact::{CompactConfig, FrameProjector};
 pub use index::{
     IndexBuilder, IndexError, ScanMode, TemplateIndex, TemplateMeta, DEFAULT_PARALLEL_MIN_BYTES,
 };

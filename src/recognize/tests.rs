@@ -930,3 +930,50 @@ fn frame_compact_errors() {
         Err(IndexError::NoCompact)
     );
 }
+
+#[test]
+fn precomputed_projections_give_the_same_compact_form() {
+    let (places, frames, frame_len) = (60, 3, 96);
+    let mut rng = SplitMix64::new(25);
+    let data = ClusteredData::new(&mut rng, places * frames, frame_len);
+    let idx = sequence_index(&data, &mut rng, places, frames, 2, 0.8);
+    let cfg = CompactConfig {
+        shortlist: 5,
+        ..compact_configs()[0]
+    };
+    let projector = FrameProjector::new(&cfg, frame_len).unwrap();
+    assert!(projector.matches(&cfg, frame_len));
+    assert!(!projector.matches(&CompactConfig { seed: 12, ..cfg }, frame_len));
+    let projected: Vec<f32> = (0..idx.len())
+        .flat_map(|r| projector.project(idx.row(r).unwrap()))
+        .collect();
+    assert_eq!(projected.len(), idx.len() * frames * 64);
+    let direct = idx.clone().with_compact_frames(cfg, frame_len).unwrap();
+    let cached = idx
+        .clone()
+        .with_compact_frames_projected(cfg, frame_len, &projected)
+        .unwrap();
+    assert_eq!(cached.compact_bytes(), direct.compact_bytes());
+    // Same shortlists (the codes may differ by a rounding step, the rankings do not here).
+    for _ in 0..30 {
+        let q = random_unit(&mut rng, frame_len);
+        assert_eq!(
+            cached.score_places_frames_two_stage(&[&q], frame_len).unwrap(),
+            direct.score_places_frames_two_stage(&[&q], frame_len).unwrap()
+        );
+    }
+    assert!(matches!(
+        idx.clone()
+            .with_compact_frames_projected(cfg, frame_len, &projected[1..]),
+        Err(IndexError::InvalidCompact(_))
+    ));
+    let no_projection = CompactConfig {
+        projection_dim: None,
+        ..cfg
+    };
+    assert!(FrameProjector::new(&no_projection, frame_len).is_none());
+    // Without a projection the precomputed values are not needed and are ignored.
+    assert!(idx
+        .with_compact_frames_projected(no_projection, frame_len, &[])
+        .is_ok());
+}
