@@ -342,6 +342,7 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
     // The server's stderr must stay drained while it runs, or its logging fails on a closed pipe.
     let mut _restarted_logs = None;
     let mut resumed_job = None;
+    let mut places_checked_after_kill = 0;
     for _kill in 0..5 {
         let mut caught = None;
         for _attempt in 0..20 {
@@ -372,6 +373,26 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
         let mut running = child.take().ok_or("child")?;
         running.kill()?;
         running.wait()?;
+        // Progress is flushed in batches: every place the killed job had recorded as done must have
+        // a model trained during that job (a progress row never survives without its model).
+        {
+            let store = placerec::store::Store::open(dir.path())?;
+            let record = store.get_job(job)?.ok_or("job lost in the crash")?;
+            if record.state == placerec::store::JobState::Running {
+                let started = record.started_at_ms.ok_or("running job without a start")?;
+                for &place in &record.done_places {
+                    let model = store
+                        .get_model(place)?
+                        .ok_or("a place recorded done has no model")?;
+                    assert!(
+                        model.trained_at_ms >= started,
+                        "place {place} recorded done by job {job} has an older model: {} < {started}",
+                        model.trained_at_ms
+                    );
+                }
+                places_checked_after_kill += record.done_places.len();
+            }
+        }
         let (restarted, restarted_base, logs) = start_serving(dir.path())?;
         child = Some(restarted);
         _restarted_logs = Some(logs);
@@ -397,7 +418,8 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
     let job = resumed_job.ok_or("no kill landed while a job was still running in 5 tries")?;
     eprintln!(
         "kill -9 rounds during uploads: {ROUNDS}, acknowledged uploads checked: {}; \
-         kill -9 during training: job {job} resumed and succeeded",
+         kill -9 during training: job {job} resumed and succeeded \
+         ({places_checked_after_kill} place(s) recorded done at the kill had their model)",
         acknowledged.len()
     );
     terminate(child.take().ok_or("child")?)

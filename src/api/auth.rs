@@ -4,6 +4,14 @@
 //! Keys are stored only as sha256 hashes. A presented key is hashed and compared with every stored hash in
 //! constant time (`subtle`), with no early exit, so response time does not depend on how much of a hash
 //! matched or which key it was.
+//!
+//! The hashes come from the store's in-memory copy ([`Store::cached_keys`](crate::store::Store::cached_keys)),
+//! not from sled, so a request costs no storage read or JSON decoding. The copy is reloaded inside
+//! `Store::create_key` / `Store::revoke_key` (what `POST` / `DELETE /v1/admin/keys` call) before they
+//! return, so a new key works and a revoked one is refused from the moment the admin call answers. Keys
+//! cannot change behind the server's back: `placerec keys create|revoke` must open the same sled
+//! directory, which sled locks for one process, so they fail while the server runs. Hence an unknown key is
+//! refused without re-reading the store (which would also let unknown keys make every request read sled).
 
 use axum::extract::FromRequestParts;
 use axum::http::header::AUTHORIZATION;
@@ -40,9 +48,9 @@ pub fn authenticate(parts: &Parts, state: &AppState, needed: Role) -> Result<Cal
             "expected Authorization: Bearer <key>",
         ))?;
     let presented = sha256(key.as_bytes());
-    let keys = state.engine().store().keys()?;
+    let keys = state.engine().store().cached_keys();
     let mut found = None;
-    for (hash, record) in keys {
+    for (hash, record) in keys.iter() {
         if bool::from(hash.ct_eq(&presented)) {
             found = Some(record);
         }

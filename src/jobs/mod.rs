@@ -2,14 +2,23 @@
 //!
 //! [`Engine`] owns the store handle, the published [`TemplateIndex`](crate::recognize::TemplateIndex)
 //! snapshot, the runtime settings (gamma, lambda, threshold, margin) and two threads:
-//! - the **worker** runs queued jobs one at a time, oldest first; the LORS solves run inside a dedicated
-//!   rayon pool of `train_threads` threads, so training never takes more than that many cores from queries;
+//! - the **worker** runs queued jobs one at a time, oldest first; the LORS solves and every index build run
+//!   inside a dedicated rayon pool of `train_threads` threads, so training never takes more than that many
+//!   cores from queries;
 //! - the **debouncer** turns uploads into a `dirty` job once no upload has arrived for `debounce`.
 //!
 //! Jobs are persisted in the store. A job found `running` at start (the process died while it ran) is put
 //! back in the queue and resumes, skipping the places it had finished. Cancellation is checked between
 //! places. After each job (and every few seconds during a long one) the worker rebuilds the index from the
 //! template cache and swaps it in.
+//!
+//! Progress costs O(1) per place: each finished place is one store row written in the same transaction as
+//! its model (see [`crate::store`]), and the worker flushes at most every [`PROGRESS_FLUSH_EVERY`] or
+//! [`PROGRESS_FLUSH_PLACES`] places, so a crash loses at most that much work (those places are retrained
+//! on resume) and never records a place whose model was lost. Index rebuilds run inside the training pool
+//! (their parallel parts use the training threads, not the global pool of the queries) and, during a job,
+//! happen at most every [`PUBLISH_EVERY`] and never sooner than [`PUBLISH_BUILD_FACTOR`] times the last
+//! build's duration after it, so a large index's rebuild cannot dominate a long job.
 
 pub mod demo;
 pub mod index;
@@ -23,7 +32,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::DescriptorConfig;
 use crate::recognize::{MatchPolicy, TemplateIndex};
-use crate::store::{now_ms, JobKind, JobRecord, JobState, PlaceFailure, Store, StoreError};
+use crate::store::{now_ms, JobKind, JobRecord, JobState, Store, StoreError};
 
 pub use index::{CompactPolicy, IndexSlot, Template, TemplateCache, DEFAULT_COMPACT_MIN_TEMPLATES};
 pub use train::{TrainError, TrainParams};
@@ -31,8 +40,18 @@ pub use train::{TrainError, TrainParams};
 /// Key of the runtime settings in the store's meta tree.
 const RUNTIME_KEY: &str = "runtime_settings";
 
-/// How often a long job publishes the index it has so far.
-const PUBLISH_EVERY: Duration = Duration::from_secs(3);
+/// How often (at most) a long job publishes the index it has so far.
+pub const PUBLISH_EVERY: Duration = Duration::from_secs(3);
+
+/// During a job, the gap between index rebuilds is at least this many times the last build's duration
+/// (so rebuilding takes at most ~1/(1 + this) of the job thread's time).
+pub const PUBLISH_BUILD_FACTOR: u32 = 4;
+
+/// The longest a finished place of a running job waits for its flush.
+pub const PROGRESS_FLUSH_EVERY: Duration = Duration::from_millis(500);
+
+/// The most finished places of a running job left unflushed.
+pub const PROGRESS_FLUSH_PLACES: usize = 64;
 
 /// Errors of the engine.
 #[derive(Debug, thiserror::Error)]
@@ -110,8 +129,39 @@ pub struct Engine {
     queue: Mutex<Queue>,
     wake: Condvar,
     cancel: Mutex<HashSet<u64>>,
+    /// Serialises read-modify-write of job records between the worker and `cancel_job`, so neither
+    /// overwrites the other's change (e.g. a cancel with a stale `running`).
+    job_records: Mutex<()>,
+    /// Duration of the last index build.
+    last_build: Mutex<Duration>,
     pool: rayon::ThreadPool,
     threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
+}
+
+/// Flushes a running job's finished places in batches (see [`PROGRESS_FLUSH_EVERY`]).
+struct ProgressFlush {
+    pending: usize,
+    since: Instant,
+}
+
+impl ProgressFlush {
+    fn new() -> Self {
+        Self {
+            pending: 0,
+            since: Instant::now(),
+        }
+    }
+
+    /// Counts one finished place (already written, unflushed) and flushes when the batch is due.
+    fn place_written(&mut self, store: &Store) -> Result<(), StoreError> {
+        self.pending += 1;
+        if self.pending >= PROGRESS_FLUSH_PLACES || self.since.elapsed() >= PROGRESS_FLUSH_EVERY {
+            store.flush()?;
+            self.pending = 0;
+            self.since = Instant::now();
+        }
+        Ok(())
+    }
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -161,6 +211,8 @@ impl Engine {
             queue: Mutex::new(Queue::default()),
             wake: Condvar::new(),
             cancel: Mutex::new(HashSet::new()),
+            job_records: Mutex::new(()),
+            last_build: Mutex::new(Duration::ZERO),
             pool,
             threads: Mutex::new(Vec::new()),
             config,
@@ -198,8 +250,33 @@ impl Engine {
             let templates = train::model_templates(&self.store, &model, &params)?;
             self.cache.set(model.place, templates);
         }
-        self.index.publish(self.cache.build()?);
+        self.rebuild_index()
+    }
+
+    /// Builds the index from the cache inside the training pool, publishes it and records how long the
+    /// build took.
+    fn rebuild_index(&self) -> Result<(), EngineError> {
+        let started = Instant::now();
+        let index = self.pool.install(|| self.cache.build())?;
+        let took = started.elapsed();
+        *lock(&self.last_build) = took;
+        tracing::debug!(
+            build_ms = took.as_millis(),
+            templates = index.len(),
+            "index rebuilt"
+        );
+        self.index.publish(index);
         Ok(())
+    }
+
+    /// How long a running job waits after a publish before the next one.
+    fn publish_interval(&self) -> Duration {
+        PUBLISH_EVERY.max(lock(&self.last_build).saturating_mul(PUBLISH_BUILD_FACTOR))
+    }
+
+    /// Duration of the last index build.
+    pub fn last_build_time(&self) -> Duration {
+        *lock(&self.last_build)
     }
 
     /// Starts the worker and debouncer threads.
@@ -272,11 +349,11 @@ impl Engine {
         self.cache.compact_policy()
     }
 
-    /// Replaces the compact policy and republishes the index under it (blocking: a compact form is
-    /// built here, on the caller's thread, when the policy applies).
+    /// Replaces the compact policy and republishes the index under it (blocking: the caller waits while
+    /// the index, with its compact form when the policy applies, is built in the training pool).
     pub fn set_compact_policy(&self, policy: CompactPolicy) -> Result<(), EngineError> {
         self.cache.set_compact_policy(policy);
-        self.index.publish(self.cache.build()?);
+        self.rebuild_index()?;
         Ok(())
     }
 
@@ -329,14 +406,14 @@ impl Engine {
             }
         }
         self.store.update_model_selections(&models)?;
-        self.index.publish(self.cache.build()?);
+        self.rebuild_index()?;
         Ok(reselected)
     }
 
     /// Drops a deleted place from the index at once.
     pub fn forget_place(&self, place: u64) -> Result<(), EngineError> {
         self.cache.remove(place);
-        self.index.publish(self.cache.build()?);
+        self.rebuild_index()?;
         Ok(())
     }
 
@@ -396,6 +473,7 @@ impl Engine {
     /// Cancels a job: a queued one at once, a running one after its current place. `None` if unknown.
     pub fn cancel_job(&self, id: u64) -> Result<Option<JobRecord>, EngineError> {
         let mut queue = lock(&self.queue);
+        let _records = lock(&self.job_records);
         let Some(mut job) = self.store.get_job(id)? else {
             return Ok(None);
         };
@@ -420,8 +498,8 @@ impl Engine {
     /// Job counts by state.
     pub fn job_counts(&self) -> Result<JobCounts, EngineError> {
         let mut counts = JobCounts::default();
-        for job in self.store.jobs()? {
-            match job.state {
+        for (_, state) in self.store.job_states()? {
+            match state {
                 JobState::Queued => counts.queued += 1,
                 JobState::Running => counts.running += 1,
                 JobState::Succeeded => counts.succeeded += 1,
@@ -513,11 +591,12 @@ impl Engine {
             };
             if let Err(e) = self.run_job(next) {
                 tracing::error!(job = next, error = %e, "job failed");
+                let _records = lock(&self.job_records);
                 if let Ok(Some(mut job)) = self.store.get_job(next) {
                     job.state = JobState::Failed;
                     job.error = Some(e.to_string());
                     job.finished_at_ms = Some(now_ms());
-                    if let Err(e) = self.store.put_job(&job) {
+                    if let Err(e) = self.store.compact_job(&job) {
                         tracing::error!(job = next, error = %e, "cannot record the job failure");
                     }
                 }
@@ -530,17 +609,26 @@ impl Engine {
     }
 
     fn run_job(&self, id: u64) -> Result<(), EngineError> {
-        let Some(mut job) = self.store.get_job(id)? else {
-            return Ok(());
+        let job = {
+            let _records = lock(&self.job_records);
+            let Some(mut job) = self.store.get_job(id)? else {
+                return Ok(());
+            };
+            if job.state != JobState::Queued {
+                return Ok(());
+            }
+            job.state = JobState::Running;
+            job.started_at_ms.get_or_insert(now_ms());
+            self.store.put_job(&job)?;
+            job
         };
-        if job.state != JobState::Queued {
-            return Ok(());
-        }
-        job.state = JobState::Running;
-        job.started_at_ms.get_or_insert(now_ms());
-        self.store.put_job(&job)?;
         metrics::counter!("placerec_jobs_started_total").increment(1);
-        tracing::info!(job = id, places = job.places.len(), "job started");
+        tracing::info!(
+            job = id,
+            places = job.places.len(),
+            done = job.done_places.len(),
+            "job started"
+        );
         let done: HashSet<u64> = job.done_places.iter().copied().collect();
         let todo: Vec<u64> = job
             .places
@@ -548,50 +636,80 @@ impl Engine {
             .copied()
             .filter(|p| !done.contains(p))
             .collect();
-        let mut last_publish = Instant::now();
-        let mut outcome = JobState::Succeeded;
+        // A cancel requested before a restart still holds.
+        let mut cancelled = job.cancel_requested;
+        let started = Instant::now();
+        let mut last_publish = started;
+        let mut publishes = 0usize;
+        let mut progress = ProgressFlush::new();
         for place in todo {
-            if lock(&self.cancel).remove(&id) {
-                outcome = JobState::Cancelled;
+            if cancelled || lock(&self.cancel).remove(&id) {
+                cancelled = true;
                 break;
             }
             if self.is_shutting_down() {
-                // Leave it for the next start: queued again, finished places recorded.
-                job.state = JobState::Queued;
-                self.store.put_job(&job)?;
-                self.index.publish(self.cache.build()?);
+                // Leave it for the next start: queued again, finished places recorded (put_job flushes).
+                self.update_job(id, |job| job.state = JobState::Queued)?;
+                self.rebuild_index()?;
                 return Ok(());
             }
             let params = self.train_params(job.lambda);
-            match train::train_place(&self.store, place, &params, &self.pool) {
+            match train::train_place(&self.store, place, &params, &self.pool, Some(id)) {
                 Ok(train::Trained::Model(_, templates)) => self.cache.set(place, templates),
                 Ok(train::Trained::Nothing) => self.cache.remove(place),
                 Err(TrainError::Store(e)) => return Err(e.into()),
                 Err(e) => {
                     tracing::warn!(job = id, place, error = %e, "place failed to train");
-                    job.failures.push(PlaceFailure {
-                        place,
-                        error: e.to_string(),
-                    });
+                    self.store
+                        .record_job_place(id, place, Some(&e.to_string()))?;
                 }
             }
-            job.done_places.push(place);
-            self.store.put_job(&job)?;
-            if last_publish.elapsed() >= PUBLISH_EVERY {
-                self.index.publish(self.cache.build()?);
+            progress.place_written(&self.store)?;
+            if last_publish.elapsed() >= self.publish_interval() {
+                self.rebuild_index()?;
+                publishes += 1;
                 last_publish = Instant::now();
             }
         }
-        self.index.publish(self.cache.build()?);
+        let trained_at = Instant::now();
+        self.rebuild_index()?;
+        // A cancel that arrived after the last place has nothing left to stop.
+        lock(&self.cancel).remove(&id);
+        let _records = lock(&self.job_records);
+        let mut job = self.store.get_job(id)?.unwrap_or(job);
+        let mut outcome = if cancelled {
+            job.cancel_requested = true;
+            JobState::Cancelled
+        } else {
+            JobState::Succeeded
+        };
         if outcome == JobState::Succeeded && !job.failures.is_empty() {
             outcome = JobState::Failed;
             job.error = Some(format!("{} place(s) failed to train", job.failures.len()));
         }
         job.state = outcome;
         job.finished_at_ms = Some(now_ms());
-        self.store.put_job(&job)?;
+        // Folds the progress rows into the record, removes them and flushes the last places' models.
+        self.store.compact_job(&job)?;
+        tracing::debug!(
+            job = id,
+            places_ms = trained_at.duration_since(started).as_millis(),
+            total_ms = started.elapsed().as_millis(),
+            publishes_during = publishes,
+            "job timing"
+        );
         metrics::counter!("placerec_jobs_finished_total", "state" => outcome.as_str()).increment(1);
         tracing::info!(job = id, state = outcome.as_str(), "job finished");
+        Ok(())
+    }
+
+    /// Applies `change` to the stored record of job `id` (progress merged) and writes it durably.
+    fn update_job(&self, id: u64, change: impl FnOnce(&mut JobRecord)) -> Result<(), EngineError> {
+        let _records = lock(&self.job_records);
+        if let Some(mut job) = self.store.get_job(id)? {
+            change(&mut job);
+            self.store.put_job(&job)?;
+        }
         Ok(())
     }
 
@@ -618,7 +736,10 @@ mod tests {
     use crate::store::NewScene;
 
     fn engine(debounce_ms: u64) -> Result<Arc<Engine>, EngineError> {
-        let store = Arc::new(Store::temporary()?);
+        engine_on(Arc::new(Store::temporary()?), debounce_ms)
+    }
+
+    fn engine_on(store: Arc<Store>, debounce_ms: u64) -> Result<Arc<Engine>, EngineError> {
         let config = EngineConfig {
             descriptor: DescriptorConfig::default(),
             frames_per_scene: 1,
@@ -697,6 +818,272 @@ mod tests {
             Some(0.5)
         );
         engine.shutdown();
+        Ok(())
+    }
+
+    fn sorted(mut ids: Vec<u64>) -> Vec<u64> {
+        ids.sort_unstable();
+        ids
+    }
+
+    #[test]
+    fn a_job_over_many_places_records_every_place_once() -> Result<(), EngineError> {
+        let engine = engine(60_000)?;
+        // More than two flush batches, plus a place deleted before the job reaches it.
+        let mut ids = seed_places(&engine, 2 * PROGRESS_FLUSH_PLACES as u64 + 7, 1)?;
+        let deleted = 424_242;
+        ids.push(deleted);
+        let job = engine.enqueue(JobKind::Retrain, ids.clone(), None)?;
+        engine.start()?;
+        assert!(engine.wait_idle(Duration::from_secs(60))?);
+        let record = engine
+            .store()
+            .get_job(job.id)?
+            .ok_or(EngineError::Invalid("job lost".into()))?;
+        assert_eq!(record.state, JobState::Succeeded, "{:?}", record.error);
+        assert_eq!(record.done_places.len(), ids.len());
+        assert_eq!(sorted(record.done_places), sorted(ids.clone()));
+        // Folded into the record at the end: no progress rows left behind.
+        assert!(engine.store().job_progress(job.id)?.is_empty());
+        for &place in &ids[..ids.len() - 1] {
+            assert!(engine.store().get_model(place)?.is_some(), "place {place}");
+        }
+        assert_eq!(engine.snapshot().places(), ids.len() - 1);
+        engine.shutdown();
+        Ok(())
+    }
+
+    #[test]
+    fn an_interrupted_job_resumes_only_its_unrecorded_places() -> Result<(), EngineError> {
+        let store = Arc::new(Store::temporary()?);
+        let first = engine_on(Arc::clone(&store), 60_000)?;
+        let ids = seed_places(&first, 10, 2)?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .map_err(|e| EngineError::Pool(e.to_string()))?;
+        // Trained once outside any job (lambda 1), so no place is dirty and only the job trains.
+        let initial = first.train_params(None);
+        for &place in &ids {
+            train::train_place(&store, place, &initial, &pool, None)?;
+        }
+        drop(first);
+        // The state a kill leaves: the job `running`, its first 4 places recorded (with their models, by
+        // lambda 0.25 here to tell them apart), the rest not.
+        let job = JobRecord {
+            id: store.new_job_id()?,
+            kind: JobKind::Retrain,
+            state: JobState::Running,
+            places: ids.clone(),
+            done_places: Vec::new(),
+            failures: Vec::new(),
+            lambda: Some(0.5),
+            created_at_ms: now_ms(),
+            started_at_ms: Some(now_ms()),
+            finished_at_ms: None,
+            error: None,
+            cancel_requested: false,
+            resumed: 0,
+        };
+        store.put_job(&job)?;
+        let earlier = TrainParams {
+            lambda: 0.25,
+            ..initial
+        };
+        for &place in &ids[..4] {
+            train::train_place(&store, place, &earlier, &pool, Some(job.id))?;
+        }
+        store.flush()?;
+
+        let engine = engine_on(Arc::clone(&store), 60_000)?;
+        engine.start()?;
+        assert!(engine.wait_idle(Duration::from_secs(60))?);
+        let record = store
+            .get_job(job.id)?
+            .ok_or(EngineError::Invalid("job lost".into()))?;
+        assert_eq!(
+            (record.state, record.resumed),
+            (JobState::Succeeded, 1),
+            "{record:?}"
+        );
+        assert_eq!(sorted(record.done_places), sorted(ids.clone()));
+        let lambdas: Vec<Option<f64>> = ids
+            .iter()
+            .map(|&p| store.get_model(p).map(|m| m.map(|m| m.lambda)))
+            .collect::<Result<_, _>>()?;
+        let mut expected = vec![Some(0.25); 4];
+        expected.extend(vec![Some(0.5); 6]);
+        assert_eq!(lambdas, expected, "recorded places must not be retrained");
+        assert_eq!(engine.snapshot().places(), 10);
+        engine.shutdown();
+        Ok(())
+    }
+
+    #[test]
+    fn a_cancel_recorded_before_a_restart_is_honoured() -> Result<(), EngineError> {
+        let store = Arc::new(Store::temporary()?);
+        let engine = engine_on(Arc::clone(&store), 60_000)?;
+        let ids = seed_places(&engine, 3, 1)?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .map_err(|e| EngineError::Pool(e.to_string()))?;
+        // No dirty place left, so only the job could train.
+        for &place in &ids {
+            train::train_place(&store, place, &engine.train_params(None), &pool, None)?;
+        }
+        let mut job = engine.enqueue(JobKind::Retrain, ids, None)?;
+        drop(engine);
+        job.state = JobState::Running;
+        job.cancel_requested = true;
+        store.put_job(&job)?;
+        let engine = engine_on(Arc::clone(&store), 60_000)?;
+        engine.start()?;
+        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let record = store
+            .get_job(job.id)?
+            .map(|j| (j.state, j.done_places.len()));
+        assert_eq!(record, Some((JobState::Cancelled, 0)));
+        engine.shutdown();
+        Ok(())
+    }
+
+    /// Env var naming the data directory of [`crash_child_trains_until_killed`].
+    const CRASH_DIR_VAR: &str = "PLACEREC_TEST_CRASH_DIR";
+    /// Places of the crash test, and how many the child reports done before it is killed.
+    const CRASH_PLACES: u64 = 400;
+    const CRASH_KILL_AT: usize = 100;
+
+    /// The child half of [`kill_nine_mid_job_resumes_only_unrecorded_places`]: runs a retrain of every
+    /// place in the given directory and prints the progress until killed. Does nothing when run normally.
+    #[test]
+    #[ignore = "run by kill_nine_mid_job_resumes_only_unrecorded_places as a child process"]
+    fn crash_child_trains_until_killed() -> Result<(), EngineError> {
+        let Some(dir) = std::env::var_os(CRASH_DIR_VAR) else {
+            return Ok(());
+        };
+        let engine = engine_on(Arc::new(Store::open(std::path::Path::new(&dir))?), 60_000)?;
+        let job = engine.enqueue_retrain(None, None)?;
+        engine.start()?;
+        // Bounded, so that a child whose parent died does not run on.
+        let deadline = Instant::now() + Duration::from_secs(120);
+        while Instant::now() < deadline {
+            let Some(record) = engine.store().get_job(job.id)? else {
+                break;
+            };
+            println!("crash-progress {}", record.done_places.len());
+            if record.state.is_final() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        Ok(())
+    }
+
+    /// Kills (SIGKILL) and reaps a child process when dropped, also when a test fails early.
+    struct KillOnDrop(std::process::Child);
+
+    impl Drop for KillOnDrop {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+
+    /// kill -9 of a process in the middle of a job: the batched progress that survives covers at least
+    /// every flushed batch, each place it records has the model trained in that job, and the resumed job
+    /// trains exactly the places not recorded.
+    #[test]
+    fn kill_nine_mid_job_resumes_only_unrecorded_places() -> Result<(), Box<dyn std::error::Error>>
+    {
+        use std::io::BufRead;
+        let dir = tempfile::tempdir()?;
+        {
+            let engine = engine_on(Arc::new(Store::open(dir.path())?), 60_000)?;
+            seed_places(&engine, CRASH_PLACES, 1)?;
+        }
+        let mut child = KillOnDrop(
+            std::process::Command::new(std::env::current_exe()?)
+                .args([
+                    "--exact",
+                    "jobs::tests::crash_child_trains_until_killed",
+                    "--ignored",
+                    "--nocapture",
+                    "--test-threads=1",
+                ])
+                .env(CRASH_DIR_VAR, dir.path())
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::null())
+                .spawn()?,
+        );
+        let stdout = child.0.stdout.take().ok_or("child stdout")?;
+        let mut reported = 0;
+        for line in std::io::BufReader::new(stdout).lines() {
+            if let Some(done) = line?.strip_prefix("crash-progress ") {
+                reported = done.parse()?;
+                if reported >= CRASH_KILL_AT {
+                    break;
+                }
+            }
+        }
+        drop(child); // SIGKILL: no destructor, no flush
+        assert!(reported >= CRASH_KILL_AT, "child ended early at {reported}");
+
+        let store = Arc::new(Store::open(dir.path())?);
+        let interrupted = store
+            .jobs()?
+            .into_iter()
+            .find(|j| j.state == JobState::Running)
+            .ok_or("no running job after the kill")?;
+        let recorded = interrupted.done_places.clone();
+        assert!(
+            recorded.len() >= PROGRESS_FLUSH_PLACES && recorded.len() < CRASH_PLACES as usize,
+            "{} recorded of {reported} reported",
+            recorded.len()
+        );
+        let started = interrupted.started_at_ms.ok_or("no start time")?;
+        let mut models_at_kill = Vec::new();
+        for &place in &recorded {
+            let model = store
+                .get_model(place)?
+                .ok_or("recorded place without model")?;
+            assert!(model.trained_at_ms >= started);
+            models_at_kill.push(model);
+        }
+
+        // (Not `wait_idle`: the dirty marks of the untrained places hold it for the 60 s debounce.)
+        let engine = engine_on(Arc::clone(&store), 60_000)?;
+        engine.start()?;
+        let deadline = Instant::now() + Duration::from_secs(120);
+        let resumed = loop {
+            let job = store.get_job(interrupted.id)?.ok_or("job lost")?;
+            if job.state.is_final() || Instant::now() > deadline {
+                break job;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        assert_eq!((resumed.state, resumed.resumed), (JobState::Succeeded, 1));
+        assert_eq!(resumed.done_places.len(), CRASH_PLACES as usize);
+        for model in &models_at_kill {
+            // Same record, same training time: not trained again.
+            assert_eq!(store.get_model(model.place)?.as_ref(), Some(model));
+        }
+        assert_eq!(store.models()?.len(), CRASH_PLACES as usize);
+        engine.shutdown();
+        Ok(())
+    }
+
+    #[test]
+    fn publishing_waits_four_builds_and_at_least_the_minimum() -> Result<(), EngineError> {
+        let engine = engine(60_000)?;
+        *lock(&engine.last_build) = Duration::from_millis(100);
+        assert_eq!(engine.publish_interval(), PUBLISH_EVERY);
+        *lock(&engine.last_build) = Duration::from_secs(2);
+        assert_eq!(engine.publish_interval(), Duration::from_secs(8));
+        // Every rebuild records its own duration.
+        *lock(&engine.last_build) = Duration::from_secs(3600);
+        engine.rebuild_index()?;
+        assert!(engine.last_build_time() < Duration::from_secs(3600));
         Ok(())
     }
 

@@ -97,21 +97,30 @@ pub fn reselect(model: &ModelRecord, gamma: f64) -> Result<Vec<usize>, TrainErro
 }
 
 /// Trains `place` and stores its model; `pool` bounds the CPU the solve may use.
+///
+/// With `job` set, the place is also recorded as finished in that job's progress, in the same transaction
+/// as its model, and nothing is flushed: the caller flushes (many places at once). Without, the model is
+/// durable on return. A failed place (an `Err` other than a store error) is recorded by neither.
 pub fn train_place(
     store: &Store,
     place: u64,
     params: &TrainParams,
     pool: &rayon::ThreadPool,
+    job: Option<u64>,
 ) -> Result<Trained, TrainError> {
     // Read the generation before the scenes: an upload after this point keeps the place dirty.
     let generation = store.dirty_generation(place)?;
     if store.get_place(place)?.is_none() {
+        record_nothing(store, job, place)?;
         return Ok(Trained::Nothing);
     }
     let scenes = store.scenes_of(place)?;
     let features = scene_features(store, &scenes, params)?;
     if features.is_empty() {
-        store.remove_model(place, generation)?;
+        match job {
+            Some(job) => store.remove_model_in_job(job, place, generation)?,
+            None => store.remove_model(place, generation)?,
+        }
         return Ok(Trained::Nothing);
     }
     let started = std::time::Instant::now();
@@ -145,11 +154,26 @@ pub fn train_place(
         trained_at_ms: crate::store::now_ms(),
         train_ms,
     };
-    match store.put_model(&model, generation) {
+    let stored = match job {
+        Some(job) => store.put_model_in_job(job, &model, generation),
+        None => store.put_model(&model, generation),
+    };
+    match stored {
         Ok(()) => Ok(Trained::Model(Box::new(model), templates)),
         // Deleted while training: nothing to publish.
-        Err(StoreError::NotFound { .. }) => Ok(Trained::Nothing),
+        Err(StoreError::NotFound { .. }) => {
+            record_nothing(store, job, place)?;
+            Ok(Trained::Nothing)
+        }
         Err(e) => Err(e.into()),
+    }
+}
+
+/// Records a place of `job` that had nothing to train (it no longer exists).
+fn record_nothing(store: &Store, job: Option<u64>, place: u64) -> Result<(), StoreError> {
+    match job {
+        Some(job) => store.record_job_place(job, place, None),
+        None => Ok(()),
     }
 }
 

@@ -7,7 +7,7 @@
 use super::{be_u64, StoreError};
 
 /// The newest schema version this binary understands.
-pub const LATEST_VERSION: u32 = 2;
+pub const LATEST_VERSION: u32 = 3;
 
 /// Key of the schema version in the `meta` tree.
 pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
@@ -30,6 +30,11 @@ pub const MIGRATIONS: &[Migration] = &[
         version: 2,
         name: "0002_dirty_tree",
         apply: dirty_tree,
+    },
+    Migration {
+        version: 3,
+        name: "0003_job_progress",
+        apply: job_progress_tree,
     },
 ];
 
@@ -111,5 +116,13 @@ fn dirty_tree(db: &sled::Db) -> Result<(), StoreError> {
             dirty.insert(&key, &be_u64(generation))?;
         }
     }
+    Ok(())
+}
+
+/// 0003: the `job_progress` tree (one row per finished place of a job, so recording progress costs O(1)
+/// instead of rewriting the job record). Existing `done_places` lists in job records stay valid: readers
+/// take the union of both, so there is nothing to convert.
+fn job_progress_tree(db: &sled::Db) -> Result<(), StoreError> {
+    db.open_tree("job_progress")?;
     Ok(())
 }

@@ -14,6 +14,7 @@
 //! | `models`      | place (8)                             | JSON [`ModelRecord`]                          |
 //! | `dirty`       | place (8)                             | dirty generation (8, u64 BE)                  |
 //! | `jobs`        | job (8)                               | JSON [`JobRecord`]                            |
+//! | `job_progress`| job (8) ++ place (8)                  | empty (finished) or UTF-8 error (failed)      |
 //! | `keys`        | sha256 of the API key (32)            | JSON [`KeyRecord`]                            |
 //! | `meta`        | `schema_version`                      | u32 BE                                        |
 //! | `meta`        | `runtime_settings`                    | JSON (gamma, lambda, threshold, margin)       |
@@ -22,14 +23,27 @@
 //! generation is still the one it read (compare-and-swap), so a scene uploaded during training is not lost.
 //! Blobs are shared by content and are not removed when a place is deleted (no reference counts yet).
 //!
-//! Every write method returns only after `Db::flush`, so a caller may acknowledge it as durable.
-//! Writes touching several trees run in one sled transaction.
+//! A running job records each finished place as one `job_progress` row, written in the same transaction as
+//! the place's model, instead of rewriting its whole record (which holds every place id). When the job ends
+//! the rows are folded into the record's `done_places` / `failures` and removed; until then [`Store::get_job`]
+//! and the job listings return the union of record and rows.
+//!
+//! Every write method returns only after `Db::flush`, so a caller may acknowledge it as durable, except the
+//! `*_in_job` methods of the training worker, which leave the flush to the caller so that it can flush many
+//! places at once; sled recovers a prefix of its log with transactions whole, so after a crash a progress
+//! row exists only together with the model written with it. Writes touching several trees run in one sled
+//! transaction.
+//!
+//! API keys are also held in memory (read by every request); the copy is reloaded by [`Store::create_key`]
+//! and [`Store::revoke_key`] before they return. No other process can change the keys meanwhile: sled locks
+//! the database directory for one process, so `placerec keys create` fails while a server has it open.
 
 pub mod migrate;
 pub mod records;
 
+use std::collections::HashSet;
 use std::path::Path;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex, RwLock};
 
 use sha2::{Digest, Sha256};
 use sled::transaction::{ConflictableTransactionError, TransactionError, Transactional};
@@ -163,11 +177,18 @@ pub struct Store {
     models: sled::Tree,
     dirty: sled::Tree,
     jobs: sled::Tree,
+    job_progress: sled::Tree,
     keys: sled::Tree,
     meta: sled::Tree,
-    /// Serialises writes that first scan a prefix and then delete it (sled transactions cannot scan).
+    /// Every key record by hash, as last read from the `keys` tree (see [`Store::cached_keys`]).
+    key_cache: RwLock<Arc<KeyList>>,
+    /// Serialises writes that first scan a prefix and then delete it (sled transactions cannot scan), and
+    /// key writes with the reload of [`Store::key_cache`] (so an older reload never replaces a newer one).
     structure_lock: Mutex<()>,
 }
+
+/// Key records with the sha256 of their key.
+pub type KeyList = Vec<([u8; 32], KeyRecord)>;
 
 impl Store {
     /// Opens (creating if needed) the database in `dir` and migrates it to the latest schema.
@@ -193,10 +214,16 @@ impl Store {
             models: db.open_tree("models")?,
             dirty: db.open_tree("dirty")?,
             jobs: db.open_tree("jobs")?,
+            job_progress: db.open_tree("job_progress")?,
             keys: db.open_tree("keys")?,
             meta: db.open_tree("meta")?,
+            key_cache: RwLock::new(Arc::new(Vec::new())),
             structure_lock: Mutex::new(()),
             db,
+        })
+        .and_then(|store| {
+            store.reload_key_cache()?;
+            Ok(store)
         })
     }
 
@@ -535,10 +562,31 @@ impl Store {
         model: &ModelRecord,
         generation: Option<u64>,
     ) -> Result<(), StoreError> {
+        self.write_model(model, generation, None)?;
+        self.flush()
+    }
+
+    /// [`Store::put_model`] for a place of job `job`, recording the place as finished in the same
+    /// transaction. Not flushed: durable after the next [`Store::flush`] (or any flushing write).
+    pub fn put_model_in_job(
+        &self,
+        job: u64,
+        model: &ModelRecord,
+        generation: Option<u64>,
+    ) -> Result<(), StoreError> {
+        self.write_model(model, generation, Some(job))
+    }
+
+    fn write_model(
+        &self,
+        model: &ModelRecord,
+        generation: Option<u64>,
+        job: Option<u64>,
+    ) -> Result<(), StoreError> {
         let value = to_json(model)?;
         let key = be_u64(model.place);
-        let result =
-            (&self.places, &self.models, &self.dirty).transaction(|(places, models, dirty)| {
+        let result = (&self.places, &self.models, &self.dirty, &self.job_progress).transaction(
+            |(places, models, dirty, progress)| {
                 if places.get(key)?.is_none() {
                     return Err(abort(StoreError::NotFound {
                         what: "place",
@@ -552,24 +600,57 @@ impl Store {
                         dirty.remove(&key)?;
                     }
                 }
+                if let Some(job) = job {
+                    progress.insert(&pair_key(job, model.place), &[] as &[u8])?;
+                }
                 Ok(())
-            });
-        tx_result(result)?;
-        self.flush()?;
-        Ok(())
+            },
+        );
+        tx_result(result)
     }
 
     /// Removes a place's model (e.g. when it has no scenes left) and its dirty mark if unchanged.
     pub fn remove_model(&self, place: u64, generation: Option<u64>) -> Result<(), StoreError> {
+        self.erase_model(place, generation, None)?;
+        self.flush()
+    }
+
+    /// [`Store::remove_model`] for a place of job `job`, recording the place as finished in the same
+    /// transaction. Not flushed.
+    pub fn remove_model_in_job(
+        &self,
+        job: u64,
+        place: u64,
+        generation: Option<u64>,
+    ) -> Result<(), StoreError> {
+        self.erase_model(place, generation, Some(job))
+    }
+
+    fn erase_model(
+        &self,
+        place: u64,
+        generation: Option<u64>,
+        job: Option<u64>,
+    ) -> Result<(), StoreError> {
         let key = be_u64(place);
-        self.models.remove(key)?;
-        if let Some(generation) = generation {
-            let _ =
-                self.dirty
-                    .compare_and_swap(key, Some(&be_u64(generation)[..]), None::<&[u8]>)?;
-        }
-        self.flush()?;
-        Ok(())
+        let result = (&self.models, &self.dirty, &self.job_progress).transaction(
+            |(models, dirty, progress)| {
+                models.remove(&key)?;
+                if let Some(generation) = generation {
+                    if dirty
+                        .get(key)?
+                        .is_some_and(|g| g.as_ref() == be_u64(generation))
+                    {
+                        dirty.remove(&key)?;
+                    }
+                }
+                if let Some(job) = job {
+                    progress.insert(&pair_key(job, place), &[] as &[u8])?;
+                }
+                Ok(())
+            },
+        );
+        tx_result(result)
     }
 
     /// A place's model.
@@ -607,19 +688,94 @@ impl Store {
         self.next_id()
     }
 
-    /// Inserts or replaces a job record (durably).
+    /// Inserts or replaces a job record (durably). Progress rows of the job stay (readers merge them), so a
+    /// record written from an older copy loses no finished place.
     pub fn put_job(&self, job: &JobRecord) -> Result<(), StoreError> {
         self.jobs.insert(be_u64(job.id), to_json(job)?)?;
         self.flush()?;
         Ok(())
     }
 
-    /// A job by id.
+    /// Records a place of job `job` as finished without a model write: `failure` is the error of a place
+    /// that failed to train (`None`: nothing to train, e.g. deleted meanwhile). Not flushed.
+    pub fn record_job_place(
+        &self,
+        job: u64,
+        place: u64,
+        failure: Option<&str>,
+    ) -> Result<(), StoreError> {
+        self.job_progress
+            .insert(pair_key(job, place), failure.unwrap_or("").as_bytes())?;
+        Ok(())
+    }
+
+    /// The progress rows of a job: each finished place with its failure (if it failed), by place id.
+    pub fn job_progress(&self, job: u64) -> Result<Vec<(u64, Option<String>)>, StoreError> {
+        self.job_progress
+            .scan_prefix(be_u64(job))
+            .map(|entry| {
+                let (key, value) = entry?;
+                let place = decode_u64(key.get(8..).unwrap_or_default())?;
+                let failure = if value.is_empty() {
+                    None
+                } else {
+                    Some(String::from_utf8_lossy(&value).into_owned())
+                };
+                Ok((place, failure))
+            })
+            .collect()
+    }
+
+    /// `job` with its progress rows added to `done_places` and `failures` (each place once).
+    fn with_progress(&self, mut job: JobRecord) -> Result<JobRecord, StoreError> {
+        let rows = self.job_progress(job.id)?;
+        if rows.is_empty() {
+            return Ok(job);
+        }
+        let mut done: HashSet<u64> = job.done_places.iter().copied().collect();
+        let mut failed: HashSet<u64> = job.failures.iter().map(|f| f.place).collect();
+        for (place, failure) in rows {
+            if done.insert(place) {
+                job.done_places.push(place);
+            }
+            if let Some(error) = failure {
+                if failed.insert(place) {
+                    job.failures.push(PlaceFailure { place, error });
+                }
+            }
+        }
+        Ok(job)
+    }
+
+    /// Writes `job` with every progress row folded into it and removes the rows, then flushes. Returns the
+    /// record as written. A crash in between leaves record and rows, which readers merge to the same job.
+    pub fn compact_job(&self, job: &JobRecord) -> Result<JobRecord, StoreError> {
+        let merged = self.with_progress(job.clone())?;
+        self.jobs.insert(be_u64(merged.id), to_json(&merged)?)?;
+        let mut batch = sled::Batch::default();
+        for key in self.job_progress.scan_prefix(be_u64(job.id)).keys() {
+            batch.remove(key?);
+        }
+        self.job_progress.apply_batch(batch)?;
+        self.flush()?;
+        Ok(merged)
+    }
+
+    /// A job by id, its progress rows merged in.
     pub fn get_job(&self, id: u64) -> Result<Option<JobRecord>, StoreError> {
         self.jobs
             .get(be_u64(id))?
-            .map(|v| from_json(&v))
+            .map(|v| from_json(&v).and_then(|job| self.with_progress(job)))
             .transpose()
+    }
+
+    /// Id and state of every job, oldest first (cheaper than [`Store::jobs`]: progress is not merged).
+    pub fn job_states(&self) -> Result<Vec<(u64, JobState)>, StoreError> {
+        self.jobs
+            .iter()
+            .values()
+            .map(|v| from_json::<JobRecord>(&v?).map(|job| (job.id, job.state)))
+            .collect()
     }
 
     /// Jobs newest first, up to `limit`, with ids below `before` (the previous page's cursor).
@@ -637,15 +793,19 @@ impl Store {
                 more = true;
                 break;
             }
-            out.push(from_json::<JobRecord>(&value)?);
+            out.push(self.with_progress(from_json::<JobRecord>(&value)?)?);
         }
         let next = if more { out.last().map(|j| j.id) } else { None };
         Ok((out, next))
     }
 
-    /// Every job, oldest first.
+    /// Every job, oldest first, progress rows merged in.
     pub fn jobs(&self) -> Result<Vec<JobRecord>, StoreError> {
-        self.jobs.iter().values().map(|v| from_json(&v?)).collect()
+        self.jobs
+            .iter()
+            .values()
+            .map(|v| from_json(&v?).and_then(|job| self.with_progress(job)))
+            .collect()
     }
 
     // ---- API keys -----------------------------------------------------------------------------
@@ -663,10 +823,32 @@ impl Store {
             created_at_ms: now_ms(),
             revoked: false,
         };
+        let _guard = self.lock()?;
         self.keys
             .insert(sha256(key.as_bytes()), to_json(&record)?)?;
         self.flush()?;
+        self.reload_key_cache()?;
         Ok((key, record))
+    }
+
+    /// Every key record with its hash, from memory (no storage access): what request authentication
+    /// compares against. Up to date with every [`Store::create_key`] and [`Store::revoke_key`] returned.
+    pub fn cached_keys(&self) -> Arc<KeyList> {
+        match self.key_cache.read() {
+            Ok(guard) => Arc::clone(&guard),
+            // The guarded value is a whole Arc either way; a panicking writer cannot leave half of one.
+            Err(poisoned) => Arc::clone(&poisoned.into_inner()),
+        }
+    }
+
+    /// Re-reads the `keys` tree into the in-memory copy (callers hold the structure lock, or run at open).
+    fn reload_key_cache(&self) -> Result<(), StoreError> {
+        let keys = Arc::new(self.keys()?);
+        match self.key_cache.write() {
+            Ok(mut guard) => *guard = keys,
+            Err(poisoned) => *poisoned.into_inner() = keys,
+        }
+        Ok(())
     }
 
     /// The record stored under a key hash.
@@ -697,6 +879,7 @@ impl Store {
                 record.revoked = true;
                 self.keys.insert(hash, to_json(&record)?)?;
                 self.flush()?;
+                self.reload_key_cache()?;
                 return Ok(true);
             }
         }
@@ -846,6 +1029,188 @@ mod tests {
                 .key_by_hash(&sha256(key.as_bytes()))?
                 .map(|r| r.revoked),
             Some(true)
+        );
+        Ok(())
+    }
+
+    fn model_of(place: u64, scene: u64) -> ModelRecord {
+        ModelRecord {
+            place,
+            scene_ids: vec![scene],
+            w: vec![vec![1.0]],
+            rho: vec![1.0],
+            kept: vec![0],
+            lambda: 1.0,
+            gamma: 0.9,
+            gram_row_sums: vec![1.0],
+            objective: vec![],
+            iterations: 1,
+            converged: true,
+            trained_at_ms: 0,
+            train_ms: 0,
+        }
+    }
+
+    fn job_of(id: u64, places: &[u64], done: &[u64]) -> JobRecord {
+        JobRecord {
+            id,
+            kind: JobKind::Retrain,
+            state: JobState::Running,
+            places: places.to_vec(),
+            done_places: done.to_vec(),
+            failures: Vec::new(),
+            lambda: None,
+            created_at_ms: 0,
+            started_at_ms: None,
+            finished_at_ms: None,
+            error: None,
+            cancel_requested: false,
+            resumed: 0,
+        }
+    }
+
+    fn sorted(mut ids: Vec<u64>) -> Vec<u64> {
+        ids.sort_unstable();
+        ids
+    }
+
+    #[test]
+    fn job_progress_rows_merge_into_the_record_and_compact() -> Result<(), StoreError> {
+        let store = Store::temporary()?;
+        let places: Vec<u64> = (0..4)
+            .map(|i| store.create_place(&format!("p{i}"), &[]).map(|p| p.id))
+            .collect::<Result<_, _>>()?;
+        let scene = store.add_scene(scene(places[3], "a", 1))?;
+        let generation = store.dirty_generation(places[3])?;
+        let job = store.new_job_id()?;
+        store.put_job(&job_of(job, &places, &places[..1]))?;
+        store.record_job_place(job, places[1], None)?;
+        store.record_job_place(job, places[2], Some("boom"))?;
+        store.put_model_in_job(job, &model_of(places[3], scene.id), generation)?;
+        // The model write of a job clears the dirty mark like `put_model`.
+        assert_eq!(store.dirty_generation(places[3])?, None);
+        // A second row for a place already in the record does not count it twice.
+        store.record_job_place(job, places[0], None)?;
+
+        let merged = store
+            .get_job(job)?
+            .ok_or(StoreError::Invalid("job lost".into()))?;
+        assert_eq!(sorted(merged.done_places.clone()), places);
+        assert_eq!(
+            merged.failures,
+            vec![PlaceFailure {
+                place: places[2],
+                error: "boom".into()
+            }]
+        );
+        assert_eq!(store.jobs()?, vec![merged.clone()]);
+        assert_eq!(store.list_jobs(None, 10)?.0, vec![merged.clone()]);
+        assert_eq!(store.job_states()?, vec![(job, JobState::Running)]);
+
+        // A record written from an older copy (e.g. a cancel) keeps the rows' progress.
+        store.put_job(&job_of(job, &places, &[]))?;
+        let rewritten = store.get_job(job)?.map(|j| sorted(j.done_places));
+        assert_eq!(rewritten, Some(places.clone()));
+
+        let mut finished = merged.clone();
+        finished.state = JobState::Failed;
+        let compacted = store.compact_job(&finished)?;
+        assert!(store.job_progress(job)?.is_empty());
+        assert_eq!(sorted(compacted.done_places.clone()), places);
+        assert_eq!(compacted.failures.len(), 1);
+        assert_eq!(store.get_job(job)?, Some(compacted));
+        Ok(())
+    }
+
+    #[test]
+    fn model_of_a_deleted_place_writes_no_progress_row() -> Result<(), StoreError> {
+        let store = Store::temporary()?;
+        let place = store.create_place("gone", &[])?.id;
+        let scene = store.add_scene(scene(place, "a", 1))?;
+        assert!(store.delete_place(place)?);
+        let job = store.new_job_id()?;
+        let written = store.put_model_in_job(job, &model_of(place, scene.id), None);
+        assert!(matches!(written, Err(StoreError::NotFound { .. })));
+        // The transaction aborted as a whole: neither the model nor the progress row exists.
+        assert!(store.job_progress(job)?.is_empty());
+        assert!(store.get_model(place)?.is_none());
+        Ok(())
+    }
+
+    #[test]
+    fn progress_rows_survive_reopening_after_a_flush() -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let (job, place) = {
+            let store = Store::open(dir.path())?;
+            let place = store.create_place("p", &[])?.id;
+            let scene = store.add_scene(scene(place, "a", 1))?;
+            let job = store.new_job_id()?;
+            store.put_job(&job_of(job, &[place], &[]))?;
+            store.put_model_in_job(job, &model_of(place, scene.id), None)?;
+            store.flush()?;
+            (job, place)
+        };
+        let store = Store::open(dir.path())?;
+        assert_eq!(
+            store.get_job(job)?.map(|j| j.done_places),
+            Some(vec![place])
+        );
+        assert!(store.get_model(place)?.is_some());
+        Ok(())
+    }
+
+    #[test]
+    fn key_cache_follows_create_and_revoke_at_once() -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let (key, hash) = {
+            let store = Store::open(dir.path())?;
+            assert!(store.cached_keys().is_empty());
+            let (key, record) = store.create_key(Role::Query, "q")?;
+            let hash = sha256(key.as_bytes());
+            let cached = store.cached_keys();
+            assert_eq!(cached.len(), 1);
+            assert_eq!(cached[0], (hash, record.clone()));
+            assert!(store.revoke_key(record.id)?);
+            // The snapshot taken before the revoke is unchanged; a new one sees it.
+            assert!(!cached[0].1.revoked);
+            assert!(store.cached_keys()[0].1.revoked);
+            store.create_key(Role::Admin, "a")?;
+            (key, hash)
+        };
+        // Reopening loads the stored keys into the cache.
+        let store = Store::open(dir.path())?;
+        let cached = store.cached_keys();
+        assert_eq!(cached.len(), 2);
+        let revoked = cached
+            .iter()
+            .find(|(h, _)| *h == hash)
+            .map(|(_, r)| r.revoked);
+        assert_eq!(revoked, Some(true));
+        assert!(cached.iter().all(|(h, _)| h != key.as_bytes()));
+        Ok(())
+    }
+
+    #[test]
+    fn version_two_database_migrates_to_three_keeping_job_progress() -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        {
+            let db = sled::Config::new().path(dir.path()).open()?;
+            assert_eq!(migrate::migrate_to(&db, 2)?, vec![1, 2]);
+            assert!(!db
+                .tree_names()
+                .iter()
+                .any(|n| n.as_ref() == b"job_progress"));
+            // A job interrupted under version 2: its progress lives in the record only.
+            db.open_tree("jobs")?
+                .insert(be_u64(5), to_json(&job_of(5, &[1, 2, 3], &[1, 2]))?)?;
+            db.flush()?;
+        }
+        let store = Store::open(dir.path())?;
+        assert_eq!(store.schema_version()?, 3);
+        store.record_job_place(5, 3, None)?;
+        assert_eq!(
+            store.get_job(5)?.map(|j| sorted(j.done_places)),
+            Some(vec![1, 2, 3])
         );
         Ok(())
     }

@@ -169,9 +169,12 @@ pub struct JobRecord {
     pub state: JobState,
     /// Places to train, in order.
     pub places: Vec<u64>,
-    /// Places finished (trained or failed); a resumed job skips them.
+    /// Places finished (trained or failed); a resumed job skips them. While a job runs, its progress is
+    /// kept in the `job_progress` tree instead and folded in here when it ends; the store's job readers
+    /// return both merged.
     #[serde(default)]
     pub done_places: Vec<u64>,
+    /// Places that failed to train (merged from the `job_progress` tree like `done_places`).
     #[serde(default)]
     pub failures: Vec<PlaceFailure>,
     /// Lambda override for this job (none: the runtime setting).
