@@ -98,6 +98,17 @@ struct Args {
     /// Write the results as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// A setting of the in-process server, as `placerec serve --set` takes it (`path=value`,
+    /// e.g. `index.compact_shortlist=20`); repeatable. Applied after the flags above.
+    #[arg(long = "set", value_name = "PATH=VALUE", value_parser = parse_setting)]
+    settings: Vec<(String, String)>,
+}
+
+fn parse_setting(text: &str) -> Result<(String, String), String> {
+    let (path, value) = text
+        .split_once('=')
+        .ok_or_else(|| format!("expected PATH=VALUE, got {text:?}"))?;
+    Ok((path.trim().to_string(), value.trim().to_string()))
 }
 
 fn parse_size(text: &str) -> Result<(u32, u32), String> {
@@ -400,18 +411,27 @@ async fn run(args: Args) -> anyhow::Result<()> {
 
 async fn start_in_process(args: &Args) -> anyhow::Result<Service> {
     let dir = tempfile::tempdir().context("temporary data dir")?;
-    let mut settings = Settings {
-        listen: SocketAddr::from(([127, 0, 0, 1], 0)),
-        data_dir: dir.path().to_path_buf(),
-        keep_raw_frames: false,
-        frames_per_scene: args.frames_per_scene,
-        ..Settings::default()
-    };
-    settings.limits.frames_per_upload = args.frames_per_scene;
-    settings.limits.frames_per_query = args.frames_per_scene;
-    settings.limits.query_concurrency = args.server_query_concurrency;
-    settings.jobs.train_threads = args.train_threads;
-    settings.validate()?;
+    let f = args.frames_per_scene.to_string();
+    let mut overrides: Vec<(String, String)> = vec![
+        // `listen` and `data_dir` are taken as plain strings by the override parser.
+        ("listen".into(), "127.0.0.1:0".into()),
+        ("data_dir".into(), dir.path().display().to_string()),
+        ("keep_raw_frames".into(), "false".into()),
+        ("frames_per_scene".into(), f.clone()),
+        ("limits.frames_per_upload".into(), f.clone()),
+        ("limits.frames_per_query".into(), f),
+        (
+            "limits.query_concurrency".into(),
+            args.server_query_concurrency.to_string(),
+        ),
+        ("jobs.train_threads".into(), args.train_threads.to_string()),
+    ];
+    overrides.extend(args.settings.iter().cloned());
+    // No environment: a stray PLACEREC_* variable must not change what a run measures.
+    let settings = Settings::load(None, std::iter::empty(), &overrides)?;
+    if settings.listen.ip() != std::net::IpAddr::from([127, 0, 0, 1]) {
+        anyhow::bail!("the in-process server must listen on 127.0.0.1");
+    }
     let opened = settings.clone();
     let engine = tokio::task::spawn_blocking(move || open_engine(&opened)).await??;
     let store = engine.store();
