@@ -433,42 +433,24 @@ impl CompactIndex {
         }
     }
 
-    /// Estimated inner product of query segment `j` with stored segment `s`.
+    /// Approximate score of template row `row`: the best alignment of the query's segments,
+    /// where `raw(j, s)` estimates the centered inner product of query segment `j` with stored
+    /// segment `s` (generic, so each storage kind gets its own inlined loop).
     #[inline]
-    fn estimate(&self, q: &CompactQuery, j: usize, s: usize) -> f32 {
-        let cdim = self.cdim;
-        let raw = match (&self.rows, &q.codes) {
-            (
-                CompactRows::I8 { codes, scales },
-                QueryCodes::I8 {
-                    codes: qc,
-                    scales: qs,
-                },
-            ) => {
-                let d = dot_i8_symmetric(
-                    &codes[s * cdim..(s + 1) * cdim],
-                    &qc[j * cdim..(j + 1) * cdim],
-                );
-                d as f32 * scales[s] * qs[j]
-            }
-            (CompactRows::F32(rows), QueryCodes::F32(qv)) => dot(
-                &rows[s * cdim..(s + 1) * cdim],
-                &qv[j * cdim..(j + 1) * cdim],
-            ),
-            // Rows and query are compressed by the same config, so the kinds always match.
-            _ => 0.0,
-        };
-        raw + self.segment_offsets[s] + q.constants[j]
-    }
-
-    /// Approximate score of template row `row`: the best alignment of the query's segments.
-    fn estimate_row(&self, q: &CompactQuery, row: usize) -> f32 {
+    fn estimate_row<R: Fn(usize, usize) -> f32>(
+        &self,
+        q: &CompactQuery,
+        row: usize,
+        raw: R,
+    ) -> f32 {
         let first = row * self.segments_per_row;
         let mut best = f32::NEG_INFINITY;
         for offset in 0..=self.segments_per_row - q.segments {
-            let total: f32 = (0..q.segments)
-                .map(|j| self.estimate(q, j, first + offset + j))
-                .sum();
+            let mut total = 0.0f32;
+            for j in 0..q.segments {
+                let s = first + offset + j;
+                total += raw(j, s) + self.segment_offsets[s] + q.constants[j];
+            }
             best = best.max(total * q.weight);
         }
         best
@@ -514,8 +496,36 @@ impl CompactIndex {
             return Vec::new();
         }
         let bytes_per_row = self.bytes() / index.len().max(1);
-        let bests: Vec<PlaceBest> =
-            index.best_per_place(mode, bytes_per_row, |r| self.estimate_row(q, r));
+        let cdim = self.cdim;
+        let bests: Vec<PlaceBest> = match (&self.rows, &q.codes) {
+            (
+                CompactRows::I8 { codes, scales },
+                QueryCodes::I8 {
+                    codes: qc,
+                    scales: qs,
+                },
+            ) => index.best_per_place(mode, bytes_per_row, |r| {
+                self.estimate_row(q, r, |j, s| {
+                    let d = dot_i8_symmetric(
+                        &codes[s * cdim..(s + 1) * cdim],
+                        &qc[j * cdim..(j + 1) * cdim],
+                    );
+                    d as f32 * scales[s] * qs[j]
+                })
+            }),
+            (CompactRows::F32(rows), QueryCodes::F32(qv)) => {
+                index.best_per_place(mode, bytes_per_row, |r| {
+                    self.estimate_row(q, r, |j, s| {
+                        dot(
+                            &rows[s * cdim..(s + 1) * cdim],
+                            &qv[j * cdim..(j + 1) * cdim],
+                        )
+                    })
+                })
+            }
+            // Rows and query are compressed by the same config, so the kinds always match.
+            _ => return Vec::new(),
+        };
         let n = self.cfg.shortlist.min(bests.len());
         let mut order: Vec<usize> = (0..bests.len()).collect();
         let by_score = |a: &usize, b: &usize| bests[*b].0.total_cmp(&bests[*a].0).then(a.cmp(b));
