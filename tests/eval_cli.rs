@@ -197,3 +197,149 @@ fn synth_rejects_unknown_conditions() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown condition \"spring\""));
 }
+
+fn method_named<'a>(rows: &'a [serde_json::Value], name: &str) -> &'a serde_json::Value {
+    rows.iter()
+        .find(|r| r["name"] == name)
+        .unwrap_or_else(|| panic!("no row {name}"))
+}
+
+#[test]
+fn eval_two_stage_rows_match_exact_when_every_place_is_shortlisted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let results = tmp.path().join("results");
+    synth(&data, "16", "summer,autumn,winter");
+    let out = placerec(&[
+        "eval",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--train",
+        "summer,winter",
+        "--query",
+        "autumn",
+        "--seq-len",
+        "2",
+        "--gamma",
+        "0.5",
+        "--seqslam-reference",
+        "none",
+        "--two-stage",
+        "32:int8,0:int8",
+        "--shortlist",
+        "2,50",
+        "--two-stage-single-frame",
+        "--out",
+        results.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "eval failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("Two-stage search") && stdout.contains("**exact** (f32)"));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("results.json")).unwrap())
+            .unwrap();
+    let places = json["dataset"]["places"].as_u64().unwrap();
+    assert_eq!(places, 15);
+    let methods = json["methods"].as_array().unwrap();
+    let two_stage = &json["two_stage"];
+    let rows = two_stage["rows"].as_array().unwrap();
+    let single_exact = two_stage["single_frame_exact"].as_array().unwrap();
+    // LORS gamma=0.5, single: summer, single: winter, all templates; x 2 configs x 2 shortlists
+    // x 2 query kinds.
+    assert_eq!(methods.len(), 4);
+    assert_eq!(single_exact.len(), 4);
+    assert_eq!(rows.len(), 4 * 2 * 2 * 2);
+
+    let mut full_shortlists = 0;
+    let mut truth_dropped = 0;
+    for row in rows {
+        let base = row["base"].as_str().unwrap();
+        let exact = match row["query"].as_str().unwrap() {
+            "sequence" => method_named(methods, base),
+            "single_frame" => method_named(single_exact, &format!("{base} [single frame, exact]")),
+            other => panic!("query kind {other}"),
+        };
+        let name = row["name"].as_str().unwrap();
+        assert!(name.contains("two-stage"), "{name}");
+        let stage_one = row["stage_one_bytes"].as_u64().unwrap();
+        let exact_bytes = row["exact_bytes"].as_u64().unwrap();
+        assert_eq!(exact_bytes, exact["bytes"].as_u64().unwrap(), "{name}");
+        assert!(
+            stage_one > 0 && stage_one < exact_bytes,
+            "{name}: stage one {stage_one} B vs exact {exact_bytes} B"
+        );
+        let metric = |v: &serde_json::Value, key: &str| v["metrics"][key].as_f64().unwrap();
+        let delta = row["delta_recall_at_1"].as_f64().unwrap();
+        assert!(
+            (metric(row, "recall_at_1") - metric(exact, "recall_at_1") - delta).abs() < 1e-12,
+            "{name}: delta is two-stage minus exact"
+        );
+        if row["compact"]["shortlist"].as_u64().unwrap() >= places {
+            // Every place is re-ranked exactly, so the two-stage answer is the exact one.
+            full_shortlists += 1;
+            for key in ["recall_at_1", "recall_at_5", "pr_auc", "max_f1"] {
+                assert!(
+                    (metric(row, key) - metric(exact, key)).abs() < 1e-12,
+                    "{name}: {key} {} vs exact {}",
+                    metric(row, key),
+                    metric(exact, key)
+                );
+            }
+            assert_eq!(row["truth_shortlisted"].as_f64().unwrap(), 1.0, "{name}");
+        } else {
+            // A shortlist of 2 holds at most 2 places: recall@5 cannot exceed the shortlist's
+            // ceiling.
+            let ceiling = row["truth_shortlisted"].as_f64().unwrap();
+            assert!(metric(row, "recall_at_5") <= ceiling + 1e-12, "{name}");
+            truth_dropped += usize::from(ceiling < 1.0);
+        }
+    }
+    assert_eq!(full_shortlists, rows.len() / 2);
+    assert!(
+        truth_dropped > 0,
+        "a 2-place shortlist out of 15 never dropped the truth: stage one is not restricting anything"
+    );
+    let lors = method_named(methods, "LORS gamma=0.5");
+    assert!(
+        lors["metrics"]["recall_at_1"].as_f64().unwrap() > 0.3,
+        "the exact reference must beat chance for the comparison to mean anything"
+    );
+}
+
+#[test]
+fn eval_rejects_bad_two_stage_options() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data, "4", "summer,fog");
+    let base = [
+        "eval",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--train",
+        "summer",
+        "--query",
+        "fog",
+    ];
+    for (extra, message) in [
+        (&["--two-stage", "0:f32"][..], "exact rows again"),
+        (&["--two-stage", "512"][..], "DIM:KIND"),
+        (
+            &["--two-stage", "64:int8", "--shortlist", "1"][..],
+            "below 2",
+        ),
+        (
+            &["--two-stage", "64:int8", "--two-stage-single-frame"][..],
+            "--seq-len > 1",
+        ),
+    ] {
+        let args: Vec<&str> = base.iter().chain(extra).copied().collect();
+        let out = placerec(&args);
+        assert!(!out.status.success(), "{extra:?} was accepted");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains(message), "{extra:?}: {stderr}");
+    }
+}

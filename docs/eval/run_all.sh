@@ -48,3 +48,20 @@ for f in 1 5; do
     --seq-len $f --lambda 1 --gamma 0.5,1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
     --out $OUT/nordland-summer-to-winter-f$f-hog128x64 > /dev/null
 done
+
+# What the compact two-stage search (stage one over compact rows, exact re-ranking of a shortlist) costs in
+# recall: the same runs with two-stage rows for every template method. Small shortlists (5, 10) as well as the
+# service default (50) because these datasets have only 500 / 3576 places.
+TS="--two-stage 512:int8,256:int8,128:int8,0:int8 --shortlist 5,10,50"
+$B eval --dataset "$NORDLAND" --train summer --query winter \
+  --seq-len 1 --lambda 1 --gamma 0.5,1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
+  $TS --out $OUT/nordland-summer-to-winter-f1-hog128x64-two-stage > /dev/null
+$B eval --dataset "$NORDLAND" --train summer --query winter \
+  --seq-len 5 --lambda 1 --gamma 0.5,1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
+  $TS --two-stage-single-frame --out $OUT/nordland-summer-to-winter-f5-hog128x64-two-stage > /dev/null
+$B eval --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
+  --seq-len 1 --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
+  $TS --out $OUT/synth-query-fog-f1-two-stage > /dev/null
+$B eval --dataset "$SYNTH" --train summer,autumn,dusk,fog --query winter \
+  --seq-len 3 --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
+  $TS --two-stage-single-frame --out $OUT/synth-query-winter-f3-two-stage > /dev/null

@@ -11,7 +11,9 @@ use anyhow::{bail, Context};
 use crate::cli::synth::parse_size;
 use crate::eval::protocol::{run_eval, EvalOptions, SeqSlamOptions, SeqSlamReference};
 use crate::eval::report::{markdown, write_outputs};
+use crate::eval::two_stage::{StageOneSpec, TwoStageOptions};
 use crate::features::{DescriptorConfig, DescriptorKind};
+use crate::recognize::CompactConfig;
 
 /// Arguments of `placerec eval`.
 #[derive(Debug, clap::Args)]
@@ -66,6 +68,21 @@ pub struct EvalArgs {
     /// SeqSLAM local contrast enhancement window in reference frames (0 = off).
     #[arg(long, default_value_t = 10)]
     pub seqslam_window: usize,
+    /// Also answer every query with the compact two-stage search, for every template method:
+    /// comma-separated stage-one configs DIM:KIND, DIM = random-projection dimension per compact
+    /// row (0 = no projection), KIND = int8 or f32, e.g. "512:int8,256:int8,128:int8,0:int8".
+    /// Each config adds one row per --shortlist size with R@1, R@5, PR-AUC, their change against
+    /// the exact scan of the same templates, and the bytes stage one streams.
+    #[arg(long, value_delimiter = ',')]
+    pub two_stage: Vec<String>,
+    /// Two-stage shortlist sizes (comma-separated, each >= 2): places stage one passes to the
+    /// exact re-ranking [default: 50, the library's CompactConfig default].
+    #[arg(long, value_delimiter = ',', requires = "two_stage")]
+    pub shortlist: Vec<usize>,
+    /// With --two-stage and --seq-len > 1: also single-frame queries (the middle frame of each
+    /// query window against the f-frame templates, compact form per frame), exact and two-stage.
+    #[arg(long, requires = "two_stage")]
+    pub two_stage_single_frame: bool,
 }
 
 /// 64 pixels wide (HOG's Nordland default) with the frame's aspect ratio, height a multiple of 8.
@@ -126,6 +143,16 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         "none" => SeqSlamReference::None,
         name => SeqSlamReference::Condition(name.to_string()),
     };
+    let stage_one = args
+        .two_stage
+        .iter()
+        .map(|s| s.parse::<StageOneSpec>())
+        .collect::<Result<Vec<_>, _>>()?;
+    let shortlists = if args.shortlist.is_empty() {
+        vec![CompactConfig::default().shortlist]
+    } else {
+        args.shortlist.clone()
+    };
     let opts = EvalOptions {
         dataset: args.dataset.clone(),
         train: args.train.iter().map(|t| t.trim().to_string()).collect(),
@@ -143,6 +170,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             seq_len: args.seqslam_len.unwrap_or(args.seq_len),
             enhance_window: args.seqslam_window,
             velocities: vec![0.8, 0.9, 1.0, 1.1, 1.2],
+        },
+        two_stage: TwoStageOptions {
+            stage_one,
+            shortlists,
+            single_frame: args.two_stage_single_frame,
         },
     };
     let report = run_eval(&opts)?;

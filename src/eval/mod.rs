@@ -9,7 +9,9 @@ pub mod protocol;
 pub mod report;
 pub mod seqslam;
 pub mod synthetic;
+pub mod two_stage;
 
 pub use protocol::{
     run_eval, EvalError, EvalOptions, EvalReport, MethodResult, SeqSlamOptions, SeqSlamReference,
 };
+pub use two_stage::{QueryKind, StageOneSpec, TwoStageOptions, TwoStageReport, TwoStageResult};

@@ -4,7 +4,9 @@
 //! frames `[i * stride, i * stride + f)` and its query is the same window in the query condition.
 //! Per place, LORS over the scenes of the training conditions picks templates by gamma; the index
 //! holds the kept templates of all places; each query is scored against all places. Baselines: each
-//! training condition alone, all templates, and SeqSLAM against one training condition.
+//! training condition alone, all templates, and SeqSLAM against one training condition. With
+//! [`TwoStageOptions`], every template method is also answered through the compact two-stage search
+//! (see [`super::two_stage`]), next to its exact scan.
 //!
 //! Frame counts that differ between the used conditions are cut to the smallest one, with a
 //! warning in the report (Nordland-style datasets are aligned by index, so the common prefix is
@@ -21,6 +23,9 @@ use serde::{Deserialize, Serialize};
 use super::dataset::{ConditionFolder, DatasetError, FolderDataset};
 use super::metrics::{evaluate, LatencyStats, Metrics, QueryOutcome, Tolerance};
 use super::seqslam::{difference_column, enhance_column, sequence_costs};
+use super::two_stage::{
+    run_scored, two_stage_rows, Queries, TwoStageOptions, TwoStageReport, SINGLE_FRAME_SUFFIX,
+};
 use crate::features::{self, DecodeLimits, DescriptorConfig, FeatureError, Frame};
 use crate::recognize::{IndexBuilder, IndexError, TemplateIndex, TemplateMeta};
 use crate::solve::{solve_lors, LorsError, LorsParams};
@@ -89,6 +94,9 @@ pub struct EvalOptions {
     /// Resample every frame to this size before describing it.
     pub size: Option<(u32, u32)>,
     pub seqslam: SeqSlamOptions,
+    /// Two-stage rows (compact stage one + exact re-ranking) for every template method.
+    #[serde(default)]
+    pub two_stage: TwoStageOptions,
 }
 
 /// What the dataset looked like.
@@ -169,7 +177,11 @@ pub struct EvalReport {
     pub dataset: DatasetSummary,
     pub descriptor: DescriptorSummary,
     pub lors: LorsSummary,
+    /// Exact rows: every method scans all of its templates (or reference frames).
     pub methods: Vec<MethodResult>,
+    /// Two-stage rows of the template methods, when asked for (`--two-stage`).
+    #[serde(default)]
+    pub two_stage: Option<TwoStageReport>,
     pub notes: Vec<String>,
 }
 
@@ -221,6 +233,7 @@ fn validate(opts: &EvalOptions) -> Result<(), EvalError> {
             ));
         }
     }
+    opts.two_stage.validate(opts.seq_len)?;
     opts.descriptors.validate()?;
     Ok(())
 }
@@ -554,15 +567,41 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         learn_s: 0.0,
     });
 
+    let ts = &opts.two_stage;
+    let single_frame_tolerance = Tolerance {
+        frames: opts.tolerance + f / 2,
+        stride: opts.stride,
+    };
+    // The middle frame of each query window: the windows of the places within floor(f / 2)
+    // frames of the truth all hold it, hence the widened tolerance.
+    let single_frame_queries = (ts.enabled() && ts.single_frame).then(|| Queries::SingleFrame {
+        frames: (0..places)
+            .map(|p| data[s].frames[p * opts.stride + f / 2].as_slice())
+            .collect(),
+        frame_len,
+    });
+    let two_stage_passes = if ts.enabled() {
+        ts.rows_per_method() + usize::from(ts.single_frame) * (1 + ts.rows_per_method())
+    } else {
+        0
+    };
+    let mut two_stage = ts.enabled().then(|| TwoStageReport {
+        options: ts.clone(),
+        single_frame_tolerance: ts.single_frame.then_some(single_frame_tolerance.frames),
+        ..TwoStageReport::default()
+    });
     let mut methods = Vec::new();
-    let bar = progress(places * (plans.len() + seqslam_refs.len()), "query");
+    let bar = progress(
+        places * (plans.len() * (1 + two_stage_passes) + seqslam_refs.len()),
+        "query",
+    );
     for plan in plans {
         let started = Instant::now();
         let templates_kept = plan.templates.len();
         let index = build_index(dim, plan.templates.into_iter(), &scenes)?;
         let train_total_s = plan.learn_s + started.elapsed().as_secs_f64();
         let (outcomes, latency) = run_queries(&index, queries, &bar)?;
-        methods.push(MethodResult {
+        let exact = MethodResult {
             name: plan.name,
             family: plan.family.into(),
             gamma: plan.gamma,
@@ -576,7 +615,37 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             latency,
             latency_measures: score_note.into(),
             metrics: evaluate(&outcomes, tolerance),
-        });
+        };
+        if let Some(report) = two_stage.as_mut() {
+            let sequence = Queries::Sequence(queries);
+            report.rows.extend(two_stage_rows(
+                ts, &exact, &index, &sequence, tolerance, &bar,
+            )?);
+            if let Some(single) = &single_frame_queries {
+                let scored = run_scored(places, single_frame_tolerance, &bar, |i| {
+                    single.exact(&index, i)
+                })?;
+                let single_exact = MethodResult {
+                    name: format!("{}{SINGLE_FRAME_SUFFIX}", exact.name),
+                    latency: scored.latency,
+                    latency_measures: "score only: TemplateIndex::score_places_frames of the middle frame of the \
+                                       query window against the f-frame templates (best alignment), one query at a time"
+                        .into(),
+                    metrics: evaluate(&scored.outcomes, single_frame_tolerance),
+                    ..exact.clone()
+                };
+                report.rows.extend(two_stage_rows(
+                    ts,
+                    &single_exact,
+                    &index,
+                    single,
+                    single_frame_tolerance,
+                    &bar,
+                )?);
+                report.single_frame_exact.push(single_exact);
+            }
+        }
+        methods.push(exact);
     }
 
     // 5. SeqSLAM against one (or each) training condition.
@@ -688,6 +757,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         },
         lors,
         methods,
+        two_stage,
         notes,
     })
 }

@@ -6,6 +6,10 @@ use std::path::{Path, PathBuf};
 
 use super::plots::{write_gamma_plot, write_pr_plot};
 use super::protocol::{EvalError, EvalReport};
+use super::two_stage::{
+    QueryKind, TwoStageReport, TwoStageResult, SINGLE_FRAME_SUFFIX, TWO_STAGE_PR_POINTS,
+};
+use crate::recognize::CompactConfig;
 
 /// File names written into the output folder.
 pub const RESULTS_JSON: &str = "results.json";
@@ -155,7 +159,117 @@ pub fn markdown(report: &EvalReport) -> String {
         }
         let _ = writeln!(md);
     }
+    if let Some(ts) = &report.two_stage {
+        two_stage_markdown(&mut md, report, ts);
+    }
     md
+}
+
+fn signed(delta: f64) -> String {
+    // Rounded to the printed precision first, so that a tiny negative never prints as "-0.000".
+    let rounded = (delta * 1000.0).round() / 1000.0;
+    if rounded == 0.0 {
+        "0.000".into()
+    } else {
+        format!("{rounded:+.3}")
+    }
+}
+
+/// The two-stage table: per template method its exact row, then its two-stage rows.
+fn two_stage_markdown(md: &mut String, report: &EvalReport, ts: &TwoStageReport) {
+    let _ = writeln!(
+        md,
+        "\n## Two-stage search (compact stage one + exact re-ranking)\n\n\
+         Rows marked **exact** scan every template in f32 (`TemplateIndex::score_places*`, as in the table above); \
+         two-stage rows scan the compact rows (`stage one` = projection dim per compact row : storage, 0 = no \
+         projection; centered, seed {:#x}), shortlist `shortlist` places and re-rank those exactly \
+         (`TemplateIndex::score_places*_two_stage`). A place that is not shortlisted has no score and counts as never \
+         retrieved (R@5 counts shortlisted places only; the PR sweep uses the best shortlisted place's exact score; \
+         results.json keeps {} points of each two-stage PR curve). delta = two-stage - exact on the same templates and queries (negative = recall lost). `truth listed` = share \
+         of queries with a correct place among the shortlisted ones (the recall ceiling). Bytes: what one query \
+         streams (stage one: `compact_bytes()`; exact: `bytes()`; the two-stage re-ranking adds `shortlist` places' \
+         f32 rows). Latency: the whole score call, one query at a time.\n",
+        CompactConfig::default().seed,
+        TWO_STAGE_PR_POINTS
+    );
+    if let Some(t) = ts.single_frame_tolerance {
+        let _ = writeln!(
+            md,
+            "Single-frame rows: the query is the middle frame (index floor(f/2)) of each query window, scored against \
+             the f-frame templates on its best alignment (`score_places_frames`, compact form built per frame with \
+             `with_compact_frames`); a match is correct within +-{t} frames (the tolerance plus floor(f/2): every place \
+             whose window holds the frame).\n"
+        );
+    }
+    let _ = writeln!(
+        md,
+        "| method | query | stage one | shortlist | scanned bytes | R@1 | delta R@1 | R@5 | delta R@5 | PR-AUC | delta PR-AUC | truth listed | query us mean / p50 / p95 |"
+    );
+    let _ = writeln!(
+        md,
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    );
+    let exact_rows = report
+        .methods
+        .iter()
+        .map(|m| (m, QueryKind::Sequence))
+        .chain(
+            ts.single_frame_exact
+                .iter()
+                .map(|m| (m, QueryKind::SingleFrame)),
+        );
+    for (exact, kind) in exact_rows {
+        let base = match kind {
+            QueryKind::Sequence => exact.name.as_str(),
+            QueryKind::SingleFrame => exact
+                .name
+                .strip_suffix(SINGLE_FRAME_SUFFIX)
+                .unwrap_or(&exact.name),
+        };
+        let rows: Vec<&TwoStageResult> = ts
+            .rows
+            .iter()
+            .filter(|r| r.base == base && r.query == kind)
+            .collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let m = &exact.metrics;
+        let _ = writeln!(
+            md,
+            "| {base} | {} | **exact** (f32) | all {} | {} | {:.3} | | {:.3} | | {:.3} | | | {:.0} / {:.0} / {:.0} |",
+            kind.label(),
+            rows[0].places,
+            human_bytes(exact.bytes),
+            m.recall_at_1,
+            m.recall_at_5,
+            m.pr_auc,
+            exact.latency.mean_us,
+            exact.latency.p50_us,
+            exact.latency.p95_us
+        );
+        for r in rows {
+            let _ = writeln!(
+                md,
+                "| {base} | {} | {} | {} | {} ({:.1}% of exact) | {:.3} | {} | {:.3} | {} | {:.3} | {} | {:.3} | {:.0} / {:.0} / {:.0} |",
+                kind.label(),
+                r.stage_one.label(),
+                r.compact.shortlist,
+                human_bytes(r.stage_one_bytes),
+                100.0 * r.stage_one_bytes as f64 / r.exact_bytes.max(1) as f64,
+                r.metrics.recall_at_1,
+                signed(r.delta_recall_at_1),
+                r.metrics.recall_at_5,
+                signed(r.delta_recall_at_5),
+                r.metrics.pr_auc,
+                signed(r.delta_pr_auc),
+                r.truth_shortlisted,
+                r.latency.mean_us,
+                r.latency.p50_us,
+                r.latency.p95_us
+            );
+        }
+    }
 }
 
 fn write_file(path: &Path, contents: &str) -> Result<(), EvalError> {
