@@ -139,6 +139,13 @@ pub struct IndexSettings {
     /// Places re-ranked exactly after the compact scan (at least 2, so that the margin test has a
     /// runner-up; at least `matching.max_top_k` keeps every requested rank exact). Default 50.
     pub compact_shortlist: usize,
+    /// Coarse-to-fine: scan first only this many of the projected dimensions (a prefix, stored
+    /// apart) and score just the `compact_coarse_shortlist` best places on the full compact rows;
+    /// must be below `compact_projection_dim` and needs `compact_int8`. 0 (the default) turns it
+    /// off. Faster on large indexes, at a recall cost `placerec eval` does not measure yet.
+    pub compact_coarse_dim: usize,
+    /// Places the coarse scan passes on (at least `compact_shortlist`). Default 1000.
+    pub compact_coarse_shortlist: usize,
 }
 
 /// Logging.
@@ -231,6 +238,8 @@ impl Default for IndexSettings {
             compact_projection_dim: compact.projection_dim.unwrap_or(0),
             compact_int8: compact.int8,
             compact_shortlist: compact.shortlist,
+            compact_coarse_dim: compact.coarse_dim.unwrap_or(0),
+            compact_coarse_shortlist: compact.coarse_shortlist,
         }
     }
 }
@@ -245,6 +254,8 @@ impl IndexSettings {
                     .then_some(self.compact_projection_dim),
                 int8: self.compact_int8,
                 shortlist: self.compact_shortlist,
+                coarse_dim: (self.compact_coarse_dim > 0).then_some(self.compact_coarse_dim),
+                coarse_shortlist: self.compact_coarse_shortlist,
                 ..CompactConfig::default()
             },
         }
@@ -350,6 +361,19 @@ impl Settings {
             return invalid(format!(
                 "index.compact_projection_dim must be in 0..={frame_len} (the frame descriptor length)"
             ));
+        }
+        let coarse = self.index.compact_coarse_dim;
+        if coarse > 0 && (!self.index.compact_int8 || coarse >= self.index.compact_projection_dim) {
+            return invalid(format!(
+                "index.compact_coarse_dim = {coarse} needs index.compact_int8 = true and a value below \
+                 index.compact_projection_dim ({})",
+                self.index.compact_projection_dim
+            ));
+        }
+        if coarse > 0 && self.index.compact_coarse_shortlist < self.index.compact_shortlist {
+            return invalid(
+                "index.compact_coarse_shortlist must be at least index.compact_shortlist".into(),
+            );
         }
         if self.index.compact_projection_dim == 0 && !self.index.compact_int8 {
             return invalid(

@@ -70,7 +70,9 @@ pub struct EvalArgs {
     pub seqslam_window: usize,
     /// Also answer every query with the compact two-stage search, for every template method:
     /// comma-separated stage-one configs DIM:KIND, DIM = random-projection dimension per compact
-    /// row (0 = no projection), KIND = int8 or f32, e.g. "512:int8,256:int8,128:int8,0:int8".
+    /// row (0 = no projection), KIND = int8 or f32, e.g. "512:int8,256:int8,128:int8,0:int8";
+    /// an optional ":COARSE@PLACES" (e.g. "512:int8:128@1000") adds the coarse-to-fine prefix scan
+    /// of COARSE dimensions that passes PLACES places on (the service's index.compact_coarse_*).
     /// Each config adds one row per --shortlist size with R@1, R@5, PR-AUC, their change against
     /// the exact scan of the same templates, and the bytes stage one streams.
     #[arg(long, value_delimiter = ',')]

@@ -25,13 +25,20 @@ pub struct StageOneSpec {
     pub projection_dim: Option<usize>,
     /// int8 rows with a per-row scale instead of f32.
     pub int8: bool,
+    /// Coarse-to-fine ([`CompactConfig::coarse_dim`]): scan first a prefix of this many projected
+    /// dimensions and keep `coarse.1` places for the full compact scan.
+    #[serde(default)]
+    pub coarse: Option<(usize, usize)>,
 }
 
 impl StageOneSpec {
-    /// The CLI spelling, `DIM:KIND` (`0:int8` = no projection, int8).
+    /// The CLI spelling, `DIM:KIND[:COARSE@PLACES]` (`0:int8` = no projection, int8).
     pub fn label(&self) -> String {
+        let coarse = self
+            .coarse
+            .map_or(String::new(), |(dim, places)| format!(":{dim}@{places}"));
         format!(
-            "{}:{}",
+            "{}:{}{coarse}",
             self.projection_dim.unwrap_or(0),
             if self.int8 { "int8" } else { "f32" }
         )
@@ -44,6 +51,9 @@ impl StageOneSpec {
             projection_dim: self.projection_dim,
             int8: self.int8,
             shortlist,
+            coarse_dim: self.coarse.map(|c| c.0),
+            // The library needs the coarse stage to pass on at least the shortlist.
+            coarse_shortlist: self.coarse.map_or(0, |c| c.1).max(shortlist),
             ..CompactConfig::default()
         }
     }
@@ -59,7 +69,20 @@ impl FromStr for StageOneSpec {
                 "two-stage config {s:?}: {why} (expected DIM:KIND, e.g. 512:int8, 0:int8 or 256:f32)"
             ))
         };
-        let (dim, kind) = s.trim().split_once(':').ok_or_else(|| invalid("no ':'"))?;
+        let (dim, rest) = s.trim().split_once(':').ok_or_else(|| invalid("no ':'"))?;
+        let (kind, coarse) = match rest.split_once(':') {
+            Some((kind, coarse)) => {
+                let (c, places) = coarse
+                    .split_once('@')
+                    .ok_or_else(|| invalid("the coarse stage is COARSE@PLACES"))?;
+                let parse = |v: &str| v.trim().parse::<usize>().ok().filter(|&n| n > 0);
+                match (parse(c), parse(places)) {
+                    (Some(c), Some(places)) => (kind, Some((c, places))),
+                    _ => return Err(invalid("COARSE and PLACES must be positive integers")),
+                }
+            }
+            None => (rest, None),
+        };
         let dim: usize = dim
             .trim()
             .parse()
@@ -74,9 +97,17 @@ impl FromStr for StageOneSpec {
                 "no projection and f32 would be the exact rows again",
             ));
         }
+        if let Some((c, _)) = coarse {
+            if !int8 || dim == 0 || c >= dim {
+                return Err(invalid(
+                    "a coarse prefix needs int8 rows and a projection DIM above COARSE",
+                ));
+            }
+        }
         Ok(StageOneSpec {
             projection_dim: (dim > 0).then_some(dim),
             int8,
+            coarse,
         })
     }
 }
@@ -419,10 +450,26 @@ mod tests {
             s,
             StageOneSpec {
                 projection_dim: Some(512),
-                int8: true
+                int8: true,
+                coarse: None
             }
         );
         assert_eq!(s.label(), "512:int8");
+        let coarse: StageOneSpec = "512:int8:128@300".parse().unwrap();
+        assert_eq!(coarse.coarse, Some((128, 300)));
+        assert_eq!(coarse.label(), "512:int8:128@300");
+        let cfg = coarse.config(50);
+        assert_eq!((cfg.coarse_dim, cfg.coarse_shortlist), (Some(128), 300));
+        assert_eq!(coarse.config(500).coarse_shortlist, 500);
+        for bad in [
+            "512:int8:128",
+            "512:int8:512@10",
+            "512:f32:128@10",
+            "0:int8:8@10",
+            "512:int8:0@5",
+        ] {
+            assert!(bad.parse::<StageOneSpec>().is_err(), "{bad}");
+        }
         let full: StageOneSpec = " 0:int8 ".parse().unwrap();
         assert_eq!(full.projection_dim, None);
         assert_eq!(full.label(), "0:int8");
@@ -458,6 +505,7 @@ mod tests {
         let spec = StageOneSpec {
             projection_dim: Some(64),
             int8: true,
+            coarse: None,
         };
         let ok = TwoStageOptions {
             stage_one: vec![spec],

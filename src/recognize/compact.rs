@@ -39,6 +39,15 @@ pub struct CompactConfig {
     pub center: bool,
     /// Seed of the random projection.
     pub seed: u64,
+    /// Coarse-to-fine: first scan only the first `coarse_dim` projected dimensions of every
+    /// compact row (stored apart, so the scan streams `coarse_dim / projection_dim` of the bytes),
+    /// keep the `coarse_shortlist` best places, and score only those on the full compact rows.
+    /// The prefix of a random projection is itself a random projection, so no extra projection is
+    /// computed. Needs int8 rows and a projection larger than `coarse_dim`; used when the index has
+    /// more places than `coarse_shortlist`. `None`: one compact stage.
+    pub coarse_dim: Option<usize>,
+    /// Places the coarse scan passes on (at least `shortlist`).
+    pub coarse_shortlist: usize,
 }
 
 impl Default for CompactConfig {
@@ -51,6 +60,8 @@ impl Default for CompactConfig {
             shortlist: 50,
             center: true,
             seed: 0x9e37_79b9_7f4a_7c15,
+            coarse_dim: None,
+            coarse_shortlist: 1000,
         }
     }
 }
@@ -62,6 +73,23 @@ impl CompactConfig {
                 "shortlist must be at least 2 (got {})",
                 self.shortlist
             )));
+        }
+        if let Some(coarse) = self.coarse_dim {
+            let below_projection = self
+                .projection_dim
+                .is_some_and(|p| coarse > 0 && coarse < p);
+            if !self.int8 || !below_projection {
+                return Err(IndexError::InvalidCompact(format!(
+                    "coarse_dim {coarse} needs int8 rows and 0 < coarse_dim < projection_dim ({:?})",
+                    self.projection_dim
+                )));
+            }
+            if self.coarse_shortlist < self.shortlist {
+                return Err(IndexError::InvalidCompact(format!(
+                    "coarse_shortlist {} must be at least shortlist {}",
+                    self.coarse_shortlist, self.shortlist
+                )));
+            }
         }
         match self.projection_dim {
             Some(0) => Err(IndexError::InvalidCompact(
@@ -252,6 +280,9 @@ pub(crate) struct CompactIndex {
     segment_offsets: Vec<f32>,
     projection: Option<SparseProjection>,
     rows: CompactRows,
+    /// The first `coarse_dim` codes of every int8 segment, contiguous (see
+    /// [`CompactConfig::coarse_dim`]); empty without a coarse stage.
+    coarse_codes: Vec<i8>,
 }
 
 /// The segments of a query in the compact space, with the weight that turns their summed
@@ -285,7 +316,7 @@ impl CompactIndex {
                 codes.len() + std::mem::size_of_val(scales.as_slice())
             }
         };
-        rows + std::mem::size_of_val(self.segment_offsets.as_slice())
+        rows + self.coarse_codes.len() + std::mem::size_of_val(self.segment_offsets.as_slice())
     }
 
     /// Compresses every `segment_len`-long segment of every row of `index`. `projected`, if
@@ -338,6 +369,7 @@ impl CompactIndex {
             segment_offsets,
             projection,
             rows: CompactRows::F32(Vec::new()),
+            coarse_codes: Vec::new(),
         };
         let reduced = match (projected, &compact.projection) {
             (Some(projected), Some(projection)) => {
@@ -375,6 +407,12 @@ impl CompactIndex {
                 .zip(reduced.par_chunks(cdim))
                 .map(|(c, v)| quantise_into(v, c))
                 .collect();
+            if let Some(coarse) = cfg.coarse_dim {
+                compact.coarse_codes = codes
+                    .chunks_exact(cdim)
+                    .flat_map(|c| c[..coarse].iter().copied())
+                    .collect();
+            }
             CompactRows::I8 { codes, scales }
         } else {
             CompactRows::F32(reduced)
@@ -495,7 +533,6 @@ impl CompactIndex {
         if q.segments == 0 || q.segments > self.segments_per_row {
             return Vec::new();
         }
-        let bytes_per_row = self.bytes() / index.len().max(1);
         let cdim = self.cdim;
         let bests: Vec<PlaceBest> = match (&self.rows, &q.codes) {
             (
@@ -504,17 +541,44 @@ impl CompactIndex {
                     codes: qc,
                     scales: qs,
                 },
-            ) => index.best_per_place(mode, bytes_per_row, |r| {
-                self.estimate_row(q, r, |j, s| {
+            ) => {
+                let full = |j: usize, s: usize| {
                     let d = dot_i8_symmetric(
                         &codes[s * cdim..(s + 1) * cdim],
                         &qc[j * cdim..(j + 1) * cdim],
                     );
                     d as f32 * scales[s] * qs[j]
-                })
-            }),
+                };
+                match self.cfg.coarse_dim {
+                    Some(c) if index.places() > self.cfg.coarse_shortlist => {
+                        // A prefix of c of the cdim projected dimensions estimates c/cdim of the
+                        // inner product.
+                        let widen = cdim as f32 / c as f32;
+                        let coarse = |j: usize, s: usize| {
+                            let d = dot_i8_symmetric(
+                                &self.coarse_codes[s * c..(s + 1) * c],
+                                &qc[j * cdim..j * cdim + c],
+                            );
+                            d as f32 * scales[s] * qs[j] * widen
+                        };
+                        let coarse_bests =
+                            index.best_per_place(mode, c + 8, |r| self.estimate_row(q, r, coarse));
+                        let candidates = top_places(&coarse_bests, self.cfg.coarse_shortlist);
+                        let fine: Vec<PlaceBest> = candidates
+                            .par_iter()
+                            .with_min_len(64)
+                            .map(|&p| index.place_best(p, |r| self.estimate_row(q, r, full)))
+                            .collect();
+                        return top_places(&fine, self.cfg.shortlist)
+                            .into_iter()
+                            .map(|i| candidates[i])
+                            .collect();
+                    }
+                    _ => index.best_per_place(mode, cdim + 8, |r| self.estimate_row(q, r, full)),
+                }
+            }
             (CompactRows::F32(rows), QueryCodes::F32(qv)) => {
-                index.best_per_place(mode, bytes_per_row, |r| {
+                index.best_per_place(mode, cdim * 4 + 4, |r| {
                     self.estimate_row(q, r, |j, s| {
                         dot(
                             &rows[s * cdim..(s + 1) * cdim],
@@ -526,15 +590,20 @@ impl CompactIndex {
             // Rows and query are compressed by the same config, so the kinds always match.
             _ => return Vec::new(),
         };
-        let n = self.cfg.shortlist.min(bests.len());
-        let mut order: Vec<usize> = (0..bests.len()).collect();
-        let by_score = |a: &usize, b: &usize| bests[*b].0.total_cmp(&bests[*a].0).then(a.cmp(b));
-        if n > 0 && n < order.len() {
-            order.select_nth_unstable_by(n - 1, by_score);
-        }
-        order.truncate(n);
-        order
+        top_places(&bests, self.cfg.shortlist)
     }
+}
+
+/// Indices of the `n` best entries of `bests` (ties: smaller index first), in no particular order.
+fn top_places(bests: &[PlaceBest], n: usize) -> Vec<usize> {
+    let n = n.min(bests.len());
+    let mut order: Vec<usize> = (0..bests.len()).collect();
+    let by_score = |a: &usize, b: &usize| bests[*b].0.total_cmp(&bests[*a].0).then(a.cmp(b));
+    if n > 0 && n < order.len() {
+        order.select_nth_unstable_by(n - 1, by_score);
+    }
+    order.truncate(n);
+    order
 }
 
 /// Mean of the `rows` consecutive `dim`-long rows of `data` (f64 accumulation: millions of rows

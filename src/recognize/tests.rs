@@ -554,6 +554,7 @@ fn compact_configs() -> Vec<CompactConfig> {
         shortlist: 10,
         center: true,
         seed: 11,
+        ..CompactConfig::default()
     };
     vec![
         base,
@@ -612,6 +613,7 @@ fn two_stage_agreement_rate_on_random_data() {
         shortlist: 20,
         center: true,
         seed: 3,
+        ..CompactConfig::default()
     };
     let two = idx.clone().with_compact(cfg).unwrap();
     assert_eq!(two.compact_bytes(), 1200 * 128 + 1200 * 8);
@@ -848,6 +850,7 @@ fn frame_compact_agreement_on_noisy_single_frames() {
         shortlist: 50,
         center: true,
         seed: 5,
+        ..CompactConfig::default()
     };
     let codes_only = CompactConfig {
         projection_dim: None,
@@ -958,8 +961,12 @@ fn precomputed_projections_give_the_same_compact_form() {
     for _ in 0..30 {
         let q = random_unit(&mut rng, frame_len);
         assert_eq!(
-            cached.score_places_frames_two_stage(&[&q], frame_len).unwrap(),
-            direct.score_places_frames_two_stage(&[&q], frame_len).unwrap()
+            cached
+                .score_places_frames_two_stage(&[&q], frame_len)
+                .unwrap(),
+            direct
+                .score_places_frames_two_stage(&[&q], frame_len)
+                .unwrap()
         );
     }
     assert!(matches!(
@@ -976,4 +983,144 @@ fn precomputed_projections_give_the_same_compact_form() {
     assert!(idx
         .with_compact_frames_projected(no_projection, frame_len, &[])
         .is_ok());
+}
+
+#[test]
+fn coarse_prefix_stage_at_half_the_dimensions_keeps_most_of_the_recall() {
+    // Measured on this data: a 64-of-128 prefix keeps 170 of the 176 queries the full compact
+    // scan answers right; a 32-of-128 prefix kept only 156.
+    let (places, frames, frame_len) = (400, 3, 256);
+    let mut rng = SplitMix64::new(26);
+    let data = ClusteredData::new(&mut rng, places * frames, frame_len);
+    let idx = sequence_index(&data, &mut rng, places, frames, 2, 1.5);
+    let fine = CompactConfig {
+        projection_dim: Some(128),
+        shortlist: 50,
+        seed: 5,
+        ..CompactConfig::default()
+    };
+    let coarse = CompactConfig {
+        coarse_dim: Some(64),
+        coarse_shortlist: 120,
+        ..fine
+    };
+    let one = idx.clone().with_compact_frames(fine, frame_len).unwrap();
+    let two = idx.clone().with_compact_frames(coarse, frame_len).unwrap();
+    // 800 templates x 3 frames: 128 codes, a 64-code prefix copy, a scale and an offset each.
+    assert_eq!(two.compact_bytes(), 2400 * (128 + 64 + 8));
+    assert_eq!(one.compact_bytes(), 2400 * (128 + 8));
+    let policy = accept_all();
+    let (mut exact_right, mut one_right, mut two_right) = (0, 0, 0);
+    for _ in 0..200 {
+        let place = rng.below(places);
+        let frame = rng.below(frames);
+        let q = data.sample(&mut rng, place * frames + frame, 1.5);
+        let right = |r: Recognition| r.best.map(|b| b.place) == Some(place as u64);
+        exact_right += usize::from(right(
+            idx.recognize_frames(&[&q], frame_len, 1, &policy).unwrap(),
+        ));
+        one_right += usize::from(right(
+            one.recognize_frames_two_stage(&[&q], frame_len, 1, &policy)
+                .unwrap(),
+        ));
+        let answer = two
+            .recognize_frames_two_stage(&[&q], frame_len, 3, &policy)
+            .unwrap();
+        // Whatever the coarse stage kept, the reported scores are exact.
+        let all = idx.score_places_frames(&[&q], frame_len).unwrap();
+        assert!(answer.ranked.iter().all(|s| all.contains(s)));
+        two_right += usize::from(right(answer));
+    }
+    eprintln!("R@1 exact {exact_right}, compact {one_right}, coarse + compact {two_right} of 200");
+    assert!(
+        exact_right >= 150,
+        "exact R@1 too low to judge: {exact_right}"
+    );
+    assert!(
+        one_right * 100 >= exact_right * 90,
+        "{one_right} vs {exact_right}"
+    );
+    assert!(
+        two_right * 100 >= one_right * 95,
+        "{two_right} vs {one_right}"
+    );
+}
+
+#[test]
+fn coarse_stage_configuration_is_checked_and_skipped_for_small_indexes() {
+    let mut rng = SplitMix64::new(27);
+    let data = ClusteredData::new(&mut rng, 60, 64);
+    let idx = sequence_index(&data, &mut rng, 20, 3, 2, 0.5);
+    let base = CompactConfig {
+        projection_dim: Some(32),
+        shortlist: 5,
+        coarse_dim: Some(8),
+        coarse_shortlist: 10,
+        ..CompactConfig::default()
+    };
+    for bad in [
+        CompactConfig {
+            coarse_dim: Some(32),
+            ..base
+        },
+        CompactConfig {
+            coarse_dim: Some(0),
+            ..base
+        },
+        CompactConfig {
+            int8: false,
+            ..base
+        },
+        CompactConfig {
+            projection_dim: None,
+            ..base
+        },
+        CompactConfig {
+            coarse_shortlist: 4,
+            ..base
+        },
+    ] {
+        assert!(
+            matches!(
+                idx.clone().with_compact_frames(bad, 64),
+                Err(IndexError::InvalidCompact(_))
+            ),
+            "{bad:?}"
+        );
+    }
+    // With no more places than the coarse shortlist the coarse stage is skipped: the same
+    // shortlist as without it.
+    let skipped = CompactConfig {
+        coarse_shortlist: 20,
+        ..base
+    };
+    let with = idx.clone().with_compact_frames(skipped, 64).unwrap();
+    let without = idx
+        .clone()
+        .with_compact_frames(
+            CompactConfig {
+                coarse_dim: None,
+                ..base
+            },
+            64,
+        )
+        .unwrap();
+    for _ in 0..10 {
+        let q = random_unit(&mut rng, 64);
+        assert_eq!(
+            with.score_places_frames_two_stage(&[&q], 64).unwrap(),
+            without.score_places_frames_two_stage(&[&q], 64).unwrap()
+        );
+    }
+    // Parallel and sequential stage one agree with the coarse stage active.
+    let active = idx.clone().with_compact_frames(base, 64).unwrap();
+    let q = random_unit(&mut rng, 64);
+    assert_eq!(
+        active
+            .recognize_frames_two_stage_mode(&[&q], 64, 3, &accept_all(), ScanMode::Sequential)
+            .unwrap(),
+        active
+            .recognize_frames_two_stage_mode(&[&q], 64, 3, &accept_all(), ScanMode::Parallel)
+            .unwrap()
+    );
 }
