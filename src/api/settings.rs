@@ -119,6 +119,13 @@ pub struct JobSettings {
     pub train_threads: usize,
 }
 
+/// Default of `index.compact_coarse_dim`. The library leaves the coarse stage off; the service
+/// turns it on because at 10,000 places the full compact rows (62 MB per query) bound the query
+/// rate. Measured with `placerec eval --two-stage 512:int8,512:int8:128@358,512:int8:128@1000`
+/// on Nordland-tiny (3576 places, docs/eval "Coarse-to-fine"): a 128-of-512 prefix passing on 10%
+/// of the places lost 0.001 R@1 against the exact scan, passing on 28% lost nothing.
+pub const DEFAULT_COMPACT_COARSE_DIM: usize = 128;
+
 /// The compact two-stage search of large indexes (see `placerec::recognize::CompactConfig`).
 ///
 /// Each published index with at least `compact_min_templates` templates also gets a compact form
@@ -141,8 +148,9 @@ pub struct IndexSettings {
     pub compact_shortlist: usize,
     /// Coarse-to-fine: scan first only this many of the projected dimensions (a prefix, stored
     /// apart) and score just the `compact_coarse_shortlist` best places on the full compact rows;
-    /// must be below `compact_projection_dim` and needs `compact_int8`. 0 (the default) turns it
-    /// off. Faster on large indexes, at a recall cost `placerec eval` does not measure yet.
+    /// is in effect only with `compact_int8` and a `compact_projection_dim` above it (else left
+    /// out), and only when the index has more places than `compact_coarse_shortlist`; 0 turns it
+    /// off. Default 128 (see [`DEFAULT_COMPACT_COARSE_DIM`]).
     pub compact_coarse_dim: usize,
     /// Places the coarse scan passes on (at least `compact_shortlist`). Default 1000.
     pub compact_coarse_shortlist: usize,
@@ -238,13 +246,22 @@ impl Default for IndexSettings {
             compact_projection_dim: compact.projection_dim.unwrap_or(0),
             compact_int8: compact.int8,
             compact_shortlist: compact.shortlist,
-            compact_coarse_dim: compact.coarse_dim.unwrap_or(0),
+            compact_coarse_dim: DEFAULT_COMPACT_COARSE_DIM,
             compact_coarse_shortlist: compact.coarse_shortlist,
         }
     }
 }
 
 impl IndexSettings {
+    /// The coarse prefix scan needs int8 rows and a projection longer than the prefix; with any
+    /// other compact form it is left out (so that, e.g., `compact_projection_dim = 64` needs no
+    /// second change).
+    fn coarse_in_effect(&self) -> bool {
+        self.compact_coarse_dim > 0
+            && self.compact_int8
+            && self.compact_projection_dim > self.compact_coarse_dim
+    }
+
     /// The engine's compact policy (centering and the projection seed keep the recognize defaults).
     pub fn compact_policy(&self) -> CompactPolicy {
         CompactPolicy {
@@ -254,7 +271,7 @@ impl IndexSettings {
                     .then_some(self.compact_projection_dim),
                 int8: self.compact_int8,
                 shortlist: self.compact_shortlist,
-                coarse_dim: (self.compact_coarse_dim > 0).then_some(self.compact_coarse_dim),
+                coarse_dim: self.coarse_in_effect().then_some(self.compact_coarse_dim),
                 coarse_shortlist: self.compact_coarse_shortlist,
                 ..CompactConfig::default()
             },
@@ -362,15 +379,9 @@ impl Settings {
                 "index.compact_projection_dim must be in 0..={frame_len} (the frame descriptor length)"
             ));
         }
-        let coarse = self.index.compact_coarse_dim;
-        if coarse > 0 && (!self.index.compact_int8 || coarse >= self.index.compact_projection_dim) {
-            return invalid(format!(
-                "index.compact_coarse_dim = {coarse} needs index.compact_int8 = true and a value below \
-                 index.compact_projection_dim ({})",
-                self.index.compact_projection_dim
-            ));
-        }
-        if coarse > 0 && self.index.compact_coarse_shortlist < self.index.compact_shortlist {
+        if self.index.coarse_in_effect()
+            && self.index.compact_coarse_shortlist < self.index.compact_shortlist
+        {
             return invalid(
                 "index.compact_coarse_shortlist must be at least index.compact_shortlist".into(),
             );
@@ -535,7 +546,14 @@ mod tests {
     fn index_settings_default_to_the_recognize_defaults() -> Result<(), SettingsError> {
         let s = Settings::load(None, Vec::new(), &[])?;
         let policy = s.index.compact_policy();
-        assert_eq!(policy.config, CompactConfig::default());
+        // The library default plus the service's coarse prefix stage.
+        assert_eq!(
+            policy.config,
+            CompactConfig {
+                coarse_dim: Some(DEFAULT_COMPACT_COARSE_DIM),
+                ..CompactConfig::default()
+            }
+        );
         assert_eq!(policy.min_templates, DEFAULT_COMPACT_MIN_TEMPLATES);
         let always = Settings::load(
             None,
@@ -549,6 +567,19 @@ mod tests {
         .compact_policy();
         assert_eq!(always.min_templates, 0);
         assert_eq!(always.config.projection_dim, None);
+        // Without a projection there is no prefix to scan: the coarse stage is left out.
+        assert_eq!(always.config.coarse_dim, None);
+        let narrow = Settings::load(
+            None,
+            env(&[("PLACEREC_INDEX__COMPACT_PROJECTION_DIM", "64")]),
+            &[],
+        )?;
+        assert_eq!(narrow.index.compact_policy().config.coarse_dim, None);
+        let bad = env(&[("PLACEREC_INDEX__COMPACT_COARSE_SHORTLIST", "10")]);
+        assert!(
+            Settings::load(None, bad, &[]).is_err(),
+            "coarse shortlist below the shortlist"
+        );
         assert!(always.applies_to(1) && !always.applies_to(0));
         Ok(())
     }
