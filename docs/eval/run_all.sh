@@ -65,3 +65,11 @@ $B eval --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
 $B eval --dataset "$SYNTH" --train summer,autumn,dusk,fog --query winter \
   --seq-len 3 --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
   $TS --two-stage-single-frame --out $OUT/synth-query-winter-f3-two-stage > /dev/null
+# Coarse-to-fine prefix stage (docs/eval/README.md, "Coarse-to-fine").
+TSC="--two-stage 512:int8,512:int8:128@358,512:int8:128@1000,512:int8:256@358 --shortlist 50"
+$B eval --dataset "$NORDLAND" --train summer --query winter \
+  --seq-len 1 --lambda 1 --gamma 1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
+  $TSC --out $OUT/nordland-summer-to-winter-f1-hog128x64-coarse > /dev/null
+$B eval --dataset "$NORDLAND" --train summer --query winter \
+  --seq-len 5 --lambda 1 --gamma 1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
+  $TSC --two-stage-single-frame --out $OUT/nordland-summer-to-winter-f5-hog128x64-coarse > /dev/null

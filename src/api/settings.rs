@@ -121,9 +121,11 @@ pub struct JobSettings {
 
 /// Default of `index.compact_coarse_dim`. The library leaves the coarse stage off; the service
 /// turns it on because at 10,000 places the full compact rows (62 MB per query) bound the query
-/// rate. Measured with `placerec eval --two-stage 512:int8,512:int8:128@358,512:int8:128@1000`
-/// on Nordland-tiny (3576 places, docs/eval "Coarse-to-fine"): a 128-of-512 prefix passing on 10%
-/// of the places lost 0.001 R@1 against the exact scan, passing on 28% lost nothing.
+/// rate (loadtest/README.md: 132 queries/s without, 214 with). Its price, measured with
+/// `placerec eval --two-stage 512:int8,512:int8:128@358,...` on Nordland-tiny (3572 places;
+/// 358 = 10%, the share 1000 is of 10,000; docs/eval/README.md "Coarse-to-fine"): single-frame
+/// queries against 5-frame templates lost 0.007 R@1 against the exact scan, 0.005 more than the
+/// compact stage alone; a 256 prefix lost nothing beyond the compact stage.
 pub const DEFAULT_COMPACT_COARSE_DIM: usize = 128;
 
 /// The compact two-stage search of large indexes (see `placerec::recognize::CompactConfig`).
