@@ -8,6 +8,7 @@
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, RwLock};
 
+use crate::recognize::index::stored_form;
 use crate::recognize::{
     CompactConfig, FrameProjector, IndexBuilder, IndexError, TemplateIndex, TemplateMeta,
 };
@@ -297,18 +298,7 @@ fn project_all(projector: Option<&FrameProjector>, templates: &[Template]) -> Ve
     };
     templates
         .iter()
-        .map(|(_, v)| {
-            // The index stores a template renormalised when it is off unit norm (as
-            // `IndexBuilder::add` does); project what it stores.
-            let norm_sq: f64 = v.iter().map(|x| f64::from(*x) * f64::from(*x)).sum();
-            if norm_sq > 0.0 && (norm_sq - 1.0).abs() > 1e-5 {
-                let inv = 1.0 / norm_sq.sqrt();
-                let unit: Vec<f32> = v.iter().map(|x| (f64::from(*x) * inv) as f32).collect();
-                projector.project(&unit)
-            } else {
-                projector.project(v)
-            }
-        })
+        .map(|(_, v)| projector.project(&stored_form(v)))
         .collect()
 }
 

@@ -118,15 +118,7 @@ impl IndexBuilder {
                 template: meta.template,
             });
         }
-        let norm_sq = squared_norm(vector);
-        // Leave (near-)unit vectors bit-for-bit as given; renormalise only real deviations.
-        if norm_sq > 0.0 && (norm_sq - 1.0).abs() > 1e-5 {
-            let inv = 1.0 / norm_sq.sqrt();
-            self.data
-                .extend(vector.iter().map(|x| (f64::from(*x) * inv) as f32));
-        } else {
-            self.data.extend_from_slice(vector);
-        }
+        self.data.extend_from_slice(&stored_form(vector));
         self.seen.insert(meta);
         self.metas.push(meta);
         Ok(())
@@ -673,6 +665,24 @@ impl TemplateIndex {
             best,
             ranked,
         }
+    }
+}
+
+/// The row [`IndexBuilder::add`] stores for `vector`: (near-)unit vectors bit-for-bit as given,
+/// others renormalised (an all-zero vector stays zero). Callers that keep something derived from a
+/// template, such as its compact projection, derive it from this form.
+pub fn stored_form(vector: &[f32]) -> Cow<'_, [f32]> {
+    let norm_sq = squared_norm(vector);
+    if norm_sq > 0.0 && (norm_sq - 1.0).abs() > 1e-5 {
+        let inv = 1.0 / norm_sq.sqrt();
+        Cow::Owned(
+            vector
+                .iter()
+                .map(|x| (f64::from(*x) * inv) as f32)
+                .collect(),
+        )
+    } else {
+        Cow::Borrowed(vector)
     }
 }
 
