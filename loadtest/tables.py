@@ -18,7 +18,7 @@ def main(paths):
         path, _, forced = arg.partition("=")
         d = json.load(open(path))
         phases = {p["name"]: p for p in d["phases"]}
-        sets = [s for s in d["args"].get("settings", [])] if isinstance(d.get("args"), dict) else []
+        sets = d["args"].get("settings", [])
         label = f"{d['places']:,}"
         cfg = forced or ", ".join(f"{k}={v}" for k, v in sets) or "defaults"
         i = phases["idle"]

@@ -241,20 +241,34 @@ impl FrameProjector {
     /// frame is ignored.
     pub fn project(&self, row: &[f32]) -> Vec<f32> {
         let frames = row.len() / self.frame_len;
-        let unit_scale = (frames.max(1) as f32).sqrt();
-        let mut out = vec![0.0f32; frames * self.projection_dim];
-        let mut scaled = vec![0.0f32; self.frame_len];
-        for (frame, o) in row
-            .chunks_exact(self.frame_len)
-            .zip(out.chunks_exact_mut(self.projection_dim))
-        {
-            for (d, x) in scaled.iter_mut().zip(frame) {
-                *d = x * unit_scale;
-            }
-            self.projection.apply(&scaled, o);
-        }
-        out
+        project_segments(&self.projection, row, self.frame_len, frames.max(1))
     }
+}
+
+/// The uncentered projection of every `segment_len`-long segment of `data` at unit-frame scale
+/// (`sqrt(segments_per_row)` times the stored segment), `out_dim` values per segment. Both the
+/// template cache ([`FrameProjector`]) and a direct compact build go through it, so the two give
+/// the same compact rows.
+fn project_segments(
+    projection: &SparseProjection,
+    data: &[f32],
+    segment_len: usize,
+    segments_per_row: usize,
+) -> Vec<f32> {
+    let unit_scale = (segments_per_row as f32).sqrt();
+    let mut out = vec![0.0f32; data.len() / segment_len * projection.out_dim];
+    out.par_chunks_mut(projection.out_dim)
+        .zip(data.par_chunks_exact(segment_len))
+        .for_each_init(
+            || vec![0.0f32; segment_len],
+            |scaled, (o, segment)| {
+                for (d, x) in scaled.iter_mut().zip(segment) {
+                    *d = x * unit_scale;
+                }
+                projection.apply(scaled, o);
+            },
+        );
+    out
 }
 
 #[derive(Clone, Debug)]
@@ -371,27 +385,36 @@ impl CompactIndex {
             rows: CompactRows::F32(Vec::new()),
             coarse_codes: Vec::new(),
         };
-        let reduced = match (projected, &compact.projection) {
-            (Some(projected), Some(projection)) => {
-                if projected.len() != segments * cdim {
-                    return Err(IndexError::InvalidCompact(format!(
-                        "{} precomputed projection values for {segments} segments of {cdim}",
-                        projected.len()
-                    )));
-                }
-                match &compact.mean {
-                    Some(m) => {
-                        let mut projected_mean = vec![0.0f32; cdim];
-                        projection.apply(m, &mut projected_mean);
-                        projected
-                            .par_chunks(cdim)
-                            .flat_map_iter(|p| p.iter().zip(&projected_mean).map(|(a, b)| a - b))
-                            .collect()
+        let reduced = match &compact.projection {
+            Some(projection) => {
+                let computed;
+                let projected = match projected {
+                    Some(given) => {
+                        if given.len() != segments * cdim {
+                            return Err(IndexError::InvalidCompact(format!(
+                                "{} precomputed projection values for {segments} segments of {cdim}",
+                                given.len()
+                            )));
+                        }
+                        given
                     }
-                    None => projected.to_vec(),
+                    None => {
+                        computed =
+                            project_segments(projection, data, segment_len, segments_per_row);
+                        &computed[..]
+                    }
+                };
+                // P(t - m) = Pt - Pm: centering after the projection costs one projection.
+                let mut projected_mean = vec![0.0f32; cdim];
+                if let Some(m) = &compact.mean {
+                    projection.apply(m, &mut projected_mean);
                 }
+                projected
+                    .par_chunks(cdim)
+                    .flat_map_iter(|p| p.iter().zip(&projected_mean).map(|(a, b)| a - b))
+                    .collect()
             }
-            _ => {
+            None => {
                 let mut reduced = vec![0.0f32; segments * cdim];
                 reduced
                     .par_chunks_mut(cdim)

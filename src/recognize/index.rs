@@ -349,7 +349,7 @@ impl TemplateIndex {
     /// [`TemplateIndex::with_compact_frames`] from projections computed ahead of time:
     /// `projected` concatenates [`FrameProjector::project`](super::compact::FrameProjector) of
     /// every row in index order (ascending place, then insertion order). The result equals
-    /// `with_compact_frames` up to float rounding; a length mismatch is an
+    /// `with_compact_frames` (both project through the same routine); a length mismatch is an
     /// [`IndexError::InvalidCompact`]. Without a projection in `cfg`, `projected` is ignored.
     pub fn with_compact_frames_projected(
         mut self,

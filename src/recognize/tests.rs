@@ -957,7 +957,7 @@ fn precomputed_projections_give_the_same_compact_form() {
         .with_compact_frames_projected(cfg, frame_len, &projected)
         .unwrap();
     assert_eq!(cached.compact_bytes(), direct.compact_bytes());
-    // Same shortlists (the codes may differ by a rounding step, the rankings do not here).
+    // Both builds project through the same routine, so the shortlists are the same.
     for _ in 0..30 {
         let q = random_unit(&mut rng, frame_len);
         assert_eq!(
