@@ -85,6 +85,10 @@ pub struct EvalArgs {
     /// query window against the f-frame templates, compact form per frame), exact and two-stage.
     #[arg(long, requires = "two_stage")]
     pub two_stage_single_frame: bool,
+    /// Skip the recognition-quality study (modality weightings, map-level centering,
+    /// hub-corrected scoring, calibration), which runs by default.
+    #[arg(long)]
+    pub no_study: bool,
 }
 
 /// 64 pixels wide (HOG's Nordland default) with the frame's aspect ratio, height a multiple of 8.
@@ -178,6 +182,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             shortlists,
             single_frame: args.two_stage_single_frame,
         },
+        study: !args.no_study,
     };
     let report = run_eval(&opts)?;
     for w in &report.dataset.warnings {

@@ -8,6 +8,7 @@ pub mod plots;
 pub mod protocol;
 pub mod report;
 pub mod seqslam;
+pub mod study;
 pub mod synthetic;
 pub mod two_stage;
 

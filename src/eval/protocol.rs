@@ -23,10 +23,11 @@ use serde::{Deserialize, Serialize};
 use super::dataset::{ConditionFolder, DatasetError, FolderDataset};
 use super::metrics::{evaluate, LatencyStats, Metrics, QueryOutcome, Tolerance};
 use super::seqslam::{difference_column, enhance_column, sequence_costs};
+use super::study::{run_study, StudyData, StudyReport, Weighting};
 use super::two_stage::{
     run_scored, two_stage_rows, Queries, TwoStageOptions, TwoStageReport, SINGLE_FRAME_SUFFIX,
 };
-use crate::features::{self, DecodeLimits, DescriptorConfig, FeatureError, Frame};
+use crate::features::{self, DecodeLimits, DescriptorConfig, FeatureError, Frame, FrameTransform};
 use crate::recognize::{IndexBuilder, IndexError, TemplateIndex, TemplateMeta};
 use crate::solve::{solve_lors, LorsError, LorsParams};
 
@@ -97,6 +98,29 @@ pub struct EvalOptions {
     /// Two-stage rows (compact stage one + exact re-ranking) for every template method.
     #[serde(default)]
     pub two_stage: TwoStageOptions,
+    /// The recognition-quality study (modality weightings, centering, hub-corrected scoring);
+    /// on unless `--no-study`.
+    #[serde(default = "default_true")]
+    pub study: bool,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+/// The modalities the study weighs: HOG with the run's parameters, the others at their defaults.
+pub fn study_descriptors(run: &DescriptorConfig) -> DescriptorConfig {
+    use crate::features::DescriptorKind;
+    DescriptorConfig {
+        kinds: vec![
+            DescriptorKind::Hog,
+            DescriptorKind::Lbp,
+            DescriptorKind::Gist,
+            DescriptorKind::Colour,
+        ],
+        hog: run.hog.clone(),
+        ..DescriptorConfig::default()
+    }
 }
 
 /// What the dataset looked like.
@@ -182,6 +206,9 @@ pub struct EvalReport {
     /// Two-stage rows of the template methods, when asked for (`--two-stage`).
     #[serde(default)]
     pub two_stage: Option<TwoStageReport>,
+    /// The recognition-quality study, when run.
+    #[serde(default)]
+    pub study: Option<StudyReport>,
     pub notes: Vec<String>,
 }
 
@@ -244,6 +271,8 @@ struct ConditionData {
     frames: Vec<Vec<f32>>,
     /// SeqSLAM thumbnails of all used frames (empty when this condition does not take part).
     thumbs: Vec<Vec<f32>>,
+    /// The study's descriptors of the used frames (empty without the study).
+    study: Vec<Vec<f32>>,
 }
 
 fn describe_condition(
@@ -255,14 +284,18 @@ fn describe_condition(
     bar: &ProgressBar,
 ) -> Result<ConditionData, EvalError> {
     let limits = DecodeLimits::default();
-    let results: Vec<(Vec<f32>, Vec<f32>)> = (0..frames)
+    let study_cfg = opts.study.then(|| study_descriptors(&opts.descriptors));
+    let results: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..frames)
         .into_par_iter()
         .map(|index| {
-            let mut out = (Vec::new(), Vec::new());
+            let mut out = (Vec::new(), Vec::new(), Vec::new());
             if needed[index] || with_thumbs {
                 let frame = load_one(folder, index, opts.size, &limits)?;
                 if needed[index] {
                     out.0 = features::describe_frame(&frame, &opts.descriptors);
+                    if let Some(cfg) = &study_cfg {
+                        out.2 = features::describe_frame(&frame, cfg);
+                    }
                 }
                 if with_thumbs {
                     out.1 = features::seqslam(&frame, &opts.descriptors.seqslam);
@@ -272,10 +305,18 @@ fn describe_condition(
             Ok(out)
         })
         .collect::<Result<_, EvalError>>()?;
-    let (frames, thumbs): (Vec<_>, Vec<_>) = results.into_iter().unzip();
+    let mut frames = Vec::with_capacity(results.len());
+    let mut thumbs = Vec::with_capacity(results.len());
+    let mut study = Vec::with_capacity(results.len());
+    for (f, t, st) in results {
+        frames.push(f);
+        thumbs.push(t);
+        study.push(st);
+    }
     Ok(ConditionData {
         frames,
         thumbs: if with_thumbs { thumbs } else { Vec::new() },
+        study: if opts.study { study } else { Vec::new() },
     })
 }
 
@@ -724,6 +765,47 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         methods.extend(seqslam_results);
     }
 
+    // 6. The recognition-quality study.
+    let study = if opts.study {
+        let study_frames: Vec<Vec<Vec<f32>>> = data.iter().map(|d| d.study.clone()).collect();
+        let study_data = StudyData {
+            frames: &study_frames,
+            places,
+            stride: opts.stride,
+            seq_len: f,
+            train: s,
+            tolerance,
+        };
+        let study_cfg = study_descriptors(&opts.descriptors);
+        let base = FrameTransform::equal(&study_cfg);
+        let m = base.kinds.len();
+        let mut weightings: Vec<Weighting> = base
+            .kinds
+            .iter()
+            .enumerate()
+            .map(|(i, kind)| Weighting {
+                name: format!("{kind} alone"),
+                family: "descriptor".into(),
+                weights: (0..m).map(|j| if i == j { 1.0 } else { 0.0 }).collect(),
+            })
+            .collect();
+        weightings.push(Weighting {
+            name: "concatenation".into(),
+            family: "concat".into(),
+            weights: vec![1.0 / m as f64; m],
+        });
+        Some(run_study(
+            &study_data,
+            &base,
+            &weightings,
+            &opts.gammas,
+            opts.lambda,
+            STUDY_HUB_K,
+        )?)
+    } else {
+        None
+    };
+
     let mut notes = Vec::new();
     if s == 1 {
         notes.push(
@@ -758,6 +840,11 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         lors,
         methods,
         two_stage,
+        study,
         notes,
     })
 }
+
+/// Neighbours whose mean similarity is a template's (or query's) usual level in hub-corrected
+/// scoring.
+pub const STUDY_HUB_K: usize = 10;

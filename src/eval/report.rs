@@ -159,6 +159,9 @@ pub fn markdown(report: &EvalReport) -> String {
         }
         let _ = writeln!(md);
     }
+    if let Some(study) = &report.study {
+        study_markdown(&mut md, study);
+    }
     if let Some(ts) = &report.two_stage {
         two_stage_markdown(&mut md, report, ts);
     }
@@ -176,6 +179,47 @@ fn signed(delta: f64) -> String {
 }
 
 /// The two-stage table: per template method its exact row, then its two-stage rows.
+fn study_markdown(md: &mut String, study: &super::study::StudyReport) {
+    let _ = writeln!(
+        md,
+        "\n## Recognition-quality study\n\nModalities {} ({} values per frame), each unit-normalised and weighted \
+         by sqrt(omega) so a dot product is the fused score sum omega_m cos_m; centered = the map's mean block \
+         subtracted per modality; hub-corrected = cos - (r_t + r_q)/2 with r the mean of the {} highest cosines.\n",
+        study.modalities.join(", "),
+        study.frame_len,
+        study.hub_k
+    );
+    let _ = writeln!(
+        md,
+        "| method | weights | kept % | R@1 | R@5 | PR-AUC | max F1 | R@100%P | LOO samples |\n|---|---|---:|---:|---:|---:|---:|---:|---:|"
+    );
+    for row in &study.rows {
+        let weights: Vec<String> = row
+            .weights
+            .iter()
+            .filter(|(_, w)| *w > 0.0)
+            .map(|(k, w)| format!("{k} {w:.2}"))
+            .collect();
+        let m = &row.metrics;
+        let _ = writeln!(
+            md,
+            "| {} | {} | {:.1} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} |",
+            row.name,
+            weights.join(", "),
+            row.kept_percent,
+            m.recall_at_1,
+            m.recall_at_5,
+            m.pr_auc,
+            m.max_f1,
+            m.recall_at_100_precision,
+            row.loo_samples
+        );
+    }
+    for note in &study.notes {
+        let _ = writeln!(md, "\n{note}");
+    }
+}
+
 fn two_stage_markdown(md: &mut String, report: &EvalReport, ts: &TwoStageReport) {
     let _ = writeln!(
         md,

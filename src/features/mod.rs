@@ -7,6 +7,7 @@
 pub mod colour;
 pub mod decode;
 pub mod frame;
+pub mod fusion;
 pub mod gist;
 pub mod hog;
 pub mod lbp;
@@ -22,6 +23,7 @@ use serde::{Deserialize, Serialize};
 pub use colour::{colour, ColourConfig};
 pub use decode::{decode_image, DecodeError, DecodeLimits};
 pub use frame::Frame;
+pub use fusion::{FrameTransform, FusionError};
 pub use gist::{gist, GistConfig};
 pub use hog::{hog, HogConfig};
 pub use lbp::{lbp, LbpConfig, LBP_BINS};
