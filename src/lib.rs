@@ -10,5 +10,6 @@ pub mod eval;
 pub mod features;
 pub mod jobs;
 pub mod recognize;
+pub mod settings;
 pub mod solve;
 pub mod store;

@@ -13,7 +13,9 @@ pub mod places;
 pub mod query;
 pub mod scenes;
 pub mod server;
-pub mod settings;
+/// The settings live below the API (the jobs and `placerec eval` read them too); re-exported
+/// here for the routes and older imports.
+pub use crate::settings;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;

@@ -68,6 +68,23 @@ pub enum EngineError {
     Pool(String),
 }
 
+/// Range checks shared by the settings file and the runtime settings endpoint.
+pub fn check_runtime(lambda: f64, gamma: f64, threshold: f32, margin: f32) -> Result<(), String> {
+    if !(lambda.is_finite() && lambda >= 0.0) {
+        return Err("lambda must be finite and >= 0".into());
+    }
+    if !(gamma > 0.0 && gamma <= 1.0) {
+        return Err("gamma must be in (0, 1]".into());
+    }
+    if !(threshold.is_finite() && (-1.0..=1.0).contains(&threshold)) {
+        return Err("threshold must be in [-1, 1]".into());
+    }
+    if !(margin.is_finite() && (0.0..=2.0).contains(&margin)) {
+        return Err("margin must be in [0, 2]".into());
+    }
+    Ok(())
+}
+
 /// Settings changeable at runtime (persisted in the store's meta tree).
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, utoipa::ToSchema)]
 pub struct RuntimeSettings {
@@ -379,7 +396,7 @@ impl Engine {
     /// Replaces the runtime settings (persisted). A gamma change re-selects every model's templates from its
     /// stored rho (no solve) and publishes the new index; returns how many places changed templates.
     pub fn set_runtime(&self, new: RuntimeSettings) -> Result<usize, EngineError> {
-        crate::api::settings::check_runtime(new.lambda, new.gamma, new.threshold, new.margin)
+        check_runtime(new.lambda, new.gamma, new.threshold, new.margin)
             .map_err(EngineError::Invalid)?;
         let old = self.runtime();
         self.store.put_meta_json(RUNTIME_KEY, &new)?;

@@ -412,22 +412,7 @@ impl Settings {
     }
 }
 
-/// Range checks shared by the settings file and the runtime settings endpoint.
-pub fn check_runtime(lambda: f64, gamma: f64, threshold: f32, margin: f32) -> Result<(), String> {
-    if !(lambda.is_finite() && lambda >= 0.0) {
-        return Err("lambda must be finite and >= 0".into());
-    }
-    if !(gamma > 0.0 && gamma <= 1.0) {
-        return Err("gamma must be in (0, 1]".into());
-    }
-    if !(threshold.is_finite() && (-1.0..=1.0).contains(&threshold)) {
-        return Err("threshold must be in [-1, 1]".into());
-    }
-    if !(margin.is_finite() && (0.0..=2.0).contains(&margin)) {
-        return Err("margin must be in [0, 2]".into());
-    }
-    Ok(())
-}
+pub use crate::jobs::check_runtime;
 
 /// Parses a flag or environment value: a TOML value when it is one, else a string.
 fn parse_value(raw: &str) -> toml::Value {
