@@ -10,7 +10,8 @@ use std::sync::{Arc, Mutex, RwLock};
 
 use crate::recognize::index::stored_form;
 use crate::recognize::{
-    CompactConfig, FrameProjector, IndexBuilder, IndexError, TemplateIndex, TemplateMeta,
+    hub_levels, CompactConfig, FrameProjector, HubConfig, IndexBuilder, IndexError, RowSpace,
+    TemplateIndex, TemplateMeta,
 };
 
 /// Default of [`CompactPolicy::min_templates`]. The exact scan streams every f32 row: 2,000
@@ -110,6 +111,7 @@ pub struct TemplateCache {
     places: Mutex<BTreeMap<u64, CachedPlace>>,
     compact: RwLock<CompactPolicy>,
     projector: RwLock<ProjectorSlot>,
+    hub: RwLock<HubConfig>,
 }
 
 impl TemplateCache {
@@ -137,6 +139,23 @@ impl TemplateCache {
                 projector: FrameProjector::new(&policy.config, frame_len).map(Arc::new),
                 generation: 0,
             }),
+            hub: RwLock::new(HubConfig::default()),
+        }
+    }
+
+    /// The hub correction applied by [`TemplateCache::build`].
+    pub fn hub_config(&self) -> HubConfig {
+        match self.hub.read() {
+            Ok(guard) => *guard,
+            Err(poisoned) => *poisoned.into_inner(),
+        }
+    }
+
+    /// Replaces the hub correction of the next [`TemplateCache::build`].
+    pub fn set_hub_config(&self, hub: HubConfig) {
+        match self.hub.write() {
+            Ok(mut guard) => *guard = hub,
+            Err(poisoned) => *poisoned.into_inner() = hub,
         }
     }
 
@@ -226,26 +245,41 @@ impl TemplateCache {
     }
 
     /// Builds an index of every cached template, with the compact form when the
-    /// [`CompactPolicy`] says so (without it, logged, if the compact configuration is invalid).
+    /// [`CompactPolicy`] says so (without it, logged, if the compact configuration is invalid),
+    /// and the hub correction of [`TemplateCache::hub_config`]. The template levels of the
+    /// correction are measured on the compact form's per-frame projections when it has them
+    /// (large maps: a bounded cost per template), on the exact rows otherwise.
     pub fn build(&self) -> Result<TemplateIndex, IndexError> {
         let policy = self.compact_policy();
+        let hub = self.hub_config();
         let (index, projected) = self.build_exact(true)?;
         if !policy.applies_to(index.len()) {
-            return Ok(index);
+            return with_hub(index, &hub, None);
         }
-        let built = match projected {
+        let built = match &projected {
             Some(projected) => {
-                index.with_compact_frames_projected(policy.config, self.frame_len, &projected)
+                index.with_compact_frames_projected(policy.config, self.frame_len, projected)
             }
             None => index.with_compact_frames(policy.config, self.frame_len),
         };
         match built {
-            Ok(index) => Ok(index),
+            Ok(index) => {
+                let frames = (self.dim / self.frame_len).max(1);
+                let space = projected.as_deref().and_then(|p| {
+                    let rows = index.len();
+                    (rows > 0 && p.len() % rows == 0).then(|| RowSpace {
+                        data: p,
+                        width: p.len() / rows,
+                        scale: 1.0 / frames as f32,
+                    })
+                });
+                with_hub(index, &hub, space)
+            }
             // A bad compact configuration must not stop training from publishing: queries fall
             // back to the exact scan, which is always correct.
             Err(e) => {
                 tracing::warn!(error = %e, "compact index not built; using the exact scan");
-                Ok(self.build_exact(false)?.0)
+                with_hub(self.build_exact(false)?.0, &hub, None)
             }
         }
     }
@@ -290,6 +324,19 @@ impl TemplateCache {
         }
         Ok((builder.build(), projected))
     }
+}
+
+/// `index` with the hub correction of `hub` (measured in `space` when given).
+fn with_hub(
+    index: TemplateIndex,
+    hub: &HubConfig,
+    space: Option<RowSpace<'_>>,
+) -> Result<TemplateIndex, IndexError> {
+    if !hub.enabled() {
+        return Ok(index);
+    }
+    let levels = hub_levels(&index, hub, space);
+    index.with_hub_levels(&levels, hub.k)
 }
 
 fn project_all(projector: Option<&FrameProjector>, templates: &[Template]) -> Vec<Vec<f32>> {

@@ -161,8 +161,17 @@ impl IndexBuilder {
             place_starts,
             parallel_min_bytes: DEFAULT_PARALLEL_MIN_BYTES,
             compact: None,
+            hub: None,
         }
     }
+}
+
+/// The hub correction of an index (see [`super::hubness`]): `offsets[row] = r_t / 2`, and the
+/// `k` best places of a query that give its `r_q`.
+#[derive(Clone, Debug)]
+struct HubOffsets {
+    offsets: Vec<f32>,
+    k: usize,
 }
 
 /// Kept templates of many places in one row-major `Vec<f32>` (one row per template, the templates
@@ -180,6 +189,7 @@ pub struct TemplateIndex {
     place_starts: Vec<usize>,
     parallel_min_bytes: usize,
     pub(super) compact: Option<CompactIndex>,
+    hub: Option<HubOffsets>,
 }
 
 impl std::fmt::Debug for TemplateIndex {
@@ -190,6 +200,7 @@ impl std::fmt::Debug for TemplateIndex {
             .field("places", &self.places())
             .field("bytes", &self.bytes())
             .field("compact", &self.compact.as_ref().map(|c| c.config()))
+            .field("hub_k", &self.hub_k())
             .finish()
     }
 }
@@ -240,6 +251,60 @@ impl TemplateIndex {
     /// The stored (unit) vector of row `row`.
     pub fn row(&self, row: usize) -> Option<&[f32]> {
         self.data.get(row * self.dim..(row + 1) * self.dim)
+    }
+
+    /// Rows of place index `p` (0-based, ascending place id order).
+    pub(crate) fn place_rows(&self, p: usize) -> std::ops::Range<usize> {
+        self.place_starts[p]..self.place_starts[p + 1]
+    }
+
+    /// The place index of every row.
+    pub(crate) fn place_of_rows(&self) -> Vec<usize> {
+        let mut out = vec![0; self.len()];
+        for p in 0..self.places() {
+            for row in self.place_rows(p) {
+                out[row] = p;
+            }
+        }
+        out
+    }
+
+    /// Turns on the hub correction (see [`super::hubness`]): `levels[row]` is the row's `r_t`
+    /// ([`hub_levels`](super::hubness::hub_levels)), `k` the number of best places whose mean
+    /// cosine is a query's `r_q`. From then on every score, exact or compact, is
+    /// `cos - (r_t + r_q) / 2`. `k = 0` turns it off.
+    pub fn with_hub_levels(mut self, levels: &[f32], k: usize) -> Result<Self, IndexError> {
+        if k == 0 {
+            self.hub = None;
+            return Ok(self);
+        }
+        if levels.len() != self.len() {
+            return Err(IndexError::DimMismatch {
+                expected: self.len(),
+                got: levels.len(),
+            });
+        }
+        if let Some(position) = levels.iter().position(|x| !x.is_finite()) {
+            return Err(IndexError::NonFinite { position });
+        }
+        self.hub = Some(HubOffsets {
+            offsets: levels.iter().map(|l| 0.5 * l).collect(),
+            k,
+        });
+        Ok(self)
+    }
+
+    /// The hub correction's `k` (0: off).
+    pub fn hub_k(&self) -> usize {
+        self.hub.as_ref().map_or(0, |h| h.k)
+    }
+
+    /// The `r_t` of row `row` (0 without the correction).
+    pub fn hub_level(&self, row: usize) -> f32 {
+        self.hub
+            .as_ref()
+            .and_then(|h| h.offsets.get(row))
+            .map_or(0.0, |o| 2.0 * o)
     }
 
     /// Sets the size from which [`ScanMode::Auto`] scans in parallel.
@@ -504,6 +569,43 @@ impl TemplateIndex {
         Ok((exact, shortlist))
     }
 
+    /// The `top` best places for a burst of frames with row `exclude` left out, sorted descending:
+    /// the map without one of its templates, for leave-one-out calibration. With `two_stage` and
+    /// a compact form that aligns the burst, stage one shortlists as for any query (the left-out
+    /// row may help shortlist its own place, which costs at most one shortlist slot) and only the
+    /// exact re-ranking leaves the row out.
+    pub fn score_places_frames_without(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+        exclude: usize,
+        two_stage: bool,
+        top: usize,
+    ) -> Result<Vec<PlaceScore>, IndexError> {
+        let burst = self.burst(frames, frame_len)?;
+        let score = |row: usize| {
+            if row == exclude {
+                f32::NEG_INFINITY
+            } else {
+                best_alignment(self.row_unchecked(row), &burst, frame_len)
+            }
+        };
+        let aligned = self.compact.as_ref().is_some_and(|c| {
+            c.segment_len() == frame_len || frames.len() * frame_len == self.dim
+        });
+        if two_stage && aligned {
+            let (_, shortlist) = self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto)?;
+            let exact: Vec<PlaceBest> = shortlist
+                .iter()
+                .map(|&p| self.place_best(p, score))
+                .collect();
+            Ok(self.rank(&exact, Some(&shortlist), top))
+        } else {
+            let bests = self.best_per_place(ScanMode::Auto, self.dim * 4, score);
+            Ok(self.rank(&bests, None, top))
+        }
+    }
+
     pub(super) fn row_unchecked(&self, row: usize) -> &[f32] {
         &self.data[row * self.dim..(row + 1) * self.dim]
     }
@@ -564,14 +666,51 @@ impl TemplateIndex {
     /// Max of `score_row` over the rows of place `p`; first row wins ties.
     pub(super) fn place_best<F: Fn(usize) -> f32>(&self, p: usize, score_row: F) -> PlaceBest {
         let (start, end) = (self.place_starts[p], self.place_starts[p + 1]);
-        let mut best = (score_row(start), start);
+        let offsets = self.hub.as_ref().map(|h| h.offsets.as_slice());
+        let corrected = |row: usize| match offsets {
+            Some(o) => score_row(row) - o[row],
+            None => score_row(row),
+        };
+        let mut best = (corrected(start), start);
         for row in start + 1..end {
-            let score = score_row(row);
+            let score = corrected(row);
             if score > best.0 {
                 best = (score, row);
             }
         }
         best
+    }
+
+    /// Subtracts the query's `r_q / 2` from every place best (hub correction only): `r_q` is the
+    /// mean cosine of the winning rows of the `k` best places.
+    fn hub_adjusted<'a>(&self, bests: &'a [PlaceBest]) -> Cow<'a, [PlaceBest]> {
+        let Some(hub) = &self.hub else {
+            return Cow::Borrowed(bests);
+        };
+        let mut top: Vec<f32> = bests.iter().map(|&(s, _)| s).collect();
+        let k = hub.k.min(top.len());
+        if k == 0 {
+            return Cow::Borrowed(bests);
+        }
+        if k < top.len() {
+            top.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
+        }
+        // The k-th best corrected score; the rows at or above it give r_q (ties: first k).
+        let kth = top[k - 1];
+        let mut sum = 0.0f64;
+        let mut taken = 0usize;
+        for &(score, row) in bests {
+            if taken < k && score >= kth && score > f32::NEG_INFINITY {
+                sum += f64::from(score + hub.offsets[row]);
+                taken += 1;
+            }
+        }
+        let r_q = if taken > 0 {
+            (sum / taken as f64) as f32
+        } else {
+            0.0
+        };
+        Cow::Owned(bests.iter().map(|&(s, row)| (s - 0.5 * r_q, row)).collect())
     }
 
     /// Per-place best over all places. Each place is scored by the same code whatever the mode,
@@ -616,6 +755,10 @@ impl TemplateIndex {
     /// Ranks places (`places[i]` = place index of `bests[i]`, or `i` when `None`) by score
     /// descending, ties by ascending place id, keeping the first `k`.
     fn rank(&self, bests: &[PlaceBest], places: Option<&[usize]>, k: usize) -> Vec<PlaceScore> {
+        let offset = |row: usize| self.hub.as_ref().map_or(0.0, |h| h.offsets[row]);
+        let cosines: Vec<f32> = bests.iter().map(|&(s, row)| s + offset(row)).collect();
+        let bests = self.hub_adjusted(bests);
+        let bests = bests.as_ref();
         let place_of = |i: usize| places.map_or(i, |ps| ps[i]);
         let order_of = |a: &usize, b: &usize| {
             bests[*b]
@@ -640,6 +783,7 @@ impl TemplateIndex {
                 PlaceScore {
                     place: self.place_ids[place_of(i)],
                     score,
+                    cosine: cosines[i],
                     template: self.templates[row],
                 }
             })
@@ -658,7 +802,10 @@ impl TemplateIndex {
         }
         let mut ranked = self.rank(bests, places, top_k.max(2));
         let best = ranked.first().copied();
-        let decision = policy.decide(best.map(|b| b.score), ranked.get(1).map(|r| r.score));
+        let decision = policy.decide_scores(
+            best.map(|b| (b.cosine, b.score)),
+            ranked.get(1).map(|r| r.score),
+        );
         ranked.truncate(top_k);
         Recognition {
             decision,

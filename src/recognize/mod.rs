@@ -8,11 +8,13 @@
 
 pub mod alignment;
 pub mod compact;
+pub mod hubness;
 pub mod index;
 pub mod kernels;
 pub mod policy;
 
 pub use compact::{CompactConfig, FrameProjector};
+pub use hubness::{hub_levels, HubConfig, RowSpace, DEFAULT_HUB_K};
 pub use index::{
     IndexBuilder, IndexError, ScanMode, TemplateIndex, TemplateMeta, DEFAULT_PARALLEL_MIN_BYTES,
 };

@@ -34,7 +34,10 @@ impl Default for MatchPolicy {
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
 pub struct PlaceScore {
     pub place: u64,
+    /// The ranking score: the cosine, or with the hub correction `cos - (r_t + r_q) / 2`.
     pub score: f32,
+    /// Cosine of the best template (equal to `score` without the hub correction).
+    pub cosine: f32,
     /// Caller's id of the best-matching template of this place.
     pub template: u64,
 }
@@ -94,13 +97,20 @@ impl Recognition {
 impl MatchPolicy {
     /// Decides on the best and runner-up place scores (`runner_up = None`: single place).
     pub fn decide(&self, best: Option<f32>, runner_up: Option<f32>) -> Decision {
-        let Some(best) = best else {
+        self.decide_scores(best.map(|b| (b, b)), runner_up)
+    }
+
+    /// [`MatchPolicy::decide`] where the threshold applies to the best template's cosine and the
+    /// margin to the ranking scores (`best = (cosine, score)`), which differ under the hub
+    /// correction: the threshold keeps its meaning as a cosine.
+    pub fn decide_scores(&self, best: Option<(f32, f32)>, runner_up: Option<f32>) -> Decision {
+        let Some((cosine, best)) = best else {
             return Decision::Unknown {
                 reason: UnknownReason::EmptyIndex,
             };
         };
         // Phrased as "passes" so that a NaN policy value rejects rather than accepts.
-        let passes_threshold = best >= self.threshold;
+        let passes_threshold = cosine >= self.threshold;
         if !passes_threshold {
             return Decision::Unknown {
                 reason: UnknownReason::BelowThreshold,
