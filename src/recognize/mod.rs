@@ -7,11 +7,17 @@
 //! and very large ones can use a compact two-stage search ([`CompactConfig`]).
 
 pub mod alignment;
+pub mod calibration;
 pub mod compact;
 pub mod index;
 pub mod kernels;
 pub mod policy;
 
+pub use calibration::{
+    expected_calibration_error, fit_calibration, reliability_bins, AcceptanceRule, Calibration,
+    CalibrationError, CalibrationParams, CalibrationSample, CalibrationSummary, IsotonicKnot,
+    OperatingPoint, ReliabilityBin, ACCEPT_NOTHING,
+};
 pub use compact::{CompactConfig, FrameProjector};
 pub use index::{
     IndexBuilder, IndexError, ScanMode, TemplateIndex, TemplateMeta, DEFAULT_PARALLEL_MIN_BYTES,
