@@ -6,6 +6,7 @@ pub mod dataset;
 pub mod metrics;
 pub mod plots;
 pub mod protocol;
+pub mod reliability;
 pub mod report;
 pub mod seqslam;
 pub mod synthetic;
