@@ -7,12 +7,18 @@
 //! and very large ones can use a compact two-stage search ([`CompactConfig`]).
 
 pub mod alignment;
+pub mod calibration;
 pub mod compact;
 pub mod hubness;
 pub mod index;
 pub mod kernels;
 pub mod policy;
 
+pub use calibration::{
+    expected_calibration_error, fit_calibration, reliability_bins, AcceptanceRule, Calibration,
+    CalibrationError, CalibrationParams, CalibrationSample, CalibrationSummary, IsotonicKnot,
+    OperatingPoint, ReliabilityBin, ACCEPT_NOTHING,
+};
 pub use compact::{CompactConfig, FrameProjector};
 pub use hubness::{hub_levels, HubConfig, RowSpace, DEFAULT_HUB_K};
 pub use index::{
