@@ -11,9 +11,17 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use std::time::Duration;
+
 use crate::features::{DecodeLimits, DescriptorConfig};
-use crate::jobs::{CompactPolicy, DEFAULT_COMPACT_MIN_TEMPLATES};
-use crate::recognize::CompactConfig;
+use crate::jobs::{
+    check_target_precision, CompactPolicy, EngineConfig, RuntimeSettings,
+    DEFAULT_COMPACT_MIN_TEMPLATES,
+};
+use crate::recognize::{
+    Acceptance, CompactConfig, HubConfig, LeaveOneOutConfig, DEFAULT_LOO_SAMPLES,
+    DEFAULT_TARGET_PRECISION,
+};
 
 /// Prefix of the environment variables read by [`Settings::load`].
 pub const ENV_PREFIX: &str = "PLACEREC_";
@@ -71,8 +79,23 @@ pub struct LorsSettings {
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct MatchSettings {
+    /// Minimum cosine of an accepted place (threshold acceptance, and calibrated acceptance while
+    /// the map has no calibration).
     pub threshold: f32,
     pub margin: f32,
+    /// `calibrated` (default) or `threshold` (see `placerec::recognize::Acceptance`).
+    pub acceptance: Acceptance,
+    /// Precision the calibrated acceptance aims for, in (0, 1]. Default 0.95.
+    pub target_precision: f64,
+    /// Hub correction: a template's score is read against the mean of its `hub_k` best place
+    /// scores over the map (and the query's against its own); 0 turns it off. Default 10.
+    pub hub_k: usize,
+    /// Reference places a template's hub level is measured against (a seeded sample above it).
+    /// Default 1000.
+    pub hub_reference_places: usize,
+    /// Leave-one-out samples per calibration (one for single frames, one for full bursts).
+    /// Default 600.
+    pub calibration_samples: usize,
     /// `top_k` when a query does not say.
     pub default_top_k: usize,
     pub max_top_k: usize,
@@ -200,9 +223,15 @@ impl Default for MatchSettings {
     fn default() -> Self {
         // Stricter than MatchPolicy::default(): on the synthetic demo, HOG cosines of unrelated images reach
         // ~0.6 while held-out matches score ~0.9 (see tests/service_api.rs).
+        let hub = HubConfig::default();
         MatchSettings {
             threshold: 0.7,
             margin: 0.02,
+            acceptance: Acceptance::default(),
+            target_precision: DEFAULT_TARGET_PRECISION,
+            hub_k: hub.k,
+            hub_reference_places: hub.reference_places,
+            calibration_samples: DEFAULT_LOO_SAMPLES,
             default_top_k: 5,
             max_top_k: 50,
         }
@@ -358,6 +387,7 @@ impl Settings {
             self.matching.margin,
         )
         .map_err(SettingsError::Invalid)?;
+        check_target_precision(self.matching.target_precision).map_err(SettingsError::Invalid)?;
         if self.limits.query_concurrency == 0 || self.jobs.train_threads == 0 {
             return invalid(
                 "limits.query_concurrency and jobs.train_threads must be at least 1".into(),
@@ -413,6 +443,39 @@ impl Settings {
 }
 
 pub use crate::jobs::check_runtime;
+
+impl Settings {
+    /// The engine's fixed configuration and its runtime defaults, as `placerec serve` and
+    /// `placerec eval`'s `service` row build them.
+    pub fn engine_config(&self) -> (EngineConfig, RuntimeSettings) {
+        (
+            EngineConfig {
+                descriptor: self.descriptor.clone(),
+                frames_per_scene: self.frames_per_scene,
+                max_iter: self.lors.max_iter,
+                debounce: Duration::from_millis(self.jobs.debounce_ms),
+                train_threads: self.jobs.train_threads,
+                hub: HubConfig {
+                    k: self.matching.hub_k,
+                    reference_places: self.matching.hub_reference_places,
+                    ..HubConfig::default()
+                },
+                calibration: LeaveOneOutConfig {
+                    max_samples: self.matching.calibration_samples,
+                    ..LeaveOneOutConfig::default()
+                },
+            },
+            RuntimeSettings {
+                gamma: self.lors.gamma,
+                lambda: self.lors.lambda,
+                threshold: self.matching.threshold,
+                margin: self.matching.margin,
+                acceptance: self.matching.acceptance,
+                target_precision: self.matching.target_precision,
+            },
+        )
+    }
+}
 
 /// Parses a flag or environment value: a TOML value when it is one, else a string.
 fn parse_value(raw: &str) -> toml::Value {

@@ -9,6 +9,7 @@ use super::auth::AdminRole;
 use super::places::PageParams;
 use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
 use crate::jobs::{JobCounts, RuntimeSettings};
+use crate::recognize::Acceptance;
 use crate::store::{JobKind, JobRecord, JobState, PlaceFailure, Role, StoreStats};
 
 /// A retraining request.
@@ -94,6 +95,8 @@ pub struct SettingsUpdate {
     pub lambda: Option<f64>,
     pub threshold: Option<f32>,
     pub margin: Option<f32>,
+    pub acceptance: Option<Acceptance>,
+    pub target_precision: Option<f64>,
 }
 
 /// The runtime settings after a change.
@@ -196,6 +199,8 @@ pub async fn put_settings(
                 lambda: body.lambda.unwrap_or(old.lambda),
                 threshold: body.threshold.unwrap_or(old.threshold),
                 margin: body.margin.unwrap_or(old.margin),
+                acceptance: body.acceptance.unwrap_or(old.acceptance),
+                target_precision: body.target_precision.unwrap_or(old.target_precision),
             };
             let reselected_places = engine.set_runtime(new)?;
             Ok(SettingsChanged {

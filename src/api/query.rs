@@ -13,7 +13,7 @@ use super::auth::QueryRole;
 use super::places::Annotation;
 use super::scenes::{check_image_type, describe_all};
 use super::{ApiError, ApiQuery, AppState, Problem};
-use crate::recognize::{Decision, PlaceScore, Recognition, TemplateIndex, UnknownReason};
+use crate::recognize::{answer_burst, Decision, PlaceScore, UnknownReason};
 
 /// Query parameters.
 #[derive(Deserialize, Debug, utoipa::IntoParams)]
@@ -46,11 +46,19 @@ pub struct MatchedTemplate {
 pub struct MatchedPlace {
     pub id: u64,
     pub name: String,
-    /// Cosine similarity of the best template (mean per-frame cosine over the best alignment).
+    /// The ranking score: with the hub correction (on by default) `cos - (r_t + r_q) / 2`, the
+    /// best template's cosine read against its usual level and the query's; else the cosine.
     pub score: f32,
-    /// In [0, 1]: 0 at the threshold or with no lead over the runner-up, 1 with a lead of twice the margin
-    /// at a score halfway between the threshold and 1 or above.
+    /// Cosine of the best template (mean per-frame cosine over the best alignment).
+    pub cosine: f32,
+    /// With `confidence_kind = calibrated`: the probability that this answer is right, learned
+    /// from the map itself (leave-one-out queries at the last retrain). With `heuristic` (a map
+    /// too small to calibrate, or `acceptance = threshold`): 0 at the threshold or with no lead
+    /// over the runner-up, 1 with a lead of twice the margin at a cosine halfway between the
+    /// threshold and 1 or above.
     pub confidence: f32,
+    /// `calibrated` or `heuristic`.
+    pub confidence_kind: String,
     pub template: MatchedTemplate,
 }
 
@@ -73,29 +81,16 @@ pub struct Timing {
     pub scan: String,
 }
 
-/// Whether a burst of frame `descriptors` is answered by the two-stage search of `index`: that
-/// needs a compact form that can align it (one compact row per frame, or a full-length burst) and a
-/// descriptor in every frame; everything else is scanned exactly.
-pub fn uses_two_stage(
-    index: &TemplateIndex,
-    descriptors: &[Vec<f32>],
-    frame_len: usize,
-    frames_per_scene: usize,
-) -> bool {
-    let aligned = match index.compact_frame_len() {
-        Some(segment) => segment == frame_len || descriptors.len() == frames_per_scene,
-        None => false,
-    };
-    aligned && descriptors.iter().all(|d| d.iter().any(|&v| v != 0.0))
-}
+pub use crate::recognize::uses_two_stage;
 
 /// The answer to a query: `status` is `match` or `unknown`.
 #[derive(Serialize, Debug, utoipa::ToSchema)]
 pub struct QueryAnswer {
     /// `match` or `unknown`.
     pub status: String,
-    /// Why the answer is unknown: `below_threshold` (also for a featureless image, which has no
-    /// descriptor to compare), `below_margin` or `empty_index`.
+    /// Why the answer is unknown: `below_confidence` (calibrated acceptance), `below_threshold`
+    /// (also for a featureless image, which has no descriptor to compare), `below_margin` or
+    /// `empty_index`.
     pub reason: Option<String>,
     /// The recognised place (absent when unknown).
     pub place: Option<MatchedPlace>,
@@ -165,15 +160,6 @@ async fn read_frames(state: &AppState, request: Request) -> Result<Vec<bytes::By
     }
 }
 
-fn confidence(best: f32, runner_up: Option<f32>, threshold: f32, margin: f32) -> f32 {
-    let above = ((best - threshold) / ((1.0 - threshold) / 2.0).max(1e-6)).clamp(0.0, 1.0);
-    let lead = match runner_up {
-        None => 1.0,
-        Some(second) => ((best - second) / (2.0 * margin).max(1e-6)).clamp(0.0, 1.0),
-    };
-    above * lead
-}
-
 /// Recognise the place in one frame (raw `image/jpeg`/`image/png` body) or a burst (multipart `frame`
 /// parts). Returns the place with its annotations, or `status: unknown`. 503 with `Retry-After` when the
 /// query queue is full.
@@ -225,30 +211,15 @@ pub async fn query(
             let match_started = Instant::now();
             let index = engine.snapshot();
             let runtime = engine.runtime();
-            let refs: Vec<&[f32]> = descriptors.iter().map(Vec::as_slice).collect();
-            let featureless = descriptors.iter().all(|d| d.iter().all(|&v| v == 0.0));
-            let query_error =
-                |e: &dyn std::fmt::Display| ApiError::InvalidBody(format!("query: {e}"));
-            let (recognition, scan): (Option<Recognition>, &str) = if index.is_empty()
-                || featureless
-            {
-                (None, "none")
-            } else if uses_two_stage(
+            let answered = answer_burst(
                 &index,
                 &descriptors,
                 engine.frame_len(),
                 engine.frames_per_scene(),
-            ) {
-                let recognition = index
-                    .recognize_frames_two_stage(&refs, engine.frame_len(), top_k, &runtime.policy())
-                    .map_err(|e| query_error(&e))?;
-                (Some(recognition), "two_stage")
-            } else {
-                let recognition = index
-                    .recognize_frames(&refs, engine.frame_len(), top_k, &runtime.policy())
-                    .map_err(|e| query_error(&e))?;
-                (Some(recognition), "exact")
-            };
+                top_k,
+                &runtime.answer_policy(),
+            )
+            .map_err(|e| ApiError::InvalidBody(format!("query: {e}")))?;
             let match_ms = ms(match_started);
             let store = engine.store();
             let name_of = |place: u64| -> Result<String, ApiError> {
@@ -261,24 +232,9 @@ pub async fn query(
                     score: s.score,
                 })
             };
-            let (decision, best, ranked) = match recognition {
-                None if featureless && !index.is_empty() => (
-                    Decision::Unknown {
-                        reason: UnknownReason::BelowThreshold,
-                    },
-                    None,
-                    Vec::new(),
-                ),
-                None => (
-                    Decision::Unknown {
-                        reason: UnknownReason::EmptyIndex,
-                    },
-                    None,
-                    Vec::new(),
-                ),
-                Some(r) => (r.decision, r.best, r.ranked),
-            };
-            let others: Vec<Alternative> = ranked
+            let best = answered.best;
+            let others: Vec<Alternative> = answered
+                .ranked
                 .iter()
                 .filter(|s| Some(s.place) != best.map(|b| b.place))
                 .map(alternative)
@@ -295,12 +251,11 @@ pub async fn query(
                     decode_ms,
                     match_ms,
                     total_ms: 0.0,
-                    scan: scan.into(),
+                    scan: answered.scan.as_str().into(),
                 },
             };
-            match (decision, best) {
+            match (answered.decision, best) {
                 (Decision::Accepted, Some(best)) => {
-                    let runner_up = ranked.get(1).map(|s| s.score);
                     let condition = store
                         .get_scene(best.place, best.template)?
                         .map(|s| s.condition);
@@ -309,12 +264,14 @@ pub async fn query(
                         id: best.place,
                         name: name_of(best.place)?,
                         score: best.score,
-                        confidence: confidence(
-                            best.score,
-                            runner_up,
-                            runtime.threshold,
-                            runtime.margin,
-                        ),
+                        cosine: best.cosine,
+                        confidence: answered.confidence,
+                        confidence_kind: if answered.calibrated {
+                            "calibrated"
+                        } else {
+                            "heuristic"
+                        }
+                        .into(),
                         template: MatchedTemplate {
                             scene: best.template,
                             condition,
@@ -332,6 +289,7 @@ pub async fn query(
                             UnknownReason::BelowThreshold => "below_threshold",
                             UnknownReason::BelowMargin => "below_margin",
                             UnknownReason::EmptyIndex => "empty_index",
+                            UnknownReason::BelowConfidence => "below_confidence",
                         }
                         .into(),
                     );

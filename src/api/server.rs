@@ -3,7 +3,6 @@
 
 use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
-use std::time::Duration;
 
 use axum::error_handling::HandleErrorLayer;
 use axum::http::{Request, Response};
@@ -63,21 +62,7 @@ pub fn metrics_handle() -> Option<PrometheusHandle> {
 
 /// Engine configuration and initial runtime settings from the service settings.
 pub fn engine_config(settings: &Settings) -> (EngineConfig, RuntimeSettings) {
-    (
-        EngineConfig {
-            descriptor: settings.descriptor.clone(),
-            frames_per_scene: settings.frames_per_scene,
-            max_iter: settings.lors.max_iter,
-            debounce: Duration::from_millis(settings.jobs.debounce_ms),
-            train_threads: settings.jobs.train_threads,
-        },
-        RuntimeSettings {
-            gamma: settings.lors.gamma,
-            lambda: settings.lors.lambda,
-            threshold: settings.matching.threshold,
-            margin: settings.matching.margin,
-        },
-    )
+    settings.engine_config()
 }
 
 /// Opens the store in `settings.data_dir` and the engine over it (blocking; threads not started).

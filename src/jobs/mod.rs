@@ -31,7 +31,10 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::features::DescriptorConfig;
-use crate::recognize::{MatchPolicy, TemplateIndex};
+use crate::recognize::{
+    Acceptance, AnswerPolicy, CalibrationParams, HubConfig, LeaveOneOutConfig, MapCalibration,
+    MatchPolicy, TemplateIndex, DEFAULT_TARGET_PRECISION,
+};
 use crate::store::{now_ms, JobKind, JobRecord, JobState, Store, StoreError};
 
 pub use index::{CompactPolicy, IndexSlot, Template, TemplateCache, DEFAULT_COMPACT_MIN_TEMPLATES};
@@ -39,6 +42,9 @@ pub use train::{TrainError, TrainParams};
 
 /// Key of the runtime settings in the store's meta tree.
 const RUNTIME_KEY: &str = "runtime_settings";
+
+/// Key of the map's calibration in the store's meta tree.
+const CALIBRATION_KEY: &str = "map_calibration";
 
 /// How often (at most) a long job publishes the index it has so far.
 pub const PUBLISH_EVERY: Duration = Duration::from_secs(3);
@@ -85,6 +91,14 @@ pub fn check_runtime(lambda: f64, gamma: f64, threshold: f32, margin: f32) -> Re
     Ok(())
 }
 
+/// The target precision of calibrated acceptance must lie in (0, 1].
+pub fn check_target_precision(target: f64) -> Result<(), String> {
+    if !(target > 0.0 && target <= 1.0) {
+        return Err(format!("target_precision {target} must be in (0, 1]"));
+    }
+    Ok(())
+}
+
 /// Settings changeable at runtime (persisted in the store's meta tree).
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, utoipa::ToSchema)]
 pub struct RuntimeSettings {
@@ -92,18 +106,39 @@ pub struct RuntimeSettings {
     pub gamma: f64,
     /// LORS sparsity weight used by the next trainings.
     pub lambda: f64,
-    /// Minimum cosine of an accepted place.
+    /// Minimum cosine of an accepted place (threshold acceptance, and calibrated acceptance while
+    /// the map has no calibration).
     pub threshold: f32,
-    /// Minimum lead of the best place over the runner-up.
+    /// Minimum lead of the best place over the runner-up (same).
     pub margin: f32,
+    /// `calibrated` (default): accept when the calibrated confidence reaches what
+    /// `target_precision` needs; `threshold`: always by threshold and margin.
+    #[serde(default)]
+    pub acceptance: Acceptance,
+    /// Precision the calibrated acceptance aims for, in (0, 1].
+    #[serde(default = "default_target_precision")]
+    pub target_precision: f64,
+}
+
+fn default_target_precision() -> f64 {
+    DEFAULT_TARGET_PRECISION
 }
 
 impl RuntimeSettings {
-    /// The acceptance policy.
+    /// The threshold-and-margin policy.
     pub fn policy(&self) -> MatchPolicy {
         MatchPolicy {
             threshold: self.threshold,
             margin: self.margin,
+        }
+    }
+
+    /// Everything that decides an answer.
+    pub fn answer_policy(&self) -> AnswerPolicy {
+        AnswerPolicy {
+            threshold: self.policy(),
+            acceptance: self.acceptance,
+            target_precision: self.target_precision,
         }
     }
 }
@@ -116,6 +151,10 @@ pub struct EngineConfig {
     pub max_iter: usize,
     pub debounce: Duration,
     pub train_threads: usize,
+    /// Hub correction of every published index.
+    pub hub: HubConfig,
+    /// Leave-one-out sampling of the calibration fitted after each job.
+    pub calibration: LeaveOneOutConfig,
 }
 
 /// Job counts by state.
@@ -151,6 +190,8 @@ pub struct Engine {
     job_records: Mutex<()>,
     /// Duration of the last index build.
     last_build: Mutex<Duration>,
+    /// The map's calibration, refitted after every job and every gamma change.
+    calibration: RwLock<Option<Arc<MapCalibration>>>,
     pool: rayon::ThreadPool,
     threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
@@ -219,6 +260,9 @@ impl Engine {
             .thread_name(|i| format!("placerec-train-{i}"))
             .build()
             .map_err(|e| EngineError::Pool(e.to_string()))?;
+        let calibration = store
+            .meta_json::<MapCalibration>(CALIBRATION_KEY)?
+            .map(Arc::new);
         let engine = Engine {
             store,
             frame_len,
@@ -230,11 +274,13 @@ impl Engine {
             cancel: Mutex::new(HashSet::new()),
             job_records: Mutex::new(()),
             last_build: Mutex::new(Duration::ZERO),
+            calibration: RwLock::new(calibration),
             pool,
             threads: Mutex::new(Vec::new()),
             config,
         };
         engine.cache.set_compact_policy(compact);
+        engine.cache.set_hub_config(engine.config.hub);
         engine.recover_jobs()?;
         engine.load_index()?;
         if !engine.store.dirty_places()?.is_empty() {
@@ -270,20 +316,68 @@ impl Engine {
         self.rebuild_index()
     }
 
-    /// Builds the index from the cache inside the training pool, publishes it and records how long the
-    /// build took.
+    /// Builds the index from the cache inside the training pool, publishes it (with the current
+    /// calibration) and records how long the build took.
     fn rebuild_index(&self) -> Result<(), EngineError> {
+        self.rebuild(false)
+    }
+
+    /// [`Engine::rebuild_index`], refitting the map's calibration on the new index first (after a
+    /// job or a gamma change: the templates it was fitted on changed). Stored before it is
+    /// published, so a restart answers with the calibration of the index it rebuilds.
+    fn rebuild_and_calibrate(&self) -> Result<(), EngineError> {
+        self.rebuild(true)
+    }
+
+    fn rebuild(&self, calibrate: bool) -> Result<(), EngineError> {
         let started = Instant::now();
-        let index = self.pool.install(|| self.cache.build())?;
+        let index = self
+            .pool
+            .install(|| -> Result<TemplateIndex, EngineError> {
+                let index = self.cache.build()?;
+                if calibrate {
+                    let fitted = MapCalibration::fit(
+                        &index,
+                        self.frame_len,
+                        self.config.frames_per_scene,
+                        &self.config.calibration,
+                        &CalibrationParams::default(),
+                    )?;
+                    self.store.put_meta_json(CALIBRATION_KEY, &fitted)?;
+                    for f in &fitted.by_frames {
+                        tracing::info!(
+                            frames = f.frames,
+                            samples = f.samples,
+                            correct = f.correct,
+                            fallback = f.fallback.as_deref().unwrap_or(""),
+                            "map calibrated"
+                        );
+                    }
+                    match self.calibration.write() {
+                        Ok(mut g) => *g = Some(Arc::new(fitted)),
+                        Err(poisoned) => *poisoned.into_inner() = Some(Arc::new(fitted)),
+                    }
+                }
+                Ok(index.with_calibration(self.calibration_snapshot()))
+            })?;
         let took = started.elapsed();
         *lock(&self.last_build) = took;
         tracing::debug!(
             build_ms = took.as_millis(),
             templates = index.len(),
+            calibrated = calibrate,
             "index rebuilt"
         );
         self.index.publish(index);
         Ok(())
+    }
+
+    /// The map's current calibration.
+    pub fn calibration_snapshot(&self) -> Option<Arc<MapCalibration>> {
+        match self.calibration.read() {
+            Ok(g) => g.clone(),
+            Err(poisoned) => poisoned.into_inner().clone(),
+        }
     }
 
     /// How long a running job waits after a publish before the next one.
@@ -397,6 +491,7 @@ impl Engine {
     /// stored rho (no solve) and publishes the new index; returns how many places changed templates.
     pub fn set_runtime(&self, new: RuntimeSettings) -> Result<usize, EngineError> {
         check_runtime(new.lambda, new.gamma, new.threshold, new.margin)
+            .and_then(|()| check_target_precision(new.target_precision))
             .map_err(EngineError::Invalid)?;
         let old = self.runtime();
         self.store.put_meta_json(RUNTIME_KEY, &new)?;
@@ -423,7 +518,7 @@ impl Engine {
             }
         }
         self.store.update_model_selections(&models)?;
-        self.rebuild_index()?;
+        self.rebuild_and_calibrate()?;
         Ok(reselected)
     }
 
@@ -689,7 +784,7 @@ impl Engine {
             }
         }
         let trained_at = Instant::now();
-        self.rebuild_index()?;
+        self.rebuild_and_calibrate()?;
         // A cancel that arrived after the last place has nothing left to stop.
         lock(&self.cancel).remove(&id);
         let _records = lock(&self.job_records);
@@ -763,12 +858,16 @@ mod tests {
             max_iter: 500,
             debounce: Duration::from_millis(debounce_ms),
             train_threads: 1,
+            hub: HubConfig::default(),
+            calibration: LeaveOneOutConfig::default(),
         };
         let runtime = RuntimeSettings {
             gamma: 0.9,
             lambda: 1.0,
             threshold: 0.5,
             margin: 0.0,
+            acceptance: Acceptance::default(),
+            target_precision: DEFAULT_TARGET_PRECISION,
         };
         Engine::open(store, config, runtime)
     }

@@ -2,11 +2,13 @@
 
 use std::borrow::Cow;
 use std::collections::HashSet;
+use std::sync::Arc;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::alignment::best_alignment;
+use super::answer::MapCalibration;
 use super::compact::{CompactConfig, CompactIndex};
 use super::kernels::dot;
 use super::policy::{MatchPolicy, PlaceScore, Recognition};
@@ -162,6 +164,7 @@ impl IndexBuilder {
             parallel_min_bytes: DEFAULT_PARALLEL_MIN_BYTES,
             compact: None,
             hub: None,
+            calibration: None,
         }
     }
 }
@@ -190,6 +193,7 @@ pub struct TemplateIndex {
     parallel_min_bytes: usize,
     pub(super) compact: Option<CompactIndex>,
     hub: Option<HubOffsets>,
+    calibration: Option<Arc<MapCalibration>>,
 }
 
 impl std::fmt::Debug for TemplateIndex {
@@ -292,6 +296,23 @@ impl TemplateIndex {
             k,
         });
         Ok(self)
+    }
+
+    /// Attaches the map's calibration (fitted on this index or, between two fits, on an earlier
+    /// one), so that a published snapshot answers with the calibration that goes with it.
+    pub fn with_calibration(mut self, calibration: Option<Arc<MapCalibration>>) -> Self {
+        self.calibration = calibration;
+        self
+    }
+
+    /// The attached calibration.
+    pub fn calibration(&self) -> Option<&MapCalibration> {
+        self.calibration.as_deref()
+    }
+
+    /// The attached calibration, shared.
+    pub fn shared_calibration(&self) -> Option<Arc<MapCalibration>> {
+        self.calibration.clone()
     }
 
     /// The hub correction's `k` (0: off).
@@ -590,9 +611,10 @@ impl TemplateIndex {
                 best_alignment(self.row_unchecked(row), &burst, frame_len)
             }
         };
-        let aligned = self.compact.as_ref().is_some_and(|c| {
-            c.segment_len() == frame_len || frames.len() * frame_len == self.dim
-        });
+        let aligned = self
+            .compact
+            .as_ref()
+            .is_some_and(|c| c.segment_len() == frame_len || frames.len() * frame_len == self.dim);
         if two_stage && aligned {
             let (_, shortlist) = self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto)?;
             let exact: Vec<PlaceBest> = shortlist

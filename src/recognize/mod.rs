@@ -7,13 +7,19 @@
 //! and very large ones can use a compact two-stage search ([`CompactConfig`]).
 
 pub mod alignment;
+pub mod answer;
 pub mod calibration;
 pub mod compact;
 pub mod hubness;
 pub mod index;
 pub mod kernels;
+pub mod leave_one_out;
 pub mod policy;
 
+pub use answer::{
+    answer_burst, uses_two_stage, Acceptance, Answer, AnswerPolicy, FrameCalibration,
+    MapCalibration, Scan, DEFAULT_TARGET_PRECISION,
+};
 pub use calibration::{
     expected_calibration_error, fit_calibration, reliability_bins, AcceptanceRule, Calibration,
     CalibrationError, CalibrationParams, CalibrationSample, CalibrationSummary, IsotonicKnot,
@@ -24,6 +30,7 @@ pub use hubness::{hub_levels, HubConfig, RowSpace, DEFAULT_HUB_K};
 pub use index::{
     IndexBuilder, IndexError, ScanMode, TemplateIndex, TemplateMeta, DEFAULT_PARALLEL_MIN_BYTES,
 };
+pub use leave_one_out::{LeaveOneOutConfig, DEFAULT_LOO_SAMPLES};
 pub use policy::{Decision, MatchPolicy, PlaceScore, Recognition, UnknownReason};
 
 #[cfg(test)]

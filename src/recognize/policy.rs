@@ -52,6 +52,8 @@ pub enum UnknownReason {
     BelowMargin,
     /// The index holds no templates.
     EmptyIndex,
+    /// The calibrated confidence is below what the target precision needs.
+    BelowConfidence,
 }
 
 /// Outcome of a query.

@@ -1,0 +1,264 @@
+//! The service's answer to a burst of frame descriptors: which scan serves it, the decision, and a
+//! confidence that is a calibrated probability of being right when the map could calibrate itself.
+//!
+//! The HTTP query route and `placerec eval`'s `service` row both call [`answer_burst`], so an eval
+//! row is what the service would answer.
+
+use serde::{Deserialize, Serialize};
+
+use super::calibration::{fit_calibration, Calibration, CalibrationError, CalibrationParams};
+use super::index::{IndexError, TemplateIndex};
+use super::leave_one_out::{leave_one_out_samples, LeaveOneOutConfig};
+use super::policy::{Decision, MatchPolicy, PlaceScore, UnknownReason};
+
+/// Default precision the calibrated acceptance aims for.
+pub const DEFAULT_TARGET_PRECISION: f64 = 0.95;
+
+/// How an answer is accepted.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Acceptance {
+    /// By the map's calibration at the target precision; by threshold and margin while the map
+    /// has none (too few leave-one-out samples).
+    #[default]
+    Calibrated,
+    /// Always by threshold and margin (an explicit override).
+    Threshold,
+}
+
+/// Everything that decides an answer besides the index.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AnswerPolicy {
+    /// Threshold (on the best cosine) and margin (on the ranking scores).
+    pub threshold: MatchPolicy,
+    pub acceptance: Acceptance,
+    /// In (0, 1].
+    pub target_precision: f64,
+}
+
+/// The calibration of one query length.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct FrameCalibration {
+    /// Query frames the samples had.
+    pub frames: usize,
+    /// Leave-one-out samples drawn, and how many of them were answered right.
+    pub samples: usize,
+    pub correct: usize,
+    /// Whether the samples were scored by the two-stage search.
+    pub two_stage: bool,
+    pub calibration: Option<Calibration>,
+    /// Why there is no calibration (e.g. too few samples): such queries use threshold and margin.
+    pub fallback: Option<String>,
+}
+
+/// A map's calibrations, one per query length it was fitted for (1 frame and f frames).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
+pub struct MapCalibration {
+    pub by_frames: Vec<FrameCalibration>,
+}
+
+impl MapCalibration {
+    /// Fits the calibrations of `index` for single-frame queries and for full bursts of
+    /// `frames_per_template` frames, each scored as such a query is ([`uses_two_stage`]).
+    pub fn fit(
+        index: &TemplateIndex,
+        frame_len: usize,
+        frames_per_template: usize,
+        loo: &LeaveOneOutConfig,
+        params: &CalibrationParams,
+    ) -> Result<MapCalibration, IndexError> {
+        let mut lengths = vec![1, frames_per_template.max(1)];
+        lengths.dedup();
+        let mut by_frames = Vec::with_capacity(lengths.len());
+        for frames in lengths {
+            let two_stage = two_stage_serves(index, frames, frame_len, frames_per_template);
+            let samples = leave_one_out_samples(index, frame_len, frames, two_stage, loo)?;
+            let correct = samples.iter().filter(|s| s.correct).count();
+            let (calibration, fallback) = match fit_calibration(&samples, params) {
+                Ok(c) => (Some(c), None),
+                Err(e @ CalibrationError::TooFewSamples { .. }) => (None, Some(e.to_string())),
+                Err(e) => (None, Some(format!("calibration failed: {e}"))),
+            };
+            by_frames.push(FrameCalibration {
+                frames,
+                samples: samples.len(),
+                correct,
+                two_stage,
+                calibration,
+                fallback,
+            });
+        }
+        Ok(MapCalibration { by_frames })
+    }
+
+    /// The calibration for a query of `frames` frames: the fitted one of the nearest length
+    /// (ties: the shorter), or `None` when none was fitted.
+    pub fn for_frames(&self, frames: usize) -> Option<&Calibration> {
+        self.by_frames
+            .iter()
+            .filter_map(|f| f.calibration.as_ref().map(|c| (f.frames, c)))
+            .min_by_key(|(k, _)| (k.abs_diff(frames), *k))
+            .map(|(_, c)| c)
+    }
+}
+
+/// Which scan answered.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Scan {
+    /// Empty index or featureless query: nothing scanned.
+    None,
+    Exact,
+    TwoStage,
+}
+
+impl Scan {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Scan::None => "none",
+            Scan::Exact => "exact",
+            Scan::TwoStage => "two_stage",
+        }
+    }
+}
+
+/// An answer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Answer {
+    pub decision: Decision,
+    /// The best place whatever the decision.
+    pub best: Option<PlaceScore>,
+    /// Top places, best first.
+    pub ranked: Vec<PlaceScore>,
+    pub scan: Scan,
+    /// Lead of the best place's score over the runner-up's (the best score when alone).
+    pub margin: f32,
+    /// The calibrated probability that `best` is right, or the heuristic of threshold and
+    /// margin when the map has no calibration (`calibrated = false`).
+    pub confidence: f32,
+    pub calibrated: bool,
+}
+
+/// Whether a query of `frames` frames is served by the two-stage search of `index`: it needs a
+/// compact form that can align it (one compact row per frame, or a full-length burst).
+pub fn two_stage_serves(
+    index: &TemplateIndex,
+    frames: usize,
+    frame_len: usize,
+    frames_per_template: usize,
+) -> bool {
+    match index.compact_frame_len() {
+        Some(segment) => segment == frame_len || frames == frames_per_template,
+        None => false,
+    }
+}
+
+/// Whether a burst of frame `descriptors` is answered by the two-stage search of `index` (also
+/// needs a descriptor in every frame); everything else is scanned exactly.
+pub fn uses_two_stage(
+    index: &TemplateIndex,
+    descriptors: &[Vec<f32>],
+    frame_len: usize,
+    frames_per_template: usize,
+) -> bool {
+    two_stage_serves(index, descriptors.len(), frame_len, frames_per_template)
+        && descriptors.iter().all(|d| d.iter().any(|&v| v != 0.0))
+}
+
+/// The confidence of an uncalibrated map: 0 at the threshold or with no lead over the runner-up,
+/// 1 with a lead of twice the margin at a cosine halfway between the threshold and 1 or above.
+pub fn heuristic_confidence(cosine: f32, lead: Option<f32>, policy: &MatchPolicy) -> f32 {
+    let threshold = policy.threshold;
+    let above = ((cosine - threshold) / ((1.0 - threshold) / 2.0).max(1e-6)).clamp(0.0, 1.0);
+    let lead = match lead {
+        None => 1.0,
+        Some(lead) => (lead / (2.0 * policy.margin).max(1e-6)).clamp(0.0, 1.0),
+    };
+    above * lead
+}
+
+/// Answers a burst of 1..=f frame descriptors against `index` with the calibration it carries
+/// ([`TemplateIndex::with_calibration`]).
+pub fn answer_burst(
+    index: &TemplateIndex,
+    descriptors: &[Vec<f32>],
+    frame_len: usize,
+    frames_per_template: usize,
+    top_k: usize,
+    policy: &AnswerPolicy,
+) -> Result<Answer, IndexError> {
+    let featureless = descriptors.iter().all(|d| d.iter().all(|&v| v == 0.0));
+    if index.is_empty() || featureless {
+        let reason = if index.is_empty() {
+            UnknownReason::EmptyIndex
+        } else {
+            UnknownReason::BelowThreshold
+        };
+        return Ok(Answer {
+            decision: Decision::Unknown { reason },
+            best: None,
+            ranked: Vec::new(),
+            scan: Scan::None,
+            margin: 0.0,
+            confidence: 0.0,
+            calibrated: false,
+        });
+    }
+    let refs: Vec<&[f32]> = descriptors.iter().map(Vec::as_slice).collect();
+    let (recognition, scan) = if uses_two_stage(index, descriptors, frame_len, frames_per_template)
+    {
+        (
+            index.recognize_frames_two_stage(&refs, frame_len, top_k, &policy.threshold)?,
+            Scan::TwoStage,
+        )
+    } else {
+        (
+            index.recognize_frames(&refs, frame_len, top_k, &policy.threshold)?,
+            Scan::Exact,
+        )
+    };
+    let best = recognition.best;
+    let lead = match (&best, recognition.ranked.get(1)) {
+        (Some(b), Some(r)) => Some(b.score - r.score),
+        _ => None,
+    };
+    let margin = match (&best, lead) {
+        (_, Some(lead)) => lead,
+        (Some(b), None) => b.score,
+        (None, None) => 0.0,
+    };
+    let calibrated = match (policy.acceptance, index.calibration()) {
+        (Acceptance::Calibrated, Some(map)) => map.for_frames(descriptors.len()),
+        _ => None,
+    };
+    let (decision, confidence) = match (calibrated, &best) {
+        (Some(cal), Some(b)) => {
+            let confidence = cal.confidence(b.score, margin);
+            let accepted = cal
+                .threshold_for_precision(policy.target_precision)
+                .is_ok_and(|rule| rule.accepts(confidence));
+            let decision = if accepted {
+                Decision::Accepted
+            } else {
+                Decision::Unknown {
+                    reason: UnknownReason::BelowConfidence,
+                }
+            };
+            (decision, confidence)
+        }
+        (_, Some(b)) => (
+            recognition.decision,
+            heuristic_confidence(b.cosine, lead, &policy.threshold),
+        ),
+        (_, None) => (recognition.decision, 0.0),
+    };
+    Ok(Answer {
+        decision,
+        best,
+        ranked: recognition.ranked,
+        scan,
+        margin,
+        confidence,
+        calibrated: calibrated.is_some() && best.is_some(),
+    })
+}

@@ -1,0 +1,175 @@
+//! Calibration samples from the map itself: each sampled template of a place that keeps at least
+//! two templates is queried (as a burst of its own middle frames) against the map without it. Its
+//! place then has to be found through its *other* templates, the situation of a query taken in a
+//! condition the map does not hold; whether the best place is its own place is the sample's label.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::calibration::CalibrationSample;
+use super::compact::SplitMix64;
+use super::index::{IndexError, TemplateIndex};
+
+/// Default cap on the samples of one calibration.
+pub const DEFAULT_LOO_SAMPLES: usize = 600;
+
+/// How leave-one-out samples are drawn.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+#[serde(default)]
+pub struct LeaveOneOutConfig {
+    /// At most this many samples (a seeded sample of the candidates above it).
+    pub max_samples: usize,
+    pub seed: u64,
+}
+
+impl Default for LeaveOneOutConfig {
+    fn default() -> Self {
+        LeaveOneOutConfig {
+            max_samples: DEFAULT_LOO_SAMPLES,
+            seed: 0x4c4f_4f31,
+        }
+    }
+}
+
+/// Rows that can be left out: those of places with at least two rows.
+pub fn candidate_rows(index: &TemplateIndex) -> Vec<usize> {
+    (0..index.places())
+        .map(|p| index.place_rows(p))
+        .filter(|rows| rows.len() >= 2)
+        .flatten()
+        .collect()
+}
+
+/// Samples for queries of `query_frames` frames of `frame_len` (the middle `query_frames` of each
+/// left-out template), scored as the service scores such a query (`two_stage` when it would use
+/// the compact form). Rows whose middle frames carry no descriptor are skipped.
+pub fn leave_one_out_samples(
+    index: &TemplateIndex,
+    frame_len: usize,
+    query_frames: usize,
+    two_stage: bool,
+    cfg: &LeaveOneOutConfig,
+) -> Result<Vec<CalibrationSample>, IndexError> {
+    if frame_len == 0 || index.dim() % frame_len != 0 {
+        return Err(IndexError::FrameLen {
+            dim: index.dim(),
+            frame_len,
+        });
+    }
+    let frames_per_row = index.dim() / frame_len;
+    let k = query_frames.clamp(1, frames_per_row);
+    let first = (frames_per_row - k) / 2;
+    let mut rows = candidate_rows(index);
+    if rows.len() > cfg.max_samples {
+        let mut rng = SplitMix64::new(cfg.seed);
+        for i in 0..cfg.max_samples {
+            let j = i + rng.below(rows.len() - i);
+            rows.swap(i, j);
+        }
+        rows.truncate(cfg.max_samples);
+        rows.sort_unstable();
+    }
+    let place_of = index.place_of_rows();
+    let samples: Vec<Option<CalibrationSample>> = rows
+        .par_iter()
+        .map(|&row| {
+            let Some(values) = index.row(row) else {
+                return Ok(None);
+            };
+            let frames: Vec<&[f32]> = (first..first + k)
+                .map(|f| &values[f * frame_len..(f + 1) * frame_len])
+                .collect();
+            if frames.iter().any(|f| f.iter().all(|&v| v == 0.0)) {
+                return Ok(None);
+            }
+            let ranked =
+                index.score_places_frames_without(&frames, frame_len, row, two_stage, 2)?;
+            let Some(best) = ranked.first() else {
+                return Ok(None);
+            };
+            if !best.score.is_finite() {
+                return Ok(None);
+            }
+            let margin = ranked
+                .get(1)
+                .filter(|r| r.score.is_finite())
+                .map_or(best.score, |r| best.score - r.score);
+            Ok(Some(CalibrationSample {
+                score: best.score,
+                margin,
+                correct: best.place == index.place_ids()[place_of[row]],
+            }))
+        })
+        .collect::<Result<_, IndexError>>()?;
+    Ok(samples.into_iter().flatten().collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::recognize::{IndexBuilder, TemplateMeta};
+
+    #[test]
+    fn samples_leave_their_own_row_out() {
+        // Two places, two templates each; place 1's templates are near-copies, place 2's differ.
+        let dim = 4;
+        let mut b = IndexBuilder::new(dim);
+        let rows = [
+            (1, 0, [1.0, 0.0, 0.0, 0.0]),
+            (1, 1, [0.99, 0.14, 0.0, 0.0]),
+            (2, 0, [0.0, 0.0, 1.0, 0.0]),
+            (2, 1, [0.0, 0.0, 0.0, 1.0]),
+        ];
+        for (place, template, v) in rows {
+            b.add(TemplateMeta { place, template }, &v).unwrap();
+        }
+        let index = b.build();
+        let samples =
+            leave_one_out_samples(&index, dim, 1, false, &LeaveOneOutConfig::default()).unwrap();
+        assert_eq!(samples.len(), 4);
+        // Place 1's templates find each other; place 2's orthogonal templates find nothing of
+        // their own, and the map without them answers place 1 (score 0, a tie) or their sibling.
+        assert!(samples[0].correct && samples[1].correct);
+        assert!(samples[0].score > 0.98);
+        assert!(samples[2].score.abs() < 1e-6 && samples[3].score.abs() < 1e-6);
+        // Were the row not left out, it would match itself at 1.
+        assert!(samples.iter().all(|s| s.score < 0.999));
+    }
+
+    #[test]
+    fn sampling_is_capped_and_deterministic() {
+        let dim = 3;
+        let mut b = IndexBuilder::new(dim);
+        for place in 0..50u64 {
+            for t in 0..2 {
+                let v = [1.0 + place as f32, t as f32, 1.0];
+                b.add(TemplateMeta { place, template: t }, &v).unwrap();
+            }
+        }
+        b.add(
+            TemplateMeta {
+                place: 99,
+                template: 0,
+            },
+            &[0.0, 1.0, 0.0],
+        )
+        .unwrap();
+        let index = b.build();
+        assert_eq!(
+            candidate_rows(&index).len(),
+            100,
+            "the single-row place is no candidate"
+        );
+        let cfg = LeaveOneOutConfig {
+            max_samples: 30,
+            seed: 1,
+        };
+        let a = leave_one_out_samples(&index, dim, 1, false, &cfg).unwrap();
+        assert_eq!(a.len(), 30);
+        assert_eq!(
+            a,
+            leave_one_out_samples(&index, dim, 1, false, &cfg).unwrap()
+        );
+        assert!(leave_one_out_samples(&index, 2, 1, false, &cfg).is_err());
+    }
+}
