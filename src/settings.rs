@@ -91,7 +91,7 @@ pub struct MatchSettings {
     /// scores over the map (and the query's against its own); 0 turns it off. Default 10.
     pub hub_k: usize,
     /// Reference places a template's hub level is measured against (a seeded sample above it).
-    /// Default 1000.
+    /// Default 100 (see `placerec::recognize::hubness::DEFAULT_HUB_REFERENCE_PLACES`).
     pub hub_reference_places: usize,
     /// Leave-one-out samples per calibration (one for single frames, one for full bursts).
     /// Default 600.

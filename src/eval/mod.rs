@@ -9,6 +9,7 @@ pub mod protocol;
 pub mod reliability;
 pub mod report;
 pub mod seqslam;
+pub mod service_row;
 pub mod study;
 pub mod synthetic;
 pub mod two_stage;

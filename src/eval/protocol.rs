@@ -23,12 +23,14 @@ use serde::{Deserialize, Serialize};
 use super::dataset::{ConditionFolder, DatasetError, FolderDataset};
 use super::metrics::{evaluate, LatencyStats, Metrics, QueryOutcome, Tolerance};
 use super::seqslam::{difference_column, enhance_column, sequence_costs};
+use super::service_row::{service_row, ServiceInput, ServiceReport};
 use super::study::{run_study, StudyData, StudyReport, Weighting};
 use super::two_stage::{
     run_scored, two_stage_rows, Queries, TwoStageOptions, TwoStageReport, SINGLE_FRAME_SUFFIX,
 };
 use crate::features::{self, DecodeLimits, DescriptorConfig, FeatureError, Frame, FrameTransform};
 use crate::recognize::{IndexBuilder, IndexError, TemplateIndex, TemplateMeta};
+use crate::settings::Settings;
 use crate::solve::{solve_lors, LorsError, LorsParams};
 
 /// Errors of an evaluation run.
@@ -209,6 +211,9 @@ pub struct EvalReport {
     /// The recognition-quality study, when run.
     #[serde(default)]
     pub study: Option<StudyReport>,
+    /// What the `service` row kept and how its confidence did.
+    #[serde(default)]
+    pub service: Option<ServiceReport>,
     pub notes: Vec<String>,
 }
 
@@ -273,6 +278,8 @@ struct ConditionData {
     thumbs: Vec<Vec<f32>>,
     /// The study's descriptors of the used frames (empty without the study).
     study: Vec<Vec<f32>>,
+    /// The service's default descriptors of the used frames.
+    service: Vec<Vec<f32>>,
 }
 
 fn describe_condition(
@@ -285,10 +292,12 @@ fn describe_condition(
 ) -> Result<ConditionData, EvalError> {
     let limits = DecodeLimits::default();
     let study_cfg = opts.study.then(|| study_descriptors(&opts.descriptors));
-    let results: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..frames)
+    let service_cfg = Settings::default().descriptor;
+    let service_is_run = service_cfg == opts.descriptors;
+    let results: Vec<(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>)> = (0..frames)
         .into_par_iter()
         .map(|index| {
-            let mut out = (Vec::new(), Vec::new(), Vec::new());
+            let mut out = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             if needed[index] || with_thumbs {
                 let frame = load_one(folder, index, opts.size, &limits)?;
                 if needed[index] {
@@ -296,6 +305,11 @@ fn describe_condition(
                     if let Some(cfg) = &study_cfg {
                         out.2 = features::describe_frame(&frame, cfg);
                     }
+                    out.3 = if service_is_run {
+                        out.0.clone()
+                    } else {
+                        features::describe_frame(&frame, &service_cfg)
+                    };
                 }
                 if with_thumbs {
                     out.1 = features::seqslam(&frame, &opts.descriptors.seqslam);
@@ -308,15 +322,18 @@ fn describe_condition(
     let mut frames = Vec::with_capacity(results.len());
     let mut thumbs = Vec::with_capacity(results.len());
     let mut study = Vec::with_capacity(results.len());
-    for (f, t, st) in results {
+    let mut service = Vec::with_capacity(results.len());
+    for (f, t, st, sv) in results {
         frames.push(f);
         thumbs.push(t);
         study.push(st);
+        service.push(sv);
     }
     Ok(ConditionData {
         frames,
         thumbs: if with_thumbs { thumbs } else { Vec::new() },
         study: if opts.study { study } else { Vec::new() },
+        service,
     })
 }
 
@@ -765,7 +782,22 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         methods.extend(seqslam_results);
     }
 
-    // 6. The recognition-quality study.
+    // 6. The service's default pipeline, by the service's code.
+    let service_frames: Vec<Vec<Vec<f32>>> = data
+        .iter_mut()
+        .map(|d| std::mem::take(&mut d.service))
+        .collect();
+    let (service_method, service_report) = service_row(&ServiceInput {
+        frames: &service_frames,
+        train: &opts.train,
+        places,
+        stride: opts.stride,
+        seq_len: f,
+        tolerance,
+    })?;
+    methods.push(service_method);
+
+    // 7. The recognition-quality study.
     let study = if opts.study {
         let study_frames: Vec<Vec<Vec<f32>>> = data.iter().map(|d| d.study.clone()).collect();
         let study_data = StudyData {
@@ -841,6 +873,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         methods,
         two_stage,
         study,
+        service: Some(service_report),
         notes,
     })
 }

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use super::plots::{write_gamma_plot, write_pr_plot};
 use super::protocol::{EvalError, EvalReport};
+use super::reliability::write_reliability_plot;
 use super::two_stage::{
     QueryKind, TwoStageReport, TwoStageResult, SINGLE_FRAME_SUFFIX, TWO_STAGE_PR_POINTS,
 };
@@ -16,6 +17,7 @@ pub const RESULTS_JSON: &str = "results.json";
 pub const RESULTS_MD: &str = "results.md";
 pub const PR_SVG: &str = "pr.svg";
 pub const GAMMA_SVG: &str = "gamma.svg";
+pub const RELIABILITY_SVG: &str = "reliability.svg";
 
 fn human_bytes(bytes: usize) -> String {
     let b = bytes as f64;
@@ -159,6 +161,9 @@ pub fn markdown(report: &EvalReport) -> String {
         }
         let _ = writeln!(md);
     }
+    if let Some(service) = &report.service {
+        service_markdown(&mut md, service);
+    }
     if let Some(study) = &report.study {
         study_markdown(&mut md, study);
     }
@@ -179,6 +184,43 @@ fn signed(delta: f64) -> String {
 }
 
 /// The two-stage table: per template method its exact row, then its two-stage rows.
+fn service_markdown(md: &mut String, service: &super::service_row::ServiceReport) {
+    let _ = writeln!(
+        md,
+        "\n## Service row: confidence and acceptance\n\nTemplates kept per condition: {:?}.\n",
+        service.kept_by_condition
+    );
+    for f in &service.fitted {
+        let _ = writeln!(
+            md,
+            "- calibration for {}-frame queries: {} leave-one-out samples, {} right ({}){}",
+            f.frames,
+            f.samples,
+            f.correct,
+            if f.two_stage {
+                "two-stage scan"
+            } else {
+                "exact scan"
+            },
+            f.fallback
+                .as_ref()
+                .map(|r| format!("; fallback to threshold and margin: {r}"))
+                .unwrap_or_default()
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\n| confidence | ECE | target precision | accepted | precision at acceptance | recall at acceptance | precision / target |\n|---|---:|---:|---:|---:|---:|---:|\n| {} | {:.3} | {:.2} | {} | {:.3} | {:.3} | {:.3} |",
+        if service.calibrated { "calibrated" } else { "heuristic (no calibration)" },
+        service.ece,
+        service.target_precision,
+        service.accepted,
+        service.precision_at_acceptance,
+        service.recall_at_acceptance,
+        service.precision_over_target
+    );
+}
+
 fn study_markdown(md: &mut String, study: &super::study::StudyReport) {
     let _ = writeln!(
         md,
@@ -346,5 +388,24 @@ pub fn write_outputs(report: &EvalReport, out: &Path) -> Result<Vec<PathBuf>, Ev
     let title = run_title(report);
     write_pr_plot(report, &paths[2], &format!("PR curves - {title}"))?;
     write_gamma_plot(report, &paths[3], &format!("gamma sweep - {title}"))?;
-    Ok(paths.to_vec())
+    let mut written = paths.to_vec();
+    if let Some(service) = &report.service {
+        let path = out.join(RELIABILITY_SVG);
+        let label = format!(
+            "service ({}, ECE {:.3})",
+            if service.calibrated {
+                "calibrated"
+            } else {
+                "heuristic"
+            },
+            service.ece
+        );
+        write_reliability_plot(
+            &[(label, service.reliability.clone())],
+            &path,
+            &format!("reliability - {title}"),
+        )?;
+        written.push(path);
+    }
+    Ok(written)
 }

@@ -10,8 +10,8 @@ use std::sync::{Arc, Mutex, RwLock};
 
 use crate::recognize::index::stored_form;
 use crate::recognize::{
-    hub_levels, CompactConfig, FrameProjector, HubConfig, IndexBuilder, IndexError, RowSpace,
-    TemplateIndex, TemplateMeta,
+    hub_levels, CalibrationParams, CompactConfig, FrameProjector, HubConfig, IndexBuilder,
+    IndexError, LeaveOneOutConfig, MapCalibration, TemplateIndex, TemplateMeta,
 };
 
 /// Default of [`CompactPolicy::min_templates`]. The exact scan streams every f32 row: 2,000
@@ -246,15 +246,14 @@ impl TemplateCache {
 
     /// Builds an index of every cached template, with the compact form when the
     /// [`CompactPolicy`] says so (without it, logged, if the compact configuration is invalid),
-    /// and the hub correction of [`TemplateCache::hub_config`]. The template levels of the
-    /// correction are measured on the compact form's per-frame projections when it has them
-    /// (large maps: a bounded cost per template), on the exact rows otherwise.
+    /// and the hub correction of [`TemplateCache::hub_config`] (levels measured on the exact
+    /// rows against at most `reference_places` places, so the cost per template is bounded).
     pub fn build(&self) -> Result<TemplateIndex, IndexError> {
         let policy = self.compact_policy();
         let hub = self.hub_config();
         let (index, projected) = self.build_exact(true)?;
         if !policy.applies_to(index.len()) {
-            return with_hub(index, &hub, None);
+            return with_hub(index, &hub);
         }
         let built = match &projected {
             Some(projected) => {
@@ -263,23 +262,12 @@ impl TemplateCache {
             None => index.with_compact_frames(policy.config, self.frame_len),
         };
         match built {
-            Ok(index) => {
-                let frames = (self.dim / self.frame_len).max(1);
-                let space = projected.as_deref().and_then(|p| {
-                    let rows = index.len();
-                    (rows > 0 && p.len() % rows == 0).then(|| RowSpace {
-                        data: p,
-                        width: p.len() / rows,
-                        scale: 1.0 / frames as f32,
-                    })
-                });
-                with_hub(index, &hub, space)
-            }
+            Ok(index) => with_hub(index, &hub),
             // A bad compact configuration must not stop training from publishing: queries fall
             // back to the exact scan, which is always correct.
             Err(e) => {
                 tracing::warn!(error = %e, "compact index not built; using the exact scan");
-                with_hub(self.build_exact(false)?.0, &hub, None)
+                with_hub(self.build_exact(false)?.0, &hub)
             }
         }
     }
@@ -326,16 +314,34 @@ impl TemplateCache {
     }
 }
 
-/// `index` with the hub correction of `hub` (measured in `space` when given).
-fn with_hub(
-    index: TemplateIndex,
-    hub: &HubConfig,
-    space: Option<RowSpace<'_>>,
-) -> Result<TemplateIndex, IndexError> {
+/// `cache.build()` with the map's calibration refitted on it and attached: what the engine
+/// publishes after a job, and what `placerec eval`'s `service` row scores against.
+pub fn build_calibrated(
+    cache: &TemplateCache,
+    frame_len: usize,
+    frames_per_template: usize,
+    loo: &LeaveOneOutConfig,
+) -> Result<(TemplateIndex, Arc<MapCalibration>), IndexError> {
+    let index = cache.build()?;
+    let calibration = Arc::new(MapCalibration::fit(
+        &index,
+        frame_len,
+        frames_per_template,
+        loo,
+        &CalibrationParams::default(),
+    )?);
+    Ok((
+        index.with_calibration(Some(Arc::clone(&calibration))),
+        calibration,
+    ))
+}
+
+/// `index` with the hub correction of `hub`.
+fn with_hub(index: TemplateIndex, hub: &HubConfig) -> Result<TemplateIndex, IndexError> {
     if !hub.enabled() {
         return Ok(index);
     }
-    let levels = hub_levels(&index, hub, space);
+    let levels = hub_levels(&index, hub, None);
     index.with_hub_levels(&levels, hub.k)
 }
 

@@ -32,12 +32,15 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::DescriptorConfig;
 use crate::recognize::{
-    Acceptance, AnswerPolicy, CalibrationParams, HubConfig, LeaveOneOutConfig, MapCalibration,
-    MatchPolicy, TemplateIndex, DEFAULT_TARGET_PRECISION,
+    Acceptance, AnswerPolicy, HubConfig, LeaveOneOutConfig, MapCalibration, MatchPolicy,
+    TemplateIndex, DEFAULT_TARGET_PRECISION,
 };
 use crate::store::{now_ms, JobKind, JobRecord, JobState, Store, StoreError};
 
-pub use index::{CompactPolicy, IndexSlot, Template, TemplateCache, DEFAULT_COMPACT_MIN_TEMPLATES};
+pub use index::{
+    build_calibrated, CompactPolicy, IndexSlot, Template, TemplateCache,
+    DEFAULT_COMPACT_MIN_TEMPLATES,
+};
 pub use train::{TrainError, TrainParams};
 
 /// Key of the runtime settings in the store's meta tree.
@@ -334,31 +337,33 @@ impl Engine {
         let index = self
             .pool
             .install(|| -> Result<TemplateIndex, EngineError> {
-                let index = self.cache.build()?;
-                if calibrate {
-                    let fitted = MapCalibration::fit(
-                        &index,
-                        self.frame_len,
-                        self.config.frames_per_scene,
-                        &self.config.calibration,
-                        &CalibrationParams::default(),
-                    )?;
-                    self.store.put_meta_json(CALIBRATION_KEY, &fitted)?;
-                    for f in &fitted.by_frames {
-                        tracing::info!(
-                            frames = f.frames,
-                            samples = f.samples,
-                            correct = f.correct,
-                            fallback = f.fallback.as_deref().unwrap_or(""),
-                            "map calibrated"
-                        );
-                    }
-                    match self.calibration.write() {
-                        Ok(mut g) => *g = Some(Arc::new(fitted)),
-                        Err(poisoned) => *poisoned.into_inner() = Some(Arc::new(fitted)),
-                    }
+                if !calibrate {
+                    return Ok(self
+                        .cache
+                        .build()?
+                        .with_calibration(self.calibration_snapshot()));
                 }
-                Ok(index.with_calibration(self.calibration_snapshot()))
+                let (index, fitted) = build_calibrated(
+                    &self.cache,
+                    self.frame_len,
+                    self.config.frames_per_scene,
+                    &self.config.calibration,
+                )?;
+                self.store.put_meta_json(CALIBRATION_KEY, fitted.as_ref())?;
+                for f in &fitted.by_frames {
+                    tracing::info!(
+                        frames = f.frames,
+                        samples = f.samples,
+                        correct = f.correct,
+                        fallback = f.fallback.as_deref().unwrap_or(""),
+                        "map calibrated"
+                    );
+                }
+                match self.calibration.write() {
+                    Ok(mut g) => *g = Some(fitted),
+                    Err(poisoned) => *poisoned.into_inner() = Some(fitted),
+                }
+                Ok(index)
             })?;
         let took = started.elapsed();
         *lock(&self.last_build) = took;

@@ -96,6 +96,27 @@ pub fn reselect(model: &ModelRecord, gamma: f64) -> Result<Vec<usize>, TrainErro
     Ok(solution.select_templates(gamma)?)
 }
 
+/// LORS over a place's scene features and the templates kept at `params.gamma` (indices into
+/// `features`): the learning part of [`train_place`], also what `placerec eval`'s `service`
+/// row runs.
+pub fn learn_templates(
+    features: &[(u64, Vec<f32>)],
+    params: &TrainParams,
+    pool: &rayon::ThreadPool,
+) -> Result<(LorsSolution, Vec<usize>), TrainError> {
+    let lors = LorsParams {
+        lambda: params.lambda,
+        max_iter: params.max_iter,
+        ..LorsParams::default()
+    };
+    let solution = pool.install(|| {
+        let columns: Vec<&[f32]> = features.iter().map(|(_, f)| f.as_slice()).collect();
+        solve_lors(&columns, &lors)
+    })?;
+    let kept = solution.select_templates(params.gamma)?;
+    Ok((solution, kept))
+}
+
 /// Trains `place` and stores its model; `pool` bounds the CPU the solve may use.
 ///
 /// With `job` set, the place is also recorded as finished in that job's progress, in the same transaction
@@ -124,16 +145,7 @@ pub fn train_place(
         return Ok(Trained::Nothing);
     }
     let started = std::time::Instant::now();
-    let lors = LorsParams {
-        lambda: params.lambda,
-        max_iter: params.max_iter,
-        ..LorsParams::default()
-    };
-    let solution = pool.install(|| {
-        let columns: Vec<&[f32]> = features.iter().map(|(_, f)| f.as_slice()).collect();
-        solve_lors(&columns, &lors)
-    })?;
-    let kept = solution.select_templates(params.gamma)?;
+    let (solution, kept) = learn_templates(&features, params, pool)?;
     let train_ms = u64::try_from(started.elapsed().as_millis()).unwrap_or(u64::MAX);
     let templates: Vec<Template> = kept
         .iter()

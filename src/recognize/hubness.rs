@@ -16,8 +16,8 @@
 //! `r_t` is computed when an index is built ([`hub_levels`]) and stored per row
 //! ([`TemplateIndex::with_hub_levels`]); `r_q` is taken from the same scan that answers the query.
 //! Above [`HubConfig::reference_places`] places, `r_t` is measured against a fixed random sample of
-//! that many reference places, so the cost per row stays bounded; the level is then a lower, noisier
-//! estimate, shifted alike for every template.
+//! that many reference places, so the cost per row stays bounded (rows x reference rows x dim); the
+//! level is then a lower, noisier estimate, shifted alike for every template.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
@@ -29,8 +29,12 @@ use super::index::TemplateIndex;
 /// Default neighbourhood size `k` of the hub correction.
 pub const DEFAULT_HUB_K: usize = 10;
 
-/// Default cap on the reference places `r_t` is measured against.
-pub const DEFAULT_HUB_REFERENCE_PLACES: usize = 1_000;
+/// Default cap on the reference places `r_t` is measured against. On the synthetic fog
+/// protocol (500 places, HOG 128x64, `placerec eval`'s service row) R@1 was 0.332 with all
+/// places as reference, 0.330 with 100, 0.324 with 50 and 0.298 with 20; levels measured on the
+/// compact form's 512-dimension projections instead of the exact rows fell to 0.124 (projection
+/// noise swamps the small differences between templates' levels), so levels are always exact.
+pub const DEFAULT_HUB_REFERENCE_PLACES: usize = 100;
 
 /// Rows scored per matrix product (bounds the similarity block to rows x reference rows floats).
 const ROW_CHUNK: usize = 512;
