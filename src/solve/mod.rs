@@ -1,11 +1,15 @@
-//! Solvers for the place models. Currently LORS (representative template selection): the Gram
+//! Solvers for the place models. LORS (representative template selection): the Gram
 //! matrix ([`gram`]), the solvers ([`lors`]), an independent reference solver used to check them
-//! ([`reference`]) and template selection from the representativeness rho ([`selection`]).
+//! ([`reference`]) and template selection from the representativeness rho ([`selection`]). SRAL
+//! (modality weights from a structured-sparse multimodal fit) is solved by [`sral`], checked
+//! against the independent proximal solver in [`sral_reference`].
 
 pub mod gram;
 pub mod lors;
 pub mod reference;
 pub mod selection;
+pub mod sral;
+pub mod sral_reference;
 
 pub use gram::{gram_from_columns, gram_from_columns_f64, gram_from_columns_with, GramKernel};
 pub use lors::{
@@ -14,6 +18,11 @@ pub use lors::{
 };
 pub use reference::solve_lors_fista;
 pub use selection::{select_templates, select_templates_with_fallback};
+pub use sral::{
+    solve_sral, sral_lambda2_max, sral_objective, sral_optimality_residual, SralError, SralParams,
+    SralSolution,
+};
+pub use sral_reference::solve_sral_proximal;
 
 #[cfg(test)]
 mod tests;
