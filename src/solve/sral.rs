@@ -612,6 +612,11 @@ pub(crate) fn solve_with(
     for _round in 0..PRUNE_ROUNDS {
         converged = false;
         while iterations < params.max_iter {
+            // W = 0 (all rows underflowed) is a fixed point; the reweighting is undefined there.
+            if (0..d).all(|i| (0..c).all(|j| w[(i, j)] == 0.0)) {
+                converged = true;
+                break;
+            }
             let shift = reweighting(problem, w.as_ref(), l1, l2, params.eps);
             w = factor.solve(problem, &shift, &active)?;
             iterations += 1;

@@ -456,20 +456,28 @@ fn informative_modality_outweighs_noise() {
     let refs: Vec<&[f32]> = columns.iter().map(|c| c.as_slice()).collect();
     let lens = [8, 8];
     let l2max = sral_lambda2_max(&refs, &lens, &labels, classes, 0.0).unwrap();
-    for fraction in [0.05, 0.2, 0.5] {
-        let sol = solve_sral(
-            &refs,
-            &lens,
-            &labels,
-            classes,
-            &params(0.0, fraction * l2max),
-        )
-        .unwrap();
+    let problem = Problem::new(&refs, &lens, &labels, classes).unwrap();
+    let row_max = (0..16)
+        .map(|i| 2.0 * problem.xy.row(i).norm_l2())
+        .fold(0.0, f64::max);
+    let settings = [
+        (0.0, 0.002 * l2max),
+        (0.0, 0.05 * l2max),
+        (0.0, 0.5 * l2max),
+        (0.1 * row_max, 0.0),
+        (0.1 * row_max, 0.1 * l2max),
+    ];
+    for (l1, l2) in settings {
+        let sol = solve_sral(&refs, &lens, &labels, classes, &params(l1, l2)).unwrap();
         let omega = sol.modality_weights().unwrap();
         assert!(
             omega[0] > 0.75 && omega[0] > 3.0 * omega[1],
-            "fraction {fraction}: weights {omega:?}"
+            "lambdas {l1}, {l2}: weights {omega:?}"
         );
+        // A strong modality penalty drops the noise block exactly (zero weight, not 1e-9).
+        if l1 == 0.0 && l2 >= 0.5 * l2max {
+            assert_eq!(omega[1], 0.0);
+        }
     }
 }
 
