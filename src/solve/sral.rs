@@ -8,9 +8,10 @@
 //! ||W||_M = sum_m ||W_m||_F over the row blocks of the modalities. The modality weights are
 //! omega_m = ||W_m||_F / sum_k ||W_k||_F.
 //!
-//! Scaling: the lambdas multiply the penalties exactly as written above (the paper's Eq. 5). The
-//! authors' reference code puts a factor 0.5 in front of the data term instead, so its lambda is
-//! this module's lambda / 2; halve a value taken from that code before using it here.
+//! Scaling: the lambdas multiply the penalties exactly as written above (the paper's Eq. 5), NOT
+//! the scaling of the authors' reference code, which puts a factor 0.5 in front of the data term.
+//! Multiplying that objective by 2 shows that the reference code's lambda equals this module's
+//! (the paper's) lambda / 2: double a value taken from that code before using it here.
 //!
 //! Solver ([`solve_sral`]): the paper's Algorithm 1, iteratively reweighted least squares. Each
 //! step solves (X X^T + D) W = X Y for the diagonal D = lambda1 D1 + lambda2 D2,

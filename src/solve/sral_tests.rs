@@ -481,6 +481,30 @@ fn informative_modality_outweighs_noise() {
     }
 }
 
+#[test]
+fn single_penalty_problems_match_proximal_solver() {
+    // The proptest always has lambda2 > 0; here each penalty is used alone (lambda2 = 0 is the
+    // plain l2,1 problem, where rows collapse slowly under Algorithm 1).
+    for seed in 0..8u64 {
+        let mut rng = StdRng::seed_from_u64(300 + seed);
+        let (d, n) = if seed % 2 == 0 { (30, 10) } else { (8, 30) };
+        let case = Case::random(seed, d, n, 3, 3);
+        let (l1, l2) = if seed < 4 {
+            (case.lambdas(rng.random_range(0.05..0.9), 0.0).0, 0.0)
+        } else {
+            (0.0, case.lambdas(0.0, rng.random_range(0.05..0.9)).1)
+        };
+        let alg1 = case.solve(&tight(l1, l2)).unwrap();
+        let reference = case.proximal(&tight_proximal(l1, l2));
+        let (a, r) = (alg1.final_objective(), reference.final_objective());
+        assert!(
+            relative_gap(a, r) < 1e-6,
+            "seed {seed} (l1 {l1}, l2 {l2}): algorithm1 {a} vs proximal {r}"
+        );
+        assert!(case.residual(&alg1.w, l1, l2, 0.0) < 1e-5);
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig {
         cases: 20,
@@ -512,11 +536,16 @@ proptest! {
 }
 
 /// Run with `cargo test --lib solve::sral -- --ignored --nocapture`: one solve at the service's
-/// size (n = 1000 samples, d = 4756 features in four modalities, c = 4 classes).
+/// size (n = 1000 samples, or SRAL_TIMING_N, d = 4756 features in four modalities, c = 4
+/// classes).
 #[test]
 #[ignore]
 fn timing_n1000_d4756() {
-    let case = Case::random(99, 4756, 1000, 4, 1);
+    let n = std::env::var("SRAL_TIMING_N")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1000);
+    let case = Case::random(99, 4756, n, 4, 1);
     let lens = vec![3780, 472, 384, 120];
     let refs = case.refs();
     let l2max = sral_lambda2_max(&refs, &lens, &case.labels, 4, 0.0).unwrap();
@@ -525,7 +554,7 @@ fn timing_n1000_d4756() {
     let sol = solve_sral(&refs, &lens, &case.labels, 4, &p).unwrap();
     let elapsed = start.elapsed();
     println!(
-        "n 1000 d 4756 c 4: {:.2} s, {} iterations ({:.3} s each), converged {}, weights {:?}",
+        "n {n} d 4756 c 4: {:.2} s, {} iterations ({:.3} s per linear solve), converged {}, weights {:?}",
         elapsed.as_secs_f64(),
         sol.iterations,
         elapsed.as_secs_f64() / (sol.iterations as f64 + 1.0),
