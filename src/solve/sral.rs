@@ -564,8 +564,16 @@ fn par_for(work: usize) -> Par {
 /// for being set exactly to zero once Algorithm 1 has stopped.
 const PRUNE_FRACTION: f64 = 1e-3;
 
-/// Rounds of (Algorithm 1, then zeroing) on a shrinking support.
-const PRUNE_ROUNDS: usize = 4;
+/// Algorithm 1 steps between attempts to zero tiny rows and blocks.
+const PRUNE_EVERY: usize = 5;
+
+/// How often rows zeroed too early may be given back before the solver gives up on them (and
+/// reports `converged = false`).
+const MAX_REVIVALS: usize = 4;
+
+/// Relative slack of the zero conditions when deciding whether a zeroed row or block has to be
+/// revived, so that rounding at the optimum does not revive it.
+const REVIVE_SLACK: f64 = 1e-6;
 
 pub(crate) fn solve_with(
     problem: &Problem,
@@ -609,8 +617,9 @@ pub(crate) fn solve_with(
         return Ok(finish(&w, history, 0, true));
     }
     let mut iterations = 0;
-    let mut converged = false;
-    for _round in 0..PRUNE_ROUNDS {
+    let mut converged;
+    let mut rounds = 0;
+    loop {
         converged = false;
         while iterations < params.max_iter {
             // W = 0 (all rows underflowed) is a fixed point; the reweighting is undefined there.
@@ -631,23 +640,24 @@ pub(crate) fn solve_with(
                 converged = true;
                 break;
             }
+            // Collapsing rows and blocks decay only geometrically and keep the objective
+            // decreasing slowly; zeroing them early shortens the tail and shrinks the system.
+            if iterations % PRUNE_EVERY == 0 {
+                try_prune(problem, &mut w, &mut active, &mut history, l1, l2);
+            }
         }
-        let Some((pruned, pruned_active)) = prune(problem, w.as_ref(), &active, l1, l2) else {
-            break;
-        };
-        let current = history[history.len() - 1];
-        let value = problem.objective(pruned.as_ref(), l1, l2);
-        if value > current {
-            break;
-        }
-        w = pruned;
-        active = pruned_active;
-        if let Some(last) = history.last_mut() {
-            *last = value;
-        }
-        if !converged || !active.iter().any(|&a| a) {
+        try_prune(problem, &mut w, &mut active, &mut history, l1, l2);
+        // A zeroed row or block whose zero condition fails at the final W was zeroed too early:
+        // give it back to the iteration (from zero, the reweighting regrows it geometrically).
+        let revived = violated_zeros(problem, w.as_ref(), &active, l1, l2);
+        if revived.is_empty() || iterations >= params.max_iter || rounds >= MAX_REVIVALS {
+            converged &= revived.is_empty();
             break;
         }
+        for i in revived {
+            active[i] = true;
+        }
+        rounds += 1;
     }
     Ok(finish(&w, history, iterations, converged))
 }
@@ -719,6 +729,58 @@ fn prune(
         }
     }
     changed.then_some((out, next))
+}
+
+/// Applies [`prune`] when it does not raise the objective (the last history entry is then the
+/// value at the pruned W, so the history stays non-increasing).
+fn try_prune(
+    problem: &Problem,
+    w: &mut Mat<f64>,
+    active: &mut Vec<bool>,
+    history: &mut [f64],
+    l1: f64,
+    l2: f64,
+) {
+    let Some((pruned, pruned_active)) = prune(problem, w.as_ref(), active, l1, l2) else {
+        return;
+    };
+    let value = problem.objective(pruned.as_ref(), l1, l2);
+    if let Some(last) = history.last_mut() {
+        if value <= *last {
+            *last = value;
+            *w = pruned;
+            *active = pruned_active;
+        }
+    }
+}
+
+/// The inactive rows whose zero condition (as a row of a nonzero block, or as part of a zero
+/// block) fails at W by more than [`REVIVE_SLACK`].
+fn violated_zeros(
+    problem: &Problem,
+    w: MatRef<'_, f64>,
+    active: &[bool],
+    l1: f64,
+    l2: f64,
+) -> Vec<usize> {
+    if active.iter().all(|&a| a) {
+        return Vec::new();
+    }
+    let g = problem.gradient(w);
+    let scale = (l1 + l2).max(f64::MIN_POSITIVE);
+    let mut revived = Vec::new();
+    for block in &problem.blocks {
+        if block.clone().any(|i| active[i]) {
+            for i in block.clone() {
+                if !active[i] && g.row(i).norm_l2() > l1 + REVIVE_SLACK * scale {
+                    revived.push(i);
+                }
+            }
+        } else if Problem::shrunk_block_norm(g.as_ref(), block, l1) > l2 + REVIVE_SLACK * scale {
+            revived.extend(block.clone());
+        }
+    }
+    revived
 }
 
 /// The data-only parts of the reweighted systems, computed once.

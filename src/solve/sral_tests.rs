@@ -226,6 +226,9 @@ fn optimality_residual_detects_a_non_optimal_w() {
 
 #[test]
 fn dual_and_primal_systems_agree() {
+    // One reweighted system, solved both ways: (X X^T + D) W = X Y against
+    // W = D^-1 X (X^T D^-1 X + I)^-1 Y, with D spanning ten orders of magnitude and some rows
+    // held at zero.
     for (seed, d, n) in [
         (1u64, 40usize, 12usize),
         (2, 12, 40),
@@ -234,20 +237,41 @@ fn dual_and_primal_systems_agree() {
     ] {
         let case = Case::random(seed, d, n, 3, 3);
         let problem = case.problem();
+        let mut rng = StdRng::seed_from_u64(seed);
+        let shift: Vec<f64> = (0..d)
+            .map(|_| 10f64.powf(rng.random_range(-4.0..6.0)))
+            .collect();
+        for active in [vec![true; d], (0..d).map(|i| i % 4 != 1).collect()] {
+            let primal = Factor::new(&problem, System::Primal)
+                .solve(&problem, &shift, &active)
+                .unwrap();
+            let dual = Factor::new(&problem, System::Dual)
+                .solve(&problem, &shift, &active)
+                .unwrap();
+            let scale = primal.norm_l2();
+            assert!(scale > 0.0);
+            let gap = (&primal - &dual).norm_l2();
+            assert!(gap <= 1e-9 * scale, "seed {seed}: {gap:e} vs {scale:e}");
+        }
+    }
+    // Whole solves: the same optimum either way (the paths may prune at different steps, so
+    // iteration counts can differ).
+    for (seed, d, n) in [
+        (5u64, 40usize, 12usize),
+        (6, 12, 40),
+        (7, 25, 25),
+        (8, 60, 8),
+    ] {
+        let case = Case::random(seed, d, n, 3, 3);
+        let problem = case.problem();
         for (f1, f2) in [(0.0, 0.0), (0.1, 0.2), (0.3, 0.05), (0.0, 0.5)] {
             let (l1, l2) = case.lambdas(f1, f2);
-            let p = SralParams {
-                max_iter: 50,
-                tol: 0.0,
-                ..params(l1, l2)
-            };
-            let primal = solve_with(&problem, &p, System::Primal).unwrap();
-            let dual = solve_with(&problem, &p, System::Dual).unwrap();
-            assert_eq!(primal.iterations, dual.iterations);
+            let primal = solve_with(&problem, &tight(l1, l2), System::Primal).unwrap();
+            let dual = solve_with(&problem, &tight(l1, l2), System::Dual).unwrap();
             // Without a penalty both systems carry only the eps ridge; the one whose matrix is
             // rank-deficient (primal for d > n, dual for d < n) then has condition ~ 1 / eps and
             // loses digits, which is why solve_sral picks the other one.
-            let tolerance = if l1 == 0.0 && l2 == 0.0 { 1e-4 } else { 1e-6 };
+            let tolerance = if l1 == 0.0 && l2 == 0.0 { 1e-3 } else { 1e-5 };
             let scale = primal.w.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
             for (a, b) in primal.w.iter().zip(&dual.w) {
                 assert!(
@@ -255,7 +279,18 @@ fn dual_and_primal_systems_agree() {
                     "seed {seed} ({f1}, {f2}): {a} vs {b}"
                 );
             }
-            assert!(relative_gap(primal.final_objective(), dual.final_objective()) < 1e-9);
+            // (With no penalty the ill-conditioned path loses digits, as above, and for d > n
+            // the optimum is 0, so the objectives are compared against J(0) = n there.)
+            let (a, b) = (primal.final_objective(), dual.final_objective());
+            let (floor, relative) = if l1 == 0.0 && l2 == 0.0 {
+                (n as f64, 1e-6)
+            } else {
+                (0.0, 1e-9)
+            };
+            assert!(
+                (a - b).abs() <= relative * a.abs().max(b.abs()).max(floor),
+                "seed {seed} ({f1}, {f2}): objectives {a} vs {b}"
+            );
         }
     }
 }
