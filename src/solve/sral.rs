@@ -32,9 +32,11 @@
 //!
 //! In particular W = 0 is optimal exactly when every block satisfies the last condition at
 //! G = -2 X Y; the solver checks that first and returns an exact zero (see
-//! [`sral_lambda2_max`]). Algorithm 1 itself only drives rows towards zero geometrically, so after
-//! it stops, rows and blocks that are tiny and satisfy their zero condition are set to exactly
-//! zero (only if that does not raise J) and the iteration continues on the remaining support.
+//! [`sral_lambda2_max`]). Algorithm 1 itself only drives rows towards zero geometrically, so
+//! every few steps (and when it stops) rows and blocks that are tiny and satisfy their zero
+//! condition are set to exactly zero, only if that does not raise J, and the iteration continues
+//! on the remaining support. At the end the zero conditions are checked again and any row zeroed
+//! too early rejoins the iteration.
 
 use std::ops::Range;
 

@@ -225,6 +225,29 @@ fn optimality_residual_detects_a_non_optimal_w() {
 }
 
 #[test]
+fn rows_zeroed_too_early_are_revived() {
+    // At the optimum the rows the solver zeroed satisfy their zero conditions, while zeroing
+    // (and deactivating) the largest row must be reported as a violation.
+    let case = Case::random(21, 30, 12, 3, 3);
+    let (l1, l2) = case.lambdas(0.2, 0.1);
+    let sol = case.solve(&tight(l1, l2)).unwrap();
+    let problem = case.problem();
+    let mut w = problem.checked_w(&sol.w).unwrap();
+    let c = case.classes;
+    let row_norm = |i: usize| sol.w[i * c..(i + 1) * c].iter().map(|v| v * v).sum::<f64>();
+    let mut active: Vec<bool> = (0..30).map(|i| row_norm(i) > 0.0).collect();
+    assert!(active.iter().any(|&a| !a), "expected some zero rows");
+    assert!(violated_zeros(&problem, w.as_ref(), &active, l1, l2).is_empty());
+    let largest = (0..30)
+        .max_by(|&a, &b| row_norm(a).total_cmp(&row_norm(b)))
+        .unwrap();
+    active[largest] = false;
+    w.row_mut(largest).fill(0.0);
+    // (Removing that row also changes the gradient of other zero rows, which may be listed too.)
+    assert!(violated_zeros(&problem, w.as_ref(), &active, l1, l2).contains(&largest));
+}
+
+#[test]
 fn dual_and_primal_systems_agree() {
     // One reweighted system, solved both ways: (X X^T + D) W = X Y against
     // W = D^-1 X (X^T D^-1 X + I)^-1 Y, with D spanning ten orders of magnitude and some rows
