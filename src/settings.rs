@@ -88,7 +88,8 @@ pub struct MatchSettings {
     /// Precision the calibrated acceptance aims for, in (0, 1]. Default 0.95.
     pub target_precision: f64,
     /// Hub correction: a template's score is read against the mean of its `hub_k` best place
-    /// scores over the map (and the query's against its own); 0 turns it off. Default 10.
+    /// scores over the map (and the query's against its own); 0 turns it off; at most
+    /// `index.compact_shortlist`. Default 10.
     pub hub_k: usize,
     /// Reference places a template's hub level is measured against (a seeded sample above it).
     /// Default 100 (see `placerec::recognize::hubness::DEFAULT_HUB_REFERENCE_PLACES`).
@@ -404,6 +405,14 @@ impl Settings {
         }
         if self.index.compact_shortlist < 2 {
             return invalid("index.compact_shortlist must be at least 2".into());
+        }
+        // The query's hub level r_q comes from its k best places; the two-stage search only has
+        // the shortlisted ones, and it answers like the exact scan only if they are enough.
+        if self.matching.hub_k > self.index.compact_shortlist {
+            return invalid(format!(
+                "matching.hub_k ({}) must not exceed index.compact_shortlist ({})",
+                self.matching.hub_k, self.index.compact_shortlist
+            ));
         }
         let frame_len = self.descriptor.frame_len();
         if self.index.compact_projection_dim > frame_len {

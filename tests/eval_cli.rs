@@ -114,6 +114,51 @@ fn synth_then_eval_writes_reports_and_beats_chance() {
     );
     let kept = lors["templates_kept"].as_u64().unwrap();
     assert_eq!(kept, 38, "gamma = 1 keeps both scenes of every place");
+
+    // The service row: the server's default pipeline, with its calibration report.
+    let service: Vec<&serde_json::Value> = methods
+        .iter()
+        .filter(|m| m["family"] == "service")
+        .collect();
+    assert_eq!(service.len(), 1, "exactly one service row");
+    let service_recall = service[0]["metrics"]["recall_at_1"].as_f64().unwrap();
+    assert!(service_recall >= 0.6, "service R@1 {service_recall}");
+    let report = &json["service"];
+    let fitted = report["fitted"].as_array().unwrap();
+    // Single frames and full 2-frame bursts, each from leave-one-out samples of the map: 19
+    // places keep at most 2 templates each, so at most 38 samples, below the 50 a fit needs.
+    assert_eq!(fitted.len(), 2);
+    for f in fitted {
+        assert!(f["samples"].as_u64().unwrap() <= 38);
+        assert!(f["fallback"].as_str().unwrap().contains("samples"), "{f}");
+    }
+    assert_eq!(
+        report["calibrated"], false,
+        "a fallback map is not calibrated"
+    );
+    let ece = report["ece"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&ece));
+    assert_eq!(report["reliability"].as_array().unwrap().len(), 10);
+    let svg = std::fs::read_to_string(results.join("reliability.svg")).unwrap();
+    assert!(svg.contains("<svg") && svg.contains("perfect calibration"));
+    // The study rows: each descriptor alone, the concatenation, centered and hub-corrected.
+    let study = json["study"]["rows"].as_array().unwrap();
+    for family in ["descriptor", "concat"] {
+        assert!(study.iter().any(|r| r["family"] == family), "{family}");
+    }
+    let hog_alone = study
+        .iter()
+        .find(|r| {
+            r["name"]
+                .as_str()
+                .is_some_and(|n| n.starts_with("hog alone, all, max cosine"))
+        })
+        .unwrap();
+    let all = method_named(methods, "all templates");
+    assert_eq!(
+        hog_alone["metrics"]["recall_at_1"], all["metrics"]["recall_at_1"],
+        "HOG alone over all templates is the all-templates row, computed another way"
+    );
 }
 
 #[test]
@@ -248,9 +293,10 @@ fn eval_two_stage_rows_match_exact_when_every_place_is_shortlisted() {
     let two_stage = &json["two_stage"];
     let rows = two_stage["rows"].as_array().unwrap();
     let single_exact = two_stage["single_frame_exact"].as_array().unwrap();
-    // LORS gamma=0.5, single: summer, single: winter, all templates; x 2 configs x 2 shortlists
-    // x 2 query kinds.
-    assert_eq!(methods.len(), 4);
+    // LORS gamma=0.5, single: summer, single: winter, all templates (and the service row, which
+    // has no two-stage rows); x 2 configs x 2 shortlists x 2 query kinds.
+    assert_eq!(methods.len(), 5);
+    assert_eq!(methods[4]["family"], "service");
     assert_eq!(single_exact.len(), 4);
     assert_eq!(rows.len(), 4 * 2 * 2 * 2);
 

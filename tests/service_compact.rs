@@ -35,6 +35,9 @@ fn compact_settings(dir: &Path) -> Settings {
     s.index.compact_projection_dim = 64;
     s.index.compact_int8 = true;
     s.index.compact_shortlist = 2;
+    // A query's hub level comes from its k best places: with k = 1 that is the best place, which
+    // stage one shortlists for every query below, so two-stage and exact answers agree exactly.
+    s.matching.hub_k = 1;
     s
 }
 

@@ -294,7 +294,9 @@ fn describe_condition(
     let study_cfg = opts.study.then(|| study_descriptors(&opts.descriptors));
     let service_cfg = Settings::default().descriptor;
     let service_is_run = service_cfg == opts.descriptors;
-    let results: Vec<(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>)> = (0..frames)
+    // Per frame: run descriptor, SeqSLAM thumbnail, study descriptor, service descriptor.
+    type Described = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
+    let results: Vec<Described> = (0..frames)
         .into_par_iter()
         .map(|index| {
             let mut out = (Vec::new(), Vec::new(), Vec::new(), Vec::new());

@@ -89,8 +89,10 @@ pub struct ServiceInput<'a> {
 
 /// Runs the service pipeline; returns its method row and the calibration report.
 pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceReport), EvalError> {
-    let mut settings = Settings::default();
-    settings.frames_per_scene = input.seq_len;
+    let settings = Settings {
+        frames_per_scene: input.seq_len,
+        ..Settings::default()
+    };
     let (config, runtime) = settings.engine_config();
     let frame_len = config.descriptor.frame_len();
     let f = input.seq_len;

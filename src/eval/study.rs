@@ -162,18 +162,18 @@ pub struct Similarities {
 /// Computes the tables for transformed `frames`.
 pub fn similarities(frames: &[Vec<Vec<f32>>], data: &StudyData<'_>) -> Similarities {
     let s = data.train;
-    let mut train_train = vec![vec![Vec::new(); s]; s];
-    for c1 in 0..s {
-        for c2 in c1..s {
-            let table = place_similarities(frames, c1, c2, data);
-            if c1 != c2 {
-                let transposed = (0..data.places)
-                    .map(|i| (0..data.places).map(|j| table[j][i]).collect())
-                    .collect();
-                train_train[c2][c1] = transposed;
-            }
-            train_train[c1][c2] = table;
+    let mut train_train: Vec<Vec<Vec<Vec<f32>>>> = vec![vec![Vec::new(); s]; s];
+    // Each unordered pair once; the other order is its transpose.
+    let pairs: Vec<(usize, usize)> = (0..s).flat_map(|a| (a..s).map(move |b| (a, b))).collect();
+    for (c1, c2) in pairs {
+        let table = place_similarities(frames, c1, c2, data);
+        if c1 != c2 {
+            let transposed = (0..data.places)
+                .map(|i| (0..data.places).map(|j| table[j][i]).collect())
+                .collect();
+            train_train[c2][c1] = transposed;
         }
+        train_train[c1][c2] = table;
     }
     let query_train = (0..s)
         .map(|c| place_similarities(frames, s, c, data))

@@ -94,7 +94,7 @@ impl FrameTransform {
             return Err(FusionError::InvalidWeight { index, value });
         }
         let sum: f64 = weights.iter().sum();
-        if !((sum - 1.0).abs() <= WEIGHT_SUM_TOLERANCE) {
+        if !sum.is_finite() || (sum - 1.0).abs() > WEIGHT_SUM_TOLERANCE {
             return Err(FusionError::WeightSum { sum });
         }
         self.weights = weights.iter().map(|w| w / sum).collect();
@@ -305,7 +305,10 @@ mod tests {
     #[test]
     fn centering_removes_the_shared_component() {
         let cfg = DescriptorConfig::with_kinds(&[DescriptorKind::Hog]);
-        let frames: Vec<Vec<f32>> = (0..20).map(|s| describe_frame(&frame(s), &cfg)).collect();
+        // Odd seeds: the generator ORs the seed with 1, so s and s + 1 would repeat a frame.
+        let frames: Vec<Vec<f32>> = (0..20)
+            .map(|s| describe_frame(&frame(2 * s + 1), &cfg))
+            .collect();
         let t = FrameTransform::equal(&cfg);
         let means = t.fit_means(frames.iter().map(|f| f.as_slice())).unwrap();
         let centered = t.clone().with_means(Some(means)).unwrap();

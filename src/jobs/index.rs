@@ -395,10 +395,38 @@ mod tests {
     }
 
     #[test]
+    fn builds_carry_the_hub_levels_of_their_exact_rows() -> Result<(), IndexError> {
+        let (frames, frame_len) = (2, 16);
+        let cache = TemplateCache::per_frame(frames * frame_len, frame_len);
+        for place in 0..12u64 {
+            cache.set(
+                place,
+                vec![
+                    (1, template(place * 2, frames, frame_len, 1.0)),
+                    (2, template(place * 2 + 1, frames, frame_len, 1.0)),
+                ],
+            );
+        }
+        let built = cache.build()?;
+        assert_eq!(built.hub_k(), HubConfig::default().k);
+        let (exact, _) = cache.build_exact(false)?;
+        let levels = hub_levels(&exact, &HubConfig::default(), None);
+        for (row, level) in levels.iter().enumerate() {
+            assert!((built.hub_level(row) - level).abs() < 1e-6);
+            assert!(*level > 0.0, "positive templates have positive levels");
+        }
+        cache.set_hub_config(HubConfig::off());
+        assert_eq!(cache.build()?.hub_k(), 0);
+        Ok(())
+    }
+
+    #[test]
     fn cached_projections_build_the_same_compact_form_as_a_direct_build() -> Result<(), IndexError>
     {
         let (frames, frame_len) = (3, 40);
         let cache = TemplateCache::per_frame(frames * frame_len, frame_len);
+        // The compact form alone; the hub correction is compared in its own test.
+        cache.set_hub_config(HubConfig::off());
         let mut policy = CompactPolicy {
             min_templates: 0,
             ..CompactPolicy::default()
