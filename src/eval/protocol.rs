@@ -29,8 +29,10 @@ use super::two_stage::{
     run_scored, two_stage_rows, Queries, TwoStageOptions, TwoStageReport, SINGLE_FRAME_SUFFIX,
 };
 use crate::features::{self, DecodeLimits, DescriptorConfig, FeatureError, Frame, FrameTransform};
+use crate::jobs::modality::{learn_modality_weights, DEFAULT_SRAL_SAMPLES};
 use crate::recognize::{IndexBuilder, IndexError, TemplateIndex, TemplateMeta};
 use crate::settings::Settings;
+use crate::solve::SralParams;
 use crate::solve::{solve_lors, LorsError, LorsParams};
 
 /// Errors of an evaluation run.
@@ -828,14 +830,53 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             family: "concat".into(),
             weights: vec![1.0 / m as f64; m],
         });
-        Some(run_study(
-            &study_data,
-            &base,
-            &weightings,
-            &opts.gammas,
-            opts.lambda,
-            STUDY_HUB_K,
-        )?)
+        let mut study_notes = Vec::new();
+        // SRAL over the middle frame of each training scene: at most DEFAULT_SRAL_SAMPLES frames,
+        // places taken evenly along the route.
+        let per_condition = (DEFAULT_SRAL_SAMPLES / s).clamp(1, places);
+        let step = places.div_ceil(per_condition);
+        let chosen: Vec<usize> = (0..places).step_by(step.max(1)).collect();
+        let middle = |c: usize, p: usize| study_frames[c][p * opts.stride + f / 2].as_slice();
+        let by_condition: Vec<(&[f32], usize)> = (0..s)
+            .flat_map(|c| chosen.iter().map(move |&p| (c, p)))
+            .map(|(c, p)| (middle(c, p), c))
+            .collect();
+        let by_place: Vec<(&[f32], usize)> = (0..s)
+            .flat_map(|c| chosen.iter().enumerate().map(move |(i, &p)| (c, p, i)))
+            .map(|(c, p, i)| (middle(c, p), i))
+            .collect();
+        for (name, family, samples, classes) in [
+            ("SRAL (Y = conditions)", "sral", &by_condition, s),
+            ("SRAL (Y = places)", "sral_places", &by_place, chosen.len()),
+        ] {
+            match learn_modality_weights(&base, samples, classes, &SralParams::default()) {
+                Ok(weights) => weightings.push(Weighting {
+                    name: name.into(),
+                    family: family.into(),
+                    weights,
+                }),
+                Err(e) => study_notes.push(format!("{name}: no weights ({e})")),
+            }
+        }
+        study_notes.push(format!(
+            "SRAL: paper's objective scaling (lambda1 = lambda2 = 1, the reference code's 0.5 each), \
+             middle frames of {} places x {s} conditions.",
+            chosen.len()
+        ));
+        Some(
+            run_study(
+                &study_data,
+                &base,
+                &weightings,
+                &opts.gammas,
+                opts.lambda,
+                STUDY_HUB_K,
+            )
+            .map(|mut report| {
+                report.notes.extend(study_notes);
+                report
+            })?,
+        )
     } else {
         None
     };

@@ -22,6 +22,7 @@
 
 pub mod demo;
 pub mod index;
+pub mod modality;
 pub mod train;
 
 use std::collections::{HashSet, VecDeque};
