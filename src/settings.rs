@@ -92,10 +92,10 @@ pub struct MatchSettings {
     /// `index.compact_shortlist`. Default 10.
     pub hub_k: usize,
     /// Reference places a template's hub level is measured against (a seeded sample above it).
-    /// Default 100 (see `placerec::recognize::hubness::DEFAULT_HUB_REFERENCE_PLACES`).
+    /// Default 40 (see `placerec::recognize::hubness::DEFAULT_HUB_REFERENCE_PLACES`).
     pub hub_reference_places: usize,
     /// Leave-one-out samples per calibration (one for single frames, one for full bursts).
-    /// Default 600.
+    /// Default 300 (see `placerec::recognize::leave_one_out::DEFAULT_LOO_SAMPLES`).
     pub calibration_samples: usize,
     /// `top_k` when a query does not say.
     pub default_top_k: usize,

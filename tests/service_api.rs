@@ -468,6 +468,22 @@ async fn upload_train_query_unknown_gamma_and_restart() -> TestResult {
     assert_eq!(status, StatusCode::OK);
     let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
     assert_eq!(stats["templates_kept"], 18, "{stats}");
+    // The gamma change refitted the calibration on the 18 templates: one per query length, each
+    // with one leave-one-out sample per template (every place keeps 3), too few to fit here.
+    assert_eq!(stats["hub_k"], 10, "{stats}");
+    let calibration = stats["calibration"].as_array().ok_or("calibration")?;
+    assert!(!calibration.is_empty(), "{stats}");
+    for c in calibration {
+        assert_eq!(c["samples"], 18, "{c}");
+        assert_eq!(c["status"], "fallback", "{c}");
+        assert!(
+            c["fallback"]
+                .as_str()
+                .is_some_and(|r| r.contains("samples")),
+            "{c}"
+        );
+        assert!(c["min_confidence"].is_null());
+    }
 
     // Admin retrain of some places with a lambda override runs as a job to success.
     let (status, job) = ts

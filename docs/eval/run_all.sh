@@ -73,3 +73,18 @@ $B eval --dataset "$NORDLAND" --train summer --query winter \
 $B eval --dataset "$NORDLAND" --train summer --query winter \
   --seq-len 5 --lambda 1 --gamma 1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
   $TSC --two-stage-single-frame --out $OUT/nordland-summer-to-winter-f5-hog128x64-coarse > /dev/null
+# Recognition quality (issue 7): every run has the 'service' row (the defaults of placerec serve, by
+# the service's code) and, unless --no-study, the study of weightings, centering and scoring. HOG is
+# 128x64 everywhere, the service's default, so every row compares the same descriptor.
+Q="--descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --lambda 1"
+$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 1 --gamma 1.0 $Q \
+  --out $OUT/quality-nordland-f1 > /dev/null
+$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 5 --gamma 1.0 $Q --no-study \
+  --out $OUT/quality-nordland-f5 > /dev/null
+for query in fog dusk; do
+  train=$(echo summer,autumn,winter,dusk,fog | tr ',' '\n' | grep -vx "$query" | paste -sd,)
+  for f in 1 3; do
+    $B eval --dataset "$SYNTH" --train "$train" --query $query --seq-len $f --gamma 0.5,0.7,0.9 $Q \
+      --out $OUT/quality-synth-$query-f$f > /dev/null
+  done
+done

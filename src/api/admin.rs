@@ -122,6 +122,32 @@ pub struct Stats {
     pub frame_len: usize,
     pub frames_per_scene: usize,
     pub jobs: JobCounts,
+    /// Hub correction's k in the live index (0: off).
+    pub hub_k: usize,
+    /// The map's calibration, one entry per query length it was fitted for (absent before the
+    /// first training).
+    pub calibration: Vec<CalibrationStats>,
+}
+
+/// One calibration of the map, and the acceptance it gives at the current target precision.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct CalibrationStats {
+    /// Query frames the leave-one-out samples had.
+    pub frames: usize,
+    pub samples: usize,
+    /// Samples answered with the right place.
+    pub correct: usize,
+    /// Whether the samples were scored by the two-stage search.
+    pub two_stage: bool,
+    /// `calibrated`, or `fallback` (too few samples: threshold and margin decide).
+    pub status: String,
+    /// Why the map fell back, when it did.
+    pub fallback: Option<String>,
+    /// The confidence an answer needs at the current `target_precision` (derived threshold).
+    pub min_confidence: Option<f32>,
+    /// Precision and recall of the samples at that threshold.
+    pub expected_precision: Option<f64>,
+    pub expected_recall: Option<f64>,
 }
 
 /// A new API key request.
@@ -293,7 +319,40 @@ pub async fn stats(
                 .iter()
                 .map(|m| m.scene_ids.len())
                 .sum();
+            let target = engine.runtime().target_precision;
+            let calibration = index
+                .calibration()
+                .map(|map| {
+                    map.by_frames
+                        .iter()
+                        .map(|f| {
+                            let rule = f
+                                .calibration
+                                .as_ref()
+                                .and_then(|c| c.threshold_for_precision(target).ok());
+                            CalibrationStats {
+                                frames: f.frames,
+                                samples: f.samples,
+                                correct: f.correct,
+                                two_stage: f.two_stage,
+                                status: if f.calibration.is_some() {
+                                    "calibrated"
+                                } else {
+                                    "fallback"
+                                }
+                                .into(),
+                                fallback: f.fallback.clone(),
+                                min_confidence: rule.map(|r| r.min_confidence),
+                                expected_precision: rule.map(|r| r.expected_precision),
+                                expected_recall: rule.map(|r| r.expected_recall),
+                            }
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
             Ok(Stats {
+                hub_k: index.hub_k(),
+                calibration,
                 store: engine.store().stats()?,
                 templates_kept: index.len(),
                 templates_total,

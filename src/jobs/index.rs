@@ -5,7 +5,7 @@
 //! (the write lock is held only for the pointer swap). Large indexes also get the compact form of the
 //! two-stage search ([`CompactPolicy`]), built here on the job thread so queries never pay for it.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex, RwLock};
 
 use crate::recognize::index::stored_form;
@@ -112,6 +112,8 @@ pub struct TemplateCache {
     compact: RwLock<CompactPolicy>,
     projector: RwLock<ProjectorSlot>,
     hub: RwLock<HubConfig>,
+    /// Hub level per (place, template) from the last build that measured them.
+    levels: Mutex<HashMap<(u64, u64), f32>>,
 }
 
 impl TemplateCache {
@@ -140,6 +142,7 @@ impl TemplateCache {
                 generation: 0,
             }),
             hub: RwLock::new(HubConfig::default()),
+            levels: Mutex::new(HashMap::new()),
         }
     }
 
@@ -246,30 +249,65 @@ impl TemplateCache {
 
     /// Builds an index of every cached template, with the compact form when the
     /// [`CompactPolicy`] says so (without it, logged, if the compact configuration is invalid),
-    /// and the hub correction of [`TemplateCache::hub_config`] (levels measured on the exact
-    /// rows against at most `reference_places` places, so the cost per template is bounded).
+    /// and the hub correction of [`TemplateCache::hub_config`], its levels measured afresh on
+    /// the exact rows (against at most `reference_places` places, so the cost per template is
+    /// bounded).
     pub fn build(&self) -> Result<TemplateIndex, IndexError> {
+        self.build_with_levels(true)
+    }
+
+    /// [`TemplateCache::build`] that reuses the hub levels of the last measured build
+    /// (`measure = false`; templates new since then get the mean level, and with no measured
+    /// build yet every level is 0, i.e. raw cosine ranking). A long job publishes such builds
+    /// while it runs, so that measuring every level (the costly part of a build at 10,000
+    /// places) happens once, at its end.
+    pub fn build_with_levels(&self, measure: bool) -> Result<TemplateIndex, IndexError> {
         let policy = self.compact_policy();
         let hub = self.hub_config();
         let (index, projected) = self.build_exact(true)?;
-        if !policy.applies_to(index.len()) {
-            return with_hub(index, &hub);
-        }
-        let built = match &projected {
-            Some(projected) => {
-                index.with_compact_frames_projected(policy.config, self.frame_len, projected)
+        let index = if !policy.applies_to(index.len()) {
+            index
+        } else {
+            let built = match &projected {
+                Some(projected) => {
+                    index.with_compact_frames_projected(policy.config, self.frame_len, projected)
+                }
+                None => index.with_compact_frames(policy.config, self.frame_len),
+            };
+            match built {
+                Ok(index) => index,
+                // A bad compact configuration must not stop training from publishing: queries
+                // fall back to the exact scan, which is always correct.
+                Err(e) => {
+                    tracing::warn!(error = %e, "compact index not built; using the exact scan");
+                    self.build_exact(false)?.0
+                }
             }
-            None => index.with_compact_frames(policy.config, self.frame_len),
         };
-        match built {
-            Ok(index) => with_hub(index, &hub),
-            // A bad compact configuration must not stop training from publishing: queries fall
-            // back to the exact scan, which is always correct.
-            Err(e) => {
-                tracing::warn!(error = %e, "compact index not built; using the exact scan");
-                with_hub(self.build_exact(false)?.0, &hub)
-            }
+        if !hub.enabled() {
+            return Ok(index);
         }
+        let keys = row_keys(&index);
+        let mut stored = match self.levels.lock() {
+            Ok(guard) => guard,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+        let levels = if measure {
+            let levels = hub_levels(&index, &hub, None);
+            *stored = keys.iter().copied().zip(levels.iter().copied()).collect();
+            levels
+        } else {
+            let mean = if stored.is_empty() {
+                0.0
+            } else {
+                stored.values().sum::<f32>() / stored.len() as f32
+            };
+            keys.iter()
+                .map(|k| stored.get(k).copied().unwrap_or(mean))
+                .collect()
+        };
+        drop(stored);
+        index.with_hub_levels(&levels, hub.k)
     }
 
     /// The exact index and, if asked and every cached projection is current, the projections
@@ -336,13 +374,19 @@ pub fn build_calibrated(
     ))
 }
 
-/// `index` with the hub correction of `hub`.
-fn with_hub(index: TemplateIndex, hub: &HubConfig) -> Result<TemplateIndex, IndexError> {
-    if !hub.enabled() {
-        return Ok(index);
-    }
-    let levels = hub_levels(&index, hub, None);
-    index.with_hub_levels(&levels, hub.k)
+/// (place, template) of every row of `index`, in row order.
+fn row_keys(index: &TemplateIndex) -> Vec<(u64, u64)> {
+    index
+        .place_ids()
+        .iter()
+        .flat_map(|&place| {
+            index
+                .templates_of(place)
+                .unwrap_or_default()
+                .iter()
+                .map(move |&t| (place, t))
+        })
+        .collect()
 }
 
 fn project_all(projector: Option<&FrameProjector>, templates: &[Template]) -> Vec<Vec<f32>> {
@@ -415,6 +459,20 @@ mod tests {
             assert!((built.hub_level(row) - level).abs() < 1e-6);
             assert!(*level > 0.0, "positive templates have positive levels");
         }
+        // A build that reuses levels keeps the measured ones, and gives a new template the
+        // mean level until the next measuring build.
+        cache.set(99, vec![(1, template(500, frames, frame_len, 1.0))]);
+        let reused = cache.build_with_levels(false)?;
+        let mean = levels.iter().sum::<f32>() / levels.len() as f32;
+        let new_row = reused.len() - 1;
+        assert!((reused.hub_level(new_row) - mean).abs() < 1e-6);
+        for (row, level) in levels.iter().enumerate() {
+            assert!((reused.hub_level(row) - level).abs() < 1e-6);
+        }
+        let measured = cache.build()?;
+        let (exact, _) = cache.build_exact(false)?;
+        let fresh = hub_levels(&exact, &HubConfig::default(), None);
+        assert!((measured.hub_level(new_row) - fresh[new_row]).abs() < 1e-6);
         cache.set_hub_config(HubConfig::off());
         assert_eq!(cache.build()?.hub_k(), 0);
         Ok(())

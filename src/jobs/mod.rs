@@ -200,6 +200,17 @@ pub struct Engine {
     threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
 
+/// How much of the map-level scoring a build refits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Build {
+    /// Hub levels from the last measured build.
+    Reused,
+    /// Hub levels measured.
+    Measured,
+    /// Hub levels measured and the calibration refitted.
+    Calibrated,
+}
+
 /// Flushes a running job's finished places in batches (see [`PROGRESS_FLUSH_EVERY`]).
 struct ProgressFlush {
     pending: usize,
@@ -264,9 +275,14 @@ impl Engine {
             .thread_name(|i| format!("placerec-train-{i}"))
             .build()
             .map_err(|e| EngineError::Pool(e.to_string()))?;
-        let calibration = store
-            .meta_json::<MapCalibration>(CALIBRATION_KEY)?
-            .map(Arc::new);
+        // Derived data: one that no longer reads (an older format) is refitted, not fatal.
+        let calibration = match store.meta_json::<MapCalibration>(CALIBRATION_KEY) {
+            Ok(calibration) => calibration.map(Arc::new),
+            Err(e) => {
+                tracing::warn!(error = %e, "stored calibration unreadable; refitting it");
+                None
+            }
+        };
         let engine = Engine {
             store,
             frame_len,
@@ -317,31 +333,39 @@ impl Engine {
             let templates = train::model_templates(&self.store, &model, &params)?;
             self.cache.set(model.place, templates);
         }
-        self.rebuild_index()
+        // A map trained before calibration existed (or whose calibration was lost) calibrates
+        // now rather than answering with the fallback until its next job.
+        if self.calibration_snapshot().is_none() && self.cache.template_count() > 0 {
+            return self.rebuild_and_calibrate();
+        }
+        self.rebuild(Build::Measured)
     }
 
-    /// Builds the index from the cache inside the training pool, publishes it (with the current
-    /// calibration) and records how long the build took.
+    /// Builds the index from the cache inside the training pool (hub levels reused from the last
+    /// measured build), publishes it with the current calibration and records how long the build
+    /// took: the cheap build of publishes during a job and of small changes.
     fn rebuild_index(&self) -> Result<(), EngineError> {
-        self.rebuild(false)
+        self.rebuild(Build::Reused)
     }
 
-    /// [`Engine::rebuild_index`], refitting the map's calibration on the new index first (after a
-    /// job or a gamma change: the templates it was fitted on changed). Stored before it is
-    /// published, so a restart answers with the calibration of the index it rebuilds.
+    /// [`Engine::rebuild_index`] with every hub level measured and the map's calibration refitted
+    /// on the new index (after a job or a gamma change: the templates changed). The calibration
+    /// is stored before it is published, so a restart answers with the one of the index it
+    /// rebuilds.
     fn rebuild_and_calibrate(&self) -> Result<(), EngineError> {
-        self.rebuild(true)
+        self.rebuild(Build::Calibrated)
     }
 
-    fn rebuild(&self, calibrate: bool) -> Result<(), EngineError> {
+    fn rebuild(&self, build: Build) -> Result<(), EngineError> {
         let started = Instant::now();
+        let calibrate = build == Build::Calibrated;
         let index = self
             .pool
             .install(|| -> Result<TemplateIndex, EngineError> {
                 if !calibrate {
                     return Ok(self
                         .cache
-                        .build()?
+                        .build_with_levels(build == Build::Measured)?
                         .with_calibration(self.calibration_snapshot()));
                 }
                 let (index, fitted) = build_calibrated(
@@ -851,6 +875,7 @@ impl Engine {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::recognize::FrameCalibration;
     use crate::store::NewScene;
 
     fn engine(debounce_ms: u64) -> Result<Arc<Engine>, EngineError> {
@@ -911,6 +936,71 @@ mod tests {
             ids.push(id);
         }
         Ok(ids)
+    }
+
+    #[test]
+    fn a_job_fits_stores_and_publishes_the_calibration() -> Result<(), EngineError> {
+        let store = Arc::new(Store::temporary()?);
+        let engine = engine_on(Arc::clone(&store), 60_000)?;
+        assert!(
+            engine.calibration_snapshot().is_none(),
+            "nothing trained yet"
+        );
+        seed_places(&engine, 20, 3)?;
+        engine.enqueue_retrain(None, None)?;
+        engine.start()?;
+        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let fitted = engine
+            .calibration_snapshot()
+            .ok_or(EngineError::Invalid("no calibration after a job".into()))?;
+        // f = 1: one calibration, one sample per kept template of a place keeping two or more.
+        assert_eq!(fitted.by_frames.len(), 1);
+        let samples = fitted.by_frames[0].samples;
+        let kept = engine.snapshot().len();
+        assert!(samples > 0 && samples <= kept, "{samples} of {kept}");
+        assert_eq!(
+            engine.snapshot().calibration(),
+            Some(fitted.as_ref()),
+            "published with the index"
+        );
+        engine.shutdown();
+        drop(engine);
+        // JSON keeps floats to within their last bit (serde_json without float_roundtrip), so a
+        // stored calibration is compared by what it answers.
+        let same = |a: &MapCalibration, b: &MapCalibration| {
+            a.by_frames.len() == b.by_frames.len()
+                && a.by_frames.iter().zip(&b.by_frames).all(|(x, y)| {
+                    (x.frames, x.samples, x.correct, &x.fallback)
+                        == (y.frames, y.samples, y.correct, &y.fallback)
+                        && (0..=20).all(|i| {
+                            let score = i as f32 / 20.0;
+                            let conf = |c: &FrameCalibration| {
+                                c.calibration
+                                    .as_ref()
+                                    .map_or(0.0, |c| c.confidence(score, 0.05))
+                            };
+                            (conf(x) - conf(y)).abs() < 1e-5
+                        })
+                })
+        };
+        // A restart answers with the stored calibration.
+        let reopened = engine_on(Arc::clone(&store), 60_000)?;
+        let stored = reopened
+            .calibration_snapshot()
+            .ok_or(EngineError::Invalid("calibration lost at restart".into()))?;
+        assert!(same(&stored, &fitted));
+        reopened.shutdown();
+        drop(reopened);
+        // A map trained before calibration existed (here: one whose record no longer reads) is
+        // calibrated when it is opened.
+        store.put_meta_json(CALIBRATION_KEY, &"an older format")?;
+        let upgraded = engine_on(Arc::clone(&store), 60_000)?;
+        let refitted = upgraded
+            .calibration_snapshot()
+            .ok_or(EngineError::Invalid("no calibration at open".into()))?;
+        assert!(same(&refitted, &fitted));
+        upgraded.shutdown();
+        Ok(())
     }
 
     #[test]

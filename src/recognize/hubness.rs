@@ -34,7 +34,10 @@ pub const DEFAULT_HUB_K: usize = 10;
 /// places as reference, 0.330 with 100, 0.324 with 50 and 0.298 with 20; levels measured on the
 /// compact form's 512-dimension projections instead of the exact rows fell to 0.124 (projection
 /// noise swamps the small differences between templates' levels), so levels are always exact.
-pub const DEFAULT_HUB_REFERENCE_PLACES: usize = 100;
+/// The cost is rows x reference rows x dim: at 10,000 places x 4 templates x 3 HOG frames the
+/// loadtest's retrain took 14.1 s more with 100 reference places and 2.9 s more with 25 (one
+/// training thread), so the default is 40, inside the retrain budget of 30 s.
+pub const DEFAULT_HUB_REFERENCE_PLACES: usize = 40;
 
 /// Rows scored per matrix product (bounds the similarity block to rows x reference rows floats).
 const ROW_CHUNK: usize = 512;

@@ -10,8 +10,10 @@ use super::calibration::CalibrationSample;
 use super::compact::SplitMix64;
 use super::index::{IndexError, TemplateIndex};
 
-/// Default cap on the samples of one calibration.
-pub const DEFAULT_LOO_SAMPLES: usize = 600;
+/// Default cap on the samples of one calibration. At 10,000 places each sample is a two-stage
+/// query on the one training thread (about 9 ms: 1,200 samples took 11.2 s of the loadtest's
+/// retrain), and a fit wants a few hundred; 300 per query length keeps the retrain within 30 s.
+pub const DEFAULT_LOO_SAMPLES: usize = 300;
 
 /// How leave-one-out samples are drawn.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
