@@ -268,8 +268,7 @@ fn top_k_mean(values: &mut [f32], k: usize) -> f32 {
     values[..k].iter().sum::<f32>() / k as f32
 }
 
-/// Ranks places for one query from its cosine to each template (`cos[i]` for `templates[i]`),
-/// skipping the template `exclude`.
+/// Ranks places for one query from its cosine to each template (`cos[i]` for `templates[i]`).
 #[allow(clippy::too_many_arguments)]
 fn rank(
     cos: &[f32],
@@ -277,24 +276,16 @@ fn rank(
     hub: Option<&[(f32, f32)]>,
     scoring: Scoring,
     mean_norm: f64,
-    exclude: Option<usize>,
     truth: usize,
     data: &StudyData<'_>,
 ) -> Scored {
-    let kept = || {
-        cos.iter()
-            .enumerate()
-            .filter(|(i, _)| Some(*i) != exclude)
-            .map(|(_, &v)| v)
-    };
+    let kept = || cos.iter().copied();
     let r_q = match scoring {
         Scoring::HubCorrected { k } => top_k_mean(&mut kept().collect::<Vec<_>>(), k),
         Scoring::HubPlaces { k } => {
             let mut best = vec![f32::NEG_INFINITY; data.places];
             for (i, &(p, _)) in templates.iter().enumerate() {
-                if Some(i) != exclude {
-                    best[p] = best[p].max(cos[i]);
-                }
+                best[p] = best[p].max(cos[i]);
             }
             let mut values: Vec<f32> = best.into_iter().filter(|v| v.is_finite()).collect();
             top_k_mean(&mut values, k)
@@ -307,9 +298,6 @@ fn rank(
     };
     let mut best = vec![f32::NEG_INFINITY; data.places];
     for (i, &(p, _)) in templates.iter().enumerate() {
-        if Some(i) == exclude {
-            continue;
-        }
         let score = match (scoring, hub) {
             (Scoring::Standardised, Some(h)) => (cos[i] - h[i].0) / h[i].1,
             (Scoring::MaxCosine, _) | (_, None) => cos[i],
@@ -364,59 +352,19 @@ pub fn score_queries(
                 .iter()
                 .map(|&(p, c)| sims.query_train[c][q][p])
                 .collect();
-            rank(
-                &cos,
-                templates,
-                hub.as_deref(),
-                scoring,
-                mean_norm,
-                None,
-                q,
-                data,
-            )
+            rank(&cos, templates, hub.as_deref(), scoring, mean_norm, q, data)
         })
         .collect()
 }
 
-/// Leave-one-condition-out answers from the map itself: every kept template (p, c) of a place that
-/// keeps another template is queried against the map without it (the calibration samples).
-pub fn score_leave_one_out(
-    sims: &Similarities,
-    templates: &[(usize, usize)],
-    scoring: Scoring,
-    data: &StudyData<'_>,
-) -> Vec<Scored> {
-    let hub = template_hubness(sims, templates, scoring, data);
-    let mean_norm = if scoring == Scoring::MeanProximity {
-        mean_template_norm(sims, templates)
-    } else {
-        1.0
-    };
-    let mut per_place = vec![0usize; data.places];
+/// How many leave-one-out calibration samples the map of `templates` offers: its templates of
+/// places that keep at least two.
+fn leave_one_out_candidates(templates: &[(usize, usize)], places: usize) -> usize {
+    let mut per_place = vec![0usize; places];
     for &(p, _) in templates {
         per_place[p] += 1;
     }
-    templates
-        .iter()
-        .enumerate()
-        .filter(|(_, &(p, _))| per_place[p] >= 2)
-        .map(|(i, &(p, c))| {
-            let cos: Vec<f32> = templates
-                .iter()
-                .map(|&(q, c2)| sims.train_train[c][c2][p][q])
-                .collect();
-            rank(
-                &cos,
-                templates,
-                hub.as_deref(),
-                scoring,
-                mean_norm,
-                Some(i),
-                p,
-                data,
-            )
-        })
-        .collect()
+    per_place.iter().filter(|&&n| n >= 2).sum()
 }
 
 /// Metrics of scored queries.
@@ -441,7 +389,8 @@ pub struct StudyRow {
     pub templates_kept: usize,
     pub kept_percent: f64,
     pub metrics: Metrics,
-    /// Leave-one-condition-out samples the map offered (0 with one training condition).
+    /// Leave-one-out calibration samples this map would offer (templates of places keeping two or
+    /// more; 0 with one training condition). The service row fits the calibration itself.
     pub loo_samples: usize,
 }
 
@@ -540,11 +489,7 @@ pub fn run_study(
                     Scoring::MeanProximity,
                 ] {
                     let scored = score_queries(&sims, templates, scoring, data);
-                    let loo = if s > 1 {
-                        score_leave_one_out(&sims, templates, scoring, data).len()
-                    } else {
-                        0
-                    };
+                    let loo = leave_one_out_candidates(templates, data.places);
                     let label = match scoring {
                         Scoring::MaxCosine => "max cosine".to_string(),
                         Scoring::HubCorrected { k } => format!("hub-corrected k={k}"),
