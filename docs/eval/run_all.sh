@@ -79,7 +79,7 @@ $B eval --dataset "$NORDLAND" --train summer --query winter \
 Q="--descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --lambda 1"
 $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 1 --gamma 1.0 $Q \
   --out $OUT/quality-nordland-f1 > /dev/null
-$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 5 --gamma 1.0 $Q --no-study \
+$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 5 --gamma 1.0 $Q \
   --out $OUT/quality-nordland-f5 > /dev/null
 for query in fog dusk; do
   train=$(echo summer,autumn,winter,dusk,fog | tr ',' '\n' | grep -vx "$query" | paste -sd,)
