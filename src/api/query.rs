@@ -81,8 +81,6 @@ pub struct Timing {
     pub scan: String,
 }
 
-pub use crate::recognize::uses_two_stage;
-
 /// The answer to a query: `status` is `match` or `unknown`.
 #[derive(Serialize, Debug, utoipa::ToSchema)]
 pub struct QueryAnswer {

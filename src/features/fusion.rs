@@ -164,13 +164,6 @@ impl FrameTransform {
         Ok(means)
     }
 
-    /// Whether this transform leaves a [`describe_frame`](super::describe_frame) output unchanged
-    /// (equal weights, no centering), so callers may skip it.
-    pub fn is_identity(&self) -> bool {
-        let m = self.weights.len() as f64;
-        self.means.is_none() && self.weights.iter().all(|w| (w - 1.0 / m).abs() < 1e-12)
-    }
-
     /// The transformed frame: per block, centered (when fitted), unit-normalised and scaled by
     /// `sqrt(omega_m)`. A zero block, or one that centering leaves at zero, stays zero.
     pub fn apply(&self, frame: &[f32]) -> Result<Vec<f32>, FusionError> {
@@ -262,7 +255,6 @@ mod tests {
             DescriptorKind::Colour,
         ]);
         let t = FrameTransform::equal(&cfg);
-        assert!(t.is_identity());
         let d = describe_frame(&frame(3), &cfg);
         let out = t.apply(&d).unwrap();
         for (a, b) in out.iter().zip(&d) {

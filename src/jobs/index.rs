@@ -293,7 +293,7 @@ impl TemplateCache {
             Err(poisoned) => poisoned.into_inner(),
         };
         let levels = if measure {
-            let levels = hub_levels(&index, &hub, None);
+            let levels = hub_levels(&index, &hub);
             *stored = keys.iter().copied().zip(levels.iter().copied()).collect();
             levels
         } else {
@@ -454,7 +454,7 @@ mod tests {
         let built = cache.build()?;
         assert_eq!(built.hub_k(), HubConfig::default().k);
         let (exact, _) = cache.build_exact(false)?;
-        let levels = hub_levels(&exact, &HubConfig::default(), None);
+        let levels = hub_levels(&exact, &HubConfig::default());
         for (row, level) in levels.iter().enumerate() {
             assert!((built.hub_level(row) - level).abs() < 1e-6);
             assert!(*level > 0.0, "positive templates have positive levels");
@@ -471,7 +471,7 @@ mod tests {
         }
         let measured = cache.build()?;
         let (exact, _) = cache.build_exact(false)?;
-        let fresh = hub_levels(&exact, &HubConfig::default(), None);
+        let fresh = hub_levels(&exact, &HubConfig::default());
         assert!((measured.hub_level(new_row) - fresh[new_row]).abs() < 1e-6);
         cache.set_hub_config(HubConfig::off());
         assert_eq!(cache.build()?.hub_k(), 0);

@@ -78,33 +78,16 @@ impl HubConfig {
     }
 }
 
-/// Rows to measure levels in: either the index's own rows, or a stand-in of `width` values per
-/// row (e.g. the per-frame random projections of the compact form) whose dot product times
-/// `scale` estimates the rows' cosine.
-#[derive(Clone, Copy, Debug)]
-pub struct RowSpace<'a> {
-    pub data: &'a [f32],
-    pub width: usize,
-    pub scale: f32,
-}
-
 /// `r_t` of every row of `index` (index order): the mean of the row's `k` highest place scores
-/// over the reference places other than its own (fewer when fewer exist; 0 with no other place).
-/// `space` defaults to the index's own rows; a stand-in must have `index.len()` rows.
-pub fn hub_levels(index: &TemplateIndex, cfg: &HubConfig, space: Option<RowSpace<'_>>) -> Vec<f32> {
+/// over the reference places other than its own (fewer when fewer exist; 0 with no other place),
+/// measured on the exact rows.
+pub fn hub_levels(index: &TemplateIndex, cfg: &HubConfig) -> Vec<f32> {
     let rows = index.len();
     let places = index.places();
     if !cfg.enabled() || places < 2 {
         return vec![0.0; rows];
     }
-    let space = match space {
-        Some(s) if s.width > 0 && s.data.len() == rows * s.width => s,
-        _ => RowSpace {
-            data: index.data(),
-            width: index.dim(),
-            scale: 1.0,
-        },
-    };
+    let (data, width) = (index.data(), index.dim());
     let reference = reference_places(places, cfg);
     // Reference rows, grouped by reference place (a place's rows are adjacent in the index).
     let mut group_starts = Vec::with_capacity(reference.len() + 1);
@@ -114,10 +97,9 @@ pub fn hub_levels(index: &TemplateIndex, cfg: &HubConfig, space: Option<RowSpace
         reference_rows.extend(index.place_rows(p));
     }
     group_starts.push(reference_rows.len());
-    let width = space.width;
     let mut gathered = Vec::with_capacity(reference_rows.len() * width);
     for &r in &reference_rows {
-        gathered.extend_from_slice(&space.data[r * width..(r + 1) * width]);
+        gathered.extend_from_slice(&data[r * width..(r + 1) * width]);
     }
     let b = MatRef::from_row_major_slice(&gathered, reference_rows.len(), width);
     let place_of_row = index.place_of_rows();
@@ -126,11 +108,7 @@ pub fn hub_levels(index: &TemplateIndex, cfg: &HubConfig, space: Option<RowSpace
     let mut scores = Vec::with_capacity(reference.len());
     for start in (0..rows).step_by(ROW_CHUNK) {
         let end = (start + ROW_CHUNK).min(rows);
-        let a = MatRef::from_row_major_slice(
-            &space.data[start * width..end * width],
-            end - start,
-            width,
-        );
+        let a = MatRef::from_row_major_slice(&data[start * width..end * width], end - start, width);
         let mut out = block
             .as_mut()
             .submatrix_mut(0, 0, end - start, reference_rows.len());
@@ -139,7 +117,7 @@ pub fn hub_levels(index: &TemplateIndex, cfg: &HubConfig, space: Option<RowSpace
             Accum::Replace,
             a,
             b.transpose(),
-            space.scale,
+            1.0,
             Par::rayon(0),
         );
         for i in 0..end - start {
@@ -255,7 +233,7 @@ mod tests {
                 k,
                 ..HubConfig::default()
             };
-            let fast = hub_levels(&index, &cfg, None);
+            let fast = hub_levels(&index, &cfg);
             let slow = brute_levels(&index, k);
             for (a, b) in fast.iter().zip(&slow) {
                 assert!((a - b).abs() < 1e-5, "k={k}: {a} vs {b}");
@@ -295,7 +273,7 @@ mod tests {
             )
             .unwrap();
         }
-        let levels = hub_levels(&b.build(), &HubConfig::default(), None);
+        let levels = hub_levels(&b.build(), &HubConfig::default());
         let max_other = levels[1..].iter().copied().fold(f32::MIN, f32::max);
         assert!(levels[0] > max_other + 0.01, "{} vs {max_other}", levels[0]);
     }
@@ -308,8 +286,8 @@ mod tests {
             reference_places: 20,
             seed: 5,
         };
-        let a = hub_levels(&index, &cfg, None);
-        assert_eq!(a, hub_levels(&index, &cfg, None));
+        let a = hub_levels(&index, &cfg);
+        assert_eq!(a, hub_levels(&index, &cfg));
         assert_eq!(reference_places(60, &cfg).len(), 20);
         // A sample's top-3 cannot exceed the full map's top-3.
         let full = brute_levels(&index, 3);
@@ -319,34 +297,10 @@ mod tests {
     }
 
     #[test]
-    fn off_single_place_and_stand_in_space() {
+    fn off_and_single_place_give_zero_levels() {
         let index = random_index(1, 3, 8, 1);
-        assert_eq!(
-            hub_levels(&index, &HubConfig::default(), None),
-            vec![0.0; 3]
-        );
+        assert_eq!(hub_levels(&index, &HubConfig::default()), vec![0.0; 3]);
         let index = random_index(5, 2, 8, 2);
-        assert_eq!(hub_levels(&index, &HubConfig::off(), None), vec![0.0; 10]);
-        // A stand-in space that is the rows doubled, scaled by 1/2, gives the same levels.
-        let doubled: Vec<f32> = (0..index.len())
-            .flat_map(|r| {
-                index
-                    .row(r)
-                    .unwrap()
-                    .iter()
-                    .map(|x| x * 2.0)
-                    .collect::<Vec<_>>()
-            })
-            .collect();
-        let space = RowSpace {
-            data: &doubled,
-            width: 8,
-            scale: 0.25,
-        };
-        let a = hub_levels(&index, &HubConfig::default(), Some(space));
-        let b = hub_levels(&index, &HubConfig::default(), None);
-        for (x, y) in a.iter().zip(&b) {
-            assert!((x - y).abs() < 1e-5);
-        }
+        assert_eq!(hub_levels(&index, &HubConfig::off()), vec![0.0; 10]);
     }
 }

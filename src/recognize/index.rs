@@ -310,11 +310,6 @@ impl TemplateIndex {
         self.calibration.as_deref()
     }
 
-    /// The attached calibration, shared.
-    pub fn shared_calibration(&self) -> Option<Arc<MapCalibration>> {
-        self.calibration.clone()
-    }
-
     /// The hub correction's `k` (0: off).
     pub fn hub_k(&self) -> usize {
         self.hub.as_ref().map_or(0, |h| h.k)
@@ -519,7 +514,7 @@ impl TemplateIndex {
         policy: &MatchPolicy,
         mode: ScanMode,
     ) -> Result<Recognition, IndexError> {
-        let (exact, shortlist) = self.two_stage_frames_exact(frames, frame_len, mode)?;
+        let (exact, shortlist) = self.two_stage_frames_exact(frames, frame_len, mode, None)?;
         Ok(self.conclude(&exact, Some(&shortlist), top_k, policy))
     }
 
@@ -530,7 +525,8 @@ impl TemplateIndex {
         frames: &[&[f32]],
         frame_len: usize,
     ) -> Result<Vec<PlaceScore>, IndexError> {
-        let (exact, shortlist) = self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto)?;
+        let (exact, shortlist) =
+            self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto, None)?;
         Ok(self.rank(&exact, Some(&shortlist), exact.len()))
     }
 
@@ -555,11 +551,14 @@ impl TemplateIndex {
         Ok((exact, shortlist))
     }
 
+    /// Stage one and the exact re-ranking of a burst; `exclude` is a row the re-ranking leaves out
+    /// (leave-one-out calibration).
     fn two_stage_frames_exact(
         &self,
         frames: &[&[f32]],
         frame_len: usize,
         mode: ScanMode,
+        exclude: Option<usize>,
     ) -> Result<(Vec<PlaceBest>, Vec<usize>), IndexError> {
         let compact = self.compact.as_ref().ok_or(IndexError::NoCompact)?;
         let burst = self.burst(frames, frame_len)?;
@@ -583,7 +582,11 @@ impl TemplateIndex {
             .iter()
             .map(|&p| {
                 self.place_best(p, |row| {
-                    best_alignment(self.row_unchecked(row), &burst, frame_len)
+                    if Some(row) == exclude {
+                        f32::NEG_INFINITY
+                    } else {
+                        best_alignment(self.row_unchecked(row), &burst, frame_len)
+                    }
                 })
             })
             .collect();
@@ -603,29 +606,24 @@ impl TemplateIndex {
         two_stage: bool,
         top: usize,
     ) -> Result<Vec<PlaceScore>, IndexError> {
-        let burst = self.burst(frames, frame_len)?;
-        let score = |row: usize| {
-            if row == exclude {
-                f32::NEG_INFINITY
-            } else {
-                best_alignment(self.row_unchecked(row), &burst, frame_len)
-            }
-        };
         let aligned = self
             .compact
             .as_ref()
             .is_some_and(|c| c.segment_len() == frame_len || frames.len() * frame_len == self.dim);
         if two_stage && aligned {
-            let (_, shortlist) = self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto)?;
-            let exact: Vec<PlaceBest> = shortlist
-                .iter()
-                .map(|&p| self.place_best(p, score))
-                .collect();
-            Ok(self.rank(&exact, Some(&shortlist), top))
-        } else {
-            let bests = self.best_per_place(ScanMode::Auto, self.dim * 4, score);
-            Ok(self.rank(&bests, None, top))
+            let (exact, shortlist) =
+                self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto, Some(exclude))?;
+            return Ok(self.rank(&exact, Some(&shortlist), top));
         }
+        let burst = self.burst(frames, frame_len)?;
+        let bests = self.best_per_place(ScanMode::Auto, self.dim * 4, |row| {
+            if row == exclude {
+                f32::NEG_INFINITY
+            } else {
+                best_alignment(self.row_unchecked(row), &burst, frame_len)
+            }
+        });
+        Ok(self.rank(&bests, None, top))
     }
 
     pub(super) fn row_unchecked(&self, row: usize) -> &[f32] {

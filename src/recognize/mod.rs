@@ -26,7 +26,7 @@ pub use calibration::{
     OperatingPoint, ReliabilityBin, ACCEPT_NOTHING,
 };
 pub use compact::{CompactConfig, FrameProjector};
-pub use hubness::{hub_levels, HubConfig, RowSpace, DEFAULT_HUB_K};
+pub use hubness::{hub_levels, HubConfig, DEFAULT_HUB_K};
 pub use index::{
     IndexBuilder, IndexError, ScanMode, TemplateIndex, TemplateMeta, DEFAULT_PARALLEL_MIN_BYTES,
 };
