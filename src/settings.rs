@@ -40,6 +40,11 @@ pub enum SettingsError {
     Override { name: String, message: String },
     #[error("invalid settings: {0}")]
     Invalid(String),
+    #[error(
+        "environment variable {name} is not a setting (it would set `{path}`): every {ENV_PREFIX}* \
+         variable must name one, so that a typo is not silently ignored; unset it or fix its name"
+    )]
+    UnknownVariable { name: String, path: String },
 }
 
 /// Everything `placerec serve` can be told.
@@ -339,15 +344,27 @@ impl Settings {
                 message: e.to_string(),
             })?;
         }
-        let mut env_pairs: Vec<(String, String)> = env
+        let mut env_vars: Vec<(String, String, String)> = env
             .into_iter()
             .filter_map(|(name, value)| {
-                let rest = name.strip_prefix(ENV_PREFIX)?;
-                Some((rest.to_ascii_lowercase().replace("__", "."), value))
+                let path = name
+                    .strip_prefix(ENV_PREFIX)?
+                    .to_ascii_lowercase()
+                    .replace("__", ".");
+                Some((path, value, name))
             })
             .collect();
-        env_pairs.sort();
-        for (path, value) in env_pairs.iter().chain(overrides) {
+        env_vars.sort();
+        for (path, value, name) in &env_vars {
+            if !is_setting_path(path) {
+                return Err(SettingsError::UnknownVariable {
+                    name: name.clone(),
+                    path: path.clone(),
+                });
+            }
+            set_path(&mut merged, path, value)?;
+        }
+        for (path, value) in overrides {
             set_path(&mut merged, path, value)?;
         }
         let settings: Settings = toml::Value::Table(merged)
@@ -498,6 +515,24 @@ fn parse_value(raw: &str) -> toml::Value {
 }
 
 /// Sets `a.b.c = value` in `table`, creating sub-tables.
+/// Whether a dotted path (`lors.gamma`) names a setting: a key of the defaults, section by section.
+/// Every setting has a default, so the defaults hold every key.
+fn is_setting_path(path: &str) -> bool {
+    let Ok(toml::Value::Table(defaults)) = toml::Value::try_from(Settings::default()) else {
+        return false;
+    };
+    let mut current = &defaults;
+    let mut parts = path.split('.').peekable();
+    while let Some(part) = parts.next() {
+        match (current.get(part), parts.peek()) {
+            (Some(value), None) => return !value.is_table(),
+            (Some(toml::Value::Table(section)), Some(_)) => current = section,
+            _ => return false,
+        }
+    }
+    false
+}
+
 fn set_path(table: &mut toml::Table, path: &str, raw: &str) -> Result<(), SettingsError> {
     let parts: Vec<&str> = path.split('.').collect();
     let Some((last, sections)) = parts.split_last() else {
@@ -576,7 +611,20 @@ mod tests {
 
     #[test]
     fn unknown_and_invalid_settings_are_errors() {
-        assert!(Settings::load(None, env(&[("PLACEREC_LORS__GAMMMA", "0.5")]), &[]).is_err());
+        match Settings::load(None, env(&[("PLACEREC_LORS__GAMMMA", "0.5")]), &[]) {
+            Err(e @ SettingsError::UnknownVariable { .. }) => {
+                assert!(e.to_string().contains("PLACEREC_LORS__GAMMMA"), "{e}");
+            }
+            other => panic!("a misspelt variable was not named: {other:?}"),
+        }
+        // A whole unknown section and a deployment's unrelated variable are named the same way.
+        for name in ["PLACEREC_NOPE__X", "PLACEREC_VERSION", "PLACEREC_LORS"] {
+            let error = Settings::load(None, env(&[(name, "1")]), &[]).map(|_| ());
+            assert!(
+                matches!(&error, Err(SettingsError::UnknownVariable { name: n, .. }) if n == name),
+                "{name}: {error:?}"
+            );
+        }
         assert!(Settings::load(None, env(&[("PLACEREC_LORS__GAMMA", "1.5")]), &[]).is_err());
         assert!(Settings::load(None, env(&[("PLACEREC_LISTEN", "nonsense")]), &[]).is_err());
         assert!(Settings::load(

@@ -29,6 +29,14 @@ pub struct Caller {
     pub role: Role,
 }
 
+/// The token of an `Authorization` value whose scheme is `Bearer`. The scheme is matched without regard
+/// to case (RFC 9110 §11.1), and any run of spaces may separate it from the token.
+fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, token) = value.trim_start().split_once(' ')?;
+    let token = token.trim();
+    (scheme.eq_ignore_ascii_case("bearer") && !token.is_empty()).then_some(token)
+}
+
 /// Checks the bearer key of a request against the store and the needed role.
 pub fn authenticate(parts: &Parts, state: &AppState, needed: Role) -> Result<Caller, ApiError> {
     let header = parts
@@ -40,13 +48,9 @@ pub fn authenticate(parts: &Parts, state: &AppState, needed: Role) -> Result<Cal
     let value = header
         .to_str()
         .map_err(|_| ApiError::Unauthorized("malformed Authorization header"))?;
-    let key = value
-        .strip_prefix("Bearer ")
-        .map(str::trim)
-        .filter(|k| !k.is_empty())
-        .ok_or(ApiError::Unauthorized(
-            "expected Authorization: Bearer <key>",
-        ))?;
+    let key = bearer_token(value).ok_or(ApiError::Unauthorized(
+        "expected Authorization: Bearer <key>",
+    ))?;
     let presented = sha256(key.as_bytes());
     let keys = state.engine().store().cached_keys();
     let mut found = None;
@@ -97,3 +101,25 @@ role_extractor!(
     "A caller with at least the robot role."
 );
 role_extractor!(AdminRole, Role::Admin, "A caller with the admin role.");
+
+#[cfg(test)]
+mod tests {
+    use super::bearer_token;
+
+    #[test]
+    fn the_bearer_scheme_is_case_insensitive_and_the_token_is_not_empty() {
+        for value in ["Bearer k1", "bearer k1", "BEARER k1", "bEaReR   k1 "] {
+            assert_eq!(bearer_token(value), Some("k1"), "{value:?}");
+        }
+        for value in [
+            "Basic k1",
+            "Bearer",
+            "Bearer   ",
+            "Bearerk1",
+            "",
+            "Token k1",
+        ] {
+            assert_eq!(bearer_token(value), None, "{value:?}");
+        }
+    }
+}
