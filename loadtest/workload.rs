@@ -158,6 +158,7 @@ pub fn seed_direct(
                     captured_at: None,
                     landmarks: Vec::new(),
                     descriptors,
+                    frame_sizes: Vec::new(),
                     raw_frames: Vec::new(),
                 })
                 .context("add scene")?;

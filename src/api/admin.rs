@@ -16,8 +16,9 @@ use crate::store::{JobKind, JobRecord, JobState, PlaceFailure, Role, StoreStats}
 #[derive(Deserialize, Debug, Default, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RetrainRequest {
-    /// Places to retrain (all places if absent).
+    /// Places to retrain (all places if absent): each listed once, and each must exist.
     #[serde(default)]
+    #[schema(min_items = 1)]
     pub places: Option<Vec<u64>>,
     /// Lambda for this job only (the runtime setting if absent).
     #[serde(default)]
@@ -155,7 +156,9 @@ pub struct CalibrationStats {
 #[serde(deny_unknown_fields)]
 pub struct NewKey {
     pub role: Role,
+    /// At most `limits.max_text_bytes` (default 4096) bytes.
     #[serde(default)]
+    #[schema(max_length = 4096)]
     pub label: String,
 }
 
@@ -185,6 +188,12 @@ pub async fn retrain(
             if let Some(places) = &body.places {
                 if places.is_empty() {
                     return Err(ApiError::InvalidBody("places must not be empty".into()));
+                }
+                let mut seen = std::collections::HashSet::new();
+                if let Some(twice) = places.iter().find(|id| !seen.insert(**id)) {
+                    return Err(ApiError::InvalidBody(format!(
+                        "places lists place {twice} more than once"
+                    )));
                 }
                 for &id in places {
                     if engine.store().get_place(id)?.is_none() {

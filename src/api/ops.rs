@@ -4,10 +4,12 @@ use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Serialize;
+use serde_json::{json, Value};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
 use super::{ApiError, AppState, Problem};
+use crate::store::Role;
 
 /// Liveness / readiness body.
 #[derive(Serialize, Debug, utoipa::ToSchema)]
@@ -128,15 +130,192 @@ impl Modify for BearerScheme {
         metrics,
         openapi_json,
     ),
+    components(schemas(super::scenes::SceneMeta)),
     modifiers(&BearerScheme)
 )]
 pub struct ApiDoc;
 
+/// The role each route needs (`None`: public). The extractors in the handlers enforce it; this table
+/// only documents it, and the integration tests check the document against what the server does.
+pub const ROUTE_ROLES: &[(&str, &str, Option<Role>)] = &[
+    ("get", "/healthz", None),
+    ("get", "/readyz", None),
+    ("get", "/metrics", None),
+    ("get", "/openapi.json", None),
+    ("get", "/v1/places", Some(Role::Query)),
+    ("post", "/v1/places", Some(Role::Robot)),
+    ("get", "/v1/places/{id}", Some(Role::Query)),
+    ("patch", "/v1/places/{id}", Some(Role::Robot)),
+    ("delete", "/v1/places/{id}", Some(Role::Robot)),
+    ("get", "/v1/places/{id}/annotations", Some(Role::Query)),
+    ("post", "/v1/places/{id}/annotations", Some(Role::Robot)),
+    (
+        "delete",
+        "/v1/places/{id}/annotations/{annotation}",
+        Some(Role::Robot),
+    ),
+    ("get", "/v1/places/{id}/scenes", Some(Role::Query)),
+    ("post", "/v1/places/{id}/scenes", Some(Role::Robot)),
+    ("get", "/v1/places/{id}/scenes/{scene}", Some(Role::Query)),
+    ("post", "/v1/query", Some(Role::Query)),
+    ("post", "/v1/admin/retrain", Some(Role::Admin)),
+    ("get", "/v1/admin/settings", Some(Role::Admin)),
+    ("put", "/v1/admin/settings", Some(Role::Admin)),
+    ("get", "/v1/admin/jobs", Some(Role::Admin)),
+    ("get", "/v1/admin/jobs/{id}", Some(Role::Admin)),
+    ("post", "/v1/admin/jobs/{id}/cancel", Some(Role::Admin)),
+    ("get", "/v1/admin/stats", Some(Role::Admin)),
+    ("get", "/v1/admin/keys", Some(Role::Admin)),
+    ("post", "/v1/admin/keys", Some(Role::Admin)),
+    ("delete", "/v1/admin/keys/{id}", Some(Role::Admin)),
+];
+
+/// Constraints the derive macros cannot state, set at a JSON pointer: (pointer, key, value).
+fn schema_constraints() -> Vec<(&'static str, &'static str, Value)> {
+    let label = json!({"type": "string", "minLength": 1, "maxLength": 4096});
+    vec![
+        (
+            "/components/schemas/NewPlace/properties/labels",
+            "items",
+            label.clone(),
+        ),
+        (
+            "/components/schemas/PlaceUpdate/properties/labels",
+            "items",
+            label,
+        ),
+        (
+            "/components/schemas/RetrainRequest/properties/places",
+            "uniqueItems",
+            json!(true),
+        ),
+        // The upload form: `meta` is a JSON part described by SceneMeta, each `frame` part an image.
+        (
+            "/components/schemas/SceneUploadForm/properties",
+            "meta",
+            json!({"$ref": "#/components/schemas/SceneMeta"}),
+        ),
+        (
+            "/components/schemas/SceneUploadForm/properties",
+            "frame",
+            json!({
+                "type": "array",
+                "minItems": 1,
+                "items": {"type": "string", "contentMediaType": "image/jpeg"},
+                "description": "One part per frame (JPEG or PNG), named `frame`, in sequence order; \
+                    at most `limits.frames_per_upload`."
+            }),
+        ),
+        (
+            "/paths/~1v1~1places~1{id}~1scenes/post/requestBody/content/multipart~1form-data",
+            "encoding",
+            json!({
+                "meta": {"contentType": "application/json"},
+                "frame": {"contentType": "image/jpeg, image/png"}
+            }),
+        ),
+        (
+            "/components/schemas/QueryForm/properties",
+            "frame",
+            json!({
+                "type": "array",
+                "minItems": 1,
+                "items": {"type": "string", "contentMediaType": "image/jpeg"},
+                "description": "1 to `limits.frames_per_query` parts named `frame`, in sequence order."
+            }),
+        ),
+        (
+            "/paths/~1v1~1query/post/requestBody/content/multipart~1form-data",
+            "encoding",
+            json!({"frame": {"contentType": "image/jpeg, image/png"}}),
+        ),
+    ]
+}
+
+/// Adds to the generated document what the derive macros cannot say: the role of every route (as
+/// `x-required-role` and in its description), the constraints above, and the problem body of the 5xx
+/// answers any route can give (overload, shutdown, internal errors).
+pub fn finish_document(doc: &mut Value) -> Result<(), String> {
+    for &(method, path, role) in ROUTE_ROLES {
+        let pointer = format!("/paths/{}/{method}", path.replace('/', "~1"));
+        let operation = doc
+            .pointer_mut(&pointer)
+            .and_then(Value::as_object_mut)
+            .ok_or_else(|| format!("no operation {method} {path} in the document"))?;
+        let (name, sentence) = match role {
+            None => ("public".to_string(), "Needs no API key.".to_string()),
+            Some(role) => (
+                role.to_string(),
+                format!("Needs an API key of the `{role}` role or higher (query < robot < admin)."),
+            ),
+        };
+        operation.insert("x-required-role".into(), json!(name));
+        let description = match operation.get("description").and_then(Value::as_str) {
+            Some(text) if !text.is_empty() => format!("{text}\n\n{sentence}"),
+            _ => sentence,
+        };
+        operation.insert("description".into(), json!(description));
+        if path != "/healthz" {
+            if let Some(responses) = operation
+                .get_mut("responses")
+                .and_then(Value::as_object_mut)
+            {
+                responses.entry("5XX").or_insert_with(|| {
+                    json!({
+                        "description": "Overloaded, shutting down or an internal error",
+                        "content": {"application/problem+json": {
+                            "schema": {"$ref": "#/components/schemas/Problem"}}}
+                    })
+                });
+            }
+        }
+    }
+    for (pointer, key, value) in schema_constraints() {
+        doc.pointer_mut(pointer)
+            .and_then(Value::as_object_mut)
+            .ok_or_else(|| format!("no {pointer} in the document"))?
+            .insert(key.to_string(), value);
+    }
+    Ok(())
+}
+
 /// The OpenAPI document as pretty JSON (what `/openapi.json` serves and `openapi/openapi.json` holds).
 pub fn openapi_document() -> String {
-    let mut text = ApiDoc::openapi()
-        .to_pretty_json()
-        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    let finished = serde_json::to_value(ApiDoc::openapi())
+        .map_err(|e| e.to_string())
+        .and_then(|mut doc| finish_document(&mut doc).map(|()| doc))
+        .and_then(|doc| serde_json::to_string_pretty(&doc).map_err(|e| e.to_string()));
+    let mut text = finished.unwrap_or_else(|e| json!({"error": e}).to_string());
     text.push('\n');
     text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_documented_operation_names_its_role_and_every_constraint_lands() -> Result<(), String>
+    {
+        let mut doc = serde_json::to_value(ApiDoc::openapi()).map_err(|e| e.to_string())?;
+        finish_document(&mut doc)?;
+        let paths = doc["paths"].as_object().ok_or("paths")?;
+        let mut operations = 0;
+        for (path, item) in paths {
+            for (method, operation) in item.as_object().ok_or("path item")? {
+                operations += 1;
+                assert!(
+                    operation["x-required-role"].is_string(),
+                    "{method} {path} has no x-required-role"
+                );
+            }
+        }
+        assert_eq!(operations, ROUTE_ROLES.len());
+        assert_eq!(
+            doc.pointer("/components/schemas/SceneUploadForm/properties/meta/$ref"),
+            Some(&json!("#/components/schemas/SceneMeta"))
+        );
+        assert!(doc.pointer("/components/schemas/SceneMeta").is_some());
+        Ok(())
+    }
 }

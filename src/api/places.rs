@@ -15,9 +15,9 @@ use crate::store::{AnnotationRecord, PlaceRecord, Region};
 pub struct Annotation {
     pub id: u64,
     pub text: String,
-    /// Arbitrary JSON attached by the robot or operator.
+    /// A JSON object attached by the robot or operator (`{}` when none was given).
     #[schema(value_type = Object)]
-    pub payload: serde_json::Value,
+    pub payload: serde_json::Map<String, serde_json::Value>,
     pub region: Option<Region>,
     pub created_at_ms: i64,
 }
@@ -27,7 +27,7 @@ impl From<AnnotationRecord> for Annotation {
         Self {
             id: a.id,
             text: a.text,
-            payload: a.payload,
+            payload: crate::store::payload_object(a.payload),
             region: a.region,
             created_at_ms: a.created_at_ms,
         }
@@ -80,10 +80,14 @@ pub struct PlacePage {
 #[derive(Deserialize, Debug, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewAnnotation {
+    /// At most `limits.max_text_bytes` (default 4096) bytes.
+    #[schema(min_length = 1, max_length = 4096)]
     pub text: String,
+    /// A JSON object (default `{}`); at most 16 × `limits.max_text_bytes` bytes as JSON. Any other JSON
+    /// value, `null` included, is refused, so every read returns an object.
     #[serde(default)]
     #[schema(value_type = Object)]
-    pub payload: serde_json::Value,
+    pub payload: serde_json::Map<String, serde_json::Value>,
     #[serde(default)]
     pub region: Option<Region>,
 }
@@ -92,10 +96,16 @@ pub struct NewAnnotation {
 #[derive(Deserialize, Debug, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewPlace {
+    /// 1 to `limits.max_text_bytes` (default 4096) bytes.
+    #[schema(min_length = 1, max_length = 4096)]
     pub name: String,
+    /// At most 64 labels of 1 to `limits.max_text_bytes` bytes each.
     #[serde(default)]
+    #[schema(max_items = 64)]
     pub labels: Vec<String>,
+    /// At most 64 annotations; regions may not name a scene (a new place has none).
     #[serde(default)]
+    #[schema(max_items = 64)]
     pub annotations: Vec<NewAnnotation>,
 }
 
@@ -103,7 +113,11 @@ pub struct NewPlace {
 #[derive(Deserialize, Debug, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlaceUpdate {
+    /// 1 to `limits.max_text_bytes` (default 4096) bytes.
+    #[schema(min_length = 1, max_length = 4096)]
     pub name: Option<String>,
+    /// Replaces every label: at most 64 of 1 to `limits.max_text_bytes` bytes each.
+    #[schema(max_items = 64)]
     pub labels: Option<Vec<String>>,
 }
 
@@ -112,7 +126,8 @@ pub struct PlaceUpdate {
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
 pub struct PageParams {
-    /// Page size (default 100, at most `limits.max_page`).
+    /// Page size: 1 to `limits.max_page` (default 1000); 100 if absent.
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<usize>,
     /// `next_cursor` of the previous page.
     pub cursor: Option<String>,
@@ -130,9 +145,14 @@ fn check_text(what: &str, text: &str, max: usize, allow_empty: bool) -> Result<(
     Ok(())
 }
 
+/// Most labels a place may carry (also the most annotations one create request may bring).
+pub const MAX_LABELS: usize = 64;
+
 fn check_labels(labels: &[String], max: usize) -> Result<(), ApiError> {
-    if labels.len() > 64 {
-        return Err(ApiError::InvalidBody("at most 64 labels".into()));
+    if labels.len() > MAX_LABELS {
+        return Err(ApiError::InvalidBody(format!(
+            "labels: at most {MAX_LABELS}"
+        )));
     }
     labels
         .iter()
@@ -149,6 +169,63 @@ fn check_annotation(a: &NewAnnotation, max: usize) -> Result<(), ApiError> {
         )));
     }
     Ok(())
+}
+
+fn check_nonempty_box(field: &str, region: &Region) -> Result<(), ApiError> {
+    if region.width == 0 || region.height == 0 {
+        return Err(ApiError::InvalidBody(format!(
+            "{field}: the box is empty ({}x{})",
+            region.width, region.height
+        )));
+    }
+    Ok(())
+}
+
+/// Checks an annotation's region that names no scene: it refers to a template frame of the place.
+fn check_template_region(
+    field: &str,
+    region: &Region,
+    frames_per_scene: usize,
+) -> Result<(), ApiError> {
+    if region.frame as usize >= frames_per_scene {
+        return Err(ApiError::InvalidBody(format!(
+            "{field}.frame is {} but templates have {frames_per_scene} frame(s)",
+            region.frame
+        )));
+    }
+    check_nonempty_box(field, region)
+}
+
+/// Checks that an annotation's region refers to something that exists where it says: its scene is a scene
+/// of `place`, its frame is one of that scene's frames, and its box is non-empty and inside that frame
+/// when the frame's size is known.
+fn check_region(
+    engine: &Engine,
+    place: u64,
+    field: &str,
+    region: &Region,
+    frames_per_scene: usize,
+) -> Result<(), ApiError> {
+    let Some(scene_id) = region.scene else {
+        return check_template_region(field, region, frames_per_scene);
+    };
+    let scene = engine.store().get_scene(place, scene_id)?.ok_or_else(|| {
+        ApiError::InvalidBody(format!(
+            "{field}.scene: place {place} has no scene {scene_id}"
+        ))
+    })?;
+    if region.frame >= scene.frames {
+        return Err(ApiError::InvalidBody(format!(
+            "{field}.frame is {} but scene {scene_id} has {} frame(s)",
+            region.frame, scene.frames
+        )));
+    }
+    let rect = (region.x, region.y, region.width, region.height);
+    match scene.frame_sizes.get(region.frame as usize) {
+        Some(size) => super::scenes::check_box(field, rect, *size),
+        // Scenes stored before frame sizes were kept: only the box's shape can be checked.
+        None => check_nonempty_box(field, region),
+    }
 }
 
 /// Assembles the API view of a place.
@@ -198,15 +275,37 @@ pub async fn create_place(
     let max = state.settings().limits.max_text_bytes;
     check_text("name", &body.name, max, false)?;
     check_labels(&body.labels, max)?;
+    if body.annotations.len() > MAX_LABELS {
+        return Err(ApiError::InvalidBody(format!(
+            "annotations: at most {MAX_LABELS} in one request"
+        )));
+    }
     body.annotations
         .iter()
         .try_for_each(|a| check_annotation(a, max))?;
+    // A new place has no scenes yet, so only regions that name none can be valid.
+    let frames_per_scene = state.settings().frames_per_scene;
+    for (i, a) in body.annotations.iter().enumerate() {
+        let field = format!("annotations[{i}].region");
+        match &a.region {
+            Some(Region {
+                scene: Some(scene), ..
+            }) => {
+                return Err(ApiError::InvalidBody(format!(
+                    "{field}.scene: a new place has no scene {scene}; annotate it after the upload"
+                )))
+            }
+            Some(region) => check_template_region(&field, region, frames_per_scene)?,
+            None => {}
+        }
+    }
     let place = state
         .blocking(move |engine| {
             let store = engine.store();
             let record = store.create_place(&body.name, &body.labels)?;
             for a in body.annotations {
-                store.add_annotation(record.id, &a.text, a.payload, a.region)?;
+                let payload = serde_json::Value::Object(a.payload);
+                store.add_annotation(record.id, &a.text, payload, a.region)?;
             }
             place_view(engine, record)
         })
@@ -348,11 +447,19 @@ pub async fn add_annotation(
     ApiJson(body): ApiJson<NewAnnotation>,
 ) -> Result<impl IntoResponse, ApiError> {
     check_annotation(&body, state.settings().limits.max_text_bytes)?;
+    let frames_per_scene = state.settings().frames_per_scene;
     let annotation = state
         .blocking(move |engine| {
+            if engine.store().get_place(id)?.is_none() {
+                return Err(ApiError::NotFound { what: "place", id });
+            }
+            if let Some(region) = &body.region {
+                check_region(engine, id, "region", region, frames_per_scene)?;
+            }
+            let payload = serde_json::Value::Object(body.payload);
             Ok(engine
                 .store()
-                .add_annotation(id, &body.text, body.payload, body.region)?)
+                .add_annotation(id, &body.text, payload, body.region)?)
         })
         .await?;
     Ok((StatusCode::CREATED, Json(Annotation::from(annotation))))

@@ -20,7 +20,9 @@ use crate::recognize::{answer_burst, Decision, PlaceScore, UnknownReason};
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
 pub struct QueryParams {
-    /// How many places to rank (best + alternatives).
+    /// How many places to rank (best + alternatives): 1 to `matching.max_top_k` (default 50);
+    /// `matching.default_top_k` if absent.
+    #[param(minimum = 1, maximum = 50)]
     pub top_k: Option<usize>,
 }
 

@@ -9,18 +9,27 @@ use serde::{Deserialize, Serialize};
 use super::auth::{QueryRole, RobotRole};
 use super::{ApiError, ApiPath, AppState, Problem};
 use crate::features::{decode_image, describe_frame, DecodeLimits, DescriptorConfig};
-use crate::store::{Landmark, NewScene, SceneRecord};
+use crate::store::{FrameSize, Landmark, NewScene, SceneRecord};
+
+/// Longest `captured_at` accepted: an RFC 3339 time with nanoseconds and an offset is 35 bytes.
+pub const MAX_CAPTURED_AT_BYTES: usize = 64;
+/// Most landmark boxes one scene may carry.
+pub const MAX_LANDMARKS: usize = 256;
 
 /// The JSON `meta` part of an upload.
 #[derive(Deserialize, Debug, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SceneMeta {
-    /// Condition label, e.g. `2026-01 snow`.
+    /// Condition label, e.g. `2026-01 snow`: 1 to `limits.max_text_bytes` (default 4096) bytes.
+    #[schema(min_length = 1, max_length = 4096)]
     pub condition: String,
-    /// Capture time as the robot states it (e.g. RFC 3339).
+    /// Capture time as the robot states it (e.g. RFC 3339); at most 64 bytes.
     #[serde(default)]
+    #[schema(max_length = 64)]
     pub captured_at: Option<String>,
+    /// Landmark boxes; each must lie inside the frame it names.
     #[serde(default)]
+    #[schema(max_items = 256)]
     pub landmarks: Vec<Landmark>,
 }
 
@@ -44,6 +53,8 @@ pub struct Scene {
     pub captured_at: Option<String>,
     pub landmarks: Vec<Landmark>,
     pub frames: u32,
+    /// Decoded width and height of each frame (empty for scenes stored before these were kept).
+    pub frame_sizes: Vec<FrameSize>,
     /// sha256 of each raw frame kept (empty when raw frames are not kept).
     pub blobs: Vec<String>,
     pub descriptor_len: u32,
@@ -59,6 +70,7 @@ impl From<SceneRecord> for Scene {
             captured_at: s.captured_at,
             landmarks: s.landmarks,
             frames: s.frames,
+            frame_sizes: s.frame_sizes,
             blobs: s.blobs,
             descriptor_len: s.descriptor_len,
             created_at_ms: s.created_at_ms,
@@ -96,6 +108,15 @@ pub fn describe_all(
     limits: &DecodeLimits,
     cfg: &DescriptorConfig,
 ) -> Result<Vec<Vec<f32>>, ApiError> {
+    Ok(describe_sized(frames, limits, cfg)?.0)
+}
+
+/// [`describe_all`], also returning each frame's decoded size.
+pub fn describe_sized(
+    frames: &[bytes::Bytes],
+    limits: &DecodeLimits,
+    cfg: &DescriptorConfig,
+) -> Result<(Vec<Vec<f32>>, Vec<FrameSize>), ApiError> {
     frames
         .iter()
         .enumerate()
@@ -104,9 +125,82 @@ pub fn describe_all(
                 ApiError::InvalidImage(m) => ApiError::InvalidImage(format!("frame {i}: {m}")),
                 other => other,
             })?;
-            Ok(describe_frame(&frame, cfg))
+            let size = FrameSize {
+                width: frame.width,
+                height: frame.height,
+            };
+            Ok((describe_frame(&frame, cfg), size))
         })
-        .collect()
+        .collect::<Result<Vec<_>, ApiError>>()
+        .map(|described| described.into_iter().unzip())
+}
+
+/// Checks the parts of `meta` that need no frame: text caps and the number of boxes.
+fn check_meta_text(meta: &SceneMeta, max_text: usize) -> Result<(), ApiError> {
+    if meta.condition.trim().is_empty() || meta.condition.len() > max_text {
+        return Err(ApiError::InvalidBody(format!(
+            "meta.condition must be 1..={max_text} bytes"
+        )));
+    }
+    if let Some(captured_at) = &meta.captured_at {
+        if captured_at.len() > MAX_CAPTURED_AT_BYTES {
+            return Err(ApiError::InvalidBody(format!(
+                "meta.captured_at is longer than {MAX_CAPTURED_AT_BYTES} bytes"
+            )));
+        }
+    }
+    if meta.landmarks.len() > MAX_LANDMARKS {
+        return Err(ApiError::InvalidBody(format!(
+            "meta.landmarks has {} boxes; at most {MAX_LANDMARKS}",
+            meta.landmarks.len()
+        )));
+    }
+    for (i, landmark) in meta.landmarks.iter().enumerate() {
+        if landmark.label.trim().is_empty() || landmark.label.len() > max_text {
+            return Err(ApiError::InvalidBody(format!(
+                "meta.landmarks[{i}].label must be 1..={max_text} bytes"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Checks that a box of `width` x `height` at (`x`, `y`) is not empty and lies inside `size`.
+pub fn check_box(
+    field: &str,
+    (x, y, width, height): (u32, u32, u32, u32),
+    size: FrameSize,
+) -> Result<(), ApiError> {
+    if width == 0 || height == 0 {
+        return Err(ApiError::InvalidBody(format!(
+            "{field}: the box is empty ({width}x{height})"
+        )));
+    }
+    let right = u64::from(x) + u64::from(width);
+    let bottom = u64::from(y) + u64::from(height);
+    if right > u64::from(size.width) || bottom > u64::from(size.height) {
+        return Err(ApiError::InvalidBody(format!(
+            "{field}: the box ({x}, {y}, {width}x{height}) leaves the {}x{} frame",
+            size.width, size.height
+        )));
+    }
+    Ok(())
+}
+
+/// Checks every landmark against the frames actually uploaded: it names one of them and lies inside it.
+fn check_landmarks(landmarks: &[Landmark], sizes: &[FrameSize]) -> Result<(), ApiError> {
+    for (i, l) in landmarks.iter().enumerate() {
+        let field = format!("meta.landmarks[{i}]");
+        let size = sizes.get(l.frame as usize).ok_or_else(|| {
+            ApiError::InvalidBody(format!(
+                "{field}.frame is {} but the scene has {} frame(s)",
+                l.frame,
+                sizes.len()
+            ))
+        })?;
+        check_box(&field, (l.x, l.y, l.width, l.height), *size)?;
+    }
+    Ok(())
 }
 
 /// Upload a scene of a place: multipart with a JSON `meta` part and 1..f `frame` parts. Answers 201 once
@@ -158,12 +252,7 @@ pub async fn upload_scene(
         }
     }
     let meta = meta.ok_or_else(|| ApiError::InvalidBody("missing the JSON meta part".into()))?;
-    let max_text = limits.max_text_bytes;
-    if meta.condition.trim().is_empty() || meta.condition.len() > max_text {
-        return Err(ApiError::InvalidBody(format!(
-            "condition must be 1..={max_text} bytes"
-        )));
-    }
+    check_meta_text(&meta, limits.max_text_bytes)?;
     if frames.is_empty() {
         return Err(ApiError::InvalidBody(
             "at least one frame part is needed".into(),
@@ -183,7 +272,9 @@ pub async fn upload_scene(
             if engine.store().get_place(id)?.is_none() {
                 return Err(ApiError::NotFound { what: "place", id });
             }
-            let descriptors = describe_all(&frames, &decode_limits, engine.descriptor())?;
+            let (descriptors, frame_sizes) =
+                describe_sized(&frames, &decode_limits, engine.descriptor())?;
+            check_landmarks(&meta.landmarks, &frame_sizes)?;
             let raw_frames = if keep_raw {
                 frames.iter().map(|b| b.to_vec()).collect()
             } else {
@@ -195,6 +286,7 @@ pub async fn upload_scene(
                 captured_at: meta.captured_at,
                 landmarks: meta.landmarks,
                 descriptors,
+                frame_sizes,
                 raw_frames,
             })?;
             engine.note_upload();

@@ -108,6 +108,7 @@ pub fn seed(engine: &Engine, places: u64, frames: u32, keep_raw: bool) -> Result
                 captured_at: None,
                 landmarks: Vec::new(),
                 descriptors,
+                frame_sizes: Vec::new(),
                 raw_frames,
             })?;
         }

@@ -930,6 +930,7 @@ mod tests {
                     captured_at: None,
                     landmarks: Vec::new(),
                     descriptors: vec![descriptor(p * 100 + s, len)],
+                    frame_sizes: Vec::new(),
                     raw_frames: Vec::new(),
                 })?;
             }

@@ -7,7 +7,7 @@
 use super::{be_u64, StoreError};
 
 /// The newest schema version this binary understands.
-pub const LATEST_VERSION: u32 = 3;
+pub const LATEST_VERSION: u32 = 4;
 
 /// Key of the schema version in the `meta` tree.
 pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
@@ -35,6 +35,11 @@ pub const MIGRATIONS: &[Migration] = &[
         version: 3,
         name: "0003_job_progress",
         apply: job_progress_tree,
+    },
+    Migration {
+        version: 4,
+        name: "0004_annotation_payload_object",
+        apply: annotation_payload_object,
     },
 ];
 
@@ -124,5 +129,25 @@ fn dirty_tree(db: &sled::Db) -> Result<(), StoreError> {
 /// take the union of both, so there is nothing to convert.
 fn job_progress_tree(db: &sled::Db) -> Result<(), StoreError> {
     db.open_tree("job_progress")?;
+    Ok(())
+}
+
+/// 0004: every stored annotation payload becomes a JSON object (see [`super::payload_object`]), because
+/// the API documents `payload` as an object and older versions stored `null` or any JSON value.
+/// Scene records gain `frame_sizes`, which needs no rewrite: absent reads as empty.
+fn annotation_payload_object(db: &sled::Db) -> Result<(), StoreError> {
+    let annotations = db.open_tree("annotations")?;
+    for entry in annotations.iter() {
+        let (key, value) = entry?;
+        let mut record: super::AnnotationRecord = serde_json::from_slice(&value)
+            .map_err(|e| StoreError::Corrupt(format!("annotation record: {e}")))?;
+        if record.payload.is_object() {
+            continue;
+        }
+        record.payload = serde_json::Value::Object(super::payload_object(record.payload));
+        let encoded = serde_json::to_vec(&record)
+            .map_err(|e| StoreError::Corrupt(format!("annotation record: {e}")))?;
+        annotations.insert(key, encoded)?;
+    }
     Ok(())
 }

@@ -148,6 +148,8 @@ pub struct NewScene {
     pub landmarks: Vec<Landmark>,
     /// One descriptor per frame, all of the same length.
     pub descriptors: Vec<Vec<f32>>,
+    /// Decoded size of each frame (empty when unknown; otherwise one per descriptor).
+    pub frame_sizes: Vec<FrameSize>,
     /// Raw frame bytes to keep content-addressed (empty: keep none).
     pub raw_frames: Vec<Vec<u8>>,
 }
@@ -440,6 +442,11 @@ impl Store {
         }
         let frame_count = u32::try_from(scene.descriptors.len())
             .map_err(|_| StoreError::Invalid("too many frames".into()))?;
+        if !scene.frame_sizes.is_empty() && scene.frame_sizes.len() != scene.descriptors.len() {
+            return Err(StoreError::Invalid(
+                "frame sizes and descriptors differ in count".into(),
+            ));
+        }
         let blob_hashes: Vec<[u8; 32]> = scene.raw_frames.iter().map(|b| sha256(b)).collect();
         let record = SceneRecord {
             id: self.next_id()?,
@@ -448,6 +455,7 @@ impl Store {
             captured_at: scene.captured_at,
             landmarks: scene.landmarks,
             frames: frame_count,
+            frame_sizes: scene.frame_sizes,
             blobs: blob_hashes.iter().map(hex::encode).collect(),
             descriptor_len: u32::try_from(descriptor_len)
                 .map_err(|_| StoreError::Invalid("descriptor too long".into()))?,
@@ -937,6 +945,7 @@ mod tests {
             captured_at: None,
             landmarks: Vec::new(),
             descriptors: (0..frames).map(|i| vec![i as f32, 0.5, -1.0]).collect(),
+            frame_sizes: Vec::new(),
             raw_frames: vec![b"raw".to_vec()],
         }
     }
@@ -1206,11 +1215,54 @@ mod tests {
             db.flush()?;
         }
         let store = Store::open(dir.path())?;
-        assert_eq!(store.schema_version()?, 3);
+        assert_eq!(store.schema_version()?, migrate::LATEST_VERSION);
         store.record_job_place(5, 3, None)?;
         assert_eq!(
             store.get_job(5)?.map(|j| sorted(j.done_places)),
             Some(vec![1, 2, 3])
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn version_three_annotation_payloads_become_objects() -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let payloads = [
+            serde_json::Value::Null,
+            serde_json::json!(5),
+            serde_json::json!({"valve": 3}),
+        ];
+        {
+            let db = sled::Config::new().path(dir.path()).open()?;
+            assert_eq!(migrate::migrate_to(&db, 3)?, vec![1, 2, 3]);
+            let annotations = db.open_tree("annotations")?;
+            for (i, payload) in payloads.iter().enumerate() {
+                let record = AnnotationRecord {
+                    id: i as u64 + 10,
+                    place: 7,
+                    text: "t".into(),
+                    payload: payload.clone(),
+                    region: None,
+                    created_at_ms: 0,
+                };
+                annotations.insert(pair_key(7, record.id), to_json(&record)?)?;
+            }
+            db.flush()?;
+        }
+        let store = Store::open(dir.path())?;
+        assert_eq!(store.schema_version()?, 4);
+        let stored: Vec<serde_json::Value> = store
+            .annotations_of(7)?
+            .into_iter()
+            .map(|a| a.payload)
+            .collect();
+        assert_eq!(
+            stored,
+            vec![
+                serde_json::json!({}),
+                serde_json::json!({"value": 5}),
+                serde_json::json!({"valve": 3}),
+            ]
         );
         Ok(())
     }

@@ -50,10 +50,30 @@ pub struct AnnotationRecord {
     pub created_at_ms: i64,
 }
 
+/// An annotation payload as the API promises it: a JSON object. `null` (what annotations created without a
+/// payload stored before schema 4) becomes `{}`; any other non-object value is kept under `"value"`, so
+/// no data is dropped.
+pub fn payload_object(payload: serde_json::Value) -> serde_json::Map<String, serde_json::Value> {
+    match payload {
+        serde_json::Value::Object(map) => map,
+        serde_json::Value::Null => serde_json::Map::new(),
+        other => serde_json::Map::from_iter([("value".to_string(), other)]),
+    }
+}
+
+/// Width and height of one uploaded frame, in pixels.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, utoipa::ToSchema)]
+pub struct FrameSize {
+    pub width: u32,
+    pub height: u32,
+}
+
 /// A labelled landmark box in one frame of an uploaded scene.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Landmark {
+    /// 1 to `limits.max_text_bytes` (default 4096) bytes.
+    #[schema(min_length = 1, max_length = 4096)]
     pub label: String,
     #[serde(default)]
     pub frame: u32,
@@ -75,6 +95,9 @@ pub struct SceneRecord {
     pub landmarks: Vec<Landmark>,
     /// Number of frames (descriptors stored in the `frames` tree under this scene id).
     pub frames: u32,
+    /// Decoded size of each frame; empty for scenes stored before schema 4, whose sizes were not kept.
+    #[serde(default)]
+    pub frame_sizes: Vec<FrameSize>,
     /// sha256 (hex) of each raw frame in the `blobs` tree; empty when raw frames are not kept.
     #[serde(default)]
     pub blobs: Vec<String>,
