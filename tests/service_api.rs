@@ -15,6 +15,10 @@ use reqwest::{Method, StatusCode};
 use serde_json::{json, Value};
 use std::io::{Read, Write};
 
+#[path = "support/conformance.rs"]
+mod conformance;
+use conformance::{Reply, SendChecked};
+
 type TestResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
 type AnyError = Box<dyn std::error::Error + Send + Sync>;
 
@@ -76,6 +80,7 @@ impl TestServer {
             // upload); a pooled client could race that close, so every request gets its own connection.
             .pool_max_idle_per_host(0)
             .build()?;
+        conformance::install(&http, &base).await?;
         Ok((TestServer { server, base, http }, keys))
     }
 
@@ -94,21 +99,31 @@ impl TestServer {
         key: &str,
         body: Value,
     ) -> Result<(StatusCode, Value), AnyError> {
-        let response = self.req(method, path, Some(key)).json(&body).send().await?;
+        let response = self
+            .req(method, path, Some(key))
+            .json(&body)
+            .send_checked()
+            .await?;
         let status = response.status();
         let text = response.text().await?;
         Ok((status, serde_json::from_str(&text).unwrap_or(Value::Null)))
     }
 
     async fn get(&self, path: &str, key: &str) -> Result<(StatusCode, Value), AnyError> {
-        let response = self.req(Method::GET, path, Some(key)).send().await?;
+        let response = self
+            .req(Method::GET, path, Some(key))
+            .send_checked()
+            .await?;
         let status = response.status();
         let text = response.text().await?;
         Ok((status, serde_json::from_str(&text).unwrap_or(Value::Null)))
     }
 
     async fn assert_alive(&self) -> TestResult {
-        let response = self.req(Method::GET, "/healthz", None).send().await?;
+        let response = self
+            .req(Method::GET, "/healthz", None)
+            .send_checked()
+            .await?;
         assert_eq!(response.status(), StatusCode::OK);
         Ok(())
     }
@@ -177,7 +192,7 @@ fn scene_form(meta: &str, frames: Vec<Vec<u8>>) -> Result<Form, AnyError> {
     Ok(form)
 }
 
-async fn problem_type(response: reqwest::Response) -> Result<(StatusCode, String), AnyError> {
+async fn problem_type(response: Reply) -> Result<(StatusCode, String), AnyError> {
     let status = response.status();
     let content_type = response
         .headers()
@@ -237,7 +252,7 @@ async fn seed(ts: &TestServer, keys: &Keys, n: u64, train: &[&str]) -> Result<Ve
                     Some(&keys.robot),
                 )
                 .multipart(scene_form(&meta, frames)?)
-                .send()
+                .send_checked()
                 .await?;
             assert_eq!(response.status(), StatusCode::CREATED);
         }
@@ -255,7 +270,7 @@ async fn query_jpeg(
         .req(Method::POST, "/v1/query?top_k=3", Some(key))
         .header("content-type", "image/jpeg")
         .body(bytes)
-        .send()
+        .send_checked()
         .await?;
     let status = response.status();
     Ok((
@@ -339,7 +354,7 @@ async fn places_crud_pagination_and_annotations() -> TestResult {
             &format!("/v1/places/{id}/annotations/{aid}"),
             Some(&keys.robot),
         )
-        .send()
+        .send_checked()
         .await?;
     assert_eq!(response.status(), StatusCode::NO_CONTENT);
     let (_, list) = ts
@@ -353,12 +368,12 @@ async fn places_crud_pagination_and_annotations() -> TestResult {
             &format!("/v1/places/{id}"),
             Some(&keys.robot),
         )
-        .send()
+        .send_checked()
         .await?;
     assert_eq!(response.status(), StatusCode::NO_CONTENT);
     let response = ts
         .req(Method::GET, &format!("/v1/places/{id}"), Some(&keys.query))
-        .send()
+        .send_checked()
         .await?;
     assert_eq!(
         problem_type(response).await?,
@@ -411,7 +426,7 @@ async fn upload_train_query_unknown_gamma_and_restart() -> TestResult {
     let response = ts
         .req(Method::POST, "/v1/query", Some(&keys.query))
         .multipart(form)
-        .send()
+        .send_checked()
         .await?;
     assert_eq!(response.status(), StatusCode::OK);
     let answer: Value = serde_json::from_str(&response.text().await?)?;
@@ -510,7 +525,7 @@ async fn upload_train_query_unknown_gamma_and_restart() -> TestResult {
     // Metrics show per-route latency histograms and index size.
     let metrics = ts
         .req(Method::GET, "/metrics", None)
-        .send()
+        .send_checked()
         .await?
         .text()
         .await?;
@@ -535,7 +550,7 @@ async fn upload_train_query_unknown_gamma_and_restart() -> TestResult {
     assert_eq!(answer["place"]["id"].as_u64(), Some(ids[4]), "{answer}");
     let response = ts
         .req(Method::GET, "/v1/places", Some(&keys.revoked))
-        .send()
+        .send_checked()
         .await?;
     assert_eq!(response.status(), StatusCode::UNAUTHORIZED);
     ts.stop().await
@@ -563,6 +578,7 @@ async fn job_left_running_by_a_crash_resumes() -> TestResult {
                 captured_at: None,
                 landmarks: Vec::new(),
                 descriptors: vec![placerec::features::describe_frame(&frame, &engine_cfg)],
+                frame_sizes: Vec::new(),
                 raw_frames: Vec::new(),
             })?;
             places.push(record.id);
@@ -660,6 +676,35 @@ async fn hostile_requests_get_problems_and_the_server_stays_up() -> TestResult {
     let q = Some(keys.query.as_str());
     let r = Some(keys.robot.as_str());
     let scenes = format!("/v1/places/{id}/scenes");
+    // Another place with one stored scene, for references that name the wrong place or frame.
+    let other = create_place(&ts, &keys.robot, "other").await?;
+    let stored = ts
+        .req(Method::POST, &format!("/v1/places/{other}/scenes"), r)
+        .multipart(scene_form(
+            "{\"condition\": \"summer\"}",
+            vec![good_png.clone()],
+        )?)
+        .send_checked()
+        .await?;
+    assert_eq!(stored.status(), StatusCode::CREATED);
+    let stored: Value = serde_json::from_str(&stored.text().await?)?;
+    let other_scene = stored["id"].as_u64().ok_or("scene id")?;
+    let (width, height) = (
+        stored["frame_sizes"][0]["width"].as_u64().ok_or("width")?,
+        stored["frame_sizes"][0]["height"]
+            .as_u64()
+            .ok_or("height")?,
+    );
+    let annotate = |place: u64, body: Value| {
+        ts.req(Method::POST, &format!("/v1/places/{place}/annotations"), r)
+            .json(&body)
+    };
+    let upload_meta = |meta: Value| -> Result<reqwest::RequestBuilder, AnyError> {
+        Ok(ts
+            .req(Method::POST, &scenes, r)
+            .multipart(scene_form(&meta.to_string(), vec![good_png.clone()])?))
+    };
+    let landmark = |frame: u32, x: u64, label: &str| json!({"label": label, "frame": frame, "x": x, "y": 0, "width": 4, "height": 4});
 
     let raw = |content_type: &str, body: Vec<u8>| {
         ts.req(Method::POST, "/v1/query", q)
@@ -902,6 +947,99 @@ async fn hostile_requests_get_problems_and_the_server_stays_up() -> TestResult {
             "invalid-body",
         ),
         (
+            "payload a number",
+            annotate(id, json!({"text": "t", "payload": 5})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "payload null",
+            annotate(id, json!({"text": "t", "payload": null})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "payload a number in a new place",
+            ts.req(Method::POST, "/v1/places", r)
+                .json(&json!({"name": "x", "annotations": [{"text": "t", "payload": [1]}]})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "region names an unknown scene",
+            annotate(id, json!({"text": "t", "region": {"scene": 987654321, "x": 0, "y": 0, "width": 4, "height": 4}})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "region names another place's scene",
+            annotate(id, json!({"text": "t", "region": {"scene": other_scene, "x": 0, "y": 0, "width": 4, "height": 4}})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "region names a frame the scene lacks",
+            annotate(other, json!({"text": "t", "region": {"scene": other_scene, "frame": 1, "x": 0, "y": 0, "width": 4, "height": 4}})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "region leaves its frame",
+            annotate(other, json!({"text": "t", "region": {"scene": other_scene, "x": width - 2, "y": 0, "width": 4, "height": height}})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "region is empty",
+            annotate(other, json!({"text": "t", "region": {"scene": other_scene, "x": 0, "y": 0, "width": 0, "height": 4}})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "new place's region names a scene",
+            ts.req(Method::POST, "/v1/places", r).json(&json!({"name": "x",
+                "annotations": [{"text": "t", "region": {"scene": other_scene, "x": 0, "y": 0, "width": 4, "height": 4}}]})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "landmark names a frame the upload lacks",
+            upload_meta(json!({"condition": "x", "landmarks": [landmark(7, 0, "sign")]}))?,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "landmark leaves its frame",
+            upload_meta(json!({"condition": "x", "landmarks": [landmark(0, width - 1, "sign")]}))?,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "landmark label of 5 KB",
+            upload_meta(json!({"condition": "x", "landmarks": [landmark(0, 0, &"s".repeat(5000))]}))?,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "captured_at of 5 KB",
+            upload_meta(json!({"condition": "x", "captured_at": "2".repeat(5000)}))?,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "retrain lists a place three times",
+            ts.req(Method::POST, "/v1/admin/retrain", Some(&keys.admin))
+                .json(&json!({"places": [other, other, other]})),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "limit zero",
+            ts.req(Method::GET, "/v1/places?limit=0", q),
+            StatusCode::BAD_REQUEST,
+            "bad-request",
+        ),
+        (
             "no route",
             ts.req(Method::GET, "/v2/nothing", q),
             StatusCode::NOT_FOUND,
@@ -915,16 +1053,51 @@ async fn hostile_requests_get_problems_and_the_server_stays_up() -> TestResult {
         ),
     ];
     for (name, request, status, kind) in cases {
-        let response = request.send().await?;
+        let response = request.send_checked().await?;
         let got = problem_type(response).await?;
         assert_eq!(got, (status, kind.to_string()), "case {name}");
         ts.assert_alive().await?;
     }
-    // Nothing was stored by the rejected uploads.
+    // Nothing was stored by the rejected requests.
     let (_, scenes) = ts
         .get(&format!("/v1/places/{id}/scenes"), &keys.query)
         .await?;
     assert_eq!(scenes, json!([]));
+    for place in [id, other] {
+        let (_, annotations) = ts
+            .get(&format!("/v1/places/{place}/annotations"), &keys.query)
+            .await?;
+        assert_eq!(annotations, json!([]), "place {place}");
+    }
+    let (_, places) = ts.get("/v1/places", &keys.query).await?;
+    assert_eq!(places["items"].as_array().map(Vec::len), Some(2));
+    let (_, jobs) = ts.get("/v1/admin/jobs", &keys.admin).await?;
+    assert!(
+        jobs["items"]
+            .as_array()
+            .ok_or("jobs")?
+            .iter()
+            .all(|j| j["places"] != json!([other, other, other])),
+        "{jobs}"
+    );
+    // A valid region and payload on the same scene are taken, and the payload reads back as an object.
+    let (status, made) = ts
+        .json(
+            Method::POST,
+            &format!("/v1/places/{other}/annotations"),
+            &keys.robot,
+            json!({"text": "valve", "region": {"scene": other_scene, "x": 0, "y": 0, "width": width, "height": height}}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::CREATED, "{made}");
+    assert_eq!(made["payload"], json!({}));
+    // The auth scheme is matched without regard to case.
+    let lower = ts
+        .req(Method::GET, "/v1/places", None)
+        .header("authorization", format!("bearer {}", keys.query))
+        .send_checked()
+        .await?;
+    assert_eq!(lower.status(), StatusCode::OK);
     ts.stop().await
 }
 
@@ -975,7 +1148,7 @@ async fn slow_client_times_out_and_full_queue_sheds_load() -> TestResult {
         .req(Method::POST, "/v1/query", Some(&keys.query))
         .header("content-type", "image/png")
         .body(png_frame(0, &summer, 0)?)
-        .send()
+        .send_checked()
         .await?;
     assert_eq!(
         response
@@ -996,7 +1169,7 @@ async fn slow_client_times_out_and_full_queue_sheds_load() -> TestResult {
         .req(Method::POST, "/v1/query", Some(&keys.query))
         .header("content-type", "image/png")
         .body(png_frame(0, &summer, 0)?)
-        .send()
+        .send_checked()
         .await?;
     assert_eq!(response.status(), StatusCode::OK);
     ts.stop().await
@@ -1062,7 +1235,7 @@ async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
             "{\"condition\": \"summer\"}",
             vec![png.clone()],
         )?)
-        .send()
+        .send_checked()
         .await?;
     let scene: Value = serde_json::from_str(&response.text().await?)?;
     let scene = scene["id"].as_u64().ok_or("scene id")?;
@@ -1138,7 +1311,7 @@ async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
                 ("post", "/v1/admin/keys") => request.json(&json!({"role": "robot", "label": "m"})),
                 _ => request,
             };
-            let status = request.send().await?.status();
+            let status = request.send_checked().await?.status();
             let expected = match (need, role) {
                 (Need::Public, _) => "2xx",
                 (_, None) => "401",
@@ -1157,7 +1330,7 @@ async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
     // The OpenAPI document: served == openapi/openapi.json, and it lists exactly these routes.
     let served = ts
         .req(Method::GET, "/openapi.json", None)
-        .send()
+        .send_checked()
         .await?
         .text()
         .await?;
@@ -1188,5 +1361,20 @@ async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
         .map(|(m, p, _)| (m.to_string(), p.to_string()))
         .collect();
     assert_eq!(documented, routed);
+    // The document's roles are the ones the matrix above just observed.
+    for &(method, path, need) in ROUTES {
+        let expected = match need {
+            Need::Public => "public",
+            Need::Query => "query",
+            Need::Robot => "robot",
+            Need::Admin => "admin",
+        };
+        assert_eq!(
+            doc["paths"][path][method]["x-required-role"], expected,
+            "{method} {path}"
+        );
+    }
+    // Every response above went through the schema check.
+    assert!(conformance::checked() >= ROUTES.len() * 6);
     ts.stop().await
 }
