@@ -16,6 +16,12 @@ use reqwest::multipart::{Form, Part};
 use reqwest::{Method, StatusCode};
 use serde_json::{json, Value};
 
+// Not every helper of the checker is needed here.
+#[allow(dead_code)]
+#[path = "support/conformance.rs"]
+mod conformance;
+use conformance::SendChecked;
+
 type AnyError = Box<dyn std::error::Error + Send + Sync>;
 type TestResult = Result<(), AnyError>;
 
@@ -61,7 +67,7 @@ impl Client {
         if let Some(body) = body {
             request = request.json(&body);
         }
-        let response = request.send().await?;
+        let response = request.send_checked().await?;
         let status = response.status();
         let text = response.text().await?;
         Ok((status, serde_json::from_str(&text).unwrap_or(Value::Null)))
@@ -80,7 +86,7 @@ impl Client {
             .post(format!("{}/v1/query?top_k=2", self.base))
             .bearer_auth(key)
             .multipart(form)
-            .send()
+            .send_checked()
             .await?;
         assert_eq!(response.status(), StatusCode::OK);
         Ok(serde_json::from_str(&response.text().await?)?)
@@ -121,6 +127,7 @@ async fn compact_scan_finds_held_out_places_and_rejects_unrelated_images() -> Te
             .pool_max_idle_per_host(0)
             .build()?,
     };
+    conformance::install(&client.http, &client.base).await?;
 
     let synth = SynthConfig::default();
     let conditions = standard_conditions();
@@ -158,7 +165,7 @@ async fn compact_scan_finds_held_out_places_and_rejects_unrelated_images() -> Te
                 .post(format!("{}/v1/places/{id}/scenes", client.base))
                 .bearer_auth(&robot)
                 .multipart(form)
-                .send()
+                .send_checked()
                 .await?;
             assert_eq!(response.status(), StatusCode::CREATED);
         }
