@@ -102,6 +102,25 @@ pub struct MatchSettings {
     pub max_top_k: usize,
 }
 
+/// Default of `limits.header_read_timeout_ms`: a real client sends its head in one write, so 5 s
+/// is generous even on a slow link, and it caps how long a slow-header client holds a slot.
+pub const DEFAULT_HEADER_READ_TIMEOUT_MS: u64 = 5_000;
+/// Default of `limits.idle_timeout_ms`: long enough for a client's next request to reuse the
+/// connection (reqwest and browsers send theirs within seconds), short enough that idle
+/// connections do not pile up against `limits.max_connections`.
+pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = 30_000;
+/// Default of `limits.max_connections`: far above what the service computes at once (queries run
+/// `limits.query_concurrency` at a time), so the cap binds only under a flood. Each connection is
+/// a file descriptor: the process's limit (`ulimit -n`) should exceed the cap by sled's files.
+pub const DEFAULT_MAX_CONNECTIONS: usize = 1024;
+/// Largest accepted `limits.header_read_timeout_ms` (10 minutes); beyond it the setting no
+/// longer protects anything, so a larger value is taken for a typo.
+pub const MAX_HEADER_READ_TIMEOUT_MS: u64 = 600_000;
+/// Largest accepted `limits.idle_timeout_ms` (1 hour).
+pub const MAX_IDLE_TIMEOUT_MS: u64 = 3_600_000;
+/// Largest accepted `limits.max_connections`: more than any descriptor limit allows in practice.
+pub const MAX_MAX_CONNECTIONS: usize = 1_000_000;
+
 /// Every input limit; exceeding one answers 413 or 422, never a crash.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -118,8 +137,19 @@ pub struct LimitSettings {
     pub frames_per_upload: usize,
     /// Frames per query burst (at most `frames_per_scene`).
     pub frames_per_query: usize,
-    /// Whole-request deadline, body included (a client trickling bytes gets 408).
+    /// Whole-request deadline, body included (a client trickling bytes gets 408). It starts once
+    /// the request head is complete; the head itself is bounded by `header_read_timeout_ms`.
     pub request_timeout_ms: u64,
+    /// Time a client has to send a complete request head: from the accept for the first request
+    /// of a connection, from its first byte for later ones. Past it the connection is closed
+    /// (no response: there is no request to answer). Default 5000.
+    pub header_read_timeout_ms: u64,
+    /// Time a keep-alive connection may sit between requests (from the end of a response to the
+    /// first byte of the next request) before the server closes it. Default 30000.
+    pub idle_timeout_ms: u64,
+    /// Connections open at once. At the cap the server stops accepting; new connections wait in
+    /// the kernel's listen backlog until a slot frees. Default 1024.
+    pub max_connections: usize,
     /// Queries computed at once (decode + describe + scan on the blocking pool).
     pub query_concurrency: usize,
     /// Queries allowed to wait for a slot; beyond that the server answers 503 with Retry-After.
@@ -252,6 +282,9 @@ impl Default for LimitSettings {
             frames_per_upload: 3,
             frames_per_query: 3,
             request_timeout_ms: 30_000,
+            header_read_timeout_ms: DEFAULT_HEADER_READ_TIMEOUT_MS,
+            idle_timeout_ms: DEFAULT_IDLE_TIMEOUT_MS,
+            max_connections: DEFAULT_MAX_CONNECTIONS,
             query_concurrency: 2,
             query_queue: 64,
             upload_concurrency: 1,
@@ -403,6 +436,7 @@ impl Settings {
                 "limits.max_page and limits.request_timeout_ms must be positive".into(),
             );
         }
+        check_connection_limits(&self.limits).map_err(SettingsError::Invalid)?;
         if self.index.compact_shortlist < 2 {
             return invalid("index.compact_shortlist must be at least 2".into());
         }
@@ -452,6 +486,35 @@ impl Settings {
 }
 
 pub use crate::jobs::check_runtime;
+
+/// The connection timeouts and cap must be positive (0 would close every connection or accept
+/// none) and bounded (an hour-long header timeout protects nothing; huge values would also
+/// overflow deadline arithmetic).
+fn check_connection_limits(limits: &LimitSettings) -> Result<(), String> {
+    let checks = [
+        (
+            "limits.header_read_timeout_ms",
+            limits.header_read_timeout_ms,
+            MAX_HEADER_READ_TIMEOUT_MS,
+        ),
+        (
+            "limits.idle_timeout_ms",
+            limits.idle_timeout_ms,
+            MAX_IDLE_TIMEOUT_MS,
+        ),
+        (
+            "limits.max_connections",
+            u64::try_from(limits.max_connections).unwrap_or(u64::MAX),
+            MAX_MAX_CONNECTIONS as u64,
+        ),
+    ];
+    for (name, value, max) in checks {
+        if value == 0 || value > max {
+            return Err(format!("{name} must be in 1..={max} (got {value})"));
+        }
+    }
+    Ok(())
+}
 
 impl Settings {
     /// The engine's fixed configuration and its runtime defaults, as `placerec serve` and
@@ -599,6 +662,39 @@ mod tests {
         let kinds = env(&[("PLACEREC_DESCRIPTOR__KINDS", "[\"hog\", \"colour\"]")]);
         let s = Settings::load(None, kinds, &[]);
         assert!(s.is_ok_and(|s| s.descriptor.kinds.len() == 2));
+    }
+
+    #[test]
+    fn connection_limits_are_validated() -> Result<(), SettingsError> {
+        let s = Settings::load(
+            None,
+            env(&[
+                ("PLACEREC_LIMITS__HEADER_READ_TIMEOUT_MS", "1500"),
+                ("PLACEREC_LIMITS__IDLE_TIMEOUT_MS", "2500"),
+            ]),
+            &[("limits.max_connections".to_string(), "8".to_string())],
+        )?;
+        assert_eq!(s.limits.header_read_timeout_ms, 1500);
+        assert_eq!(s.limits.idle_timeout_ms, 2500);
+        assert_eq!(s.limits.max_connections, 8);
+        for (name, value) in [
+            ("header_read_timeout_ms", "0"),
+            ("header_read_timeout_ms", "600001"),
+            ("idle_timeout_ms", "0"),
+            ("idle_timeout_ms", "3600001"),
+            ("max_connections", "0"),
+            ("max_connections", "1000001"),
+        ] {
+            let path = format!("limits.{name}");
+            let got = Settings::load(None, Vec::new(), &[(path.clone(), value.to_string())]);
+            match got {
+                Err(SettingsError::Invalid(message)) => {
+                    assert!(message.contains(&path), "{path}={value}: {message}")
+                }
+                other => panic!("{path}={value} accepted or wrong error: {other:?}"),
+            }
+        }
+        Ok(())
     }
 
     #[test]

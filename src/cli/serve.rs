@@ -53,6 +53,15 @@ pub struct ServeArgs {
     /// Whole-request deadline in milliseconds.
     #[arg(long)]
     pub request_timeout_ms: Option<u64>,
+    /// Time to send a complete request head, in milliseconds (default 5000).
+    #[arg(long)]
+    pub header_read_timeout_ms: Option<u64>,
+    /// Time a keep-alive connection may sit idle between requests, in milliseconds (default 30000).
+    #[arg(long)]
+    pub idle_timeout_ms: Option<u64>,
+    /// Connections open at once; beyond it new ones wait to be accepted (default 1024).
+    #[arg(long)]
+    pub max_connections: Option<usize>,
     /// Queries computed at once.
     #[arg(long)]
     pub query_concurrency: Option<usize>,
@@ -114,6 +123,18 @@ impl ServeArgs {
         put(
             "limits.request_timeout_ms",
             self.request_timeout_ms.map(|v| v.to_string()),
+        );
+        put(
+            "limits.header_read_timeout_ms",
+            self.header_read_timeout_ms.map(|v| v.to_string()),
+        );
+        put(
+            "limits.idle_timeout_ms",
+            self.idle_timeout_ms.map(|v| v.to_string()),
+        );
+        put(
+            "limits.max_connections",
+            self.max_connections.map(|v| v.to_string()),
         );
         put(
             "limits.query_concurrency",
