@@ -1,5 +1,6 @@
 //! Assembling and running the server: store + engine + router + middleware, bound to a listener, with
-//! graceful shutdown (stop accepting, finish in-flight requests, stop the job threads, flush).
+//! graceful shutdown (stop accepting, finish in-flight requests, stop the job threads, flush). The
+//! accept loop and its connection limits are in [`super::conn`].
 
 use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
@@ -14,6 +15,7 @@ use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
 
+use super::conn::{self, ConnLimits};
 use super::settings::Settings;
 use super::{handle_layer_error, request_timeout, routes, ApiError, AppState};
 use crate::jobs::{Engine, EngineConfig, EngineError, RuntimeSettings};
@@ -152,12 +154,13 @@ impl Server {
         let state = AppState::new(engine, settings, metrics_handle());
         let router = app(state.clone());
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let limits = ConnLimits::from_settings(state.settings());
         let task = tokio::spawn(async move {
-            axum::serve(listener, router)
-                .with_graceful_shutdown(async move {
-                    let _ = stopped.await;
-                })
-                .await
+            conn::serve(listener, router, limits, async move {
+                let _ = stopped.await;
+            })
+            .await;
+            Ok(())
         });
         tracing::info!(%addr, "listening");
         Ok(Server {
