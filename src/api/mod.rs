@@ -160,6 +160,30 @@ async fn track_metrics(request: Request, next: Next) -> Response {
     response
 }
 
+/// Answers 413 at once to a request whose `Content-Length` already exceeds the route's body limit.
+/// `DefaultBodyLimit` alone only notices once that many bytes have arrived, so a client declaring
+/// a huge body and sending none would hold a query or upload slot until the request deadline.
+async fn reject_declared_oversize(
+    axum::extract::State(limit): axum::extract::State<usize>,
+    request: Request,
+    next: Next,
+) -> Response {
+    let declared = request
+        .headers()
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    match declared {
+        Some(length) if length > u64::try_from(limit).unwrap_or(u64::MAX) => {
+            ApiError::PayloadTooLarge(format!(
+                "a request body of {length} bytes exceeds the limit of {limit} bytes"
+            ))
+            .into_response()
+        }
+        _ => next.run(request).await,
+    }
+}
+
 async fn no_route(uri: axum::http::Uri) -> ApiError {
     ApiError::NoRoute(uri.path().to_string())
 }
@@ -213,14 +237,22 @@ pub fn routes(state: AppState) -> Router {
         .route("/readyz", get(ops::readyz))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi_json))
-        .layer(DefaultBodyLimit::max(json_limit));
+        .layer(DefaultBodyLimit::max(json_limit))
+        .layer(axum::middleware::from_fn_with_state(
+            json_limit,
+            reject_declared_oversize,
+        ));
     let image_routes = Router::new()
         .route(
             "/v1/places/{id}/scenes",
             get(scenes::list_scenes).post(scenes::upload_scene),
         )
         .route("/v1/query", post(query::query))
-        .layer(DefaultBodyLimit::max(body_limit));
+        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(axum::middleware::from_fn_with_state(
+            body_limit,
+            reject_declared_oversize,
+        ));
     json_routes
         .merge(image_routes)
         .route_layer(axum::middleware::from_fn(track_metrics))
