@@ -125,9 +125,10 @@ pub const MAX_MAX_CONNECTIONS: usize = 1_000_000;
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct LimitSettings {
-    /// Largest request body (uploads and queries).
+    /// Largest request body (uploads and queries). A declared `Content-Length` above it is
+    /// refused with 413 before any of the body is read.
     pub body_bytes: usize,
-    /// Largest JSON body of the non-upload routes.
+    /// Largest JSON body of the non-upload routes (413 likewise).
     pub json_bytes: usize,
     pub max_width: u32,
     pub max_height: u32,
