@@ -66,6 +66,10 @@ pub enum LorsError {
     /// A factorisation produced non-finite numbers.
     #[error("numerical failure: {0}")]
     Numerical(&'static str),
+    /// The caller's stop check asked the solver to give up (between iterations); no W is returned,
+    /// because a partial iterate is not the optimum the caller asked for.
+    #[error("solve cancelled")]
+    Cancelled,
 }
 
 /// Which solver computes W.
@@ -198,10 +202,19 @@ impl LorsSolution {
 
 /// Solves LORS for X given as s columns (scene features) of equal length d.
 pub fn solve_lors(columns: &[&[f32]], params: &LorsParams) -> Result<LorsSolution, LorsError> {
+    solve_lors_until(columns, params, &|| false)
+}
+
+/// [`solve_lors`] that polls `stop` between iterations (see [`solve_lors_gram_until`]).
+pub fn solve_lors_until(
+    columns: &[&[f32]],
+    params: &LorsParams,
+    stop: &dyn Fn() -> bool,
+) -> Result<LorsSolution, LorsError> {
     check_params(params)?;
     let s = columns.len();
     let gram = gram_from_columns(columns)?;
-    solve_lors_gram(&gram, s, params)
+    solve_lors_gram_until(&gram, s, params, stop)
 }
 
 /// Solves LORS from a precomputed s x s Gram matrix G = X^T X (row-major).
@@ -212,6 +225,19 @@ pub fn solve_lors_gram(
     gram: &[f64],
     s: usize,
     params: &LorsParams,
+) -> Result<LorsSolution, LorsError> {
+    solve_lors_gram_until(gram, s, params, &|| false)
+}
+
+/// [`solve_lors_gram`] that calls `stop` before every iteration (and, for `Fast`, before every
+/// line-search trial) and fails with [`LorsError::Cancelled`] once it returns true. One check
+/// costs one call, so a caller can bound how long a cancel waits by one O(s^3) step instead of a
+/// whole solve. `Fista` (the checking solver) does not poll.
+pub fn solve_lors_gram_until(
+    gram: &[f64],
+    s: usize,
+    params: &LorsParams,
+    stop: &dyn Fn() -> bool,
 ) -> Result<LorsSolution, LorsError> {
     check_params(params)?;
     let g = checked_gram(gram, s)?;
@@ -225,8 +251,8 @@ pub fn solve_lors_gram(
         }
     } else {
         match params.method {
-            LorsMethod::Algorithm1 => algorithm1(&g, s, params)?,
-            LorsMethod::Fast => fast(&g, s, params)?,
+            LorsMethod::Algorithm1 => algorithm1(&g, s, params, stop)?,
+            LorsMethod::Fast => fast(&g, s, params, stop)?,
             LorsMethod::Fista => {
                 let reference =
                     super::reference::solve_lors_fista(&g, s, lambda, params.max_iter, params.tol)?;
@@ -518,7 +544,12 @@ fn solve_shifted(g: &[f64], s: usize, shift: &[f64]) -> Result<Vec<f64>, LorsErr
 // ---------------------------------------------------------------------------------------------
 // Algorithm 1 (the paper's solver).
 
-fn algorithm1(g: &[f64], s: usize, params: &LorsParams) -> Result<Outcome, LorsError> {
+fn algorithm1(
+    g: &[f64],
+    s: usize,
+    params: &LorsParams,
+    stop: &dyn Fn() -> bool,
+) -> Result<Outcome, LorsError> {
     let lambda = params.lambda;
     let eps = params.eps;
     let mut w = solve_shifted(g, s, &vec![eps; s])?;
@@ -527,6 +558,9 @@ fn algorithm1(g: &[f64], s: usize, params: &LorsParams) -> Result<Outcome, LorsE
     let mut iterations = 0;
     let mut shift = vec![0.0; s];
     while iterations < params.max_iter {
+        if stop() {
+            return Err(LorsError::Cancelled);
+        }
         for (i, d) in shift.iter_mut().enumerate() {
             *d = lambda / (2.0 * norm(row(&w, s, i)) + eps);
         }
@@ -668,7 +702,12 @@ fn w_of(point: &Point) -> Vec<f64> {
     w
 }
 
-fn fast(g: &[f64], s: usize, params: &LorsParams) -> Result<Outcome, LorsError> {
+fn fast(
+    g: &[f64],
+    s: usize,
+    params: &LorsParams,
+    stop: &dyn Fn() -> bool,
+) -> Result<Outcome, LorsError> {
     let lambda = params.lambda;
     let c = 0.5 * lambda;
     let gm = mat_from_row_major(g, s, s);
@@ -688,6 +727,9 @@ fn fast(g: &[f64], s: usize, params: &LorsParams) -> Result<Outcome, LorsError> 
     let mut iterations = 0;
     let mut damping = MIN_DAMPING;
     while iterations < params.max_iter {
+        if stop() {
+            return Err(LorsError::Cancelled);
+        }
         let v = &point.v;
         let gradient: Vec<f64> = (0..s)
             .map(|k| c * (1.0 - (0..s).map(|j| v[(k, j)] * v[(k, j)]).sum::<f64>()))
@@ -718,6 +760,11 @@ fn fast(g: &[f64], s: usize, params: &LorsParams) -> Result<Outcome, LorsError> 
         // turns the step into a short projected gradient step that always decreases phi.
         let mut next = None;
         for _ in 0..40 {
+            // Up to 40 trials of one O(s^3) evaluation each: polled here too, so a cancel waits
+            // for one evaluation, not one whole Newton step.
+            if stop() {
+                return Err(LorsError::Cancelled);
+            }
             let Some(direction) = damped_direction(&hessian, damping, &free, &gradient, s) else {
                 damping = (damping * 10.0).min(MAX_DAMPING);
                 continue;

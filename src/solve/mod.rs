@@ -13,8 +13,8 @@ pub mod sral_reference;
 
 pub use gram::{gram_from_columns, gram_from_columns_f64, gram_from_columns_with, GramKernel};
 pub use lors::{
-    lors_objective, optimality_residual, solve_lors, solve_lors_gram, LorsError, LorsMethod,
-    LorsParams, LorsSolution,
+    lors_objective, optimality_residual, solve_lors, solve_lors_gram, solve_lors_gram_until,
+    solve_lors_until, LorsError, LorsMethod, LorsParams, LorsSolution,
 };
 pub use reference::solve_lors_fista;
 pub use selection::{select_templates, select_templates_with_fallback};

@@ -299,6 +299,43 @@ fn fast_satisfies_optimality_conditions() {
 }
 
 #[test]
+fn a_stop_check_cancels_between_iterations_and_a_silent_one_changes_nothing() {
+    use std::cell::Cell;
+    let columns = random_columns(11, 30, 24, 0.01);
+    let gram = gram_from_columns(&refs(&columns)).unwrap();
+    let lambda = 0.3 * lambda_max(&gram, 24);
+    for method in [LorsMethod::Fast, LorsMethod::Algorithm1] {
+        let p = params(lambda, method);
+        let plain = solve_lors_gram(&gram, 24, &p).unwrap();
+        let calls = Cell::new(0usize);
+        let counting = || {
+            calls.set(calls.get() + 1);
+            false
+        };
+        let polled = solve_lors_gram_until(&gram, 24, &p, &counting).unwrap();
+        assert_eq!(polled, plain, "{method}: polling must not change the solve");
+        assert!(
+            calls.get() >= plain.iterations,
+            "{method}: polled every iteration"
+        );
+        // Stop at the third poll: the solve gives up instead of returning a partial W.
+        let seen = Cell::new(0usize);
+        let third = || {
+            seen.set(seen.get() + 1);
+            seen.get() >= 3
+        };
+        let stopped = solve_lors_gram_until(&gram, 24, &p, &third);
+        assert_eq!(stopped, Err(LorsError::Cancelled), "{method}");
+        assert_eq!(seen.get(), 3, "{method}: no work after the stop");
+        let cols = refs(&columns);
+        assert_eq!(
+            solve_lors_until(&cols, &p, &|| true),
+            Err(LorsError::Cancelled)
+        );
+    }
+}
+
+#[test]
 fn exact_duplicates_get_zero_rows_at_the_optimum() {
     // Scenes 5 and 6 repeat scenes 1 and 2 exactly; the optimum is then not unique and Fast must
     // return the split that keeps the first copy only, at the optimal objective.
