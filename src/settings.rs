@@ -15,8 +15,8 @@ use std::time::Duration;
 
 use crate::features::{DecodeLimits, DescriptorConfig};
 use crate::jobs::{
-    check_target_precision, CompactPolicy, EngineConfig, RuntimeSettings,
-    DEFAULT_COMPACT_MIN_TEMPLATES,
+    check_target_precision, CompactPolicy, EngineConfig, RuntimeSettings, ScenePolicy,
+    DEFAULT_COMPACT_MIN_TEMPLATES, DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE,
 };
 use crate::recognize::{
     Acceptance, CompactConfig, HubConfig, LeaveOneOutConfig, DEFAULT_LOO_SAMPLES,
@@ -73,6 +73,12 @@ pub struct LorsSettings {
     /// Fraction of a place's total representativeness the kept templates must cover (0 < gamma <= 1).
     pub gamma: f64,
     pub max_iter: usize,
+    /// Most scenes of one place a LORS solve sees (>= 1); the rest are never templates. Bounds
+    /// the cost of training a place (see `placerec::jobs::plan` for which scenes are taken).
+    pub max_scenes: usize,
+    /// Cosine in (0, 1] at or above which a scene is merged into an already chosen near-duplicate
+    /// instead of being solved (1: only exact duplicates).
+    pub merge_cosine: f64,
 }
 
 /// Acceptance policy of queries (changeable at runtime).
@@ -216,6 +222,8 @@ impl Default for LorsSettings {
             lambda: 1.0,
             gamma: 0.9,
             max_iter: 2000,
+            max_scenes: DEFAULT_MAX_SOLVE_SCENES,
+            merge_cosine: DEFAULT_MERGE_COSINE,
         }
     }
 }
@@ -389,6 +397,9 @@ impl Settings {
         )
         .map_err(SettingsError::Invalid)?;
         check_target_precision(self.matching.target_precision).map_err(SettingsError::Invalid)?;
+        self.scene_policy()
+            .check()
+            .map_err(SettingsError::Invalid)?;
         if self.limits.query_concurrency == 0 || self.jobs.train_threads == 0 {
             return invalid(
                 "limits.query_concurrency and jobs.train_threads must be at least 1".into(),
@@ -454,6 +465,16 @@ impl Settings {
 pub use crate::jobs::check_runtime;
 
 impl Settings {
+    /// The scenes-per-solve policy of `lors.max_scenes` and `lors.merge_cosine`.
+    pub fn scene_policy(&self) -> ScenePolicy {
+        ScenePolicy {
+            max_scenes: self.lors.max_scenes,
+            merge_cosine: self.lors.merge_cosine,
+        }
+    }
+}
+
+impl Settings {
     /// The engine's fixed configuration and its runtime defaults, as `placerec serve` and
     /// `placerec eval`'s `service` row build them.
     pub fn engine_config(&self) -> (EngineConfig, RuntimeSettings) {
@@ -473,6 +494,7 @@ impl Settings {
                     max_samples: self.matching.calibration_samples,
                     ..LeaveOneOutConfig::default()
                 },
+                scenes: self.scene_policy(),
             },
             RuntimeSettings {
                 gamma: self.lors.gamma,

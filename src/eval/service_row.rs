@@ -105,6 +105,7 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
         max_iter: config.max_iter,
         frames_per_scene: f,
         frame_len,
+        scenes: config.scenes,
     };
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(config.train_threads.max(1))
@@ -122,8 +123,9 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
             .map(|c| Ok((c as u64, scene_feature(window(c, p), f)?)))
             .collect::<Result<_, crate::jobs::TrainError>>()
             .map_err(|e| invalid(e.to_string()))?;
-        let (_, kept) =
-            learn_templates(&features, &params, &pool).map_err(|e| invalid(e.to_string()))?;
+        let kept = learn_templates(&features, &params, &pool, &|| false)
+            .map_err(|e| invalid(e.to_string()))?
+            .kept;
         kept_total += kept.len();
         for &k in &kept {
             *kept_by_condition.entry(input.train[k].clone()).or_default() += 1;

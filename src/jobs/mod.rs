@@ -23,6 +23,7 @@
 pub mod demo;
 pub mod index;
 pub mod modality;
+pub mod plan;
 pub mod train;
 
 use std::collections::{HashSet, VecDeque};
@@ -42,6 +43,7 @@ pub use index::{
     build_calibrated, CompactPolicy, IndexSlot, Template, TemplateCache,
     DEFAULT_COMPACT_MIN_TEMPLATES,
 };
+pub use plan::{ScenePolicy, DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE};
 pub use train::{TrainError, TrainParams};
 
 /// Key of the runtime settings in the store's meta tree.
@@ -159,6 +161,8 @@ pub struct EngineConfig {
     pub hub: HubConfig,
     /// Leave-one-out sampling of the calibration fitted after each job.
     pub calibration: LeaveOneOutConfig,
+    /// Which of a place's scenes one solve sees (bounds the cost of a place; see [`plan`]).
+    pub scenes: ScenePolicy,
 }
 
 /// Job counts by state.
@@ -228,7 +232,17 @@ impl ProgressFlush {
     /// Counts one finished place (already written, unflushed) and flushes when the batch is due.
     fn place_written(&mut self, store: &Store) -> Result<(), StoreError> {
         self.pending += 1;
-        if self.pending >= PROGRESS_FLUSH_PLACES || self.since.elapsed() >= PROGRESS_FLUSH_EVERY {
+        self.flush_if_due(store)
+    }
+
+    /// Flushes the finished places if there are [`PROGRESS_FLUSH_PLACES`] of them or the last
+    /// flush is [`PROGRESS_FLUSH_EVERY`] old. Also called between the solver steps of a place, so
+    /// a long place does not hold the progress of the short ones before it unflushed.
+    fn flush_if_due(&mut self, store: &Store) -> Result<(), StoreError> {
+        if self.pending > 0
+            && (self.pending >= PROGRESS_FLUSH_PLACES
+                || self.since.elapsed() >= PROGRESS_FLUSH_EVERY)
+        {
             store.flush()?;
             self.pending = 0;
             self.since = Instant::now();
@@ -267,6 +281,7 @@ impl Engine {
         if dim == 0 {
             return Err(EngineError::Invalid("descriptor length is 0".into()));
         }
+        config.scenes.check().map_err(EngineError::Invalid)?;
         let runtime = store
             .meta_json::<RuntimeSettings>(RUNTIME_KEY)?
             .unwrap_or(defaults);
@@ -514,6 +529,7 @@ impl Engine {
             max_iter: self.config.max_iter,
             frames_per_scene: self.config.frames_per_scene,
             frame_len: self.frame_len,
+            scenes: self.config.scenes,
         }
     }
 
@@ -783,30 +799,48 @@ impl Engine {
         let started = Instant::now();
         let mut last_publish = started;
         let mut publishes = 0usize;
-        let mut progress = ProgressFlush::new();
+        let progress = Mutex::new(ProgressFlush::new());
+        let flush_failed: Mutex<Option<StoreError>> = Mutex::new(None);
+        // Polled between the solver steps and scene reads of a place: a cancel or shutdown waits
+        // for one step of the current place, not for the whole place.
+        let stop = || {
+            if let Err(e) = lock(&progress).flush_if_due(&self.store) {
+                *lock(&flush_failed) = Some(e);
+                return true;
+            }
+            self.is_shutting_down() || lock(&self.cancel).contains(&id)
+        };
         for place in todo {
             if cancelled || lock(&self.cancel).remove(&id) {
                 cancelled = true;
                 break;
             }
             if self.is_shutting_down() {
-                // Leave it for the next start: queued again, finished places recorded (put_job flushes).
-                self.update_job(id, |job| job.state = JobState::Queued)?;
-                self.rebuild_index()?;
-                return Ok(());
+                return self.requeue_at_shutdown(id);
             }
             let params = self.train_params(job.lambda);
-            match train::train_place(&self.store, place, &params, &self.pool, Some(id)) {
+            match train::train_place(&self.store, place, &params, &self.pool, Some(id), &stop) {
                 Ok(train::Trained::Model(_, templates)) => self.cache.set(place, templates),
                 Ok(train::Trained::Nothing) => self.cache.remove(place),
                 Err(TrainError::Store(e)) => return Err(e.into()),
+                // Abandoned mid-place: nothing of it was written, so it is neither done nor failed.
+                Err(TrainError::Cancelled) => {
+                    if let Some(e) = lock(&flush_failed).take() {
+                        return Err(e.into());
+                    }
+                    if self.is_shutting_down() {
+                        return self.requeue_at_shutdown(id);
+                    }
+                    cancelled = true;
+                    break;
+                }
                 Err(e) => {
                     tracing::warn!(job = id, place, error = %e, "place failed to train");
                     self.store
                         .record_job_place(id, place, Some(&e.to_string()))?;
                 }
             }
-            progress.place_written(&self.store)?;
+            lock(&progress).place_written(&self.store)?;
             if last_publish.elapsed() >= self.publish_interval() {
                 self.rebuild_index()?;
                 publishes += 1;
@@ -842,6 +876,14 @@ impl Engine {
         );
         metrics::counter!("placerec_jobs_finished_total", "state" => outcome.as_str()).increment(1);
         tracing::info!(job = id, state = outcome.as_str(), "job finished");
+        Ok(())
+    }
+
+    /// Leaves a running job for the next start: queued again, its finished places recorded
+    /// (`put_job` flushes them), the index published with what it trained so far.
+    fn requeue_at_shutdown(&self, id: u64) -> Result<(), EngineError> {
+        self.update_job(id, |job| job.state = JobState::Queued)?;
+        self.rebuild_index()?;
         Ok(())
     }
 
@@ -891,6 +933,7 @@ mod tests {
             train_threads: 1,
             hub: HubConfig::default(),
             calibration: LeaveOneOutConfig::default(),
+            scenes: ScenePolicy::default(),
         };
         let runtime = RuntimeSettings {
             gamma: 0.9,
@@ -1077,7 +1120,7 @@ mod tests {
         // Trained once outside any job (lambda 1), so no place is dirty and only the job trains.
         let initial = first.train_params(None);
         for &place in &ids {
-            train::train_place(&store, place, &initial, &pool, None)?;
+            train::train_place(&store, place, &initial, &pool, None, &|| false)?;
         }
         drop(first);
         // The state a kill leaves: the job `running`, its first 4 places recorded (with their models, by
@@ -1103,7 +1146,7 @@ mod tests {
             ..initial
         };
         for &place in &ids[..4] {
-            train::train_place(&store, place, &earlier, &pool, Some(job.id))?;
+            train::train_place(&store, place, &earlier, &pool, Some(job.id), &|| false)?;
         }
         store.flush()?;
 
@@ -1142,7 +1185,14 @@ mod tests {
             .map_err(|e| EngineError::Pool(e.to_string()))?;
         // No dirty place left, so only the job could train.
         for &place in &ids {
-            train::train_place(&store, place, &engine.train_params(None), &pool, None)?;
+            train::train_place(
+                &store,
+                place,
+                &engine.train_params(None),
+                &pool,
+                None,
+                &|| false,
+            )?;
         }
         let mut job = engine.enqueue(JobKind::Retrain, ids, None)?;
         drop(engine);

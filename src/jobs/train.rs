@@ -1,10 +1,16 @@
-//! Training one place: scene features from stored descriptors, LORS, template selection, model stored.
+//! Training one place: scene features from stored descriptors, the scenes the solve sees
+//! ([`super::plan`]), LORS, template selection, model stored.
 
 use crate::features::sequence_feature;
-use crate::solve::{solve_lors, LorsParams, LorsSolution};
-use crate::store::{ModelRecord, SceneRecord, Store, StoreError};
+use crate::solve::{solve_lors_until, LorsError, LorsParams, LorsSolution};
+use crate::store::{MergedScene, ModelRecord, SceneRecord, Store, StoreError};
 
 use super::index::Template;
+use super::plan::{plan_scenes, priority_order, Merged, SceneKey, ScenePolicy};
+
+/// Asked between solver steps and scene reads; `true` abandons the place (cancel, shutdown).
+/// `Sync` because the solve runs on a thread of the training pool.
+pub type StopCheck<'a> = &'a (dyn Fn() -> bool + Sync);
 
 /// Why a place could not be trained.
 #[derive(Debug, thiserror::Error)]
@@ -14,7 +20,19 @@ pub enum TrainError {
     #[error("scene feature: {0}")]
     Feature(#[from] crate::features::FeatureError),
     #[error("LORS: {0}")]
-    Lors(#[from] crate::solve::LorsError),
+    Lors(crate::solve::LorsError),
+    /// The stop check fired: nothing of the place was written.
+    #[error("training cancelled")]
+    Cancelled,
+}
+
+impl From<LorsError> for TrainError {
+    fn from(e: LorsError) -> Self {
+        match e {
+            LorsError::Cancelled => TrainError::Cancelled,
+            other => TrainError::Lors(other),
+        }
+    }
 }
 
 /// What a training run needs besides the data.
@@ -25,6 +43,8 @@ pub struct TrainParams {
     pub max_iter: usize,
     pub frames_per_scene: usize,
     pub frame_len: usize,
+    /// Which scenes a solve sees (near-duplicate merging and the cap).
+    pub scenes: ScenePolicy,
 }
 
 /// Outcome of training one place.
@@ -50,24 +70,29 @@ pub fn scene_feature(descriptors: &[Vec<f32>], frames: usize) -> Result<Vec<f32>
     Ok(sequence_feature(&padded)?)
 }
 
-/// Features of the scenes whose descriptors have the configured length (others were computed with a
-/// different descriptor configuration and are skipped).
+/// Whether a stored scene was described with the configured descriptor (others were computed
+/// with another configuration and are skipped, with a warning).
+fn usable(scene: &SceneRecord, params: &TrainParams) -> bool {
+    let ok = scene.descriptor_len as usize == params.frame_len;
+    if !ok {
+        tracing::warn!(
+            scene = scene.id,
+            descriptor_len = scene.descriptor_len,
+            expected = params.frame_len,
+            "skipping a scene described with another descriptor configuration"
+        );
+    }
+    ok
+}
+
+/// Features of the scenes whose descriptors have the configured length.
 pub fn scene_features(
     store: &Store,
     scenes: &[SceneRecord],
     params: &TrainParams,
 ) -> Result<Vec<(u64, Vec<f32>)>, TrainError> {
     let mut out = Vec::with_capacity(scenes.len());
-    for scene in scenes {
-        if scene.descriptor_len as usize != params.frame_len {
-            tracing::warn!(
-                scene = scene.id,
-                descriptor_len = scene.descriptor_len,
-                expected = params.frame_len,
-                "skipping a scene described with another descriptor configuration"
-            );
-            continue;
-        }
+    for scene in scenes.iter().filter(|s| usable(s, params)) {
         let descriptors = store.scene_descriptors(scene)?;
         out.push((
             scene.id,
@@ -96,38 +121,80 @@ pub fn reselect(model: &ModelRecord, gamma: f64) -> Result<Vec<usize>, TrainErro
     Ok(solution.select_templates(gamma)?)
 }
 
-/// LORS over a place's scene features and the templates kept at `params.gamma` (indices into
-/// `features`): the learning part of [`train_place`], also what `placerec eval`'s `service`
-/// row runs.
+/// A solve over the scenes [`super::plan`] let in; every index is one into the scenes given.
+pub struct Learned {
+    /// W, rho, ... over `solved` (row k is scene `solved[k]`).
+    pub solution: LorsSolution,
+    pub solved: Vec<usize>,
+    /// Kept templates, by rho descending.
+    pub kept: Vec<usize>,
+    pub merged: Vec<Merged>,
+    pub over_cap: Vec<usize>,
+}
+
+/// LORS over a place's scene features (offered to the solve in the given order) and the templates
+/// kept at `params.gamma`: the learning part of [`train_place`], also what `placerec eval`'s
+/// `service` row runs.
 pub fn learn_templates(
     features: &[(u64, Vec<f32>)],
     params: &TrainParams,
     pool: &rayon::ThreadPool,
-) -> Result<(LorsSolution, Vec<usize>), TrainError> {
+    stop: StopCheck<'_>,
+) -> Result<Learned, TrainError> {
+    let order: Vec<usize> = (0..features.len()).collect();
+    let plan = plan_scenes(&order, &params.scenes, |i| {
+        Ok::<_, TrainError>(features[i].1.clone())
+    })?;
+    learn_planned(&plan, params, pool, stop)
+}
+
+fn learn_planned(
+    plan: &super::plan::ScenePlan,
+    params: &TrainParams,
+    pool: &rayon::ThreadPool,
+    stop: StopCheck<'_>,
+) -> Result<Learned, TrainError> {
     let lors = LorsParams {
         lambda: params.lambda,
         max_iter: params.max_iter,
         ..LorsParams::default()
     };
     let solution = pool.install(|| {
-        let columns: Vec<&[f32]> = features.iter().map(|(_, f)| f.as_slice()).collect();
-        solve_lors(&columns, &lors)
+        let columns: Vec<&[f32]> = plan.solved.iter().map(|(_, f)| f.as_slice()).collect();
+        solve_lors_until(&columns, &lors, stop)
     })?;
-    let kept = solution.select_templates(params.gamma)?;
-    Ok((solution, kept))
+    let solved: Vec<usize> = plan.solved.iter().map(|(i, _)| *i).collect();
+    let kept = solution
+        .select_templates(params.gamma)?
+        .into_iter()
+        .filter_map(|k| solved.get(k).copied())
+        .collect();
+    Ok(Learned {
+        solution,
+        solved,
+        kept,
+        merged: plan.merged.clone(),
+        over_cap: plan.over_cap.clone(),
+    })
 }
 
 /// Trains `place` and stores its model; `pool` bounds the CPU the solve may use.
 ///
 /// With `job` set, the place is also recorded as finished in that job's progress, in the same transaction
 /// as its model, and nothing is flushed: the caller flushes (many places at once). Without, the model is
-/// durable on return. A failed place (an `Err` other than a store error) is recorded by neither.
+/// durable on return. A failed place (an `Err` other than a store error) is recorded by neither; a
+/// place abandoned because `stop` fired ([`TrainError::Cancelled`]) writes nothing at all.
+///
+/// Cost: the scene records are read once; descriptors, the Gram and the solve only for the scenes
+/// [`super::plan`] lets in (at most `params.scenes.max_scenes`), so a place with thousands of
+/// near-identical scenes costs about what one with `max_scenes` distinct ones does.
 pub fn train_place(
     store: &Store,
     place: u64,
     params: &TrainParams,
     pool: &rayon::ThreadPool,
     job: Option<u64>,
+    stop: StopCheck<'_>,
 ) -> Result<Trained, TrainError> {
     // Read the generation before the scenes: an upload after this point keeps the place dirty.
     let generation = store.dirty_generation(place)?;
@@ -135,9 +202,12 @@ pub fn train_place(
         record_nothing(store, job, place)?;
         return Ok(Trained::Nothing);
     }
-    let scenes = store.scenes_of(place)?;
-    let features = scene_features(store, &scenes, params)?;
-    if features.is_empty() {
+    let scenes: Vec<SceneRecord> = store
+        .scenes_of(place)?
+        .into_iter()
+        .filter(|s| usable(s, params))
+        .collect();
+    if scenes.is_empty() {
         match job {
             Some(job) => store.remove_model_in_job(job, place, generation)?,
             None => store.remove_model(place, generation)?,
@@ -145,26 +215,57 @@ pub fn train_place(
         return Ok(Trained::Nothing);
     }
     let started = std::time::Instant::now();
-    let (solution, kept) = learn_templates(&features, params, pool)?;
-    let train_ms = u64::try_from(started.elapsed().as_millis()).unwrap_or(u64::MAX);
-    let templates: Vec<Template> = kept
+    let keys: Vec<SceneKey<'_>> = scenes
         .iter()
-        .filter_map(|&i| features.get(i).cloned())
+        .map(|s| SceneKey {
+            condition: &s.condition,
+            captured_at: s.captured_at.as_deref(),
+            created_at_ms: s.created_at_ms,
+            id: s.id,
+        })
+        .collect();
+    let order = priority_order(&keys);
+    let plan = plan_scenes(&order, &params.scenes, |i| {
+        if stop() {
+            return Err(TrainError::Cancelled);
+        }
+        let descriptors = store.scene_descriptors(&scenes[i])?;
+        scene_feature(&descriptors, params.frames_per_scene)
+    })?;
+    let learned = learn_planned(&plan, params, pool, stop)?;
+    let train_ms = u64::try_from(started.elapsed().as_millis()).unwrap_or(u64::MAX);
+    let id = |i: usize| scenes[i].id;
+    // `solved` is ascending, so a kept scene's row is found by binary search.
+    let row_of = |i: usize| learned.solved.binary_search(&i).ok();
+    let kept_rows: Vec<usize> = learned.kept.iter().filter_map(|&i| row_of(i)).collect();
+    let templates: Vec<Template> = kept_rows
+        .iter()
+        .filter_map(|&k| plan.solved.get(k))
+        .map(|(i, feature)| (id(*i), feature.clone()))
         .collect();
     let model = ModelRecord {
         place,
-        scene_ids: features.iter().map(|(id, _)| *id).collect(),
-        w: solution.w,
-        rho: solution.rho,
-        kept,
+        scene_ids: learned.solved.iter().map(|&i| id(i)).collect(),
+        w: learned.solution.w,
+        rho: learned.solution.rho,
+        kept: kept_rows,
         lambda: params.lambda,
         gamma: params.gamma,
-        gram_row_sums: solution.gram_row_sums,
-        objective: solution.objective,
-        iterations: solution.iterations,
-        converged: solution.converged,
+        gram_row_sums: learned.solution.gram_row_sums,
+        objective: learned.solution.objective,
+        iterations: learned.solution.iterations,
+        converged: learned.solution.converged,
         trained_at_ms: crate::store::now_ms(),
         train_ms,
+        merged: learned
+            .merged
+            .iter()
+            .map(|m| MergedScene {
+                scene: id(m.scene),
+                into: id(m.into),
+            })
+            .collect(),
+        over_cap: learned.over_cap.iter().map(|&i| id(i)).collect(),
     };
     let stored = match job {
         Some(job) => store.put_model_in_job(job, &model, generation),

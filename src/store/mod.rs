@@ -980,6 +980,8 @@ mod tests {
             converged: true,
             trained_at_ms: 0,
             train_ms: 0,
+            merged: Vec::new(),
+            over_cap: Vec::new(),
         };
         // Trained on the first generation only: a newer upload keeps the place dirty.
         store.put_model(&model, generation)?;
@@ -1048,6 +1050,8 @@ mod tests {
             converged: true,
             trained_at_ms: 0,
             train_ms: 0,
+            merged: Vec::new(),
+            over_cap: Vec::new(),
         }
     }
 

@@ -104,6 +104,21 @@ pub struct ModelRecord {
     pub converged: bool,
     pub trained_at_ms: i64,
     pub train_ms: u64,
+    /// Scenes left out of the solve as near-duplicates of a solved scene (`lors.merge_cosine`),
+    /// each with the solved scene that stands for it. Never templates themselves.
+    #[serde(default)]
+    pub merged: Vec<MergedScene>,
+    /// Scenes left out because the solve already held `lors.max_scenes` scenes (the order is in
+    /// `placerec::jobs::plan`). Never templates; a later training may take them in.
+    #[serde(default)]
+    pub over_cap: Vec<u64>,
+}
+
+/// A scene represented in its place's model by a near-identical solved scene.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MergedScene {
+    pub scene: u64,
+    pub into: u64,
 }
 
 impl ModelRecord {
