@@ -8,15 +8,22 @@
 //! - the **debouncer** turns uploads into a `dirty` job once no upload has arrived for `debounce`.
 //!
 //! Jobs are persisted in the store. A job found `running` at start (the process died while it ran) is put
-//! back in the queue and resumes, skipping the places it had finished. Cancellation is checked between
-//! places. After each job (and every few seconds during a long one) the worker rebuilds the index from the
-//! template cache and swaps it in.
+//! back in the queue and resumes, skipping the places it had finished. Cancellation and shutdown are
+//! checked between places and, through a stop check the solver polls, between the steps of a place's
+//! solve and its scene reads, so they wait for one solver step (a cancelled place writes nothing); a
+//! place's cost itself is bounded by the scene policy of [`plan`]. After each job (and every few seconds
+//! during a long one) the worker rebuilds the index from the template cache and swaps it in.
 //!
 //! Progress costs O(1) per place: each finished place is one store row written in the same transaction as
-//! its model (see [`crate::store`]), and the worker flushes at most every [`PROGRESS_FLUSH_EVERY`] or
-//! [`PROGRESS_FLUSH_PLACES`] places, so a crash loses at most that much work (those places are retrained
-//! on resume) and never records a place whose model was lost. Index rebuilds run inside the training pool
-//! (their parallel parts use the training threads, not the global pool of the queries) and, during a job,
+//! its model (see [`crate::store`]). A place that took at least [`PROGRESS_FLUSH_SLOW_FACTOR`] times the
+//! last flush is flushed at once (the flush then costs at most a tenth of the work it saves); faster places
+//! are flushed in batches, at the latest [`PROGRESS_FLUSH_EVERY`] after the previous flush (checked after
+//! each place and at every solver step, so a long place does not hold the progress before it) or after
+//! [`PROGRESS_FLUSH_PLACES`] places. A crash therefore loses the place in progress plus at most
+//! [`PROGRESS_FLUSH_EVERY`] (and at most [`PROGRESS_FLUSH_PLACES`] places) of fast places' work, which is
+//! retrained on resume; it never records a place whose model was lost. Index rebuilds run inside the
+//! training pool (their parallel parts use the training threads, not the global pool of the queries) and,
+//! during a job,
 //! happen at most every [`PUBLISH_EVERY`] and never sooner than [`PUBLISH_BUILD_FACTOR`] times the last
 //! build's duration after it, so a large index's rebuild cannot dominate a long job.
 
@@ -64,6 +71,13 @@ pub const PROGRESS_FLUSH_EVERY: Duration = Duration::from_millis(500);
 
 /// The most finished places of a running job left unflushed.
 pub const PROGRESS_FLUSH_PLACES: usize = 64;
+
+/// A finished place is flushed on its own when its training took at least this many times the last
+/// flush: its flush then adds at most 1/this to the job's time, and a kill loses no slow place.
+pub const PROGRESS_FLUSH_SLOW_FACTOR: u32 = 10;
+
+/// What a flush is assumed to cost before the first one is measured (an fsync on a slow disk).
+const FLUSH_COST_GUESS: Duration = Duration::from_millis(10);
 
 /// Errors of the engine.
 #[derive(Debug, thiserror::Error)]
@@ -215,10 +229,13 @@ enum Build {
     Calibrated,
 }
 
-/// Flushes a running job's finished places in batches (see [`PROGRESS_FLUSH_EVERY`]).
+/// Flushes a running job's finished places: slow ones at once, fast ones in batches (see
+/// [`PROGRESS_FLUSH_SLOW_FACTOR`] and [`PROGRESS_FLUSH_EVERY`]).
 struct ProgressFlush {
     pending: usize,
     since: Instant,
+    /// Duration of the last flush.
+    cost: Duration,
 }
 
 impl ProgressFlush {
@@ -226,12 +243,17 @@ impl ProgressFlush {
         Self {
             pending: 0,
             since: Instant::now(),
+            cost: FLUSH_COST_GUESS,
         }
     }
 
-    /// Counts one finished place (already written, unflushed) and flushes when the batch is due.
-    fn place_written(&mut self, store: &Store) -> Result<(), StoreError> {
+    /// Counts one finished place (already written, unflushed) that took `took` to train and
+    /// flushes when it was slow or the batch is due.
+    fn place_written(&mut self, store: &Store, took: Duration) -> Result<(), StoreError> {
         self.pending += 1;
+        if took >= self.cost.saturating_mul(PROGRESS_FLUSH_SLOW_FACTOR) {
+            return self.flush(store);
+        }
         self.flush_if_due(store)
     }
 
@@ -243,10 +265,17 @@ impl ProgressFlush {
             && (self.pending >= PROGRESS_FLUSH_PLACES
                 || self.since.elapsed() >= PROGRESS_FLUSH_EVERY)
         {
-            store.flush()?;
-            self.pending = 0;
-            self.since = Instant::now();
+            return self.flush(store);
         }
+        Ok(())
+    }
+
+    fn flush(&mut self, store: &Store) -> Result<(), StoreError> {
+        let started = Instant::now();
+        store.flush()?;
+        self.cost = started.elapsed();
+        self.pending = 0;
+        self.since = Instant::now();
         Ok(())
     }
 }
@@ -819,6 +848,7 @@ impl Engine {
                 return self.requeue_at_shutdown(id);
             }
             let params = self.train_params(job.lambda);
+            let place_started = Instant::now();
             match train::train_place(&self.store, place, &params, &self.pool, Some(id), &stop) {
                 Ok(train::Trained::Model(_, templates)) => self.cache.set(place, templates),
                 Ok(train::Trained::Nothing) => self.cache.remove(place),
@@ -840,7 +870,7 @@ impl Engine {
                         .record_job_place(id, place, Some(&e.to_string()))?;
                 }
             }
-            lock(&progress).place_written(&self.store)?;
+            lock(&progress).place_written(&self.store, place_started.elapsed())?;
             if last_publish.elapsed() >= self.publish_interval() {
                 self.rebuild_index()?;
                 publishes += 1;
@@ -925,6 +955,14 @@ mod tests {
     }
 
     fn engine_on(store: Arc<Store>, debounce_ms: u64) -> Result<Arc<Engine>, EngineError> {
+        engine_with(store, debounce_ms, ScenePolicy::default())
+    }
+
+    fn engine_with(
+        store: Arc<Store>,
+        debounce_ms: u64,
+        scenes: ScenePolicy,
+    ) -> Result<Arc<Engine>, EngineError> {
         let config = EngineConfig {
             descriptor: DescriptorConfig::default(),
             frames_per_scene: 1,
@@ -933,7 +971,7 @@ mod tests {
             train_threads: 1,
             hub: HubConfig::default(),
             calibration: LeaveOneOutConfig::default(),
-            scenes: ScenePolicy::default(),
+            scenes,
         };
         let runtime = RuntimeSettings {
             gamma: 0.9,
@@ -1332,6 +1370,312 @@ mod tests {
         }
         assert_eq!(store.models()?.len(), CRASH_PLACES as usize);
         engine.shutdown();
+        Ok(())
+    }
+
+    /// A place of `scenes` near-duplicate scenes over 8 conditions: each condition a random base,
+    /// each scene its base plus noise of relative size 1e-3 (cosine about 1 - 3e-7), which is what
+    /// made the solve take minutes (hundreds of O(s^3) Newton steps).
+    fn seed_near_duplicates(store: &Store, scenes: usize, len: usize) -> Result<u64, EngineError> {
+        let place = store.create_place("parked robot", &[])?.id;
+        let bases: Vec<Vec<f32>> = (0..8).map(|c| descriptor(9_000 + c, len)).collect();
+        let scale = 1e-3 / (len as f32).sqrt();
+        for i in 0..scenes {
+            let noise = descriptor(10_000 + i as u64, len);
+            let mut v: Vec<f32> = bases[i % 8]
+                .iter()
+                .zip(&noise)
+                .map(|(b, n)| b + scale * (2.0 * n * (len as f32).sqrt() - 1.0))
+                .collect();
+            crate::features::l2_normalise(&mut v);
+            store.add_scene(NewScene {
+                place,
+                condition: format!("c{}", i % 8),
+                captured_at: None,
+                landmarks: Vec::new(),
+                descriptors: vec![v],
+                raw_frames: Vec::new(),
+            })?;
+        }
+        Ok(place)
+    }
+
+    /// Polls the stored job (not `wait_idle`: seeded places are dirty, which holds it for the
+    /// debounce) until it reaches a final state or `timeout` passes.
+    fn wait_final(store: &Store, job: u64, timeout: Duration) -> Result<JobRecord, EngineError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let record = store
+                .get_job(job)?
+                .ok_or(EngineError::Invalid("job lost".into()))?;
+            if record.state.is_final() || Instant::now() >= deadline {
+                return Ok(record);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// Waits until `job` is running, then a little more so that its first place is mid-solve.
+    fn wait_running(store: &Store, job: u64) -> Result<(), EngineError> {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while store.get_job(job)?.map(|j| j.state) != Some(JobState::Running) {
+            if Instant::now() >= deadline {
+                return Err(EngineError::Invalid("job never ran".into()));
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(400));
+        Ok(())
+    }
+
+    #[test]
+    fn a_thousand_scene_place_neither_starves_the_others_nor_blocks_cancel(
+    ) -> Result<(), EngineError> {
+        let store = Arc::new(Store::temporary()?);
+        let len = DescriptorConfig::default().frame_len();
+        let big = seed_near_duplicates(&store, 1000, len)?;
+        let small: Vec<u64> = {
+            let engine = engine_on(Arc::clone(&store), 60_000)?;
+            seed_places(&engine, 3, 3)?
+        };
+        let places = vec![small[0], big, small[1], small[2]];
+        // Without the policy the big place is minutes of solving (see benches/train.rs).
+        let unbounded = ScenePolicy {
+            max_scenes: usize::MAX,
+            merge_cosine: 1.0,
+        };
+
+        // Cancel while the big place is mid-solve: it takes effect within a solver step, and
+        // neither the big place nor the ones after it are written.
+        let engine = engine_with(Arc::clone(&store), 60_000, unbounded)?;
+        let job = engine.enqueue(JobKind::Retrain, vec![big, small[1]], None)?;
+        engine.start()?;
+        wait_running(&store, job.id)?;
+        let asked = Instant::now();
+        engine.cancel_job(job.id)?;
+        let record = wait_final(&store, job.id, Duration::from_secs(20))?;
+        let took = asked.elapsed();
+        assert_eq!(record.state, JobState::Cancelled, "{record:?}");
+        assert!(took < Duration::from_secs(3), "cancel took {took:?}");
+        assert!(record.done_places.is_empty(), "{record:?}");
+        assert!(
+            store.get_model(big)?.is_none(),
+            "a cancelled place is not written"
+        );
+        assert!(store.get_model(small[1])?.is_none());
+
+        // Shutdown mid-solve likewise: the job goes back to the queue, the place unwritten.
+        let job = engine.enqueue(JobKind::Retrain, vec![big], None)?;
+        wait_running(&store, job.id)?;
+        let asked = Instant::now();
+        engine.shutdown();
+        let took = asked.elapsed();
+        assert!(took < Duration::from_secs(3), "shutdown took {took:?}");
+        let record = store
+            .get_job(job.id)?
+            .ok_or(EngineError::Invalid("job lost".into()))?;
+        assert_eq!(record.state, JobState::Queued, "{record:?}");
+        assert!(store.get_model(big)?.is_none());
+        drop(engine);
+
+        // The cap alone (merging off): the big place trains 64 scenes, the rest are recorded as
+        // over the cap, and the places behind it train too.
+        let capped = ScenePolicy {
+            max_scenes: 64,
+            merge_cosine: 1.0,
+        };
+        let engine = engine_with(Arc::clone(&store), 60_000, capped)?;
+        engine.cancel_job(record.id)?; // the interrupted one, so that only this job trains
+        let job = engine.enqueue(JobKind::Retrain, places.clone(), None)?;
+        let started = Instant::now();
+        engine.start()?;
+        let record = wait_final(&store, job.id, Duration::from_secs(60))?;
+        let took = started.elapsed();
+        assert_eq!(record.state, JobState::Succeeded, "{record:?}");
+        assert_eq!(sorted(record.done_places), sorted(places.clone()));
+        assert!(took < Duration::from_secs(30), "capped job took {took:?}");
+        let model = store
+            .get_model(big)?
+            .ok_or(EngineError::Invalid("big place untrained".into()))?;
+        assert_eq!(
+            (
+                model.scene_ids.len(),
+                model.merged.len(),
+                model.over_cap.len()
+            ),
+            (64, 0, 936)
+        );
+        // Round-robin over the 8 conditions: each gets 8 of the 64.
+        let conditions: Vec<String> = model
+            .scene_ids
+            .iter()
+            .map(|&id| {
+                store
+                    .get_scene(big, id)
+                    .map(|s| s.map(|s| s.condition).unwrap_or_default())
+            })
+            .collect::<Result<_, _>>()?;
+        for c in 0..8 {
+            let n = conditions.iter().filter(|k| **k == format!("c{c}")).count();
+            assert_eq!(n, 8, "condition c{c}");
+        }
+        for &place in &small {
+            assert!(store.get_model(place)?.is_some(), "place {place}");
+        }
+        engine.shutdown();
+        drop(engine);
+
+        // The defaults: the near-duplicates merge into one scene per condition.
+        let engine = engine_on(Arc::clone(&store), 60_000)?;
+        let job = engine.enqueue(JobKind::Retrain, places.clone(), None)?;
+        engine.start()?;
+        let record = wait_final(&store, job.id, Duration::from_secs(60))?;
+        assert_eq!(record.state, JobState::Succeeded, "{record:?}");
+        let model = store
+            .get_model(big)?
+            .ok_or(EngineError::Invalid("big place untrained".into()))?;
+        assert_eq!(
+            (
+                model.scene_ids.len(),
+                model.merged.len(),
+                model.over_cap.len()
+            ),
+            (8, 992, 0)
+        );
+        let solved: HashSet<u64> = model.scene_ids.iter().copied().collect();
+        assert!(model.merged.iter().all(|m| solved.contains(&m.into)));
+        assert!(model.kept_scene_ids().iter().all(|id| solved.contains(id)));
+        engine.shutdown();
+        Ok(())
+    }
+
+    /// Env var naming the data directory of [`slow_place_child_trains_until_killed`].
+    const SLOW_DIR_VAR: &str = "PLACEREC_TEST_SLOW_PLACE_DIR";
+
+    /// The child half of [`a_long_place_does_not_hold_the_progress_before_it`]: retrains a small
+    /// place, then a big one that takes minutes without the scene policy, printing the progress.
+    #[test]
+    #[ignore = "run by a_long_place_does_not_hold_the_progress_before_it as a child process"]
+    fn slow_place_child_trains_until_killed() -> Result<(), EngineError> {
+        let Some(dir) = std::env::var_os(SLOW_DIR_VAR) else {
+            return Ok(());
+        };
+        let store = Arc::new(Store::open_without_background_flush(std::path::Path::new(
+            &dir,
+        ))?);
+        let unbounded = ScenePolicy {
+            max_scenes: usize::MAX,
+            merge_cosine: 1.0,
+        };
+        let engine = engine_with(Arc::clone(&store), 60_000, unbounded)?;
+        let mut places = store.place_ids()?;
+        places.sort_unstable(); // the small place was created last: train it first
+        places.reverse();
+        let job = engine.enqueue(JobKind::Retrain, places, None)?;
+        engine.start()?;
+        let deadline = Instant::now() + Duration::from_secs(120);
+        while Instant::now() < deadline {
+            let Some(record) = store.get_job(job.id)? else {
+                break;
+            };
+            println!("crash-progress {}", record.done_places.len());
+            if record.state.is_final() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        Ok(())
+    }
+
+    /// The reported case "killed at 1/6, resumed at 0/6": a short place finished just before a
+    /// long one used to stay unflushed until the long one ended. Now the progress is flushed from
+    /// inside the long place once it is PROGRESS_FLUSH_EVERY old, so a kill -9 after that keeps
+    /// it (with sled's own background flush turned off, so the engine's flushing is what counts).
+    #[test]
+    fn a_long_place_does_not_hold_the_progress_before_it() -> Result<(), Box<dyn std::error::Error>>
+    {
+        use std::io::BufRead;
+        let dir = tempfile::tempdir()?;
+        let (big, small) = {
+            let store = Store::open(dir.path())?;
+            let big = seed_near_duplicates(&store, 1000, DescriptorConfig::default().frame_len())?;
+            let engine = engine_on(Arc::new(store), 60_000)?;
+            let small = seed_places(&engine, 1, 2)?[0];
+            engine.store().flush()?;
+            (big, small)
+        };
+        let mut child = KillOnDrop(
+            std::process::Command::new(std::env::current_exe()?)
+                .args([
+                    "--exact",
+                    "jobs::tests::slow_place_child_trains_until_killed",
+                    "--ignored",
+                    "--nocapture",
+                    "--test-threads=1",
+                ])
+                .env(SLOW_DIR_VAR, dir.path())
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::null())
+                .spawn()?,
+        );
+        let stdout = child.0.stdout.take().ok_or("child stdout")?;
+        let mut lines = std::io::BufReader::new(stdout).lines();
+        let mut reported = 0;
+        for line in lines.by_ref() {
+            if let Some(done) = line?.strip_prefix("crash-progress ") {
+                reported = done.parse()?;
+                if reported >= 1 {
+                    break;
+                }
+            }
+        }
+        assert_eq!(reported, 1, "child ended early");
+        std::thread::sleep(3 * PROGRESS_FLUSH_EVERY);
+        // Still on the big place (minutes of solving), then SIGKILL: no destructor, no flush.
+        let still: Option<usize> = lines
+            .next()
+            .transpose()?
+            .and_then(|l| l.strip_prefix("crash-progress ")?.parse().ok());
+        assert_eq!(still, Some(1), "the big place finished too early");
+        drop(child);
+
+        let store = Store::open(dir.path())?;
+        let interrupted = store
+            .jobs()?
+            .into_iter()
+            .find(|j| j.state == JobState::Running)
+            .ok_or("no running job after the kill")?;
+        assert_eq!(interrupted.done_places, vec![small]);
+        assert!(store.get_model(small)?.is_some());
+        assert!(store.get_model(big)?.is_none());
+        Ok(())
+    }
+
+    #[test]
+    fn a_slow_place_is_flushed_at_once_and_fast_ones_in_batches() -> Result<(), StoreError> {
+        let store = Store::temporary()?;
+        let mut progress = ProgressFlush::new();
+        let cost = progress.cost;
+        progress.place_written(&store, Duration::ZERO)?;
+        assert_eq!(progress.pending, 1, "a fast place waits for its batch");
+        progress.place_written(&store, cost * PROGRESS_FLUSH_SLOW_FACTOR)?;
+        assert_eq!(
+            progress.pending, 0,
+            "a slow place flushes, with the batch before it"
+        );
+        progress.place_written(&store, Duration::ZERO)?;
+        progress.since = Instant::now() - PROGRESS_FLUSH_EVERY;
+        progress.flush_if_due(&store)?;
+        assert_eq!(
+            progress.pending, 0,
+            "a batch is due after PROGRESS_FLUSH_EVERY"
+        );
+        for _ in 0..PROGRESS_FLUSH_PLACES {
+            progress.place_written(&store, Duration::ZERO)?;
+        }
+        assert_eq!(progress.pending, 0, "or after PROGRESS_FLUSH_PLACES places");
+        progress.flush_if_due(&store)?;
+        assert_eq!(progress.pending, 0, "nothing pending, nothing to flush");
         Ok(())
     }
 

@@ -19,7 +19,8 @@
 //! Scenes left out are never templates. The model records them (merged ones with their
 //! representative, the others as over the cap); a scene over the cap is not even read, so
 //! reading, comparing, the Gram (O(d k^2)) and the solve (O(k^3) per step) all depend on
-//! k <= `max_scenes`, not on s, except for the merge comparisons (at most s k dot products).
+//! k <= `max_scenes`, not on s, except for the merge comparisons: at most s k of them, and one
+//! between scenes that are not near-duplicates stops after its first few dozen terms.
 
 use std::collections::BTreeMap;
 
@@ -133,31 +134,32 @@ pub fn plan_scenes<E>(
     mut feature: impl FnMut(usize) -> Result<Vec<f32>, E>,
 ) -> Result<ScenePlan, E> {
     let cap = policy.max_scenes.max(1);
+    // For unit vectors cos(a, b) >= c exactly when ||a - b||^2 <= 2 (1 - c); the distance form
+    // sums positive terms (no cancellation near cos = 1, so f32 is accurate enough) and lets a
+    // comparison stop as soon as its partial sum passes the bound, which for two scenes that are
+    // not near-duplicates happens within the first chunk.
+    let bound = 2.0 * (1.0 - policy.merge_cosine);
     let mut plan = ScenePlan::default();
-    let mut norms: Vec<f64> = Vec::new();
+    let mut units: Vec<Vec<f32>> = Vec::new();
     for (position, &scene) in order.iter().enumerate() {
         if plan.solved.len() >= cap {
             plan.over_cap.extend_from_slice(&order[position..]);
             break;
         }
         let x = feature(scene)?;
-        let norm = dot(&x, &x).sqrt();
+        let u = unit(&x);
         let mut best: Option<(f64, usize)> = None;
-        for ((chosen, y), &y_norm) in plan.solved.iter().zip(&norms) {
-            let cosine = if norm > 0.0 && y_norm > 0.0 {
-                dot(&x, y) / (norm * y_norm)
-            } else {
-                0.0
-            };
-            if cosine >= policy.merge_cosine && best.is_none_or(|(c, _)| cosine > c) {
-                best = Some((cosine, *chosen));
+        for ((chosen, _), y) in plan.solved.iter().zip(&units) {
+            let limit = best.map_or(bound, |(d, _)| d.min(bound));
+            if let Some(d) = distance_within(&u, y, limit) {
+                best = Some((d, *chosen));
             }
         }
         match best {
             Some((_, into)) => plan.merged.push(Merged { scene, into }),
             None => {
                 plan.solved.push((scene, x));
-                norms.push(norm);
+                units.push(u);
             }
         }
     }
@@ -165,12 +167,37 @@ pub fn plan_scenes<E>(
     Ok(plan)
 }
 
-/// f64 accumulation: cosines near 1 - 1e-5 must be told apart over thousands of f32 terms.
-fn dot(a: &[f32], b: &[f32]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(&x, &y)| f64::from(x) * f64::from(y))
-        .sum()
+/// `x` scaled to unit length (features are unit already; this keeps the bound exact if not).
+fn unit(x: &[f32]) -> Vec<f32> {
+    let norm = x
+        .iter()
+        .map(|&v| f64::from(v) * f64::from(v))
+        .sum::<f64>()
+        .sqrt();
+    if norm > 0.0 {
+        x.iter().map(|&v| (f64::from(v) / norm) as f32).collect()
+    } else {
+        x.to_vec()
+    }
+}
+
+/// Terms summed in f32 between checks of the bound (a multiple of the SIMD width).
+const CHUNK: usize = 64;
+
+/// ||a - b||^2 if it is at most `limit`, else `None` (found out after as few terms as possible).
+fn distance_within(a: &[f32], b: &[f32], limit: f64) -> Option<f64> {
+    if a.len() != b.len() {
+        return None;
+    }
+    let mut total = 0.0f64;
+    for (ca, cb) in a.chunks(CHUNK).zip(b.chunks(CHUNK)) {
+        let part: f32 = ca.iter().zip(cb).map(|(&x, &y)| (x - y) * (x - y)).sum();
+        total += f64::from(part);
+        if total > limit {
+            return None;
+        }
+    }
+    Some(total)
 }
 
 #[cfg(test)]
@@ -241,6 +268,22 @@ mod tests {
         let plan =
             plan_scenes::<()>(&[0, 2], &strict, |i| Ok(features[i].clone())).unwrap_or_default();
         assert_eq!(plan.solved.len(), 2);
+    }
+
+    #[test]
+    fn the_early_exit_distance_is_exact_below_its_limit() {
+        let a: Vec<f32> = (0..300).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = a.iter().map(|v| v + 1e-3).collect();
+        let full: f64 = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| f64::from(x - y) * f64::from(x - y))
+            .sum();
+        let within = distance_within(&a, &b, 1.0).unwrap_or(f64::NAN);
+        assert!((within - full).abs() <= 1e-6 * full, "{within} vs {full}");
+        assert_eq!(distance_within(&a, &b, 0.5 * full), None);
+        assert_eq!(distance_within(&a, &a, 0.0), Some(0.0));
+        assert_eq!(distance_within(&a, &b[..10], 1.0), None);
     }
 
     #[test]

@@ -197,6 +197,14 @@ impl Store {
         Self::from_db(db)
     }
 
+    /// [`Store::open`] without sled's periodic background flush, so that only explicit flushes
+    /// make writes durable: lets a crash test tell the engine's own flushing from sled's.
+    #[doc(hidden)]
+    pub fn open_without_background_flush(dir: &Path) -> Result<Self, StoreError> {
+        let db = sled::Config::new().path(dir).flush_every_ms(None).open()?;
+        Self::from_db(db)
+    }
+
     /// Opens a database held in memory only (tests).
     pub fn temporary() -> Result<Self, StoreError> {
         let db = sled::Config::new().temporary(true).open()?;
