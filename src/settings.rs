@@ -624,6 +624,34 @@ mod tests {
     }
 
     #[test]
+    fn the_scene_policy_reaches_the_engine_and_is_range_checked() -> Result<(), SettingsError> {
+        let pairs = [
+            ("lors.max_scenes".to_string(), "32".to_string()),
+            ("lors.merge_cosine".to_string(), "0.999".to_string()),
+        ];
+        let s = Settings::load(None, Vec::new(), &pairs)?;
+        let (config, _) = s.engine_config();
+        assert_eq!(
+            config.scenes,
+            ScenePolicy {
+                max_scenes: 32,
+                merge_cosine: 0.999
+            }
+        );
+        for (name, value) in [
+            ("PLACEREC_LORS__MAX_SCENES", "0"),
+            ("PLACEREC_LORS__MERGE_COSINE", "0"),
+            ("PLACEREC_LORS__MERGE_COSINE", "1.01"),
+        ] {
+            assert!(
+                Settings::load(None, env(&[(name, value)]), &[]).is_err(),
+                "{name}={value}"
+            );
+        }
+        Ok(())
+    }
+
+    #[test]
     fn index_settings_default_to_the_recognize_defaults() -> Result<(), SettingsError> {
         let s = Settings::load(None, Vec::new(), &[])?;
         let policy = s.index.compact_policy();

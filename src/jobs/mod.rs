@@ -633,9 +633,13 @@ impl Engine {
     fn enqueue(
         &self,
         kind: JobKind,
-        places: Vec<u64>,
+        mut places: Vec<u64>,
         lambda: Option<f64>,
     ) -> Result<JobRecord, EngineError> {
+        // A place named twice would be trained twice and make done (deduplicated) and total
+        // disagree for good; the first mention keeps its position.
+        let mut seen = HashSet::new();
+        places.retain(|p| seen.insert(*p));
         let job = JobRecord {
             id: self.store.new_job_id()?,
             kind,
@@ -1110,6 +1114,24 @@ mod tests {
             engine.store().get_model(ids[0])?.map(|m| m.lambda),
             Some(0.5)
         );
+        engine.shutdown();
+        Ok(())
+    }
+
+    #[test]
+    fn a_place_named_twice_is_trained_once_and_counted_once() -> Result<(), EngineError> {
+        let engine = engine(60_000)?;
+        let ids = seed_places(&engine, 2, 2)?;
+        let job = engine.enqueue_retrain(Some(vec![ids[1], ids[0], ids[1]]), None)?;
+        assert_eq!(job.places, vec![ids[1], ids[0]]);
+        engine.start()?;
+        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let record = engine
+            .store()
+            .get_job(job.id)?
+            .ok_or(EngineError::Invalid("job lost".into()))?;
+        assert_eq!(record.state, JobState::Succeeded);
+        assert_eq!(sorted(record.done_places), sorted(ids));
         engine.shutdown();
         Ok(())
     }

@@ -2,9 +2,9 @@
 //!
 //! The solve is O(s^3) per Newton step, and near-duplicate scenes (a robot parked in one spot
 //! uploading the same view again and again) make G ill-conditioned, so the number of steps grows
-//! with s too: measured with random unit features of d = 2048 (`benches/train.rs` reproduces it),
-//! 500 scenes with cosines about 1 - 1e-6 took 130 steps (2.2 s), 800 took 505 steps (36 s), and
-//! 256 scenes with cosines 1 - 1e-8 took 880 steps. Two rules bound it:
+//! with s too. Measured without this policy (`cargo bench --bench train`, cosines about 1 - 3e-7,
+//! HOG length 3780): 100 scenes took 422 steps (0.12 s), 500 took 619 steps (7.3 s); a scratch
+//! run at d = 2048 needed 505 steps (36 s) for 800. Two rules bound it:
 //!
 //! 1. **Merge near-duplicates.** A scene whose cosine with an already chosen scene is at least
 //!    [`ScenePolicy::merge_cosine`] is not solved; it is represented by that scene. Any query's
