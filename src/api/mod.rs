@@ -173,14 +173,44 @@ async fn reject_declared_oversize(
         .get(axum::http::header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok());
+    let limit_bytes = u64::try_from(limit).unwrap_or(u64::MAX);
     match declared {
-        Some(length) if length > u64::try_from(limit).unwrap_or(u64::MAX) => {
+        Some(length) if length > limit_bytes => {
+            // A client that writes its whole body before reading (most HTTP clients) would meet a
+            // closed socket instead of this answer; so a body of a plausible size is read and thrown
+            // away after the answer is sent, for a bounded time, before the connection closes.
+            if length <= limit_bytes.saturating_mul(LINGER_BODY_FACTOR) {
+                let body = request.into_body();
+                tokio::spawn(async move {
+                    let _ = tokio::time::timeout(LINGER_FOR, discard_body(body, length)).await;
+                });
+            }
             ApiError::PayloadTooLarge(format!(
                 "a request body of {length} bytes exceeds the limit of {limit} bytes"
             ))
             .into_response()
         }
         _ => next.run(request).await,
+    }
+}
+
+/// A refused body up to this many times the limit is drained (longer ones close at once).
+const LINGER_BODY_FACTOR: u64 = 4;
+/// Longest time spent draining a refused body.
+const LINGER_FOR: Duration = Duration::from_secs(5);
+
+/// Reads and drops up to `max` bytes of a body.
+async fn discard_body(mut body: axum::body::Body, max: u64) {
+    use axum::body::HttpBody;
+    let mut seen = 0u64;
+    while seen < max {
+        let frame = std::future::poll_fn(|cx| std::pin::Pin::new(&mut body).poll_frame(cx)).await;
+        match frame {
+            Some(Ok(frame)) => {
+                seen += frame.data_ref().map_or(0, |d| d.len() as u64);
+            }
+            _ => break,
+        }
     }
 }
 

@@ -51,6 +51,10 @@ pub struct ModelSummary {
     pub iterations: usize,
     pub final_objective: Option<f64>,
     pub trained_at_ms: i64,
+    /// Scenes left out of the solve as near-duplicates (`lors.merge_cosine`) of the scene `into`.
+    pub merged: Vec<crate::store::MergedScene>,
+    /// Scenes left out because the solve already held `lors.max_scenes` scenes.
+    pub over_cap: Vec<u64>,
 }
 
 /// A place as returned.
@@ -249,6 +253,8 @@ pub fn place_view(engine: &Engine, record: PlaceRecord) -> Result<Place, ApiErro
         gamma: m.gamma,
         iterations: m.iterations,
         trained_at_ms: m.trained_at_ms,
+        merged: m.merged,
+        over_cap: m.over_cap,
     });
     Ok(Place {
         id: record.id,

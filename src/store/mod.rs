@@ -199,6 +199,14 @@ impl Store {
         Self::from_db(db)
     }
 
+    /// [`Store::open`] without sled's periodic background flush, so that only explicit flushes
+    /// make writes durable: lets a crash test tell the engine's own flushing from sled's.
+    #[doc(hidden)]
+    pub fn open_without_background_flush(dir: &Path) -> Result<Self, StoreError> {
+        let db = sled::Config::new().path(dir).flush_every_ms(None).open()?;
+        Self::from_db(db)
+    }
+
     /// Opens a database held in memory only (tests).
     pub fn temporary() -> Result<Self, StoreError> {
         let db = sled::Config::new().temporary(true).open()?;
@@ -989,6 +997,8 @@ mod tests {
             converged: true,
             trained_at_ms: 0,
             train_ms: 0,
+            merged: Vec::new(),
+            over_cap: Vec::new(),
         };
         // Trained on the first generation only: a newer upload keeps the place dirty.
         store.put_model(&model, generation)?;
@@ -1057,6 +1067,8 @@ mod tests {
             converged: true,
             trained_at_ms: 0,
             train_ms: 0,
+            merged: Vec::new(),
+            over_cap: Vec::new(),
         }
     }
 
