@@ -15,6 +15,8 @@ use reqwest::{Method, StatusCode};
 use serde_json::{json, Value};
 use std::io::{Read, Write};
 
+// Not every helper of the checker is needed here.
+#[allow(dead_code)]
 #[path = "support/conformance.rs"]
 mod conformance;
 use conformance::{Reply, SendChecked};

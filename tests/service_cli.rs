@@ -8,6 +8,12 @@ use std::time::Duration;
 
 use serde_json::Value;
 
+// Not every helper of the checker is needed here.
+#[allow(dead_code)]
+#[path = "support/conformance.rs"]
+mod conformance;
+use conformance::SendChecked;
+
 type TestResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
 type AnyError = Box<dyn std::error::Error + Send + Sync>;
 
@@ -116,7 +122,7 @@ async fn keys_cli_then_serve_then_sigterm_drains() -> TestResult {
     let response = http
         .get(format!("http://{addr}/v1/admin/stats"))
         .bearer_auth(&key)
-        .send()
+        .send_checked()
         .await?;
     assert_eq!(response.status(), reqwest::StatusCode::OK);
     assert!(response.headers().contains_key("x-request-id"));
@@ -163,7 +169,7 @@ async fn demo_prints_a_key_and_a_query_that_matches() -> TestResult {
         .bearer_auth(&key)
         .header("content-type", "image/jpeg")
         .body(image)
-        .send()
+        .send_checked()
         .await?;
     assert_eq!(response.status(), reqwest::StatusCode::OK);
     let answer: Value = serde_json::from_str(&response.text().await?)?;
@@ -215,7 +221,7 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
             .post(format!("{base}/v1/places"))
             .bearer_auth(&key)
             .json(&serde_json::json!({"name": format!("crash site {p}")}))
-            .send()
+            .send_checked()
             .await?
             .json()
             .await?;
@@ -255,7 +261,7 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
                         .post(&url)
                         .bearer_auth(&key)
                         .multipart(form)
-                        .send()
+                        .send_checked()
                         .await;
                     let Ok(response) = sent else { break };
                     if response.status() != reqwest::StatusCode::CREATED {
@@ -288,7 +294,7 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
             let response = http
                 .get(format!("{base}/v1/places/{place}/scenes"))
                 .bearer_auth(&key)
-                .send()
+                .send_checked()
                 .await;
             let scenes: Value = match response {
                 Ok(response) => response.json().await?,
@@ -330,7 +336,7 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
             let record: Value = http
                 .get(format!("{base}/v1/admin/jobs/{job}"))
                 .bearer_auth(&key)
-                .send()
+                .send_checked()
                 .await?
                 .json()
                 .await?;
@@ -350,7 +356,7 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
                 .post(format!("{base}/v1/admin/retrain"))
                 .bearer_auth(&key)
                 .json(&serde_json::json!({}))
-                .send()
+                .send_checked()
                 .await?
                 .json()
                 .await?;

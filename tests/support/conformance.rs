@@ -25,8 +25,9 @@ pub struct Conformance {
 
 static SERVED: OnceLock<Conformance> = OnceLock::new();
 
-/// Fetches `/openapi.json` from a running server the first time; later servers of the same binary serve
-/// the same document (a test elsewhere checks it against `openapi/openapi.json`).
+/// Fetches `/openapi.json` from a running server the first time (the first checked request does it
+/// too); later servers of the same binary serve the same document (a test elsewhere checks it against
+/// `openapi/openapi.json`).
 pub async fn install(http: &reqwest::Client, base: &str) -> Result<(), AnyError> {
     if SERVED.get().is_some() {
         return Ok(());
@@ -70,6 +71,10 @@ impl Reply {
     pub async fn text(self) -> Result<String, AnyError> {
         Ok(String::from_utf8(self.body.to_vec())?)
     }
+
+    pub async fn json<T: serde::de::DeserializeOwned>(self) -> Result<T, AnyError> {
+        Ok(serde_json::from_slice(&self.body)?)
+    }
 }
 
 /// `send`, then the body is read and checked against the document.
@@ -83,6 +88,11 @@ impl SendChecked for reqwest::RequestBuilder {
         let request = request?;
         let method = request.method().as_str().to_ascii_lowercase();
         let path = request.url().path().to_string();
+        if SERVED.get().is_none() {
+            // The first checked request of the binary fetches the document from the same server.
+            let origin = request.url().origin().ascii_serialization();
+            install(&client, &origin).await?;
+        }
         let response = client.execute(request).await?;
         let status = response.status();
         let headers = response.headers().clone();
