@@ -23,17 +23,13 @@ type TestResult = Result<(), AnyError>;
 /// Longest a test waits for anything; far beyond every deadline under test.
 const PATIENCE: Duration = Duration::from_secs(10);
 
+#[path = "support/settings.rs"]
+mod test_support_settings;
+
+/// The shared small settings with a 1 MiB image body limit, which the 413 tests are written against.
 fn test_settings(dir: &Path) -> Settings {
-    let mut s = Settings::default();
-    s.listen = "127.0.0.1:0".parse().unwrap_or(s.listen);
-    s.data_dir = dir.to_path_buf();
-    s.frames_per_scene = 2;
-    s.limits.frames_per_upload = 2;
-    s.limits.frames_per_query = 2;
+    let mut s = test_support_settings::test_settings(dir);
     s.limits.body_bytes = 1024 * 1024;
-    s.limits.json_bytes = 64 * 1024;
-    s.limits.request_timeout_ms = 5_000;
-    s.jobs.debounce_ms = 100;
     s
 }
 

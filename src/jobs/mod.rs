@@ -1313,6 +1313,28 @@ mod tests {
         }
     }
 
+    /// Runs one ignored test of this binary as a child process (the side that gets killed), with
+    /// `var` pointing it at `dir`; its stdout is piped for the progress lines.
+    fn spawn_child_test(
+        test: &str,
+        var: &str,
+        dir: &std::path::Path,
+    ) -> Result<KillOnDrop, Box<dyn std::error::Error>> {
+        let child = std::process::Command::new(std::env::current_exe()?)
+            .args([
+                "--exact",
+                &format!("jobs::tests::{test}"),
+                "--ignored",
+                "--nocapture",
+                "--test-threads=1",
+            ])
+            .env(var, dir)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()?;
+        Ok(KillOnDrop(child))
+    }
+
     /// kill -9 of a process in the middle of a job: the batched progress that survives covers at least
     /// every flushed batch, each place it records has the model trained in that job, and the resumed job
     /// trains exactly the places not recorded.
@@ -1325,20 +1347,8 @@ mod tests {
             let engine = engine_on(Arc::new(Store::open(dir.path())?), 60_000)?;
             seed_places(&engine, CRASH_PLACES, 1)?;
         }
-        let mut child = KillOnDrop(
-            std::process::Command::new(std::env::current_exe()?)
-                .args([
-                    "--exact",
-                    "jobs::tests::crash_child_trains_until_killed",
-                    "--ignored",
-                    "--nocapture",
-                    "--test-threads=1",
-                ])
-                .env(CRASH_DIR_VAR, dir.path())
-                .stdout(std::process::Stdio::piped())
-                .stderr(std::process::Stdio::null())
-                .spawn()?,
-        );
+        let mut child =
+            spawn_child_test("crash_child_trains_until_killed", CRASH_DIR_VAR, dir.path())?;
         let stdout = child.0.stdout.take().ok_or("child stdout")?;
         let mut reported = 0;
         for line in std::io::BufReader::new(stdout).lines() {
@@ -1628,20 +1638,11 @@ mod tests {
             engine.store().flush()?;
             (big, small)
         };
-        let mut child = KillOnDrop(
-            std::process::Command::new(std::env::current_exe()?)
-                .args([
-                    "--exact",
-                    "jobs::tests::slow_place_child_trains_until_killed",
-                    "--ignored",
-                    "--nocapture",
-                    "--test-threads=1",
-                ])
-                .env(SLOW_DIR_VAR, dir.path())
-                .stdout(std::process::Stdio::piped())
-                .stderr(std::process::Stdio::null())
-                .spawn()?,
-        );
+        let mut child = spawn_child_test(
+            "slow_place_child_trains_until_killed",
+            SLOW_DIR_VAR,
+            dir.path(),
+        )?;
         let stdout = child.0.stdout.take().ok_or("child stdout")?;
         let mut lines = std::io::BufReader::new(stdout).lines();
         let mut reported = 0;
