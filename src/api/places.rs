@@ -133,7 +133,8 @@ pub struct PageParams {
     /// Page size: 1 to `limits.max_page` (default 1000); 100 if absent.
     #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<usize>,
-    /// `next_cursor` of the previous page.
+    /// `next_cursor` of the previous page (a decimal id).
+    #[param(pattern = "^[0-9]{1,20}$")]
     pub cursor: Option<String>,
 }
 
