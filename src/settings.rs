@@ -397,8 +397,9 @@ impl Settings {
             })
             .collect();
         env_vars.sort();
+        let defaults = default_table();
         for (path, value, name) in &env_vars {
-            if !is_setting_path(path) {
+            if !is_setting_path(&defaults, path) {
                 return Err(SettingsError::UnknownVariable {
                     name: name.clone(),
                     path: path.clone(),
@@ -601,13 +602,17 @@ fn parse_value(raw: &str) -> toml::Value {
 }
 
 /// Sets `a.b.c = value` in `table`, creating sub-tables.
-/// Whether a dotted path (`lors.gamma`) names a setting: a key of the defaults, section by section.
-/// Every setting has a default, so the defaults hold every key.
-fn is_setting_path(path: &str) -> bool {
-    let Ok(toml::Value::Table(defaults)) = toml::Value::try_from(Settings::default()) else {
-        return false;
-    };
-    let mut current = &defaults;
+/// The default settings as a TOML table. Every setting has a default, so it holds every key.
+fn default_table() -> toml::Table {
+    match toml::Value::try_from(Settings::default()) {
+        Ok(toml::Value::Table(table)) => table,
+        _ => toml::Table::new(),
+    }
+}
+
+/// Whether a dotted path (`lors.gamma`) names a setting: a key of `defaults`, section by section.
+fn is_setting_path(defaults: &toml::Table, path: &str) -> bool {
+    let mut current = defaults;
     let mut parts = path.split('.').peekable();
     while let Some(part) = parts.next() {
         match (current.get(part), parts.peek()) {

@@ -1063,12 +1063,13 @@ async fn hostile_requests_get_problems_and_the_server_stays_up() -> TestResult {
     let (_, places) = ts.get("/v1/places", &keys.query).await?;
     assert_eq!(places["items"].as_array().map(Vec::len), Some(2));
     let (_, jobs) = ts.get("/v1/admin/jobs", &keys.admin).await?;
+    // The only jobs are the debouncer's for the one stored scene: the refused retrain queued none.
     assert!(
         jobs["items"]
             .as_array()
             .ok_or("jobs")?
             .iter()
-            .all(|j| j["places"] != json!([other, other, other])),
+            .all(|j| j["kind"] == "dirty"),
         "{jobs}"
     );
     // A valid region and payload on the same scene are taken, and the payload reads back as an object.

@@ -6,6 +6,7 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 
 use super::auth::{QueryRole, RobotRole};
+use super::checks::{check_box, check_frame, check_text};
 use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
 use crate::jobs::Engine;
 use crate::store::{AnnotationRecord, PlaceRecord, Region};
@@ -138,18 +139,6 @@ pub struct PageParams {
     pub cursor: Option<String>,
 }
 
-fn check_text(what: &str, text: &str, max: usize, allow_empty: bool) -> Result<(), ApiError> {
-    if !allow_empty && text.trim().is_empty() {
-        return Err(ApiError::InvalidBody(format!("{what} must not be empty")));
-    }
-    if text.len() > max {
-        return Err(ApiError::InvalidBody(format!(
-            "{what} is longer than {max} bytes"
-        )));
-    }
-    Ok(())
-}
-
 /// Most labels a place may carry (also the most annotations one create request may bring).
 pub const MAX_LABELS: usize = 64;
 
@@ -176,14 +165,8 @@ fn check_annotation(a: &NewAnnotation, max: usize) -> Result<(), ApiError> {
     Ok(())
 }
 
-fn check_nonempty_box(field: &str, region: &Region) -> Result<(), ApiError> {
-    if region.width == 0 || region.height == 0 {
-        return Err(ApiError::InvalidBody(format!(
-            "{field}: the box is empty ({}x{})",
-            region.width, region.height
-        )));
-    }
-    Ok(())
+fn region_box(region: &Region) -> (u32, u32, u32, u32) {
+    (region.x, region.y, region.width, region.height)
 }
 
 /// Checks an annotation's region that names no scene: it refers to a template frame of the place.
@@ -192,18 +175,13 @@ fn check_template_region(
     region: &Region,
     frames_per_scene: usize,
 ) -> Result<(), ApiError> {
-    if region.frame as usize >= frames_per_scene {
-        return Err(ApiError::InvalidBody(format!(
-            "{field}.frame is {} but templates have {frames_per_scene} frame(s)",
-            region.frame
-        )));
-    }
-    check_nonempty_box(field, region)
+    check_frame(field, region.frame, frames_per_scene, "a template")?;
+    check_box(field, region_box(region), None)
 }
 
 /// Checks that an annotation's region refers to something that exists where it says: its scene is a scene
 /// of `place`, its frame is one of that scene's frames, and its box is non-empty and inside that frame
-/// when the frame's size is known.
+/// when the frame's size is known (scenes stored before sizes were kept have none).
 fn check_region(
     engine: &Engine,
     place: u64,
@@ -219,18 +197,14 @@ fn check_region(
             "{field}.scene: place {place} has no scene {scene_id}"
         ))
     })?;
-    if region.frame >= scene.frames {
-        return Err(ApiError::InvalidBody(format!(
-            "{field}.frame is {} but scene {scene_id} has {} frame(s)",
-            region.frame, scene.frames
-        )));
-    }
-    let rect = (region.x, region.y, region.width, region.height);
-    match scene.frame_sizes.get(region.frame as usize) {
-        Some(size) => super::scenes::check_box(field, rect, *size),
-        // Scenes stored before frame sizes were kept: only the box's shape can be checked.
-        None => check_nonempty_box(field, region),
-    }
+    check_frame(
+        field,
+        region.frame,
+        scene.frames as usize,
+        &format!("scene {scene_id}"),
+    )?;
+    let size = scene.frame_sizes.get(region.frame as usize).copied();
+    check_box(field, region_box(region), size)
 }
 
 /// Assembles the API view of a place.

@@ -7,6 +7,7 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 
 use super::auth::{QueryRole, RobotRole};
+use super::checks::{check_box, check_frame, check_text};
 use super::{ApiError, ApiPath, AppState, Problem};
 use crate::features::{decode_image, describe_frame, DecodeLimits, DescriptorConfig};
 use crate::store::{FrameSize, Landmark, NewScene, SceneRecord};
@@ -137,17 +138,9 @@ pub fn describe_sized(
 
 /// Checks the parts of `meta` that need no frame: text caps and the number of boxes.
 fn check_meta_text(meta: &SceneMeta, max_text: usize) -> Result<(), ApiError> {
-    if meta.condition.trim().is_empty() || meta.condition.len() > max_text {
-        return Err(ApiError::InvalidBody(format!(
-            "meta.condition must be 1..={max_text} bytes"
-        )));
-    }
+    check_text("meta.condition", &meta.condition, max_text, false)?;
     if let Some(captured_at) = &meta.captured_at {
-        if captured_at.len() > MAX_CAPTURED_AT_BYTES {
-            return Err(ApiError::InvalidBody(format!(
-                "meta.captured_at is longer than {MAX_CAPTURED_AT_BYTES} bytes"
-            )));
-        }
+        check_text("meta.captured_at", captured_at, MAX_CAPTURED_AT_BYTES, true)?;
     }
     if meta.landmarks.len() > MAX_LANDMARKS {
         return Err(ApiError::InvalidBody(format!(
@@ -155,52 +148,24 @@ fn check_meta_text(meta: &SceneMeta, max_text: usize) -> Result<(), ApiError> {
             meta.landmarks.len()
         )));
     }
-    for (i, landmark) in meta.landmarks.iter().enumerate() {
-        if landmark.label.trim().is_empty() || landmark.label.len() > max_text {
-            return Err(ApiError::InvalidBody(format!(
-                "meta.landmarks[{i}].label must be 1..={max_text} bytes"
-            )));
-        }
-    }
-    Ok(())
-}
-
-/// Checks that a box of `width` x `height` at (`x`, `y`) is not empty and lies inside `size`.
-pub fn check_box(
-    field: &str,
-    (x, y, width, height): (u32, u32, u32, u32),
-    size: FrameSize,
-) -> Result<(), ApiError> {
-    if width == 0 || height == 0 {
-        return Err(ApiError::InvalidBody(format!(
-            "{field}: the box is empty ({width}x{height})"
-        )));
-    }
-    let right = u64::from(x) + u64::from(width);
-    let bottom = u64::from(y) + u64::from(height);
-    if right > u64::from(size.width) || bottom > u64::from(size.height) {
-        return Err(ApiError::InvalidBody(format!(
-            "{field}: the box ({x}, {y}, {width}x{height}) leaves the {}x{} frame",
-            size.width, size.height
-        )));
-    }
-    Ok(())
+    meta.landmarks.iter().enumerate().try_for_each(|(i, l)| {
+        check_text(
+            &format!("meta.landmarks[{i}].label"),
+            &l.label,
+            max_text,
+            false,
+        )
+    })
 }
 
 /// Checks every landmark against the frames actually uploaded: it names one of them and lies inside it.
 fn check_landmarks(landmarks: &[Landmark], sizes: &[FrameSize]) -> Result<(), ApiError> {
-    for (i, l) in landmarks.iter().enumerate() {
+    landmarks.iter().enumerate().try_for_each(|(i, l)| {
         let field = format!("meta.landmarks[{i}]");
-        let size = sizes.get(l.frame as usize).ok_or_else(|| {
-            ApiError::InvalidBody(format!(
-                "{field}.frame is {} but the scene has {} frame(s)",
-                l.frame,
-                sizes.len()
-            ))
-        })?;
-        check_box(&field, (l.x, l.y, l.width, l.height), *size)?;
-    }
-    Ok(())
+        check_frame(&field, l.frame, sizes.len(), "the scene")?;
+        let size = sizes.get(l.frame as usize).copied();
+        check_box(&field, (l.x, l.y, l.width, l.height), size)
+    })
 }
 
 /// Upload a scene of a place: multipart with a JSON `meta` part and 1..f `frame` parts. Answers 201 once
