@@ -50,8 +50,32 @@ pub struct Metrics {
     /// Largest recall reached while every accepted query is correct (0 if the top-scored query
     /// is already wrong).
     pub recall_at_100_precision: f64,
-    /// The PR curve, from the strictest threshold to accepting everything.
+    /// The PR curve, from the strictest threshold to accepting everything. Serialised thinned to
+    /// [`SERIALIZED_PR_POINTS`] points (first and last kept): one point per query made each study
+    /// row of a Nordland run 300 KB and a results.json 23 MB, too large to keep in the repository
+    /// run after run. The summary metrics above are computed from the full curve.
+    #[serde(serialize_with = "serialize_thinned_pr")]
     pub pr: Vec<PrPoint>,
+}
+
+/// Points of a PR curve written by serialisation (see [`Metrics::pr`]); enough for any plot.
+pub const SERIALIZED_PR_POINTS: usize = 101;
+
+fn serialize_thinned_pr<S: serde::Serializer>(
+    points: &[PrPoint],
+    serializer: S,
+) -> Result<S::Ok, S::Error> {
+    serializer.collect_seq(thin_pr(points, SERIALIZED_PR_POINTS))
+}
+
+/// At most `max` (>= 2) points of a PR curve at evenly spaced indices `k * (n - 1) / (max - 1)`
+/// (integer division), so the first and last points are kept.
+pub fn thin_pr(points: &[PrPoint], max: usize) -> Vec<PrPoint> {
+    let n = points.len();
+    if n <= max || max < 2 {
+        return points.to_vec();
+    }
+    (0..max).map(|k| points[k * (n - 1) / (max - 1)]).collect()
 }
 
 /// The PR curve of (best score, correct) pairs. Queries with equal scores are accepted together,
@@ -326,5 +350,46 @@ mod tests {
         let s = LatencyStats::from_micros(&samples);
         assert!(close(s.mean_us, 50.5) && close(s.p50_us, 50.0) && close(s.p95_us, 95.0));
         assert_eq!(LatencyStats::from_micros(&[]).p95_us, 0.0);
+    }
+    #[test]
+    fn thinning_keeps_the_ends_and_spacing() {
+        let curve: Vec<PrPoint> = (0..1000)
+            .map(|i| PrPoint {
+                threshold: -(i as f32),
+                precision: 1.0,
+                recall: i as f64 / 999.0,
+            })
+            .collect();
+        let thin = thin_pr(&curve, 101);
+        assert_eq!(thin.len(), 101);
+        assert_eq!(thin[0], curve[0]);
+        assert_eq!(thin[100], curve[999]);
+        assert_eq!(thin[50], curve[50 * 999 / 100]);
+        assert_eq!(thin_pr(&curve[..7], 101).len(), 7);
+    }
+
+    #[test]
+    fn serialised_curves_are_thinned_but_metrics_are_not() {
+        let scored: Vec<(f32, bool)> = (0..5000).map(|i| (i as f32, i % 3 == 0)).collect();
+        let pr = pr_curve(&scored);
+        assert_eq!(pr.len(), 5000);
+        let metrics = Metrics {
+            queries: 5000,
+            recall_at_1: 0.5,
+            recall_at_5: 0.5,
+            pr_auc: average_precision(&pr),
+            max_f1: max_f1(&pr),
+            recall_at_100_precision: recall_at_full_precision(&pr),
+            pr: pr.clone(),
+        };
+        let json = serde_json::to_value(&metrics).unwrap();
+        let written = json["pr"].as_array().unwrap();
+        assert_eq!(written.len(), SERIALIZED_PR_POINTS);
+        assert_eq!(written[0]["recall"].as_f64(), Some(pr[0].recall));
+        assert_eq!(
+            written[SERIALIZED_PR_POINTS - 1]["recall"].as_f64(),
+            Some(pr[4999].recall)
+        );
+        assert_eq!(json["pr_auc"].as_f64(), Some(metrics.pr_auc));
     }
 }

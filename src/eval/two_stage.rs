@@ -13,7 +13,7 @@ use std::time::Instant;
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 
-use super::metrics::{evaluate, LatencyStats, Metrics, PrPoint, QueryOutcome, Tolerance};
+use super::metrics::{evaluate, thin_pr, LatencyStats, Metrics, QueryOutcome, Tolerance};
 use super::protocol::{EvalError, MethodResult};
 use crate::recognize::{CompactConfig, IndexError, PlaceScore, TemplateIndex};
 
@@ -426,16 +426,6 @@ pub(crate) fn two_stage_rows(
 /// results.json tens of megabytes, and the summary metrics are computed before thinning.
 pub const TWO_STAGE_PR_POINTS: usize = 101;
 
-/// At most `max` (>= 2) points of a PR curve at evenly spaced indices `k * (n - 1) / (max - 1)`
-/// (integer division), so the first and last points are kept.
-pub fn thin_pr(points: &[PrPoint], max: usize) -> Vec<PrPoint> {
-    let n = points.len();
-    if n <= max || max < 2 {
-        return points.to_vec();
-    }
-    (0..max).map(|k| points[k * (n - 1) / (max - 1)]).collect()
-}
-
 /// Appended to an exact method's name for its single-frame exact row.
 pub(crate) const SINGLE_FRAME_SUFFIX: &str = " [single frame, exact]";
 
@@ -481,23 +471,6 @@ mod tests {
         let cfg = s.config(7);
         assert_eq!(cfg.shortlist, 7);
         assert_eq!(cfg.center, CompactConfig::default().center);
-    }
-
-    #[test]
-    fn thinning_keeps_the_ends_and_spacing() {
-        let curve: Vec<PrPoint> = (0..1000)
-            .map(|i| PrPoint {
-                threshold: -(i as f32),
-                precision: 1.0,
-                recall: i as f64 / 999.0,
-            })
-            .collect();
-        let thin = thin_pr(&curve, 101);
-        assert_eq!(thin.len(), 101);
-        assert_eq!(thin[0], curve[0]);
-        assert_eq!(thin[100], curve[999]);
-        assert_eq!(thin[50], curve[50 * 999 / 100]);
-        assert_eq!(thin_pr(&curve[..7], 101).len(), 7);
     }
 
     #[test]
