@@ -5,6 +5,7 @@
 //! A modality with no signal at all (e.g. HOG of a uniform frame) is the zero vector, never NaN.
 
 pub mod colour;
+pub mod contrast;
 pub mod decode;
 pub mod frame;
 pub mod fusion;
@@ -14,6 +15,7 @@ pub mod lbp;
 pub mod resize;
 pub mod seqslam;
 pub mod sequence;
+pub mod whitening;
 
 use std::fmt;
 use std::str::FromStr;
@@ -21,6 +23,7 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 
 pub use colour::{colour, ColourConfig};
+pub use contrast::{clahe, ClaheConfig, Prenormalise};
 pub use decode::{decode_image, DecodeError, DecodeLimits};
 pub use frame::Frame;
 pub use fusion::{FrameTransform, FusionError};
@@ -29,6 +32,7 @@ pub use hog::{hog, HogConfig};
 pub use lbp::{lbp, LbpConfig, LBP_BINS};
 pub use seqslam::{seqslam, SeqSlamConfig};
 pub use sequence::sequence_feature;
+pub use whitening::{Whitening, WhiteningConfig, WhiteningError};
 
 /// Errors of feature construction (not decoding: see [`DecodeError`]).
 #[derive(Debug, thiserror::Error, Clone, PartialEq, Eq)]
@@ -148,6 +152,11 @@ pub struct DescriptorConfig {
     pub colour: ColourConfig,
     /// SeqSLAM thumbnail parameters.
     pub seqslam: SeqSlamConfig,
+    /// Normalisation of the gray frame, at each gray modality's working size, before it is
+    /// described (colour is left as it is). Default: CLAHE (see `docs/eval`, "Pre-normalisation").
+    pub prenormalise: Prenormalise,
+    /// CLAHE parameters, used when `prenormalise` is `clahe`.
+    pub clahe: ClaheConfig,
 }
 
 impl Default for DescriptorConfig {
@@ -159,6 +168,8 @@ impl Default for DescriptorConfig {
             gist: GistConfig::default(),
             colour: ColourConfig::default(),
             seqslam: SeqSlamConfig::default(),
+            prenormalise: Prenormalise::default(),
+            clahe: ClaheConfig::default(),
         }
     }
 }
@@ -214,6 +225,9 @@ impl DescriptorConfig {
             if self.kinds[..i].contains(kind) {
                 return invalid(format!("{kind} listed twice"));
             }
+        }
+        if self.prenormalise == Prenormalise::Clahe && !self.clahe.is_valid() {
+            return invalid("clahe needs at least one tile each way and clip >= 1".into());
         }
         for &kind in &self.kinds {
             match kind {
@@ -304,15 +318,28 @@ pub fn describe_modalities(
 ) -> Vec<(DescriptorKind, Vec<f32>)> {
     // Every modality but colour starts from gray: convert once.
     let gray = frame.gray();
+    // Each gray modality sees the frame at its working size, pre-normalised there.
+    let at = |size: Option<(u32, u32)>| {
+        let sized = match size {
+            Some(size) => gray.resized_to(size),
+            None => std::borrow::Cow::Borrowed(gray.as_ref()),
+        };
+        match cfg.prenormalise {
+            Prenormalise::None => sized,
+            Prenormalise::Clahe => std::borrow::Cow::Owned(clahe(&sized, &cfg.clahe)),
+        }
+    };
     cfg.kinds
         .iter()
         .map(|&kind| {
             let mut values = match kind {
-                DescriptorKind::Hog => hog(&gray, &cfg.hog),
-                DescriptorKind::Lbp => lbp(&gray, &cfg.lbp),
-                DescriptorKind::Gist => gist(&gray, &cfg.gist),
+                DescriptorKind::Hog => hog::hog_gray(&at(cfg.hog.working_size), &cfg.hog),
+                DescriptorKind::Lbp => lbp::lbp_gray(&at(Some(cfg.lbp.working_size)), &cfg.lbp),
+                DescriptorKind::Gist => gist(&at(Some(cfg.gist.working_size)), &cfg.gist),
                 DescriptorKind::Colour => colour(frame, &cfg.colour),
-                DescriptorKind::Seqslam => seqslam(&gray, &cfg.seqslam),
+                DescriptorKind::Seqslam => {
+                    seqslam(&at(Some(cfg.seqslam.working_size)), &cfg.seqslam)
+                }
             };
             l2_normalise(&mut values);
             (kind, values)
