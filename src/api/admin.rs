@@ -122,6 +122,9 @@ pub struct Stats {
     pub index_bytes: usize,
     pub frame_len: usize,
     pub frames_per_scene: usize,
+    /// How this map's frames are pre-normalised before they are described (`none` or `clahe`):
+    /// fixed for a database by its first scenes, whatever `descriptor.prenormalise` says later.
+    pub prenormalise: String,
     pub jobs: JobCounts,
     /// Hub correction's k in the live index (0: off).
     pub hub_k: usize,
@@ -369,6 +372,7 @@ pub async fn stats(
                 index_bytes: index.bytes(),
                 frame_len: engine.frame_len(),
                 frames_per_scene: engine.frames_per_scene(),
+                prenormalise: engine.descriptor().prenormalise.as_str().to_string(),
                 jobs: engine.job_counts()?,
             })
         })

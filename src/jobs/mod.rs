@@ -39,11 +39,12 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use crate::features::DescriptorConfig;
+use crate::features::{DescriptorConfig, Prenormalise};
 use crate::recognize::{
     Acceptance, AnswerPolicy, HubConfig, LeaveOneOutConfig, MapCalibration, MatchPolicy,
     TemplateIndex, DEFAULT_TARGET_PRECISION,
 };
+use crate::store::migrate::PRENORMALISE_KEY;
 use crate::store::{now_ms, JobKind, JobRecord, JobState, Store, StoreError};
 
 pub use index::{
@@ -287,6 +288,31 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     }
 }
 
+/// How this database's frames are pre-normalised: what it recorded (its scenes were described that
+/// way, and queries must be too), or for a database that recorded nothing yet, `wanted`, which is
+/// recorded now.
+fn recorded_prenormalise(store: &Store, wanted: Prenormalise) -> Result<Prenormalise, EngineError> {
+    match store.meta_json::<Prenormalise>(PRENORMALISE_KEY)? {
+        Some(recorded) => {
+            if recorded != wanted {
+                tracing::warn!(
+                    recorded = recorded.as_str(),
+                    setting = wanted.as_str(),
+                    "this database's frames are described with descriptor.prenormalise = {}; \
+                     the setting {} applies to new databases only",
+                    recorded.as_str(),
+                    wanted.as_str()
+                );
+            }
+            Ok(recorded)
+        }
+        None => {
+            store.put_meta_json(PRENORMALISE_KEY, &wanted)?;
+            Ok(wanted)
+        }
+    }
+}
+
 impl Engine {
     /// Loads the runtime settings (stored ones win over `defaults`), re-queues interrupted jobs, builds the
     /// index from the stored models and publishes it. Call [`Engine::start`] to run jobs.
@@ -305,6 +331,9 @@ impl Engine {
         defaults: RuntimeSettings,
         compact: CompactPolicy,
     ) -> Result<Arc<Engine>, EngineError> {
+        let mut config = config;
+        config.descriptor.prenormalise =
+            recorded_prenormalise(&store, config.descriptor.prenormalise)?;
         let frame_len = config.descriptor.frame_len();
         let dim = frame_len * config.frames_per_scene;
         if dim == 0 {
@@ -1001,6 +1030,31 @@ mod tests {
             .collect();
         crate::features::l2_normalise(&mut v);
         v
+    }
+
+    #[test]
+    fn a_database_keeps_the_prenormalisation_its_scenes_were_described_with(
+    ) -> Result<(), EngineError> {
+        let dir = tempfile::tempdir().map_err(|e| EngineError::Invalid(e.to_string()))?;
+        {
+            // A new database records the setting it was first opened with.
+            let store = Arc::new(Store::open(dir.path())?);
+            let engine = engine_on(Arc::clone(&store), 60_000)?;
+            assert_eq!(engine.descriptor().prenormalise, Prenormalise::Clahe);
+            assert_eq!(
+                store.meta_json::<Prenormalise>(PRENORMALISE_KEY)?,
+                Some(Prenormalise::Clahe)
+            );
+        }
+        // A later setting does not change it.
+        let store = Arc::new(Store::open(dir.path())?);
+        let wanted = Prenormalise::None;
+        assert_eq!(recorded_prenormalise(&store, wanted)?, Prenormalise::Clahe);
+        // A database recorded as described without it (what migration 0005 writes) stays so.
+        store.put_meta_json(PRENORMALISE_KEY, &Prenormalise::None)?;
+        let engine = engine_on(store, 60_000)?;
+        assert_eq!(engine.descriptor().prenormalise, Prenormalise::None);
+        Ok(())
     }
 
     fn seed_places(engine: &Engine, places: u64, scenes: u64) -> Result<Vec<u64>, EngineError> {

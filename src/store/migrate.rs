@@ -7,7 +7,7 @@
 use super::{be_u64, StoreError};
 
 /// The newest schema version this binary understands.
-pub const LATEST_VERSION: u32 = 4;
+pub const LATEST_VERSION: u32 = 5;
 
 /// Key of the schema version in the `meta` tree.
 pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
@@ -41,7 +41,16 @@ pub const MIGRATIONS: &[Migration] = &[
         name: "0004_annotation_payload_object",
         apply: annotation_payload_object,
     },
+    Migration {
+        version: 5,
+        name: "0005_descriptor_prenormalise",
+        apply: descriptor_prenormalise,
+    },
 ];
+
+/// Key of the `meta` value that records how this database's frames are pre-normalised before they
+/// are described (JSON: `"none"` or `"clahe"`); queries must be described the same way.
+pub const PRENORMALISE_KEY: &str = "descriptor_prenormalise";
 
 /// The schema version recorded in `db` (0 for a new, empty database).
 pub fn schema_version(db: &sled::Db) -> Result<u32, StoreError> {
@@ -149,5 +158,19 @@ fn annotation_payload_object(db: &sled::Db) -> Result<(), StoreError> {
             .map_err(|e| StoreError::Corrupt(format!("annotation record: {e}")))?;
         annotations.insert(key, encoded)?;
     }
+    Ok(())
+}
+
+/// 0005: a database that already holds scenes described them without pre-normalisation (it did not
+/// exist before version 5), so that is recorded; the service then keeps describing this database's
+/// frames that way whatever the `descriptor.prenormalise` setting says. An empty database records
+/// nothing here: the service records its setting when it first opens it.
+fn descriptor_prenormalise(db: &sled::Db) -> Result<(), StoreError> {
+    let meta = db.open_tree("meta")?;
+    let scenes = db.open_tree("scenes")?;
+    if meta.contains_key(PRENORMALISE_KEY)? || scenes.first()?.is_none() {
+        return Ok(());
+    }
+    meta.insert(PRENORMALISE_KEY, b"\"none\"".as_slice())?;
     Ok(())
 }

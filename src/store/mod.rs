@@ -1237,6 +1237,32 @@ mod tests {
     }
 
     #[test]
+    fn version_four_scenes_are_recorded_as_described_without_prenormalisation(
+    ) -> Result<(), StoreError> {
+        let with_scenes = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let empty = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        for (dir, scene) in [(&with_scenes, true), (&empty, false)] {
+            let db = sled::Config::new().path(dir.path()).open()?;
+            assert_eq!(migrate::migrate_to(&db, 4)?, vec![1, 2, 3, 4]);
+            if scene {
+                db.open_tree("scenes")?
+                    .insert(pair_key(7, 8), b"{}".as_slice())?;
+            }
+            db.flush()?;
+        }
+        let store = Store::open(with_scenes.path())?;
+        assert_eq!(store.schema_version()?, 5);
+        assert_eq!(
+            store.meta_json::<String>(migrate::PRENORMALISE_KEY)?,
+            Some("none".to_string())
+        );
+        let store = Store::open(empty.path())?;
+        assert_eq!(store.schema_version()?, 5);
+        assert_eq!(store.meta_json::<String>(migrate::PRENORMALISE_KEY)?, None);
+        Ok(())
+    }
+
+    #[test]
     fn version_three_annotation_payloads_become_objects() -> Result<(), StoreError> {
         let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
         let payloads = [
@@ -1262,7 +1288,7 @@ mod tests {
             db.flush()?;
         }
         let store = Store::open(dir.path())?;
-        assert_eq!(store.schema_version()?, 4);
+        assert_eq!(store.schema_version()?, migrate::LATEST_VERSION);
         let stored: Vec<serde_json::Value> = store
             .annotations_of(7)?
             .into_iter()
