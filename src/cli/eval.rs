@@ -12,7 +12,7 @@ use crate::cli::synth::parse_size;
 use crate::eval::protocol::{run_eval, EvalOptions, SeqSlamOptions, SeqSlamReference};
 use crate::eval::report::{markdown, write_outputs};
 use crate::eval::two_stage::{StageOneSpec, TwoStageOptions};
-use crate::features::{DescriptorConfig, DescriptorKind};
+use crate::features::{DescriptorConfig, DescriptorKind, Prenormalise};
 use crate::recognize::CompactConfig;
 
 /// Arguments of `placerec eval`.
@@ -85,6 +85,15 @@ pub struct EvalArgs {
     /// query window against the f-frame templates, compact form per frame), exact and two-stage.
     #[arg(long, requires = "two_stage")]
     pub two_stage_single_frame: bool,
+    /// Pre-normalisation of the gray frame before the run's descriptors: "clahe" or "none"
+    /// [default: the service's, `descriptor.prenormalise`]. The `service` row always uses the
+    /// service's default.
+    #[arg(long)]
+    pub prenormalise: Option<Prenormalise>,
+    /// A setting of the `service` row as PATH=VALUE, the way `serve --set` takes it (repeatable),
+    /// e.g. `--service-set descriptor.prenormalise=none`; without it the row runs the defaults.
+    #[arg(long = "service-set", value_name = "PATH=VALUE")]
+    pub service_set: Vec<String>,
     /// Skip the recognition-quality study (modality weightings, map-level centering,
     /// hub-corrected scoring, calibration), which runs by default.
     #[arg(long)]
@@ -142,6 +151,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         parse_size(&args.hog_size)?
     });
     descriptors.seqslam.working_size = auto_seqslam_size(width, height);
+    if let Some(p) = args.prenormalise {
+        descriptors.prenormalise = p;
+    }
     let reference = match args.seqslam_reference.as_str() {
         "first" => SeqSlamReference::First,
         "best" => SeqSlamReference::Best,
@@ -183,6 +195,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             single_frame: args.two_stage_single_frame,
         },
         study: !args.no_study,
+        service_overrides: args
+            .service_set
+            .iter()
+            .map(|pair| super::setting_pair("--service-set", pair))
+            .collect::<anyhow::Result<_>>()?,
     };
     let report = run_eval(&opts)?;
     for w in &report.dataset.warnings {

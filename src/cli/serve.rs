@@ -148,10 +148,7 @@ impl ServeArgs {
             put("keep_raw_frames", Some("false".into()));
         }
         for pair in &self.set {
-            let (path, value) = pair
-                .split_once('=')
-                .with_context(|| format!("--set {pair:?} is not PATH=VALUE"))?;
-            out.push((path.trim().to_string(), value.to_string()));
+            out.push(super::setting_pair("--set", pair)?);
         }
         Ok(out)
     }

@@ -106,13 +106,25 @@ pub struct EvalOptions {
     /// on unless `--no-study`.
     #[serde(default = "default_true")]
     pub study: bool,
+    /// Settings of the `service` row that differ from `placerec serve`'s defaults, as `serve --set`
+    /// takes them (`path`, `value`), e.g. `("descriptor.prenormalise", "none")`: to measure what a
+    /// setting does to the whole pipeline. Empty: the defaults.
+    #[serde(default)]
+    pub service_overrides: Vec<(String, String)>,
 }
 
 fn default_true() -> bool {
     true
 }
 
-/// The modalities the study weighs: HOG with the run's parameters, the others at their defaults.
+/// The settings the `service` row runs with: `placerec serve`'s defaults with the run's overrides.
+fn service_settings(opts: &EvalOptions) -> Result<Settings, EvalError> {
+    Settings::load(None, std::iter::empty(), &opts.service_overrides)
+        .map_err(|e| EvalError::Invalid(format!("--service-set: {e}")))
+}
+
+/// The modalities the study weighs: HOG with the run's parameters, the others at their defaults,
+/// all pre-normalised as the run's descriptors are.
 pub fn study_descriptors(run: &DescriptorConfig) -> DescriptorConfig {
     use crate::features::DescriptorKind;
     DescriptorConfig {
@@ -123,6 +135,8 @@ pub fn study_descriptors(run: &DescriptorConfig) -> DescriptorConfig {
             DescriptorKind::Colour,
         ],
         hog: run.hog.clone(),
+        prenormalise: run.prenormalise,
+        clahe: run.clahe,
         ..DescriptorConfig::default()
     }
 }
@@ -144,6 +158,10 @@ pub struct DatasetSummary {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DescriptorSummary {
     pub kinds: Vec<String>,
+    /// Pre-normalisation of the gray frames before the run's descriptors (the `service` row uses
+    /// the service's own setting). Runs written before it existed had none.
+    #[serde(default = "no_prenormalise")]
+    pub prenormalise: features::Prenormalise,
     pub frame_len: usize,
     /// Length of a template / query vector (f frames).
     pub template_len: usize,
@@ -151,6 +169,10 @@ pub struct DescriptorSummary {
     pub describe_frame_latency: LatencyStats,
     /// Wall time of decoding and describing all used frames (parallel).
     pub extraction_total_s: f64,
+}
+
+fn no_prenormalise() -> features::Prenormalise {
+    features::Prenormalise::None
 }
 
 /// One method's results.
@@ -294,7 +316,7 @@ fn describe_condition(
 ) -> Result<ConditionData, EvalError> {
     let limits = DecodeLimits::default();
     let study_cfg = opts.study.then(|| study_descriptors(&opts.descriptors));
-    let service_cfg = Settings::default().descriptor;
+    let service_cfg = service_settings(opts)?.descriptor;
     let service_is_run = service_cfg == opts.descriptors;
     // Per frame: run descriptor, SeqSLAM thumbnail, study descriptor, service descriptor.
     type Described = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
@@ -792,6 +814,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         .map(|d| std::mem::take(&mut d.service))
         .collect();
     let (service_method, service_report) = service_row(&ServiceInput {
+        settings: service_settings(opts)?,
+        overridden: !opts.service_overrides.is_empty(),
         frames: &service_frames,
         train: &opts.train,
         places,
@@ -901,6 +925,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             warnings,
         },
         descriptor: DescriptorSummary {
+            prenormalise: opts.descriptors.prenormalise,
             kinds: opts
                 .descriptors
                 .kinds

@@ -10,6 +10,7 @@ use super::reliability::write_reliability_plot;
 use super::two_stage::{
     QueryKind, TwoStageReport, TwoStageResult, SINGLE_FRAME_SUFFIX, TWO_STAGE_PR_POINTS,
 };
+use crate::features::WhiteningConfig;
 use crate::recognize::CompactConfig;
 
 /// File names written into the output folder.
@@ -56,7 +57,7 @@ pub fn markdown(report: &EvalReport) -> String {
     let _ = writeln!(
         md,
         "Dataset `{}` ({} frames per condition, {}x{} px), {} places (stride {}), tolerance +-{} frames, \
-         descriptors {} ({} values per frame, {} per template).\n",
+         descriptors {} ({} values per frame, {} per template), pre-normalisation {}.\n",
         d.root.display(),
         d.frames,
         d.frame_size.0,
@@ -66,7 +67,8 @@ pub fn markdown(report: &EvalReport) -> String {
         o.tolerance,
         report.descriptor.kinds.join("+"),
         report.descriptor.frame_len,
-        report.descriptor.template_len
+        report.descriptor.template_len,
+        report.descriptor.prenormalise.as_str()
     );
     for w in &d.warnings {
         let _ = writeln!(md, "> Warning: {w}\n");
@@ -226,9 +228,13 @@ fn study_markdown(md: &mut String, study: &super::study::StudyReport) {
         md,
         "\n## Recognition-quality study\n\nModalities {} ({} values per frame), each unit-normalised and weighted \
          by sqrt(omega) so a dot product is the fused score sum omega_m cos_m; centered = the map's mean block \
-         subtracted per modality; hub-corrected = cos - (r_t + r_q)/2 with r the mean of the {} highest cosines.\n",
+         subtracted per modality; whitened = PCA whitening with shrinkage of the weighted frame (the top {} \
+         directions and an isotropic remainder, beta {}, fitted on at most {} training frames); hub-corrected = cos - (r_t + r_q)/2 with r the mean of the {} highest cosines.\n",
         study.modalities.join(", "),
         study.frame_len,
+        WhiteningConfig::default().directions,
+        WhiteningConfig::default().shrinkage,
+        WhiteningConfig::default().max_samples,
         study.hub_k
     );
     let _ = writeln!(

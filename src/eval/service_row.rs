@@ -77,6 +77,11 @@ impl From<&FrameCalibration> for FittedCalibration {
 
 /// The run as the service row needs it.
 pub struct ServiceInput<'a> {
+    /// `placerec serve`'s settings (its defaults unless the run overrides some); the row's f is the
+    /// run's.
+    pub settings: Settings,
+    /// Whether `settings` differ from the defaults (the row's name says so).
+    pub overridden: bool,
     /// Per used condition (training conditions first, the query condition last), per frame: the
     /// service's stored-form frame descriptor (empty for unused frames).
     pub frames: &'a [Vec<Vec<f32>>],
@@ -91,7 +96,7 @@ pub struct ServiceInput<'a> {
 pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceReport), EvalError> {
     let settings = Settings {
         frames_per_scene: input.seq_len,
-        ..Settings::default()
+        ..input.settings.clone()
     };
     let (config, runtime) = settings.engine_config();
     let frame_len = config.descriptor.frame_len();
@@ -189,7 +194,8 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
     let total = input.places * s;
     let row = MethodResult {
         name: format!(
-            "service (placerec serve defaults: {}, gamma {}, lambda {}, hub k {}, {} acceptance at precision {})",
+            "service (placerec serve {}: {}, {}, gamma {}, lambda {}, hub k {}, {} acceptance at precision {})",
+            if input.overridden { "settings with --service-set" } else { "defaults" },
             config
                 .descriptor
                 .kinds
@@ -197,6 +203,7 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
                 .map(|k| k.to_string())
                 .collect::<Vec<_>>()
                 .join("+"),
+            config.descriptor.prenormalise.as_str(),
             runtime.gamma,
             runtime.lambda,
             config.hub.k,
