@@ -1,5 +1,5 @@
 //! The recognition-quality study of `placerec eval`: the same places and queries scored under
-//! different modality weightings ([`FrameTransform`]), with and without map-level centering, with
+//! different modality weightings ([`FrameTransform`]), raw, map-level centred or whitened, with
 //! raw max-cosine or a hub-corrected score, over all templates or a LORS selection.
 //!
 //! Scores are computed from frame-level similarity matrices: a scene is a window of f consecutive
@@ -17,7 +17,7 @@ use faer::{Accum, Mat, Par};
 use serde::{Deserialize, Serialize};
 
 use super::metrics::{evaluate, Metrics, QueryOutcome, Tolerance};
-use crate::features::FrameTransform;
+use crate::features::{FrameTransform, Whitening, WhiteningConfig};
 
 /// Frames of every used condition (training conditions first, the query condition last), each
 /// the equal-weight concatenation of the study's modalities.
@@ -383,6 +383,10 @@ pub struct StudyRow {
     pub weights: Vec<(String, f64)>,
     /// Map-level mean-centering per modality.
     pub centered: bool,
+    /// Map-level PCA whitening with shrinkage ([`Whitening`], default [`WhiteningConfig`]) of the
+    /// weighted frames, fitted on the training conditions' frames.
+    #[serde(default)]
+    pub whitened: bool,
     pub scoring: Scoring,
     /// "all" or "lors gamma=G".
     pub selection: String,
@@ -392,6 +396,66 @@ pub struct StudyRow {
     /// Leave-one-out calibration samples this map would offer (templates of places keeping two or
     /// more; 0 with one training condition). The service row fits the calibration itself.
     pub loo_samples: usize,
+}
+
+/// Map-level normalisation of the weighted frames, fitted on the training conditions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Normalisation {
+    Raw,
+    /// Each modality block minus the map's mean block (see [`FrameTransform::fit_means`]).
+    Centered,
+    /// PCA whitening with shrinkage of the whole weighted frame.
+    Whitened,
+}
+
+impl Normalisation {
+    fn suffix(self) -> &'static str {
+        match self {
+            Normalisation::Raw => "",
+            Normalisation::Centered => ", centered",
+            Normalisation::Whitened => ", whitened",
+        }
+    }
+}
+
+/// The frames whitened by a [`Whitening`] fitted on the training conditions' used frames (the
+/// query condition is never seen by the fit); unused (empty) frames stay empty.
+fn whiten_frames(
+    frames: &[Vec<Vec<f32>>],
+    data: &StudyData<'_>,
+) -> Result<Vec<Vec<Vec<f32>>>, super::EvalError> {
+    let used = (data.places - 1) * data.stride + data.seq_len;
+    let training: Vec<&[f32]> = frames[..data.train]
+        .iter()
+        .flat_map(|c| c[..used].iter().map(Vec::as_slice))
+        .filter(|f| !f.is_empty())
+        .collect();
+    let whitening = Whitening::fit(&training, &WhiteningConfig::default())
+        .map_err(|e| super::EvalError::Invalid(format!("whitening: {e}")))?;
+    frames
+        .iter()
+        .map(|condition| {
+            let present: Vec<&[f32]> = condition
+                .iter()
+                .filter(|f| !f.is_empty())
+                .map(Vec::as_slice)
+                .collect();
+            let mut whitened = whitening
+                .apply_all(&present)
+                .ok_or_else(|| super::EvalError::Invalid("whitening: frame length".into()))?
+                .into_iter();
+            Ok(condition
+                .iter()
+                .map(|f| {
+                    if f.is_empty() {
+                        Vec::new()
+                    } else {
+                        whitened.next().unwrap_or_default()
+                    }
+                })
+                .collect())
+        })
+        .collect()
 }
 
 /// A weighting of the study's modalities to try.
@@ -427,7 +491,12 @@ pub fn run_study(
     let total = data.places * s;
     let mut rows = Vec::new();
     for weighting in weightings {
-        for centered in [false, true] {
+        for normalisation in [
+            Normalisation::Raw,
+            Normalisation::Centered,
+            Normalisation::Whitened,
+        ] {
+            let centered = normalisation == Normalisation::Centered;
             let mut transform = base
                 .clone()
                 .with_weights(&weighting.weights)
@@ -443,7 +512,10 @@ pub fn run_study(
                     .map_err(invalid)?;
                 transform = transform.with_means(Some(means)).map_err(invalid)?;
             }
-            let frames = transform_frames(data, &transform).map_err(invalid)?;
+            let mut frames = transform_frames(data, &transform).map_err(invalid)?;
+            if normalisation == Normalisation::Whitened {
+                frames = whiten_frames(&frames, data)?;
+            }
             let sims = similarities(&frames, data);
             let mut selections: Vec<(String, Vec<(usize, usize)>)> = vec![(
                 "all".into(),
@@ -501,7 +573,7 @@ pub fn run_study(
                         name: format!(
                             "{}{}, {selection}, {label}",
                             weighting.name,
-                            if centered { ", centered" } else { "" }
+                            normalisation.suffix()
                         ),
                         family: weighting.family.clone(),
                         weights: base
@@ -511,6 +583,7 @@ pub fn run_study(
                             .zip(transform.weights.iter().copied())
                             .collect(),
                         centered,
+                        whitened: normalisation == Normalisation::Whitened,
                         scoring,
                         selection: selection.clone(),
                         templates_kept: templates.len(),
