@@ -474,6 +474,42 @@ async fn upload_train_query_unknown_gamma_and_restart() -> TestResult {
     assert_eq!(status, StatusCode::OK);
     let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
     assert_eq!(stats["templates_kept"], 18, "{stats}");
+    // Fusion: a map of one modality has nothing to weigh; pinned weights that do not fit its
+    // modalities are refused naming the field, and nothing changes (gamma included).
+    assert_eq!(stats["fusion"]["in_use"]["source"], "equal", "{stats}");
+    assert_eq!(stats["prenormalise"], "clahe", "{stats}");
+    let (status, problem) = ts
+        .json(
+            Method::PUT,
+            "/v1/admin/settings",
+            &keys.admin,
+            json!({"gamma": 0.5, "fusion": {"mode": "pinned", "weights": [0.5, 0.5]}}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{problem}");
+    assert!(
+        problem["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("fusion.weights"),
+        "{problem}"
+    );
+    let (status, settings) = ts.get("/v1/admin/settings", &keys.admin).await?;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(settings["gamma"], 1.0, "{settings}");
+    assert_eq!(settings["fusion"]["settings"]["mode"], "off", "{settings}");
+    let (status, changed) = ts
+        .json(
+            Method::PUT,
+            "/v1/admin/settings",
+            &keys.admin,
+            json!({"fusion": {"mode": "learned"}}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::OK, "{changed}");
+    assert_eq!(changed["fusion"]["settings"]["mode"], "learned");
+    let note = changed["fusion"]["in_use"]["note"].as_str().unwrap_or("");
+    assert!(note.contains("one modality"), "{changed}");
     // The gamma change refitted the calibration on the 18 templates: one per query length, each
     // with one leave-one-out sample per template (every place keeps 3), too few to fit here.
     assert_eq!(stats["hub_k"], 10, "{stats}");

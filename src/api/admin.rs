@@ -8,7 +8,8 @@ use serde::{Deserialize, Serialize};
 use super::auth::AdminRole;
 use super::places::PageParams;
 use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
-use crate::jobs::{JobCounts, RuntimeSettings};
+use crate::jobs::fusion::{FusionInUse, FusionSettings};
+use crate::jobs::{Engine, JobCounts, RuntimeSettings};
 use crate::recognize::Acceptance;
 use crate::store::{JobKind, JobRecord, JobState, PlaceFailure, Role, StoreStats};
 
@@ -98,12 +99,39 @@ pub struct SettingsUpdate {
     pub margin: Option<f32>,
     pub acceptance: Option<Acceptance>,
     pub target_precision: Option<f64>,
+    /// Modality fusion: `mode` off (default), learned (SRAL at every retrain) or pinned (these
+    /// `weights`, one per `descriptor.kinds` modality, >= 0, summing to 1). Replaces the whole
+    /// fusion setting; checked before anything is changed.
+    pub fusion: Option<FusionSettings>,
+}
+
+/// The modality fusion: what is set and what the map is fused with.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct FusionView {
+    pub settings: FusionSettings,
+    pub in_use: FusionInUse,
+}
+
+impl FusionView {
+    fn of(engine: &Engine) -> Self {
+        let (settings, in_use) = engine.fusion();
+        FusionView { settings, in_use }
+    }
+}
+
+/// The runtime settings and the modality fusion.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct SettingsView {
+    #[serde(flatten)]
+    pub runtime: RuntimeSettings,
+    pub fusion: FusionView,
 }
 
 /// The runtime settings after a change.
 #[derive(Serialize, Debug, utoipa::ToSchema)]
 pub struct SettingsChanged {
     pub settings: RuntimeSettings,
+    pub fusion: FusionView,
     /// Places whose kept templates changed (a gamma change re-selects from stored W; no solve).
     pub reselected_places: usize,
     /// A lambda change takes effect at the next training; retrain to apply it now.
@@ -125,6 +153,8 @@ pub struct Stats {
     /// How this map's frames are pre-normalised before they are described (`none` or `clahe`):
     /// fixed for a database by its first scenes, whatever `descriptor.prenormalise` says later.
     pub prenormalise: String,
+    /// The modality fusion the live index answers with.
+    pub fusion: FusionView,
     pub jobs: JobCounts,
     /// Hub correction's k in the live index (0: off).
     pub hub_k: usize,
@@ -216,8 +246,12 @@ pub async fn retrain(
 pub async fn get_settings(
     _caller: AdminRole,
     state: axum::extract::State<AppState>,
-) -> Json<RuntimeSettings> {
-    Json(state.engine().runtime())
+) -> Json<SettingsView> {
+    let engine = state.engine();
+    Json(SettingsView {
+        runtime: engine.runtime(),
+        fusion: FusionView::of(engine),
+    })
 }
 
 /// Change gamma, lambda, threshold or margin at runtime.
@@ -231,6 +265,11 @@ pub async fn put_settings(
 ) -> Result<Json<SettingsChanged>, ApiError> {
     let changed = state
         .blocking(move |engine| {
+            if let Some(fusion) = &body.fusion {
+                fusion
+                    .check(engine.descriptor())
+                    .map_err(|e| ApiError::InvalidBody(format!("fusion.weights: {e}")))?;
+            }
             let old = engine.runtime();
             let new = RuntimeSettings {
                 gamma: body.gamma.unwrap_or(old.gamma),
@@ -241,8 +280,12 @@ pub async fn put_settings(
                 target_precision: body.target_precision.unwrap_or(old.target_precision),
             };
             let reselected_places = engine.set_runtime(new)?;
+            if let Some(fusion) = body.fusion {
+                engine.set_fusion(fusion)?;
+            }
             Ok(SettingsChanged {
                 settings: new,
+                fusion: FusionView::of(engine),
                 reselected_places,
                 retrain_needed: new.lambda != old.lambda,
             })
@@ -373,6 +416,7 @@ pub async fn stats(
                 frame_len: engine.frame_len(),
                 frames_per_scene: engine.frames_per_scene(),
                 prenormalise: engine.descriptor().prenormalise.as_str().to_string(),
+                fusion: FusionView::of(engine),
                 jobs: engine.job_counts()?,
             })
         })

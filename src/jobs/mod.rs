@@ -28,6 +28,7 @@
 //! build's duration after it, so a large index's rebuild cannot dominate a long job.
 
 pub mod demo;
+pub mod fusion;
 pub mod index;
 pub mod modality;
 pub mod plan;
@@ -39,13 +40,14 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use crate::features::{DescriptorConfig, Prenormalise};
+use crate::features::{DescriptorConfig, FrameTransform, Prenormalise};
 use crate::recognize::{
     Acceptance, AnswerPolicy, HubConfig, LeaveOneOutConfig, MapCalibration, MatchPolicy,
     TemplateIndex, DEFAULT_TARGET_PRECISION,
 };
 use crate::store::migrate::PRENORMALISE_KEY;
 use crate::store::{now_ms, JobKind, JobRecord, JobState, Store, StoreError};
+use fusion::{FusionInUse, FusionMode, FusionSettings, LearnedWeights};
 
 pub use index::{
     build_calibrated, CompactPolicy, IndexSlot, Template, TemplateCache,
@@ -56,6 +58,10 @@ pub use train::{TrainError, TrainParams};
 
 /// Key of the runtime settings in the store's meta tree.
 const RUNTIME_KEY: &str = "runtime_settings";
+
+/// Keys of the fusion settings and of the weights last learned in the store's meta tree.
+const FUSION_KEY: &str = "fusion_settings";
+const LEARNED_FUSION_KEY: &str = "fusion_learned";
 
 /// Key of the map's calibration in the store's meta tree.
 const CALIBRATION_KEY: &str = "map_calibration";
@@ -215,8 +221,25 @@ pub struct Engine {
     last_build: Mutex<Duration>,
     /// The map's calibration, refitted after every job and every gamma change.
     calibration: RwLock<Option<Arc<MapCalibration>>>,
+    /// Fusion settings, the weights last learned and why the last learning failed (if it did).
+    fusion: RwLock<FusionState>,
+    /// The fusion the cached templates carry (`None`: equal weights, the stored descriptors as
+    /// they are), published with every index so queries are fused alike. Changed only while
+    /// `cache_writer` is held.
+    transform: RwLock<Option<Arc<FrameTransform>>>,
+    /// Held while templates are fused into the cache, while the whole cache is fused anew and
+    /// while an index is built from it, so no index mixes two fusions.
+    cache_writer: Mutex<()>,
     pool: rayon::ThreadPool,
     threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
+}
+
+/// The fusion part of the engine's state.
+#[derive(Clone, Debug, Default)]
+struct FusionState {
+    settings: FusionSettings,
+    learned: Option<LearnedWeights>,
+    learn_error: Option<String>,
 }
 
 /// How much of the map-level scoring a build refits.
@@ -278,6 +301,34 @@ impl ProgressFlush {
         self.pending = 0;
         self.since = Instant::now();
         Ok(())
+    }
+}
+
+/// A template with every frame fused by `transform` and the whole renormalised (frames that are
+/// zero stay zero).
+fn fuse_template(transform: &FrameTransform, mut template: Vec<f32>, frame_len: usize) -> Vec<f32> {
+    if frame_len == 0 || template.len() % frame_len != 0 {
+        return template;
+    }
+    for frame in template.chunks_exact_mut(frame_len) {
+        // The length was checked above, which is the transform's only error.
+        let _ = transform.apply_in_place(frame);
+    }
+    crate::features::l2_normalise(&mut template);
+    template
+}
+
+fn read_lock<T>(l: &RwLock<T>) -> std::sync::RwLockReadGuard<'_, T> {
+    match l.read() {
+        Ok(g) => g,
+        Err(poisoned) => poisoned.into_inner(),
+    }
+}
+
+fn write_lock<T>(l: &RwLock<T>) -> std::sync::RwLockWriteGuard<'_, T> {
+    match l.write() {
+        Ok(g) => g,
+        Err(poisoned) => poisoned.into_inner(),
     }
 }
 
@@ -356,7 +407,23 @@ impl Engine {
                 None
             }
         };
+        let fusion = FusionState {
+            settings: store.meta_json(FUSION_KEY)?.unwrap_or_default(),
+            learned: store.meta_json(LEARNED_FUSION_KEY).unwrap_or_else(|e| {
+                tracing::warn!(error = %e, "stored fusion weights unreadable; learning them anew");
+                None
+            }),
+            learn_error: None,
+        };
+        let transform = fusion
+            .settings
+            .in_use(&config.descriptor, fusion.learned.as_ref())
+            .1
+            .map(Arc::new);
         let engine = Engine {
+            fusion: RwLock::new(fusion),
+            transform: RwLock::new(transform),
+            cache_writer: Mutex::new(()),
             store,
             frame_len,
             runtime: RwLock::new(runtime),
@@ -402,9 +469,12 @@ impl Engine {
 
     fn load_index(&self) -> Result<(), EngineError> {
         let params = self.train_params(None);
-        for model in self.store.models()? {
-            let templates = train::model_templates(&self.store, &model, &params)?;
-            self.cache.set(model.place, templates);
+        {
+            let _writer = lock(&self.cache_writer);
+            for model in self.store.models()? {
+                let templates = train::model_templates(&self.store, &model, &params)?;
+                self.cache.set(model.place, self.fused(templates));
+            }
         }
         // A map trained before calibration existed (or whose calibration was lost) calibrates
         // now rather than answering with the fallback until its next job.
@@ -432,6 +502,8 @@ impl Engine {
     fn rebuild(&self, build: Build) -> Result<(), EngineError> {
         let started = Instant::now();
         let calibrate = build == Build::Calibrated;
+        let _writer = lock(&self.cache_writer);
+        let transform = self.transform_snapshot();
         let index = self
             .pool
             .install(|| -> Result<TemplateIndex, EngineError> {
@@ -471,8 +543,118 @@ impl Engine {
             calibrated = calibrate,
             "index rebuilt"
         );
-        self.index.publish(index);
+        self.index.publish(index.with_frame_transform(transform));
         Ok(())
+    }
+
+    fn transform_snapshot(&self) -> Option<Arc<FrameTransform>> {
+        match self.transform.read() {
+            Ok(g) => g.clone(),
+            Err(poisoned) => poisoned.into_inner().clone(),
+        }
+    }
+
+    /// `templates` fused with the cache's transform (call with `cache_writer` held).
+    fn fused(&self, templates: Vec<Template>) -> Vec<Template> {
+        match self.transform_snapshot() {
+            None => templates,
+            Some(t) => templates
+                .into_iter()
+                .map(|(id, v)| (id, fuse_template(&t, v, self.frame_len)))
+                .collect(),
+        }
+    }
+
+    /// Puts a place's templates into the cache, fused.
+    fn set_templates(&self, place: u64, templates: Vec<Template>) {
+        let _writer = lock(&self.cache_writer);
+        self.cache.set(place, self.fused(templates));
+    }
+
+    /// The fusion settings and the weights in use.
+    pub fn fusion(&self) -> (FusionSettings, FusionInUse) {
+        let state = read_lock(&self.fusion).clone();
+        let (mut in_use, _) = state
+            .settings
+            .in_use(&self.config.descriptor, state.learned.as_ref());
+        if in_use.source == "equal" && state.settings.mode == FusionMode::Learned {
+            if let Some(e) = state.learn_error {
+                in_use.note = Some(format!("learning failed: {e}"));
+            }
+        }
+        (state.settings, in_use)
+    }
+
+    /// Replaces the fusion settings (persisted) after checking them; when the weights in use
+    /// change, every cached template is fused anew and the index rebuilt and recalibrated.
+    pub fn set_fusion(&self, new: FusionSettings) -> Result<(), EngineError> {
+        new.check(&self.config.descriptor)
+            .map_err(|e| EngineError::Invalid(format!("fusion.weights: {e}")))?;
+        self.store.put_meta_json(FUSION_KEY, &new)?;
+        write_lock(&self.fusion).settings = new;
+        self.refuse_if_changed()
+    }
+
+    /// After a job: learns the weights when fusion is `learned`, then fuses the cache anew if the
+    /// weights in use changed. A map SRAL cannot learn from keeps equal weights and says why.
+    fn learn_fusion(&self) -> Result<bool, EngineError> {
+        let settings = read_lock(&self.fusion).settings.clone();
+        if settings.mode != FusionMode::Learned || self.config.descriptor.kinds.len() < 2 {
+            return Ok(false);
+        }
+        let places: Vec<u64> = self.store.models()?.iter().map(|m| m.place).collect();
+        let learned = self.pool.install(|| {
+            fusion::learn_map_weights(
+                &self.store,
+                &places,
+                &self.config.descriptor,
+                settings.labels,
+            )
+        });
+        match learned {
+            Ok(learned) => {
+                tracing::info!(weights = ?learned.weights, samples = learned.samples, "fusion weights learned");
+                self.store.put_meta_json(LEARNED_FUSION_KEY, &learned)?;
+                let mut state = write_lock(&self.fusion);
+                state.learned = Some(learned);
+                state.learn_error = None;
+            }
+            Err(fusion::LearnError::Store(e)) => return Err(e.into()),
+            Err(e) => {
+                tracing::warn!(error = %e, "fusion weights not learned");
+                write_lock(&self.fusion).learn_error = Some(e.to_string());
+            }
+        }
+        self.refuse_cache()
+    }
+
+    fn refuse_if_changed(&self) -> Result<(), EngineError> {
+        if self.refuse_cache()? {
+            self.rebuild_and_calibrate()?;
+        }
+        Ok(())
+    }
+
+    /// Fuses every cached template anew when the weights in use changed; `true` if they did (the
+    /// caller then rebuilds the index).
+    fn refuse_cache(&self) -> Result<bool, EngineError> {
+        let state = read_lock(&self.fusion).clone();
+        let wanted = state
+            .settings
+            .in_use(&self.config.descriptor, state.learned.as_ref())
+            .1
+            .map(Arc::new);
+        let _writer = lock(&self.cache_writer);
+        if wanted.as_deref() == self.transform_snapshot().as_deref() {
+            return Ok(false);
+        }
+        *write_lock(&self.transform) = wanted;
+        let params = self.train_params(None);
+        for model in self.store.models()? {
+            let templates = train::model_templates(&self.store, &model, &params)?;
+            self.cache.set(model.place, self.fused(templates));
+        }
+        Ok(true)
     }
 
     /// The map's current calibration.
@@ -615,7 +797,7 @@ impl Engine {
             if kept != model.kept {
                 model.kept = kept;
                 reselected += 1;
-                self.cache.set(
+                self.set_templates(
                     model.place,
                     train::model_templates(&self.store, model, &params)?,
                 );
@@ -883,7 +1065,7 @@ impl Engine {
             let params = self.train_params(job.lambda);
             let place_started = Instant::now();
             match train::train_place(&self.store, place, &params, &self.pool, Some(id), &stop) {
-                Ok(train::Trained::Model(_, templates)) => self.cache.set(place, templates),
+                Ok(train::Trained::Model(_, templates)) => self.set_templates(place, templates),
                 Ok(train::Trained::Nothing) => self.cache.remove(place),
                 Err(TrainError::Store(e)) => return Err(e.into()),
                 // Abandoned mid-place: nothing of it was written, so it is neither done nor failed.
@@ -911,6 +1093,7 @@ impl Engine {
             }
         }
         let trained_at = Instant::now();
+        self.learn_fusion()?;
         self.rebuild_and_calibrate()?;
         // A cancel that arrived after the last place has nothing left to stop.
         lock(&self.cancel).remove(&id);
@@ -1054,6 +1237,232 @@ mod tests {
         store.put_meta_json(PRENORMALISE_KEY, &Prenormalise::None)?;
         let engine = engine_on(store, 60_000)?;
         assert_eq!(engine.descriptor().prenormalise, Prenormalise::None);
+        Ok(())
+    }
+
+    /// A map of `places` places seen in two conditions, one frame per scene, whose frames have a
+    /// HOG and an LBP block: place p's HOG block is its own pattern, its LBP block that of place
+    /// `(p + 1) % places`, so the two modalities disagree on which place a frame shows.
+    /// A trained-to-be engine, its place ids and one query per place.
+    type TwoModalityMap = (Arc<Engine>, Vec<u64>, Vec<Vec<f32>>);
+
+    fn two_modality_map() -> Result<TwoModalityMap, EngineError> {
+        use crate::features::DescriptorKind;
+        let kinds = DescriptorConfig::with_kinds(&[DescriptorKind::Hog, DescriptorKind::Lbp]);
+        let (hog, lbp) = (kinds.hog.len(), kinds.lbp.len());
+        let store = Arc::new(Store::temporary()?);
+        let config = EngineConfig {
+            descriptor: kinds,
+            frames_per_scene: 1,
+            max_iter: 500,
+            debounce: Duration::from_secs(60),
+            train_threads: 1,
+            hub: HubConfig::default(),
+            calibration: LeaveOneOutConfig::default(),
+            scenes: ScenePolicy::default(),
+        };
+        let runtime = RuntimeSettings {
+            gamma: 1.0,
+            lambda: 1.0,
+            threshold: -1.0,
+            margin: 0.0,
+            acceptance: Acceptance::Threshold,
+            target_precision: DEFAULT_TARGET_PRECISION,
+        };
+        let engine = Engine::open(store, config, runtime)?;
+        let places = 6u64;
+        let frame = |p: u64, condition: u64| -> Vec<f32> {
+            let mut f = descriptor(1000 * p + condition, hog);
+            f.extend(descriptor(
+                7000 + 1000 * ((p + 1) % places) + condition,
+                lbp,
+            ));
+            crate::features::l2_normalise(&mut f);
+            f
+        };
+        let mut ids = Vec::new();
+        for p in 0..places {
+            let id = engine.store().create_place(&format!("p{p}"), &[])?.id;
+            for c in 0..2 {
+                engine.store().add_scene(NewScene {
+                    place: id,
+                    condition: format!("c{c}"),
+                    captured_at: None,
+                    landmarks: Vec::new(),
+                    descriptors: vec![frame(p, c)],
+                    frame_sizes: Vec::new(),
+                    raw_frames: Vec::new(),
+                })?;
+            }
+            ids.push(id);
+        }
+        // Queries: place p's HOG block with the LBP block of place p + 2.
+        let queries = (0..places)
+            .map(|p| {
+                let mut f = descriptor(1000 * p, hog);
+                f.extend(descriptor(7000 + 1000 * ((p + 3) % places), lbp));
+                crate::features::l2_normalise(&mut f);
+                f
+            })
+            .collect();
+        Ok((engine, ids, queries))
+    }
+
+    fn answers(engine: &Engine, queries: &[Vec<f32>]) -> Result<Vec<(u64, f32)>, EngineError> {
+        let policy = engine.runtime().answer_policy();
+        queries
+            .iter()
+            .map(|q| {
+                let a = crate::recognize::answer_burst(
+                    &engine.snapshot(),
+                    std::slice::from_ref(q),
+                    engine.frame_len(),
+                    1,
+                    5,
+                    &policy,
+                )?;
+                let best = a
+                    .best
+                    .ok_or_else(|| EngineError::Invalid("no answer".into()))?;
+                Ok((best.place, best.cosine))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn pinned_fusion_weights_decide_which_modality_the_queries_follow() -> Result<(), EngineError> {
+        let (engine, ids, queries) = two_modality_map()?;
+        let job = engine.enqueue_retrain(None, None)?;
+        engine.start()?;
+        wait_final(engine.store(), job.id, Duration::from_secs(60))?;
+        assert_eq!(engine.fusion().1.source, "equal");
+        assert!(engine.snapshot().frame_transform().is_none());
+        let pin = |weights: Vec<f64>| FusionSettings {
+            mode: FusionMode::Pinned,
+            labels: fusion::FusionLabels::Conditions,
+            weights: Some(weights),
+        };
+        // HOG only: every query finds its own place, at the HOG cosine of its best template.
+        engine.set_fusion(pin(vec![1.0, 0.0]))?;
+        assert_eq!(engine.fusion().1.source, "pinned");
+        let hog_len = engine.descriptor().hog.len();
+        for (p, (place, cosine)) in answers(&engine, &queries)?.into_iter().enumerate() {
+            assert_eq!(place, ids[p], "query {p} under HOG only");
+            let q = &queries[p][..hog_len];
+            let best = (0..2)
+                .map(|c| {
+                    let t = descriptor(1000 * p as u64 + c, hog_len);
+                    let dot: f64 = q
+                        .iter()
+                        .zip(&t)
+                        .map(|(a, b)| f64::from(*a) * f64::from(*b))
+                        .sum();
+                    let n = |v: &[f32]| v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+                    dot / (n(q) * n(&t))
+                })
+                .fold(f64::MIN, f64::max);
+            assert!(
+                (f64::from(cosine) - best).abs() < 1e-4,
+                "{cosine} vs {best}"
+            );
+        }
+        // LBP only: the queries follow their LBP block (place p + 3 carries it as p + 2's).
+        engine.set_fusion(pin(vec![0.0, 1.0]))?;
+        let exact = answers(&engine, &queries)?;
+        for (p, (place, _)) in exact.iter().enumerate() {
+            assert_eq!(*place, ids[(p + 2) % ids.len()], "query {p} under LBP only");
+        }
+        // The compact two-stage search scores the same fused rows: with a shortlist of every
+        // place (unprojected int8 rows, re-ranked in f32), it answers exactly as the exact scan.
+        engine.set_compact_policy(CompactPolicy {
+            min_templates: 0,
+            config: crate::recognize::CompactConfig {
+                projection_dim: None,
+                int8: true,
+                shortlist: 50,
+                ..Default::default()
+            },
+        })?;
+        assert!(engine.snapshot().compact_config().is_some());
+        for ((a, ca), (b, cb)) in answers(&engine, &queries)?.iter().zip(&exact) {
+            assert_eq!(a, b);
+            assert!((ca - cb).abs() < 1e-5, "{ca} vs {cb}");
+        }
+        // A restart answers with the same fusion.
+        let store = Arc::clone(engine.store());
+        engine.shutdown();
+        drop(engine);
+        let reopened = Engine::open(
+            store,
+            EngineConfig {
+                descriptor: DescriptorConfig::with_kinds(&[
+                    crate::features::DescriptorKind::Hog,
+                    crate::features::DescriptorKind::Lbp,
+                ]),
+                frames_per_scene: 1,
+                max_iter: 500,
+                debounce: Duration::from_secs(60),
+                train_threads: 1,
+                hub: HubConfig::default(),
+                calibration: LeaveOneOutConfig::default(),
+                scenes: ScenePolicy::default(),
+            },
+            RuntimeSettings {
+                gamma: 1.0,
+                lambda: 1.0,
+                threshold: -1.0,
+                margin: 0.0,
+                acceptance: Acceptance::Threshold,
+                target_precision: DEFAULT_TARGET_PRECISION,
+            },
+        )?;
+        for (p, (place, _)) in answers(&reopened, &queries)?.into_iter().enumerate() {
+            assert_eq!(
+                place,
+                ids[(p + 2) % ids.len()],
+                "query {p} after the restart"
+            );
+        }
+        // Bad weights change nothing and name the field.
+        let err = reopened.set_fusion(pin(vec![0.5, 0.6])).unwrap_err();
+        assert!(err.to_string().contains("fusion.weights"), "{err}");
+        assert_eq!(reopened.fusion().1.weights, vec![0.0, 1.0]);
+        // Off again: the stored descriptors as they are.
+        reopened.set_fusion(FusionSettings::default())?;
+        assert!(reopened.snapshot().frame_transform().is_none());
+        Ok(())
+    }
+
+    #[test]
+    fn learned_fusion_weights_come_from_the_map_at_retrain() -> Result<(), EngineError> {
+        let (engine, _, _) = two_modality_map()?;
+        engine.set_fusion(FusionSettings {
+            mode: FusionMode::Learned,
+            ..FusionSettings::default()
+        })?;
+        assert!(engine
+            .fusion()
+            .1
+            .note
+            .unwrap_or_default()
+            .contains("not learned"));
+        let job = engine.enqueue_retrain(None, None)?;
+        engine.start()?;
+        wait_final(engine.store(), job.id, Duration::from_secs(60))?;
+        let (_, in_use) = engine.fusion();
+        assert_eq!(in_use.source, "learned", "{in_use:?}");
+        assert_eq!(in_use.weights.len(), 2);
+        assert!((in_use.weights.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        let stored: Option<LearnedWeights> = engine.store().meta_json(LEARNED_FUSION_KEY)?;
+        assert_eq!(
+            stored.map(|l| (l.weights, l.samples)),
+            Some((in_use.weights.clone(), 12))
+        );
+        let transform = engine
+            .snapshot()
+            .frame_transform()
+            .map(|t| t.weights.clone());
+        assert_eq!(transform, Some(in_use.weights));
         Ok(())
     }
 

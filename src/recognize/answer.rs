@@ -204,6 +204,23 @@ pub fn answer_burst(
             calibrated: false,
         });
     }
+    // A fused map scores fused frames: the query is fused by the snapshot's own weights.
+    let fused: Option<Vec<Vec<f32>>> = match index.frame_transform() {
+        Some(transform) => Some(
+            descriptors
+                .iter()
+                .map(|d| {
+                    // Its only error is a frame of the wrong length.
+                    transform.apply(d).map_err(|_| IndexError::DimMismatch {
+                        expected: transform.frame_len(),
+                        got: d.len(),
+                    })
+                })
+                .collect::<Result<_, _>>()?,
+        ),
+        None => None,
+    };
+    let descriptors = fused.as_deref().unwrap_or(descriptors);
     let refs: Vec<&[f32]> = descriptors.iter().map(Vec::as_slice).collect();
     let (recognition, scan) = if uses_two_stage(index, descriptors, frame_len, frames_per_template)
     {

@@ -12,6 +12,7 @@ use super::answer::MapCalibration;
 use super::compact::{CompactConfig, CompactIndex};
 use super::kernels::dot;
 use super::policy::{MatchPolicy, PlaceScore, Recognition};
+use crate::features::FrameTransform;
 
 /// Identifies one stored template.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -165,6 +166,7 @@ impl IndexBuilder {
             compact: None,
             hub: None,
             calibration: None,
+            frame_transform: None,
         }
     }
 }
@@ -194,6 +196,9 @@ pub struct TemplateIndex {
     pub(super) compact: Option<CompactIndex>,
     hub: Option<HubOffsets>,
     calibration: Option<Arc<MapCalibration>>,
+    /// The fusion the templates were built with, applied to every query frame before it is
+    /// scored (`None`: frames are scored as described).
+    frame_transform: Option<Arc<FrameTransform>>,
 }
 
 impl std::fmt::Debug for TemplateIndex {
@@ -303,6 +308,17 @@ impl TemplateIndex {
     pub fn with_calibration(mut self, calibration: Option<Arc<MapCalibration>>) -> Self {
         self.calibration = calibration;
         self
+    }
+
+    /// Attaches the fusion the templates carry, so that queries of this snapshot are fused alike.
+    pub fn with_frame_transform(mut self, transform: Option<Arc<FrameTransform>>) -> Self {
+        self.frame_transform = transform;
+        self
+    }
+
+    /// The attached fusion.
+    pub fn frame_transform(&self) -> Option<&FrameTransform> {
+        self.frame_transform.as_deref()
     }
 
     /// The attached calibration.
