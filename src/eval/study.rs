@@ -387,6 +387,9 @@ pub struct StudyRow {
     /// weighted frames, fitted on the training conditions' frames.
     #[serde(default)]
     pub whitened: bool,
+    /// The whitening is of the within-place scatter ([`Whitening::fit_within`]).
+    #[serde(default)]
+    pub within_place: bool,
     pub scoring: Scoring,
     /// "all" or "lors gamma=G".
     pub selection: String,
@@ -406,6 +409,9 @@ enum Normalisation {
     Centered,
     /// PCA whitening with shrinkage of the whole weighted frame.
     Whitened,
+    /// Whitening of the within-place scatter: the frames of one place under the training
+    /// conditions minus their mean ([`Whitening::fit_within`]).
+    WithinWhitened,
 }
 
 impl Normalisation {
@@ -414,6 +420,7 @@ impl Normalisation {
             Normalisation::Raw => "",
             Normalisation::Centered => ", centered",
             Normalisation::Whitened => ", whitened",
+            Normalisation::WithinWhitened => ", within-place whitened",
         }
     }
 }
@@ -423,15 +430,31 @@ impl Normalisation {
 fn whiten_frames(
     frames: &[Vec<Vec<f32>>],
     data: &StudyData<'_>,
+    within_place: bool,
 ) -> Result<Vec<Vec<Vec<f32>>>, super::EvalError> {
     let used = (data.places - 1) * data.stride + data.seq_len;
-    let training: Vec<&[f32]> = frames[..data.train]
-        .iter()
-        .flat_map(|c| c[..used].iter().map(Vec::as_slice))
-        .filter(|f| !f.is_empty())
-        .collect();
-    let whitening = Whitening::fit(&training, &WhiteningConfig::default())
-        .map_err(|e| super::EvalError::Invalid(format!("whitening: {e}")))?;
+    let cfg = WhiteningConfig::default();
+    let whitening = if within_place {
+        // Frame i of every training condition shows the same place (the dataset's alignment).
+        let groups: Vec<Vec<&[f32]>> = (0..used)
+            .map(|i| {
+                frames[..data.train]
+                    .iter()
+                    .map(|c| c[i].as_slice())
+                    .filter(|f| !f.is_empty())
+                    .collect()
+            })
+            .collect();
+        Whitening::fit_within(&groups, &cfg)
+    } else {
+        let training: Vec<&[f32]> = frames[..data.train]
+            .iter()
+            .flat_map(|c| c[..used].iter().map(Vec::as_slice))
+            .filter(|f| !f.is_empty())
+            .collect();
+        Whitening::fit(&training, &cfg)
+    }
+    .map_err(|e| super::EvalError::Invalid(format!("whitening: {e}")))?;
     frames
         .iter()
         .map(|condition| {
@@ -490,11 +513,13 @@ pub fn run_study(
     let s = data.train;
     let total = data.places * s;
     let mut rows = Vec::new();
+    let mut notes: Vec<String> = Vec::new();
     for weighting in weightings {
         for normalisation in [
             Normalisation::Raw,
             Normalisation::Centered,
             Normalisation::Whitened,
+            Normalisation::WithinWhitened,
         ] {
             let centered = normalisation == Normalisation::Centered;
             let mut transform = base
@@ -513,8 +538,21 @@ pub fn run_study(
                 transform = transform.with_means(Some(means)).map_err(invalid)?;
             }
             let mut frames = transform_frames(data, &transform).map_err(invalid)?;
-            if normalisation == Normalisation::Whitened {
-                frames = whiten_frames(&frames, data)?;
+            match normalisation {
+                Normalisation::Whitened => frames = whiten_frames(&frames, data, false)?,
+                Normalisation::WithinWhitened if s < 2 => {
+                    // One condition per place: no within-place change to learn from.
+                    if !notes.iter().any(|n: &String| n.starts_with("within-place")) {
+                        notes.push(
+                            "within-place whitening: not applicable with one training condition \
+                             (no place is seen twice); no rows"
+                                .into(),
+                        );
+                    }
+                    continue;
+                }
+                Normalisation::WithinWhitened => frames = whiten_frames(&frames, data, true)?,
+                _ => {}
             }
             let sims = similarities(&frames, data);
             let mut selections: Vec<(String, Vec<(usize, usize)>)> = vec![(
@@ -529,6 +567,11 @@ pub fn run_study(
                     ..LorsParams::default()
                 };
                 let mut picks: Vec<Vec<(usize, usize)>> = vec![Vec::new(); gammas.len()];
+                // The same share of templates for every place: the top-rho 3/4 (at least one).
+                // Coverage-of-rho selection keeps more templates for some places than others,
+                // and max-over-templates then favours the places that kept more.
+                let top_share = (s * 3).div_ceil(4).max(1);
+                let mut top: Vec<(usize, usize)> = Vec::new();
                 for p in 0..data.places {
                     let columns: Vec<Vec<f32>> = (0..s)
                         .map(|c| {
@@ -541,6 +584,11 @@ pub fn run_study(
                     let refs: Vec<&[f32]> = columns.iter().map(Vec::as_slice).collect();
                     let solution = solve_lors(&refs, &params)
                         .map_err(|source| super::EvalError::Lors { place: p, source })?;
+                    let mut ranked: Vec<usize> = (0..s).collect();
+                    ranked.sort_by(|&a, &b| {
+                        solution.rho[b].total_cmp(&solution.rho[a]).then(a.cmp(&b))
+                    });
+                    top.extend(ranked[..top_share].iter().map(|&c| (p, c)));
                     for (g, &gamma) in gammas.iter().enumerate() {
                         let kept = solution
                             .select_templates(gamma)
@@ -551,6 +599,7 @@ pub fn run_study(
                 for (g, &gamma) in gammas.iter().enumerate() {
                     selections.push((format!("lors gamma={gamma}"), std::mem::take(&mut picks[g])));
                 }
+                selections.push((format!("lors top {top_share} of {s}"), top));
             }
             for (selection, templates) in &selections {
                 for scoring in [
@@ -583,7 +632,11 @@ pub fn run_study(
                             .zip(transform.weights.iter().copied())
                             .collect(),
                         centered,
-                        whitened: normalisation == Normalisation::Whitened,
+                        whitened: matches!(
+                            normalisation,
+                            Normalisation::Whitened | Normalisation::WithinWhitened
+                        ),
+                        within_place: normalisation == Normalisation::WithinWhitened,
                         scoring,
                         selection: selection.clone(),
                         templates_kept: templates.len(),
@@ -600,6 +653,6 @@ pub fn run_study(
         frame_len: base.frame_len(),
         hub_k,
         rows,
-        notes: Vec::new(),
+        notes,
     })
 }

@@ -115,6 +115,70 @@ impl Whitening {
         }
         mean.iter_mut().for_each(|m| *m /= n as f64);
         let centred = Mat::<f64>::from_fn(n, d, |i, j| f64::from(sample[i][j]) - mean[j]);
+        Self::from_centred(centred, mean, cfg)
+    }
+
+    /// Whitening of the *within-group* scatter: each frame minus the mean of its group (the
+    /// frames of one place under its conditions), so the directions discounted are those along
+    /// which the same place changes between conditions, never those that tell places apart.
+    /// Nothing is subtracted from a frame (the mean is 0). Groups of one frame carry no such
+    /// change and are skipped; with none left there is nothing to whiten
+    /// ([`WhiteningError::TooFewFrames`]).
+    pub fn fit_within(
+        groups: &[Vec<&[f32]>],
+        cfg: &WhiteningConfig,
+    ) -> Result<Whitening, WhiteningError> {
+        if !(0.0..=1.0).contains(&cfg.shrinkage) {
+            return Err(WhiteningError::Shrinkage(cfg.shrinkage));
+        }
+        let d = groups.iter().flatten().next().map_or(0, |f| f.len());
+        let mut residuals: Vec<Vec<f64>> = Vec::new();
+        for (index, group) in groups.iter().enumerate() {
+            for f in group {
+                if f.len() != d {
+                    return Err(WhiteningError::FrameLength {
+                        index,
+                        expected: d,
+                        got: f.len(),
+                    });
+                }
+                if f.iter().any(|v| !v.is_finite()) {
+                    return Err(WhiteningError::NotFinite(index));
+                }
+            }
+            if group.len() < 2 {
+                continue;
+            }
+            let mut mean = vec![0.0f64; d];
+            for f in group {
+                for (m, &v) in mean.iter_mut().zip(f.iter()) {
+                    *m += f64::from(v) / group.len() as f64;
+                }
+            }
+            residuals.extend(group.iter().map(|f| {
+                f.iter()
+                    .zip(&mean)
+                    .map(|(&v, m)| f64::from(v) - m)
+                    .collect()
+            }));
+        }
+        if residuals.len() < 2 {
+            return Err(WhiteningError::TooFewFrames(residuals.len()));
+        }
+        let n_all = residuals.len();
+        let n = n_all.min(cfg.max_samples.max(2));
+        let centred = Mat::<f64>::from_fn(n, d, |i, j| residuals[i * n_all / n][j]);
+        Self::from_centred(centred, vec![0.0; d], cfg)
+    }
+
+    /// The whitening of the scatter of the `n x d` rows `centred` (already centred), subtracting
+    /// `mean` from every frame it is applied to.
+    fn from_centred(
+        centred: Mat<f64>,
+        mean: Vec<f64>,
+        cfg: &WhiteningConfig,
+    ) -> Result<Whitening, WhiteningError> {
+        let (n, d) = (centred.nrows(), centred.ncols());
         let mut gram = Mat::<f64>::zeros(n, n);
         matmul(
             gram.as_mut(),
@@ -394,6 +458,72 @@ mod tests {
             }
         }
         assert_eq!(w.apply_all(&[&[1.0, 2.0]]), None);
+    }
+
+    #[test]
+    fn within_place_whitening_discounts_what_conditions_change() {
+        // Places share a positive component (as non-negative descriptors do) and differ by
+        // noise; every place is seen twice, the second time shifted along one "condition"
+        // direction. Within-place whitening learns that direction from the pairs alone.
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state % 10_000) as f32 / 10_000.0 - 0.5
+        };
+        let mut place = || -> Vec<f32> { (0..30).map(|_| 0.5 + next()).collect() };
+        let places: Vec<Vec<f32>> = (0..40).map(|_| place()).collect();
+        let condition: Vec<f32> = (0..30)
+            .map(|j| if j % 2 == 0 { 1.5 } else { -1.5 })
+            .collect();
+        let shifted: Vec<Vec<f32>> = places
+            .iter()
+            .enumerate()
+            .map(|(p, f)| {
+                let amount = 1.0 + 0.01 * p as f32;
+                f.iter()
+                    .zip(&condition)
+                    .map(|(&x, &c)| x + amount * c)
+                    .collect()
+            })
+            .collect();
+        let groups: Vec<Vec<&[f32]>> = places
+            .iter()
+            .zip(&shifted)
+            .map(|(a, b)| vec![a.as_slice(), b.as_slice()])
+            .collect();
+        let w = Whitening::fit_within(&groups, &WhiteningConfig::default()).unwrap();
+        assert!(w.mean.iter().all(|&m| m == 0.0));
+        let cos = |a: &[f32], b: &[f32]| -> f32 {
+            let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            let n = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            dot / (n(a) * n(b))
+        };
+        // A new place under both conditions: raw, the condition change dominates; whitened, the
+        // two views of the place are closer than it is to another place.
+        let (x, y) = (place(), place());
+        let (x, y) = (&x, &y);
+        let x_shifted: Vec<f32> = x.iter().zip(&condition).map(|(&v, &c)| v + c).collect();
+        let (wx, wxs, wy) = (
+            w.apply(x).unwrap(),
+            w.apply(&x_shifted).unwrap(),
+            w.apply(y).unwrap(),
+        );
+        assert!(
+            cos(x, &x_shifted) < cos(x, y),
+            "raw: the condition dominates"
+        );
+        assert!(
+            cos(&wx, &wxs) > cos(&wx, &wy),
+            "whitened: the place dominates"
+        );
+        // Places seen once carry no condition change.
+        let single: Vec<Vec<&[f32]>> = places.iter().map(|f| vec![f.as_slice()]).collect();
+        assert_eq!(
+            Whitening::fit_within(&single, &WhiteningConfig::default()),
+            Err(WhiteningError::TooFewFrames(0))
+        );
     }
 
     #[test]
