@@ -13,38 +13,41 @@ rm -rf "$SYNTH"
 $B synth --out "$SYNTH" --places 500 --conditions summer,autumn,winter,dusk,fog --size 160x120 --seed 1
 
 G=0.3,0.5,0.7,0.9,1.0
+# The runs up to the quality section were made before CLAHE and the study existed; P describes their
+# frames as they were then (their folders have no service row; a re-run adds one).
+P="--prenormalise none --no-study"
 for f in 1 3; do
-  $B eval --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
+  $B eval $P --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
     --seq-len $f --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
     --out $OUT/synth-query-fog-f$f > /dev/null
-  $B eval --dataset "$SYNTH" --train summer,autumn,dusk,fog --query winter \
+  $B eval $P --dataset "$SYNTH" --train summer,autumn,dusk,fog --query winter \
     --seq-len $f --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
     --out $OUT/synth-query-winter-f$f > /dev/null
 done
 # A split where the query looks like the condition LORS ranks least representative.
-$B eval --dataset "$SYNTH" --train summer,autumn,winter,fog --query dusk \
+$B eval $P --dataset "$SYNTH" --train summer,autumn,winter,fog --query dusk \
   --seq-len 1 --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
   --out $OUT/synth-query-dusk-f1 > /dev/null
 
 for f in 1 5; do
-  $B eval --dataset "$NORDLAND" --train summer --query winter \
+  $B eval $P --dataset "$NORDLAND" --train summer --query winter \
     --seq-len $f --lambda 1 --gamma 0.5,1.0 --descriptors hog --tolerance 1 --stride 1 \
     --out $OUT/nordland-summer-to-winter-f$f > /dev/null
 done
-$B eval --dataset "$NORDLAND" --train winter --query summer \
+$B eval $P --dataset "$NORDLAND" --train winter --query summer \
   --seq-len 5 --lambda 1 --gamma 0.5,1.0 --descriptors hog --tolerance 1 --stride 1 \
   --out $OUT/nordland-winter-to-summer-f5 > /dev/null
 
 # Lambda sweep on one split (Fig. 9b of the paper varies lambda at fixed gamma).
 for l in 0.3 3; do
-  $B eval --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
+  $B eval $P --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
     --seq-len 1 --lambda $l --gamma $G --descriptors hog --tolerance 1 --stride 1 \
     --out $OUT/synth-query-fog-f1-lambda$l > /dev/null
 done
 
 # The library's default HOG working size (128x64, 3780 values) instead of eval's automatic 64-px-wide one.
 for f in 1 5; do
-  $B eval --dataset "$NORDLAND" --train summer --query winter \
+  $B eval $P --dataset "$NORDLAND" --train summer --query winter \
     --seq-len $f --lambda 1 --gamma 0.5,1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
     --out $OUT/nordland-summer-to-winter-f$f-hog128x64 > /dev/null
 done
@@ -53,24 +56,24 @@ done
 # recall: the same runs with two-stage rows for every template method. Small shortlists (5, 10) as well as the
 # service default (50) because these datasets have only 500 / 3576 places.
 TS="--two-stage 512:int8,256:int8,128:int8,0:int8 --shortlist 5,10,50"
-$B eval --dataset "$NORDLAND" --train summer --query winter \
+$B eval $P --dataset "$NORDLAND" --train summer --query winter \
   --seq-len 1 --lambda 1 --gamma 0.5,1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
   $TS --out $OUT/nordland-summer-to-winter-f1-hog128x64-two-stage > /dev/null
-$B eval --dataset "$NORDLAND" --train summer --query winter \
+$B eval $P --dataset "$NORDLAND" --train summer --query winter \
   --seq-len 5 --lambda 1 --gamma 0.5,1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
   $TS --two-stage-single-frame --out $OUT/nordland-summer-to-winter-f5-hog128x64-two-stage > /dev/null
-$B eval --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
+$B eval $P --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog \
   --seq-len 1 --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
   $TS --out $OUT/synth-query-fog-f1-two-stage > /dev/null
-$B eval --dataset "$SYNTH" --train summer,autumn,dusk,fog --query winter \
+$B eval $P --dataset "$SYNTH" --train summer,autumn,dusk,fog --query winter \
   --seq-len 3 --lambda 1 --gamma $G --descriptors hog --tolerance 1 --stride 1 \
   $TS --two-stage-single-frame --out $OUT/synth-query-winter-f3-two-stage > /dev/null
 # Coarse-to-fine prefix stage (docs/eval/README.md, "Coarse-to-fine").
 TSC="--two-stage 512:int8,512:int8:128@358,512:int8:128@1000,512:int8:256@358 --shortlist 50"
-$B eval --dataset "$NORDLAND" --train summer --query winter \
+$B eval $P --dataset "$NORDLAND" --train summer --query winter \
   --seq-len 1 --lambda 1 --gamma 1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
   $TSC --out $OUT/nordland-summer-to-winter-f1-hog128x64-coarse > /dev/null
-$B eval --dataset "$NORDLAND" --train summer --query winter \
+$B eval $P --dataset "$NORDLAND" --train summer --query winter \
   --seq-len 5 --lambda 1 --gamma 1.0 --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 \
   $TSC --two-stage-single-frame --out $OUT/nordland-summer-to-winter-f5-hog128x64-coarse > /dev/null
 # Recognition quality (issue 7): every run has the 'service' row (the defaults of placerec serve, by
@@ -86,5 +89,22 @@ for query in fog dusk; do
   for f in 1 3; do
     $B eval --dataset "$SYNTH" --train "$train" --query $query --seq-len $f --gamma 0.5,0.7,0.9 $Q \
       --out $OUT/quality-synth-$query-f$f > /dev/null
+  done
+done
+# What CLAHE does to the whole pipeline (docs/eval/README.md, "Pre-normalisation"): the six quality
+# protocols without the study, once as the defaults and once with pre-normalisation off for the run's
+# descriptors and the service row alike. Written to /tmp (not committed); the table is in the README.
+for variant in clahe none; do
+  V=""
+  [ "$variant" = none ] && V="--prenormalise none --service-set descriptor.prenormalise=none"
+  A="$Q --no-study $V"
+  $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 1 --gamma 1.0 $A --out /tmp/ab/nordland-f1-$variant > /dev/null
+  $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 5 --gamma 1.0 $A --out /tmp/ab/nordland-f5-$variant > /dev/null
+  for query in fog dusk; do
+    train=$(echo summer,autumn,winter,dusk,fog | tr ',' '\n' | grep -vx "$query" | paste -sd,)
+    for f in 1 3; do
+      $B eval --dataset "$SYNTH" --train "$train" --query $query --seq-len $f --gamma 0.5,0.7,0.9 $A \
+        --out /tmp/ab/synth-$query-f$f-$variant > /dev/null
+    done
   done
 done

@@ -44,6 +44,21 @@ pub enum WhiteningError {
     Eigen,
 }
 
+/// A frame of `d` finite values; `index` names it (or its group) in the error.
+fn check_frame(index: usize, frame: &[f32], d: usize) -> Result<(), WhiteningError> {
+    if frame.len() != d {
+        return Err(WhiteningError::FrameLength {
+            index,
+            expected: d,
+            got: frame.len(),
+        });
+    }
+    if frame.iter().any(|v| !v.is_finite()) {
+        return Err(WhiteningError::NotFinite(index));
+    }
+    Ok(())
+}
+
 /// How a [`Whitening`] is fitted.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
 #[serde(default)]
@@ -92,16 +107,7 @@ impl Whitening {
         }
         let d = frames[0].len();
         for (index, f) in frames.iter().enumerate() {
-            if f.len() != d {
-                return Err(WhiteningError::FrameLength {
-                    index,
-                    expected: d,
-                    got: f.len(),
-                });
-            }
-            if f.iter().any(|v| !v.is_finite()) {
-                return Err(WhiteningError::NotFinite(index));
-            }
+            check_frame(index, f, d)?;
         }
         let n_all = frames.len();
         let n = n_all.min(cfg.max_samples.max(2));
@@ -135,16 +141,7 @@ impl Whitening {
         let mut residuals: Vec<Vec<f64>> = Vec::new();
         for (index, group) in groups.iter().enumerate() {
             for f in group {
-                if f.len() != d {
-                    return Err(WhiteningError::FrameLength {
-                        index,
-                        expected: d,
-                        got: f.len(),
-                    });
-                }
-                if f.iter().any(|v| !v.is_finite()) {
-                    return Err(WhiteningError::NotFinite(index));
-                }
+                check_frame(index, f, d)?;
             }
             if group.len() < 2 {
                 continue;

@@ -1243,16 +1243,11 @@ mod tests {
     /// A map of `places` places seen in two conditions, one frame per scene, whose frames have a
     /// HOG and an LBP block: place p's HOG block is its own pattern, its LBP block that of place
     /// `(p + 1) % places`, so the two modalities disagree on which place a frame shows.
-    /// A trained-to-be engine, its place ids and one query per place.
-    type TwoModalityMap = (Arc<Engine>, Vec<u64>, Vec<Vec<f32>>);
-
-    fn two_modality_map() -> Result<TwoModalityMap, EngineError> {
+    /// HOG + LBP frames of one frame per scene; every template kept, every answer accepted.
+    fn two_modality_config() -> (EngineConfig, RuntimeSettings) {
         use crate::features::DescriptorKind;
-        let kinds = DescriptorConfig::with_kinds(&[DescriptorKind::Hog, DescriptorKind::Lbp]);
-        let (hog, lbp) = (kinds.hog.len(), kinds.lbp.len());
-        let store = Arc::new(Store::temporary()?);
         let config = EngineConfig {
-            descriptor: kinds,
+            descriptor: DescriptorConfig::with_kinds(&[DescriptorKind::Hog, DescriptorKind::Lbp]),
             frames_per_scene: 1,
             max_iter: 500,
             debounce: Duration::from_secs(60),
@@ -1269,7 +1264,16 @@ mod tests {
             acceptance: Acceptance::Threshold,
             target_precision: DEFAULT_TARGET_PRECISION,
         };
-        let engine = Engine::open(store, config, runtime)?;
+        (config, runtime)
+    }
+
+    /// A trained-to-be engine, its place ids and one query per place.
+    type TwoModalityMap = (Arc<Engine>, Vec<u64>, Vec<Vec<f32>>);
+
+    fn two_modality_map() -> Result<TwoModalityMap, EngineError> {
+        let (config, runtime) = two_modality_config();
+        let (hog, lbp) = (config.descriptor.hog.len(), config.descriptor.lbp.len());
+        let engine = Engine::open(Arc::new(Store::temporary()?), config, runtime)?;
         let places = 6u64;
         let frame = |p: u64, condition: u64| -> Vec<f32> {
             let mut f = descriptor(1000 * p + condition, hog);
@@ -1392,30 +1396,8 @@ mod tests {
         let store = Arc::clone(engine.store());
         engine.shutdown();
         drop(engine);
-        let reopened = Engine::open(
-            store,
-            EngineConfig {
-                descriptor: DescriptorConfig::with_kinds(&[
-                    crate::features::DescriptorKind::Hog,
-                    crate::features::DescriptorKind::Lbp,
-                ]),
-                frames_per_scene: 1,
-                max_iter: 500,
-                debounce: Duration::from_secs(60),
-                train_threads: 1,
-                hub: HubConfig::default(),
-                calibration: LeaveOneOutConfig::default(),
-                scenes: ScenePolicy::default(),
-            },
-            RuntimeSettings {
-                gamma: 1.0,
-                lambda: 1.0,
-                threshold: -1.0,
-                margin: 0.0,
-                acceptance: Acceptance::Threshold,
-                target_precision: DEFAULT_TARGET_PRECISION,
-            },
-        )?;
+        let (config, runtime) = two_modality_config();
+        let reopened = Engine::open(store, config, runtime)?;
         for (p, (place, _)) in answers(&reopened, &queries)?.into_iter().enumerate() {
             assert_eq!(
                 place,
