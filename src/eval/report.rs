@@ -1,4 +1,4 @@
-//! Writing a run's results: results.json (everything, PR points included), results.md (tables),
+//! Writing a run's results: results.json (everything, PR curves thinned), results.md (tables),
 //! pr.svg and gamma.svg.
 
 use std::fmt::Write as _;
