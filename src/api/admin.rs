@@ -240,9 +240,9 @@ pub async fn retrain(
     Ok((StatusCode::ACCEPTED, Json(Job::from(job))))
 }
 
-/// The runtime settings.
+/// The runtime settings and the modality fusion (what is set and the weights in use).
 #[utoipa::path(get, path = "/v1/admin/settings", tag = "admin", security(("bearer" = [])),
-    responses((status = 200, body = RuntimeSettings), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+    responses((status = 200, body = SettingsView), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_settings(
     _caller: AdminRole,
     state: axum::extract::State<AppState>,
@@ -254,7 +254,8 @@ pub async fn get_settings(
     })
 }
 
-/// Change gamma, lambda, threshold or margin at runtime.
+/// Change gamma, lambda, threshold, margin, acceptance, target precision or the modality fusion at
+/// runtime. A bad fusion is refused (422 naming `fusion.weights`) before anything changes.
 #[utoipa::path(put, path = "/v1/admin/settings", tag = "admin", request_body = SettingsUpdate,
     security(("bearer" = [])),
     responses((status = 200, body = SettingsChanged), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
