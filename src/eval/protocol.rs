@@ -312,12 +312,12 @@ fn describe_condition(
     needed: &[bool],
     with_thumbs: bool,
     opts: &EvalOptions,
+    service_cfg: &DescriptorConfig,
     bar: &ProgressBar,
 ) -> Result<ConditionData, EvalError> {
     let limits = DecodeLimits::default();
     let study_cfg = opts.study.then(|| study_descriptors(&opts.descriptors));
-    let service_cfg = service_settings(opts)?.descriptor;
-    let service_is_run = service_cfg == opts.descriptors;
+    let service_is_run = *service_cfg == opts.descriptors;
     // Per frame: run descriptor, SeqSLAM thumbnail, study descriptor, service descriptor.
     type Described = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
     let results: Vec<Described> = (0..frames)
@@ -334,7 +334,7 @@ fn describe_condition(
                     out.3 = if service_is_run {
                         out.0.clone()
                     } else {
-                        features::describe_frame(&frame, &service_cfg)
+                        features::describe_frame(&frame, service_cfg)
                     };
                 }
                 if with_thumbs {
@@ -480,6 +480,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
     // 1. Descriptors.
     let extraction_started = Instant::now();
     let bar = progress(frames * used.len(), "describe");
+    // The service row's settings, read once: its descriptors here, its pipeline in step 6.
+    let service = service_settings(opts)?;
     let mut data: Vec<ConditionData> = Vec::new();
     for folder in &used {
         let with_thumbs = !seqslam_refs.is_empty()
@@ -490,6 +492,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             &needed,
             with_thumbs,
             opts,
+            &service.descriptor,
             &bar,
         )?);
     }
@@ -814,7 +817,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         .map(|d| std::mem::take(&mut d.service))
         .collect();
     let (service_method, service_report) = service_row(&ServiceInput {
-        settings: service_settings(opts)?,
+        settings: service,
         overridden: !opts.service_overrides.is_empty(),
         frames: &service_frames,
         train: &opts.train,

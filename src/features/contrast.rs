@@ -265,21 +265,16 @@ mod tests {
             clip: 40.0,
             ..ClaheConfig::default()
         };
-        let (a, b) = (clahe(&clear, &cfg), clahe(&dusk, &cfg));
-        let before = clear
-            .data
-            .iter()
-            .zip(&dusk.data)
-            .map(|(x, y)| (x - y).abs())
-            .sum::<f32>()
-            / clear.data.len() as f32;
-        let after = a
-            .data
-            .iter()
-            .zip(&b.data)
-            .map(|(x, y)| (x - y).abs())
-            .sum::<f32>()
-            / a.data.len() as f32;
+        let mean_difference = |a: &Frame, b: &Frame| {
+            a.data
+                .iter()
+                .zip(&b.data)
+                .map(|(x, y)| (x - y).abs())
+                .sum::<f32>()
+                / a.data.len() as f32
+        };
+        let before = mean_difference(&clear, &dusk);
+        let after = mean_difference(&clahe(&clear, &cfg), &clahe(&dusk, &cfg));
         assert!(before > 0.15, "{before}");
         assert!(after < 0.03, "mean difference after CLAHE {after}");
     }

@@ -548,10 +548,7 @@ impl Engine {
     }
 
     fn transform_snapshot(&self) -> Option<Arc<FrameTransform>> {
-        match self.transform.read() {
-            Ok(g) => g.clone(),
-            Err(poisoned) => poisoned.into_inner().clone(),
-        }
+        read_lock(&self.transform).clone()
     }
 
     /// `templates` fused with the cache's transform (call with `cache_writer` held).
