@@ -139,7 +139,8 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
             .iter()
             .filter_map(|&k| features.get(k).cloned())
             .collect();
-        cache.set(p as u64, templates);
+        let conditions: Vec<&str> = kept.iter().map(|&k| input.train[k].as_str()).collect();
+        cache.set_with_conditions(p as u64, templates, &conditions);
     }
     let (index, calibration) = pool
         .install(|| build_calibrated(&cache, frame_len, f, &config.calibration))

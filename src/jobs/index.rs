@@ -51,6 +51,14 @@ impl CompactPolicy {
 /// One kept template: the scene id and its sequence feature.
 pub type Template = (u64, Vec<f32>);
 
+/// A place's kept templates, each with the condition of its scene (same order), as the cache
+/// takes them ([`TemplateCache::set_with_conditions`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PlaceTemplates {
+    pub templates: Vec<Template>,
+    pub conditions: Vec<String>,
+}
+
 /// The published index snapshot.
 pub struct IndexSlot {
     current: RwLock<Arc<TemplateIndex>>,
@@ -87,6 +95,8 @@ impl IndexSlot {
 /// [`FrameProjector`]), made by the projector of generation `generation`.
 struct CachedPlace {
     templates: Vec<Template>,
+    /// Interned condition of each template, where known (empty: none known).
+    conditions: Vec<Option<u32>>,
     projected: Vec<Vec<f32>>,
     generation: u64,
 }
@@ -114,6 +124,8 @@ pub struct TemplateCache {
     hub: RwLock<HubConfig>,
     /// Hub level per (place, template) from the last build that measured them.
     levels: Mutex<HashMap<(u64, u64), f32>>,
+    /// Condition name to interned id, for [`TemplateCache::set_with_conditions`].
+    condition_ids: Mutex<HashMap<String, u32>>,
 }
 
 impl TemplateCache {
@@ -143,6 +155,7 @@ impl TemplateCache {
             }),
             hub: RwLock::new(HubConfig::default()),
             levels: Mutex::new(HashMap::new()),
+            condition_ids: Mutex::new(HashMap::new()),
         }
     }
 
@@ -221,6 +234,18 @@ impl TemplateCache {
     /// Sets a place's templates (an empty list removes the place). Projects them first, outside
     /// the lock.
     pub fn set(&self, place: u64, templates: Vec<Template>) {
+        self.set_with_conditions::<&str>(place, templates, &[]);
+    }
+
+    /// [`TemplateCache::set`] with the condition of each template (same order; missing or empty
+    /// names are unknown), so that leave-one-out calibration can hold a whole condition out.
+    pub fn set_with_conditions<S: AsRef<str>>(
+        &self,
+        place: u64,
+        templates: Vec<Template>,
+        conditions: &[S],
+    ) {
+        let conditions = self.intern_conditions(conditions);
         if templates.is_empty() {
             self.remove(place);
             return;
@@ -231,10 +256,32 @@ impl TemplateCache {
             place,
             CachedPlace {
                 templates,
+                conditions,
                 projected,
                 generation,
             },
         );
+    }
+
+    fn intern_conditions<S: AsRef<str>>(&self, names: &[S]) -> Vec<Option<u32>> {
+        if names.is_empty() {
+            return Vec::new();
+        }
+        let mut ids = match self.condition_ids.lock() {
+            Ok(guard) => guard,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+        names
+            .iter()
+            .map(|name| {
+                let name = name.as_ref();
+                if name.is_empty() {
+                    return None;
+                }
+                let next = u32::try_from(ids.len()).ok()?;
+                Some(*ids.entry(name.to_owned()).or_insert(next))
+            })
+            .collect()
     }
 
     /// Removes a place.
@@ -348,7 +395,12 @@ impl TemplateCache {
                 }
             }
         }
-        Ok((builder.build(), projected))
+        let index = builder.build().with_conditions(|place, template| {
+            let cached = places.get(&place)?;
+            let i = cached.templates.iter().position(|(t, _)| *t == template)?;
+            cached.conditions.get(i).copied().flatten()
+        });
+        Ok((index, projected))
     }
 }
 
@@ -475,6 +527,50 @@ mod tests {
         assert!((measured.hub_level(new_row) - fresh[new_row]).abs() < 1e-6);
         cache.set_hub_config(HubConfig::off());
         assert_eq!(cache.build()?.hub_k(), 0);
+        Ok(())
+    }
+
+    #[test]
+    fn builds_carry_each_template_s_condition() -> Result<(), IndexError> {
+        let (frames, frame_len) = (1, 8);
+        let cache = TemplateCache::per_frame(frames * frame_len, frame_len);
+        cache.set_hub_config(HubConfig::off());
+        // Places set out of order, conditions named per place in template order.
+        cache.set_with_conditions(
+            7,
+            vec![
+                (1, template(1, frames, frame_len, 1.0)),
+                (2, template(2, frames, frame_len, 1.0)),
+            ],
+            &["night", "day"],
+        );
+        cache.set_with_conditions(
+            3,
+            vec![
+                (5, template(3, frames, frame_len, 1.0)),
+                (6, template(4, frames, frame_len, 1.0)),
+            ],
+            &["day", ""],
+        );
+        cache.set(9, vec![(1, template(5, frames, frame_len, 1.0))]);
+        let index = cache.build()?;
+        // Rows: place 3 (templates 5, 6), place 7 (1, 2), place 9 (1).
+        let day = index.condition_of_row(0);
+        assert!(day.is_some());
+        assert_eq!(index.condition_of_row(1), None, "an empty name is unknown");
+        assert_ne!(index.condition_of_row(2), day);
+        assert!(index.condition_of_row(2).is_some());
+        assert_eq!(
+            index.condition_of_row(3),
+            day,
+            "one id per name across places"
+        );
+        assert_eq!(index.condition_of_row(4), None, "set() knows no conditions");
+        let held_out = index.held_out_with(0);
+        assert_eq!(
+            (0..5).map(&held_out).collect::<Vec<_>>(),
+            vec![true, false, false, true, false]
+        );
         Ok(())
     }
 

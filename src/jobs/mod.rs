@@ -50,7 +50,7 @@ use crate::store::{now_ms, JobKind, JobRecord, JobState, Store, StoreError};
 use fusion::{FusionInUse, FusionMode, FusionSettings, LearnedWeights};
 
 pub use index::{
-    build_calibrated, CompactPolicy, IndexSlot, Template, TemplateCache,
+    build_calibrated, CompactPolicy, IndexSlot, PlaceTemplates, Template, TemplateCache,
     DEFAULT_COMPACT_MIN_TEMPLATES,
 };
 pub use plan::{ScenePolicy, DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE};
@@ -473,7 +473,7 @@ impl Engine {
             let _writer = lock(&self.cache_writer);
             for model in self.store.models()? {
                 let templates = train::model_templates(&self.store, &model, &params)?;
-                self.cache.set(model.place, self.fused(templates));
+                self.cache_fused(model.place, templates);
             }
         }
         // A map trained before calibration existed (or whose calibration was lost) calibrates
@@ -563,9 +563,19 @@ impl Engine {
     }
 
     /// Puts a place's templates into the cache, fused.
-    fn set_templates(&self, place: u64, templates: Vec<Template>) {
+    fn set_templates(&self, place: u64, templates: PlaceTemplates) {
         let _writer = lock(&self.cache_writer);
-        self.cache.set(place, self.fused(templates));
+        self.cache_fused(place, templates);
+    }
+
+    /// Puts a place's templates into the cache, fused, with their conditions (call with
+    /// `cache_writer` held).
+    fn cache_fused(&self, place: u64, templates: PlaceTemplates) {
+        self.cache.set_with_conditions(
+            place,
+            self.fused(templates.templates),
+            &templates.conditions,
+        );
     }
 
     /// The fusion settings and the weights in use.
@@ -649,7 +659,7 @@ impl Engine {
         let params = self.train_params(None);
         for model in self.store.models()? {
             let templates = train::model_templates(&self.store, &model, &params)?;
-            self.cache.set(model.place, self.fused(templates));
+            self.cache_fused(model.place, templates);
         }
         Ok(true)
     }
@@ -1501,11 +1511,9 @@ mod tests {
                     (x.frames, x.samples, x.correct, &x.fallback)
                         == (y.frames, y.samples, y.correct, &y.fallback)
                         && (0..=20).all(|i| {
-                            let score = i as f32 / 20.0;
+                            let share = i as f32 / 20.0;
                             let conf = |c: &FrameCalibration| {
-                                c.calibration
-                                    .as_ref()
-                                    .map_or(0.0, |c| c.confidence(score, 0.05))
+                                c.calibration.as_ref().map_or(0.0, |c| c.confidence(share))
                             };
                             (conf(x) - conf(y)).abs() < 1e-5
                         })

@@ -5,7 +5,7 @@ use crate::features::sequence_feature;
 use crate::solve::{solve_lors_until, LorsError, LorsParams, LorsSolution};
 use crate::store::{MergedScene, ModelRecord, SceneRecord, Store, StoreError};
 
-use super::index::Template;
+use super::index::PlaceTemplates;
 use super::plan::{plan_scenes, priority_order, Merged, SceneKey, ScenePolicy};
 
 /// Asked between solver steps and scene reads; `true` abandons the place (cancel, shutdown).
@@ -50,7 +50,7 @@ pub struct TrainParams {
 /// Outcome of training one place.
 pub enum Trained {
     /// Model stored; these are the kept templates.
-    Model(Box<ModelRecord>, Vec<Template>),
+    Model(Box<ModelRecord>, PlaceTemplates),
     /// The place has no usable scene (or was deleted): it has no templates.
     Nothing,
 }
@@ -238,11 +238,20 @@ pub fn train_place(
     // `solved` is ascending, so a kept scene's row is found by binary search.
     let row_of = |i: usize| learned.solved.binary_search(&i).ok();
     let kept_rows: Vec<usize> = learned.kept.iter().filter_map(|&i| row_of(i)).collect();
-    let templates: Vec<Template> = kept_rows
+    let kept_features: Vec<&(usize, Vec<f32>)> = kept_rows
         .iter()
         .filter_map(|&k| plan.solved.get(k))
-        .map(|(i, feature)| (id(*i), feature.clone()))
         .collect();
+    let templates = PlaceTemplates {
+        templates: kept_features
+            .iter()
+            .map(|(i, feature)| (id(*i), feature.clone()))
+            .collect(),
+        conditions: kept_features
+            .iter()
+            .map(|(i, _)| scenes[*i].condition.clone())
+            .collect(),
+    };
     let model = ModelRecord {
         place,
         scene_ids: learned.solved.iter().map(|&i| id(i)).collect(),
@@ -290,17 +299,23 @@ fn record_nothing(store: &Store, job: Option<u64>, place: u64) -> Result<(), Sto
     }
 }
 
-/// The kept templates of a stored model, recomputed from the stored descriptors.
+/// The kept templates of a stored model, recomputed from the stored descriptors, with their
+/// scenes' conditions.
 pub fn model_templates(
     store: &Store,
     model: &ModelRecord,
     params: &TrainParams,
-) -> Result<Vec<Template>, TrainError> {
+) -> Result<PlaceTemplates, TrainError> {
     let mut scenes = Vec::new();
     for scene_id in model.kept_scene_ids() {
         if let Some(scene) = store.get_scene(model.place, scene_id)? {
             scenes.push(scene);
         }
     }
-    scene_features(store, &scenes, params)
+    scenes.retain(|s| usable(s, params));
+    let templates = scene_features(store, &scenes, params)?;
+    Ok(PlaceTemplates {
+        templates,
+        conditions: scenes.into_iter().map(|s| s.condition).collect(),
+    })
 }

@@ -6,7 +6,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::calibration::{fit_calibration, Calibration, CalibrationError, CalibrationParams};
+use super::calibration::{
+    fit_calibration, lead_share, Calibration, CalibrationError, CalibrationParams, LEAD_SHARE_RANKS,
+};
 use super::index::{IndexError, TemplateIndex};
 use super::leave_one_out::{leave_one_out_samples, LeaveOneOutConfig};
 use super::policy::{Decision, MatchPolicy, PlaceScore, UnknownReason};
@@ -222,21 +224,27 @@ pub fn answer_burst(
     };
     let descriptors = fused.as_deref().unwrap_or(descriptors);
     let refs: Vec<&[f32]> = descriptors.iter().map(Vec::as_slice).collect();
-    let (recognition, scan) = if uses_two_stage(index, descriptors, frame_len, frames_per_template)
-    {
-        (
-            index.recognize_frames_two_stage(&refs, frame_len, top_k, &policy.threshold)?,
-            Scan::TwoStage,
-        )
-    } else {
-        (
-            index.recognize_frames(&refs, frame_len, top_k, &policy.threshold)?,
-            Scan::Exact,
-        )
-    };
+    // The confidence reads the lead share of the first LEAD_SHARE_RANKS places, whatever the
+    // caller's top_k.
+    let ranks = top_k.max(LEAD_SHARE_RANKS);
+    let (mut recognition, scan) =
+        if uses_two_stage(index, descriptors, frame_len, frames_per_template) {
+            (
+                index.recognize_frames_two_stage(&refs, frame_len, ranks, &policy.threshold)?,
+                Scan::TwoStage,
+            )
+        } else {
+            (
+                index.recognize_frames(&refs, frame_len, ranks, &policy.threshold)?,
+                Scan::Exact,
+            )
+        };
+    let ranked_scores: Vec<f32> = recognition.ranked.iter().map(|r| r.score).collect();
+    recognition.ranked.truncate(top_k);
     let best = recognition.best;
-    let lead = match (&best, recognition.ranked.get(1)) {
-        (Some(b), Some(r)) => Some(b.score - r.score),
+    // From the ranks before truncation, so that a caller's top_k of 1 does not hide the runner-up.
+    let lead = match (&best, ranked_scores.get(1)) {
+        (Some(b), Some(r)) => Some(b.score - r),
         _ => None,
     };
     let margin = match (&best, lead) {
@@ -249,8 +257,8 @@ pub fn answer_burst(
         _ => None,
     };
     let (decision, confidence) = match (calibrated, &best) {
-        (Some(cal), Some(b)) => {
-            let confidence = cal.confidence(b.score, margin);
+        (Some(cal), Some(_)) => {
+            let confidence = cal.confidence(lead_share(&ranked_scores));
             let accepted = cal
                 .threshold_for_precision(policy.target_precision)
                 .is_ok_and(|rule| rule.accepts(confidence));

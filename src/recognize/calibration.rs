@@ -1,21 +1,22 @@
 //! Calibrated confidence: the probability that an answer is right, learned from the map itself.
 //!
-//! At retrain, each scene of a multi-condition place is queried against the map without that
-//! scene's condition (leave-one-condition-out), giving [`CalibrationSample`]s of
-//! `(score, margin, correct)`. [`fit_calibration`] turns them into a [`Calibration`]:
+//! At retrain, each template of a place with at least two conditions is queried against the map
+//! with its whole condition held out (leave-one-condition-out: no place keeps a template of that
+//! condition, as a query of an unseen condition meets the map). Each query gives a
+//! [`CalibrationSample`]: its [`lead_share`] and whether the best place was right.
+//! [`fit_calibration`] turns them into a [`Calibration`]: isotonic regression
+//! (pool-adjacent-violators) of `correct` against the lead share; each pooled block of `n`
+//! samples with `k` correct is smoothed to `(k + 1) / (n + 2)` (and blocks are pooled again where
+//! smoothing breaks the order), so no confidence is exactly 0 or 1. Confidence is piecewise
+//! linear between block centres (mean lead share of the block) and flat beyond the ends, hence
+//! non-decreasing in the lead share, and so in the best score and in the margin.
 //!
-//! 1. **Direction.** A logistic regression of `correct` on `(score, margin)` with an intercept,
-//!    fitted by Newton's method on standardised inputs with a small L2 penalty
-//!    ([`L2_PENALTY`]) on the two slopes. Both slopes are constrained to be `>= 0`, so confidence
-//!    can never fall when the score or the margin rises: the fit is the best of the
-//!    unconstrained fit and the fits with one or both slopes fixed at 0 that respect the
-//!    constraint (for a convex problem this is the exact constrained optimum). The ordering key
-//!    is `z = score_slope * score + margin_slope * margin` (the intercept does not change order).
-//! 2. **Probabilities.** Isotonic regression (pool-adjacent-violators) of `correct` against `z`;
-//!    each pooled block of `n` samples with `k` correct is smoothed to `(k + 1) / (n + 2)` (and
-//!    blocks are pooled again where smoothing breaks the order), so no confidence is exactly 0
-//!    or 1. Confidence is piecewise linear between block centres (mean `z` of the block) and flat
-//!    beyond the ends, hence non-decreasing in `z`, in `score` and in `margin`.
+//! Why the lead share and not the raw score and margin: a new condition (night, fog, another
+//! season) moves the query's score with *every* place at once, so raw scores and margins of an
+//! unseen condition sit where the map's own conditions put other probabilities (measured in
+//! docs/eval: calibrated on score and margin, the confidence was 0.2-0.8 off on the query
+//! condition). The lead share is unchanged by a common shift and a positive scaling of the
+//! scores of the top places, so it travels across conditions much better.
 //!
 //! The module also holds the calibration metrics: [`reliability_bins`] and
 //! [`expected_calibration_error`]. It knows nothing of HTTP or storage.
@@ -23,31 +24,64 @@
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-/// L2 penalty on the two *standardised* slopes of the logistic fit (the intercept is not
-/// penalised), as in `-loglik + L2_PENALTY / 2 * |slopes|^2`.
+/// The lead share compares the best place's lead over the runner-up with its lead over the
+/// `LEAD_SHARE_RANKS`-th best place (or the last place scored, when fewer were).
 ///
-/// 1.0 is a unit-Gaussian prior on "log-odds change per standard deviation of the input": it is
-/// negligible against the likelihood of the >= 50 samples a fit requires, and only matters when
-/// the classes are (nearly) separable, where it keeps the slopes finite.
-pub const L2_PENALTY: f64 = 1.0;
+/// 10 is the service's default shortlist: the two-stage search scores exactly that many places,
+/// so queries and leave-one-out samples, exact or two-stage, see the same ranks.
+pub const LEAD_SHARE_RANKS: usize = 10;
+
+/// Accepted samples a held-out condition needs before its precision binds the acceptance rule
+/// ([`Calibration::threshold_for_precision`]). Below 5 one wrong answer swings a condition's
+/// precision by 20 points or more, which is noise, not evidence; measured on the synthetic set
+/// (docs/eval), 5 keeps the precision on the unseen query condition within 0.9 of the target
+/// where 10 and 20 do not.
+pub const MIN_JUDGED_PER_CONDITION: usize = 5;
 
 /// `min_confidence` of an [`AcceptanceRule`] that accepts nothing: above every confidence (which
 /// lie in (0, 1)) yet finite, so the rule survives a JSON round trip.
 pub const ACCEPT_NOTHING: f32 = f32::MAX;
 
-/// Newton iterations before giving up on further improvement (each is a 3x3 solve).
-const MAX_NEWTON_ITERATIONS: usize = 100;
-
-/// One leave-one-condition-out query: its best score, its margin over the runner-up place, and
-/// whether the best place was the right one.
+/// One leave-one-condition-out query: its lead share and whether the best place was the right
+/// one.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
 pub struct CalibrationSample {
-    /// Cosine of the best place, in [-1, 1].
-    pub score: f32,
-    /// Best score minus the runner-up place's score (`score` itself without a runner-up).
-    pub margin: f32,
+    /// [`lead_share`] of the query's ranked scores, in [0, 1].
+    pub lead_share: f32,
     /// Whether the best place was the query's own place.
     pub correct: bool,
+    /// The condition that was held out, where the map knows it.
+    pub condition: Option<u32>,
+}
+
+/// The best place's lead over the runner-up as a share of its lead over the
+/// [`LEAD_SHARE_RANKS`]-th place: `(s1 - s2) / (s1 - sK)` for `scores` sorted descending, where
+/// `sK` is the score at rank `min(LEAD_SHARE_RANKS, n)` of the `n` finite scores (non-finite
+/// scores, such as held-out places, are skipped).
+///
+/// In [0, 1]. 1 with a single place (nothing competes), 0 with none or when the places tie. The
+/// same for `a * scores + b` with `a > 0`, and non-decreasing in the best score.
+pub fn lead_share(scores: &[f32]) -> f32 {
+    let finite: Vec<f32> = scores
+        .iter()
+        .copied()
+        .filter(|s| s.is_finite())
+        .take(LEAD_SHARE_RANKS)
+        .collect();
+    match finite.as_slice() {
+        [] => 0.0,
+        [_] => 1.0,
+        [first, second, ..] => {
+            let last = finite[finite.len() - 1];
+            let spread = f64::from(*first) - f64::from(last);
+            let lead = f64::from(*first) - f64::from(*second);
+            if spread > 0.0 {
+                (lead / spread).clamp(0.0, 1.0) as f32
+            } else {
+                0.0
+            }
+        }
+    }
 }
 
 /// How much evidence a fit needs.
@@ -86,13 +120,14 @@ pub enum CalibrationError {
         min_samples: usize,
         min_each: usize,
     },
-    #[error("calibration sample {index} has a non-finite score or margin")]
+    #[error("calibration sample {index} has a non-finite lead share")]
     NonFinite { index: usize },
     #[error("target precision {0} is outside (0, 1]")]
     InvalidTarget(f64),
 }
 
-/// One knot of the isotonic curve: the mean `z` of a pooled block and its smoothed confidence.
+/// One knot of the isotonic curve: the mean lead share `z` of a pooled block and its smoothed
+/// confidence.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
 pub struct IsotonicKnot {
     pub z: f64,
@@ -108,21 +143,30 @@ pub struct OperatingPoint {
     pub correct: usize,
 }
 
-/// A fitted calibration: `(score, margin)` to the probability that the answer is right.
+/// What a calibration is a function of. A stored calibration names it, so one fitted on another
+/// input (or before this field existed) does not read, and the map refits.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum CalibrationInput {
+    /// [`lead_share`] of the ranked scores.
+    LeadShare,
+}
+
+/// A fitted calibration: the lead share of an answer to the probability that it is right.
 ///
 /// Holds one [`OperatingPoint`] per distinct confidence of the fitted samples (at most one per
 /// sample), so that [`Calibration::threshold_for_precision`] can be answered for any target
 /// without the samples.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Calibration {
-    score_slope: f64,
-    margin_slope: f64,
-    /// Logistic intercept in original units; informative only (ordering ignores it).
-    intercept: f64,
+    input: CalibrationInput,
     /// Strictly increasing in `z`, non-decreasing in confidence, all confidences in (0, 1).
     knots: Vec<IsotonicKnot>,
     /// By `min_confidence` descending; `accepted` and `correct` cumulative.
     curve: Vec<OperatingPoint>,
+    /// The same curve for the samples of each held-out condition (those of unknown condition
+    /// form one group), for [`Calibration::threshold_for_precision`].
+    by_condition: Vec<Vec<OperatingPoint>>,
     samples: usize,
     correct: usize,
 }
@@ -132,10 +176,6 @@ pub struct Calibration {
 pub struct CalibrationSummary {
     pub samples: usize,
     pub correct: usize,
-    /// Slope of the ordering key per unit of score (>= 0).
-    pub score_slope: f64,
-    /// Slope of the ordering key per unit of margin (>= 0).
-    pub margin_slope: f64,
     /// Knots of the isotonic curve.
     pub knots: usize,
 }
@@ -215,237 +255,12 @@ fn pool_adjacent_violators(items: &[(f64, f64)]) -> Vec<PavBlock> {
     blocks
 }
 
-/// Samples standardised: `(x - mean) / sd` per input, `None` for a constant input.
-struct Design {
-    x: Vec<[f64; 2]>,
-    y: Vec<f64>,
-    mean: [f64; 2],
-    /// `None` when the input is constant (its slope cannot be learned and is fixed at 0).
-    sd: [Option<f64>; 2],
-}
-
-impl Design {
-    fn new(samples: &[CalibrationSample]) -> Self {
-        let n = samples.len() as f64;
-        let raw: Vec<[f64; 2]> = samples
-            .iter()
-            .map(|s| [f64::from(s.score), f64::from(s.margin)])
-            .collect();
-        let mut mean = [0.0; 2];
-        let mut sd = [None; 2];
-        for j in 0..2 {
-            let m = raw.iter().map(|r| r[j]).sum::<f64>() / n;
-            let var = raw.iter().map(|r| (r[j] - m).powi(2)).sum::<f64>() / n;
-            mean[j] = m;
-            let s = var.sqrt();
-            // A spread this small relative to the values is rounding noise, not signal.
-            if s > 1e-9 * (1.0 + m.abs()) {
-                sd[j] = Some(s);
-            }
-        }
-        let x = raw
-            .iter()
-            .map(|r| {
-                let mut out = [0.0; 2];
-                for j in 0..2 {
-                    if let Some(s) = sd[j] {
-                        out[j] = (r[j] - mean[j]) / s;
-                    }
-                }
-                out
-            })
-            .collect();
-        let y = samples
-            .iter()
-            .map(|s| if s.correct { 1.0 } else { 0.0 })
-            .collect();
-        Design { x, y, mean, sd }
-    }
-}
-
-/// `ln(1 + e^t)` without overflow.
-fn softplus(t: f64) -> f64 {
-    t.max(0.0) + (-t.abs()).exp().ln_1p()
-}
-
-fn sigmoid(t: f64) -> f64 {
-    if t >= 0.0 {
-        1.0 / (1.0 + (-t).exp())
-    } else {
-        let e = t.exp();
-        e / (1.0 + e)
-    }
-}
-
-/// A penalised logistic fit on standardised inputs with some slopes fixed at 0.
-#[derive(Clone, Copy, Debug)]
-struct LogisticFit {
-    /// `[intercept, score slope, margin slope]` on standardised inputs.
-    beta: [f64; 3],
-    /// Penalised negative log-likelihood.
-    objective: f64,
-}
-
-fn objective(design: &Design, beta: &[f64; 3]) -> f64 {
-    let nll: f64 = design
-        .x
-        .iter()
-        .zip(&design.y)
-        .map(|(x, &y)| {
-            let eta = beta[0] + beta[1] * x[0] + beta[2] * x[1];
-            softplus(eta) - y * eta
-        })
-        .sum();
-    nll + 0.5 * L2_PENALTY * (beta[1] * beta[1] + beta[2] * beta[2])
-}
-
-/// Solves the symmetric positive definite system `a x = b` of size `n <= 3` by Cholesky;
-/// `None` if `a` is not numerically positive definite.
-// Index loops read best for a 3x3 factorisation.
-#[allow(clippy::needless_range_loop)]
-fn solve_spd(a: &[[f64; 3]; 3], b: &[f64; 3], n: usize) -> Option<[f64; 3]> {
-    let mut l = [[0.0f64; 3]; 3];
-    for i in 0..n {
-        for j in 0..=i {
-            let mut s = a[i][j];
-            for k in 0..j {
-                s -= l[i][k] * l[j][k];
-            }
-            if i == j {
-                if s.is_nan() || s <= 0.0 {
-                    return None;
-                }
-                l[i][i] = s.sqrt();
-            } else {
-                l[i][j] = s / l[j][j];
-            }
-        }
-    }
-    let mut y = [0.0f64; 3];
-    for i in 0..n {
-        let mut s = b[i];
-        for k in 0..i {
-            s -= l[i][k] * y[k];
-        }
-        y[i] = s / l[i][i];
-    }
-    let mut x = [0.0f64; 3];
-    for i in (0..n).rev() {
-        let mut s = y[i];
-        for k in i + 1..n {
-            s -= l[k][i] * x[k];
-        }
-        x[i] = s / l[i][i];
-    }
-    Some(x)
-}
-
-/// Newton's method with step halving on the penalised objective; `free[j]` says whether slope
-/// `j` is fitted (otherwise it stays 0). The intercept is always fitted.
-fn fit_logistic(design: &Design, free: [bool; 2]) -> LogisticFit {
-    // Parameter slots in use: 0 (intercept), then the free slopes.
-    let mut slots = vec![0usize];
-    for (j, &is_free) in free.iter().enumerate() {
-        if is_free {
-            slots.push(j + 1);
-        }
-    }
-    let n = slots.len();
-    let mean_y = design.y.iter().sum::<f64>() / design.y.len() as f64;
-    let mut beta = [0.0f64; 3];
-    // Start at the intercept-only maximum likelihood; the fit requires both classes, so this
-    // is finite.
-    beta[0] = (mean_y / (1.0 - mean_y)).ln();
-    if !beta[0].is_finite() {
-        beta[0] = 0.0;
-    }
-    let mut current = objective(design, &beta);
-    for _ in 0..MAX_NEWTON_ITERATIONS {
-        let mut grad = [0.0f64; 3];
-        let mut hess = [[0.0f64; 3]; 3];
-        for (x, &y) in design.x.iter().zip(&design.y) {
-            let features = [1.0, x[0], x[1]];
-            let p = sigmoid(beta[0] + beta[1] * x[0] + beta[2] * x[1]);
-            let w = p * (1.0 - p);
-            for (a, &sa) in slots.iter().enumerate() {
-                grad[a] += (p - y) * features[sa];
-                for (b, &sb) in slots.iter().enumerate() {
-                    hess[a][b] += w * features[sa] * features[sb];
-                }
-            }
-        }
-        for (a, &sa) in slots.iter().enumerate() {
-            if sa > 0 {
-                grad[a] += L2_PENALTY * beta[sa];
-                hess[a][a] += L2_PENALTY;
-            }
-            // A vanishing curvature (all p near 0 or 1) must not stall the solve.
-            hess[a][a] += 1e-12;
-        }
-        let Some(step) = solve_spd(&hess, &grad, n) else {
-            break;
-        };
-        let mut scale = 1.0;
-        let mut improved = false;
-        for _ in 0..40 {
-            let mut trial = beta;
-            for (a, &sa) in slots.iter().enumerate() {
-                trial[sa] -= scale * step[a];
-            }
-            let value = objective(design, &trial);
-            if value <= current {
-                let gain = current - value;
-                beta = trial;
-                current = value;
-                improved = gain > 1e-12 * (1.0 + current.abs());
-                break;
-            }
-            scale *= 0.5;
-        }
-        let step_size = step[..n].iter().fold(0.0f64, |m, s| m.max(s.abs())) * scale;
-        if !improved || step_size < 1e-10 {
-            break;
-        }
-    }
-    LogisticFit {
-        beta,
-        objective: current,
-    }
-}
-
-/// The constrained fit: the best, by penalised objective, of the fits on every subset of free
-/// slopes whose free slopes all come out `>= 0`. The constrained optimum lies in the relative
-/// interior of one face of the feasible quadrant and minimises the objective over that face's
-/// span, so it is one of these candidates, and every candidate is feasible.
-fn fit_direction(design: &Design) -> LogisticFit {
-    let learnable = [design.sd[0].is_some(), design.sd[1].is_some()];
-    let mut best: Option<LogisticFit> = None;
-    for free in [[true, true], [true, false], [false, true], [false, false]] {
-        if (free[0] && !learnable[0]) || (free[1] && !learnable[1]) {
-            continue;
-        }
-        let fit = fit_logistic(design, free);
-        let feasible = fit.beta[1] >= 0.0 && fit.beta[2] >= 0.0;
-        if feasible && best.is_none_or(|b| fit.objective < b.objective) {
-            best = Some(fit);
-        }
-    }
-    // The all-fixed candidate always runs and is always feasible.
-    best.unwrap_or(LogisticFit {
-        beta: [0.0; 3],
-        objective: f64::INFINITY,
-    })
-}
-
 /// Fits a calibration to leave-one-condition-out samples (see the module docs for the method).
 pub fn fit_calibration(
     samples: &[CalibrationSample],
     params: &CalibrationParams,
 ) -> Result<Calibration, CalibrationError> {
-    if let Some(index) = samples
-        .iter()
-        .position(|s| !s.score.is_finite() || !s.margin.is_finite())
-    {
+    if let Some(index) = samples.iter().position(|s| !s.lead_share.is_finite()) {
         return Err(CalibrationError::NonFinite { index });
     }
     let correct = samples.iter().filter(|s| s.correct).count();
@@ -453,7 +268,7 @@ pub fn fit_calibration(
     if samples.len() < params.min_samples
         || correct < params.min_each
         || wrong < params.min_each
-        // Whatever the parameters, a direction needs both classes.
+        // Whatever the parameters, a curve that can tell right from wrong needs both classes.
         || correct == 0
         || wrong == 0
     {
@@ -465,55 +280,30 @@ pub fn fit_calibration(
             min_each: params.min_each,
         });
     }
-
-    let design = Design::new(samples);
-    let fit = fit_direction(&design);
-    let unscale = |j: usize| design.sd[j].map_or(0.0, |s| fit.beta[j + 1] / s);
-    let score_slope = unscale(0);
-    let margin_slope = unscale(1);
-    let intercept = fit.beta[0] - score_slope * design.mean[0] - margin_slope * design.mean[1];
-
-    let knots = isotonic_knots(samples, score_slope, margin_slope);
     let mut calibration = Calibration {
-        score_slope,
-        margin_slope,
-        intercept,
-        knots,
+        input: CalibrationInput::LeadShare,
+        knots: isotonic_knots(samples),
         curve: Vec::new(),
+        by_condition: Vec::new(),
         samples: samples.len(),
         correct,
     };
-    calibration.curve = operating_curve(&calibration, samples);
+    calibration.curve = operating_curve(&calibration, samples.iter());
+    let mut conditions: Vec<Option<u32>> = samples.iter().map(|s| s.condition).collect();
+    conditions.sort_unstable();
+    conditions.dedup();
+    calibration.by_condition = conditions
+        .iter()
+        .map(|&c| operating_curve(&calibration, samples.iter().filter(|s| s.condition == c)))
+        .collect();
     Ok(calibration)
 }
 
-/// `z = score_slope * score + margin_slope * margin`, where a zero slope ignores its input (so
-/// an infinite input of an unused term does not turn `z` into NaN).
-fn ordering_key(score_slope: f64, margin_slope: f64, score: f32, margin: f32) -> f64 {
-    let term = |slope: f64, x: f32| {
-        if slope == 0.0 {
-            0.0
-        } else {
-            slope * f64::from(x)
-        }
-    };
-    term(score_slope, score) + term(margin_slope, margin)
-}
-
 /// Isotonic regression of `correct` on `z`, smoothed and re-pooled, as knots at block centres.
-fn isotonic_knots(
-    samples: &[CalibrationSample],
-    score_slope: f64,
-    margin_slope: f64,
-) -> Vec<IsotonicKnot> {
+fn isotonic_knots(samples: &[CalibrationSample]) -> Vec<IsotonicKnot> {
     let mut keyed: Vec<(f64, bool)> = samples
         .iter()
-        .map(|s| {
-            (
-                ordering_key(score_slope, margin_slope, s.score, s.margin),
-                s.correct,
-            )
-        })
+        .map(|s| (f64::from(s.lead_share), s.correct))
         .collect();
     keyed.sort_by(|a, b| a.0.total_cmp(&b.0));
     // Equal keys must share one confidence, so they enter PAV as one weighted item.
@@ -560,13 +350,12 @@ fn isotonic_knots(
 
 /// Cumulative accepted/correct counts per distinct confidence of the fitted samples, by
 /// confidence descending.
-fn operating_curve(
+fn operating_curve<'a>(
     calibration: &Calibration,
-    samples: &[CalibrationSample],
+    samples: impl Iterator<Item = &'a CalibrationSample>,
 ) -> Vec<OperatingPoint> {
     let mut scored: Vec<(f32, bool)> = samples
-        .iter()
-        .map(|s| (calibration.confidence(s.score, s.margin), s.correct))
+        .map(|s| (calibration.confidence(s.lead_share), s.correct))
         .collect();
     scored.sort_by(|a, b| b.0.total_cmp(&a.0));
     let mut curve: Vec<OperatingPoint> = Vec::new();
@@ -590,13 +379,12 @@ fn operating_curve(
 }
 
 impl Calibration {
-    /// The probability that an answer with this best score and margin is right, in (0, 1).
+    /// The probability that an answer of this [`lead_share`] is right, in (0, 1).
     ///
-    /// Non-decreasing in `score` and in `margin`. A NaN input gives the lowest confidence of the
-    /// curve (the conservative end).
-    pub fn confidence(&self, score: f32, margin: f32) -> f32 {
-        let z = ordering_key(self.score_slope, self.margin_slope, score, margin);
-        let value = self.interpolate(z);
+    /// Non-decreasing in `lead_share`. A NaN input gives the lowest confidence of the curve (the
+    /// conservative end).
+    pub fn confidence(&self, lead_share: f32) -> f32 {
+        let value = self.interpolate(f64::from(lead_share));
         // f32 rounding must not reach 0 or 1; clamping is monotone so order is kept.
         (value as f32).clamp(f32::MIN_POSITIVE, 1.0 - f32::EPSILON)
     }
@@ -620,7 +408,14 @@ impl Calibration {
     }
 
     /// The rule accepting the largest set `{confidence >= t}` of fitted samples whose empirical
-    /// precision is at least `target` (samples of equal confidence are accepted together).
+    /// precision is at least `target`, and also in every held-out condition that has at least
+    /// [`MIN_JUDGED_PER_CONDITION`] samples in the set (samples of equal confidence are accepted
+    /// together).
+    ///
+    /// The per-condition check is what keeps the precision on a condition the map has never
+    /// seen: pooled, the map's easy conditions buy acceptance that a hard one does not earn, and
+    /// a query condition as hard as the hardest held-out one would miss the target. A map whose
+    /// conditions are unknown has one group, and the rule is the pooled one.
     ///
     /// When no such set exists the rule accepts nothing: `min_confidence` is
     /// [`ACCEPT_NOTHING`], [`AcceptanceRule::accepts_nothing`] is true, and precision, recall
@@ -629,11 +424,23 @@ impl Calibration {
         if !(target > 0.0 && target <= 1.0) {
             return Err(CalibrationError::InvalidTarget(target));
         }
+        let reaches = |p: &OperatingPoint| p.correct as f64 / p.accepted as f64 >= target;
+        // Cumulative counts of a curve at confidence >= t: its last point at or above t.
+        let at = |curve: &[OperatingPoint], t: f32| {
+            let above = curve.partition_point(|p| p.min_confidence >= t);
+            above.checked_sub(1).map(|i| curve[i])
+        };
+        let every_condition_reaches = |t: f32| {
+            self.by_condition.iter().all(|curve| match at(curve, t) {
+                Some(p) if p.accepted >= MIN_JUDGED_PER_CONDITION => reaches(&p),
+                _ => true,
+            })
+        };
         let best = self
             .curve
             .iter()
             .rev()
-            .find(|p| p.correct as f64 / p.accepted as f64 >= target);
+            .find(|p| reaches(p) && every_condition_reaches(p.min_confidence));
         let share = |part: usize, whole: usize| {
             if whole == 0 {
                 0.0
@@ -657,19 +464,9 @@ impl Calibration {
         })
     }
 
-    /// Slope of the ordering key per unit of score (>= 0).
-    pub fn score_slope(&self) -> f64 {
-        self.score_slope
-    }
-
-    /// Slope of the ordering key per unit of margin (>= 0).
-    pub fn margin_slope(&self) -> f64 {
-        self.margin_slope
-    }
-
-    /// Intercept of the logistic fit in original units (not used by [`Self::confidence`]).
-    pub fn intercept(&self) -> f64 {
-        self.intercept
+    /// What the calibration is a function of.
+    pub fn input(&self) -> CalibrationInput {
+        self.input
     }
 
     /// The isotonic curve, by `z` ascending.
@@ -696,8 +493,6 @@ impl Calibration {
         CalibrationSummary {
             samples: self.samples,
             correct: self.correct,
-            score_slope: self.score_slope,
-            margin_slope: self.margin_slope,
             knots: self.knots.len(),
         }
     }
@@ -807,29 +602,27 @@ mod tests {
             .collect()
     }
 
-    fn sigmoid32(t: f64) -> f64 {
+    fn sigmoid(t: f64) -> f64 {
         1.0 / (1.0 + (-t).exp())
     }
 
-    /// `n` samples with score ~ U(0.3, 1), margin ~ U(0, 0.2) and
-    /// correct ~ Bernoulli(sigmoid(logit(score, margin))).
-    fn draw(rng: &mut StdRng, n: usize, logit: impl Fn(f64, f64) -> f64) -> Vec<CalibrationSample> {
+    /// `n` samples with lead share ~ U(0, 1) and correct ~ Bernoulli(sigmoid(logit(share))).
+    fn draw(rng: &mut StdRng, n: usize, logit: impl Fn(f64) -> f64) -> Vec<CalibrationSample> {
         (0..n)
             .map(|_| {
-                let score: f32 = rng.random_range(0.3..1.0);
-                let margin: f32 = rng.random_range(0.0..0.2);
-                let p = sigmoid32(logit(f64::from(score), f64::from(margin)));
+                let lead_share: f32 = rng.random_range(0.0..1.0);
+                let p = sigmoid(logit(f64::from(lead_share)));
                 CalibrationSample {
-                    score,
-                    margin,
+                    lead_share,
                     correct: rng.random::<f64>() < p,
+                    condition: None,
                 }
             })
             .collect()
     }
 
-    fn well_specified(s: f64, m: f64) -> f64 {
-        8.0 * (s - 0.6) + 20.0 * m
+    fn well_specified(r: f64) -> f64 {
+        10.0 * (r - 0.4)
     }
 
     fn precision_recall(rule: &AcceptanceRule, pairs: &[(f32, bool)]) -> (f64, f64, usize) {
@@ -847,25 +640,20 @@ mod tests {
         )
     }
 
-    /// Checks confidence is in (0, 1) and non-decreasing along sorted grids of score and margin.
-    fn assert_monotone(cal: &Calibration, scores: &mut [f32], margins: &mut [f32]) {
-        scores.sort_by(f32::total_cmp);
-        margins.sort_by(f32::total_cmp);
-        for &m in margins.iter() {
-            let row: Vec<f32> = scores.iter().map(|&s| cal.confidence(s, m)).collect();
-            assert!(row.iter().all(|&c| c > 0.0 && c < 1.0), "{row:?}");
-            assert!(
-                row.windows(2).all(|w| w[0] <= w[1]),
-                "in score at margin {m}: {row:?}"
-            );
-        }
-        for &s in scores.iter() {
-            let column: Vec<f32> = margins.iter().map(|&m| cal.confidence(s, m)).collect();
-            assert!(column.iter().all(|&c| c > 0.0 && c < 1.0), "{column:?}");
-            assert!(
-                column.windows(2).all(|w| w[0] <= w[1]),
-                "in margin at score {s}: {column:?}"
-            );
+    /// The lead share by its definition, in f64 over the finite scores, sorted here.
+    fn lead_share_by_definition(scores: &[f32]) -> f64 {
+        let mut finite: Vec<f64> = scores
+            .iter()
+            .filter(|s| s.is_finite())
+            .map(|&s| f64::from(s))
+            .collect();
+        finite.sort_by(|a, b| b.total_cmp(a));
+        finite.truncate(LEAD_SHARE_RANKS);
+        match finite.len() {
+            0 => 0.0,
+            1 => 1.0,
+            n if finite[0] > finite[n - 1] => (finite[0] - finite[1]) / (finite[0] - finite[n - 1]),
+            _ => 0.0,
         }
     }
 
@@ -898,28 +686,75 @@ mod tests {
 
         #[test]
         fn confidence_is_monotone_and_strictly_inside_the_unit_interval(
-            seed in any::<u64>(), alpha in -20.0f64..20.0, beta in -40.0f64..40.0
+            seed in any::<u64>(), alpha in -20.0f64..20.0
         ) {
             let mut rng = StdRng::seed_from_u64(seed);
-            let samples = draw(&mut rng, 300, |s, m| alpha * (s - 0.6) + beta * m);
+            let samples = draw(&mut rng, 300, |r| alpha * (r - 0.5));
             let cal = match fit_calibration(&samples, &CalibrationParams::default()) {
                 Ok(cal) => cal,
                 Err(CalibrationError::TooFewSamples { .. }) => return Ok(()),
                 Err(e) => return Err(TestCaseError::fail(format!("{e}"))),
             };
-            prop_assert!(cal.score_slope() >= 0.0 && cal.margin_slope() >= 0.0);
-            let mut scores: Vec<f32> = (0..25).map(|_| rng.random_range(-1.0..1.0)).collect();
-            scores.extend([-1.0, 0.3, 1.0, f32::INFINITY, f32::NEG_INFINITY]);
-            let mut margins: Vec<f32> = (0..25).map(|_| rng.random_range(0.0..2.0)).collect();
-            margins.extend([0.0, 0.2, f32::INFINITY]);
+            let mut shares: Vec<f32> = (0..50).map(|_| rng.random_range(-0.5..1.5)).collect();
+            shares.extend([0.0, 1.0, f32::INFINITY, f32::NEG_INFINITY]);
             // Knot positions themselves, where segments meet.
-            for k in cal.knots() {
-                if cal.score_slope() > 0.0 {
-                    scores.push((k.z / cal.score_slope()) as f32);
-                }
-            }
-            assert_monotone(&cal, &mut scores, &mut margins);
+            shares.extend(cal.knots().iter().map(|k| k.z as f32));
+            shares.sort_by(f32::total_cmp);
+            let confidences: Vec<f32> = shares.iter().map(|&r| cal.confidence(r)).collect();
+            prop_assert!(confidences.iter().all(|&c| c > 0.0 && c < 1.0), "{:?}", confidences);
+            prop_assert!(confidences.windows(2).all(|w| w[0] <= w[1]), "{:?}", confidences);
+            prop_assert_eq!(cal.confidence(f32::NAN), confidences[0]);
         }
+
+        #[test]
+        fn the_lead_share_is_its_definition_and_ignores_a_common_shift_and_scale(
+            mut scores in prop::collection::vec(-1.0f32..1.0, 0..25),
+            scale in 0.05f32..20.0,
+            shift in -1.0f32..1.0,
+            held_out in prop::collection::vec(any::<bool>(), 25),
+        ) {
+            scores.sort_by(|a, b| b.total_cmp(a));
+            // Held-out places score -inf wherever they rank.
+            let with_held_out: Vec<f32> = scores
+                .iter()
+                .zip(&held_out)
+                .flat_map(|(&s, &h)| if h { vec![s, f32::NEG_INFINITY] } else { vec![s] })
+                .collect();
+            let share = lead_share(&with_held_out);
+            prop_assert!((0.0..=1.0).contains(&share));
+            prop_assert!((f64::from(share) - lead_share_by_definition(&scores)).abs() < 1e-5);
+            let moved: Vec<f32> = scores.iter().map(|&s| scale * s + shift).collect();
+            // Rounding of the moved scores, relative to their spread, bounds the difference.
+            let spread = scores.first().zip(scores.last()).map_or(0.0, |(a, b)| a - b);
+            if spread > 1e-3 {
+                prop_assert!((lead_share(&moved) - share).abs() < 1e-3, "{} vs {}", lead_share(&moved), share);
+            }
+            // A higher best score never lowers the share.
+            if let Some(first) = scores.first().copied() {
+                let mut higher = scores.clone();
+                higher[0] = first + 0.1;
+                prop_assert!(lead_share(&higher) >= share - 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn lead_shares_of_hand_made_rankings() {
+        assert_eq!(lead_share(&[]), 0.0);
+        assert_eq!(lead_share(&[0.4]), 1.0);
+        assert_eq!(lead_share(&[f32::NEG_INFINITY, 0.4, f32::NAN]), 1.0);
+        assert_eq!(lead_share(&[0.5, 0.5, 0.5]), 0.0);
+        assert!((lead_share(&[0.9, 0.5, 0.4]) - 0.8).abs() < 1e-6);
+        // A tie for first: no lead whatever the spread.
+        assert_eq!(lead_share(&[0.9, 0.9, 0.1]), 0.0);
+        // Only the first LEAD_SHARE_RANKS places count: the 11th does not widen the spread.
+        let mut ranked: Vec<f32> = (0..LEAD_SHARE_RANKS)
+            .map(|i| 1.0 - 0.1 * i as f32)
+            .collect();
+        let share = lead_share(&ranked);
+        assert!((share - 0.1 / 0.9).abs() < 1e-6, "{share}");
+        ranked.push(-5.0);
+        assert_eq!(lead_share(&ranked), share);
     }
 
     #[test]
@@ -928,20 +763,22 @@ mod tests {
         let train = draw(&mut rng, 3000, well_specified);
         let test = draw(&mut rng, 5000, well_specified);
         let cal = fit_calibration(&train, &CalibrationParams::default()).unwrap();
-        // Only the direction matters; it should be near 20 / 8 margin-per-score.
-        let ratio = cal.margin_slope() / cal.score_slope();
-        assert!(
-            (1.5..4.0).contains(&ratio),
-            "slope ratio {ratio}, {:?}",
-            cal.summary()
-        );
-
+        assert_eq!(cal.input(), CalibrationInput::LeadShare);
         let pairs: Vec<(f32, bool)> = test
             .iter()
-            .map(|s| (cal.confidence(s.score, s.margin), s.correct))
+            .map(|s| (cal.confidence(s.lead_share), s.correct))
             .collect();
         let ece = expected_calibration_error(&pairs, 15);
         assert!(ece < 0.03, "ECE {ece}");
+        // The curve follows the generating probability.
+        for r in [0.1f32, 0.4, 0.7] {
+            let truth = sigmoid(well_specified(f64::from(r)));
+            assert!(
+                (f64::from(cal.confidence(r)) - truth).abs() < 0.08,
+                "at {r}: {} vs {truth}",
+                cal.confidence(r)
+            );
+        }
 
         let rule = cal.threshold_for_precision(0.9).unwrap();
         assert!(!rule.accepts_nothing());
@@ -955,33 +792,24 @@ mod tests {
     }
 
     #[test]
-    fn a_margin_that_lowers_correctness_gets_slope_zero_and_confidence_stays_monotone() {
+    fn a_lead_share_that_lowers_correctness_gives_a_flat_curve() {
+        // Correctness falling with the share cannot be expressed by a non-decreasing curve: PAV
+        // pools everything into the base rate.
         let mut rng = StdRng::seed_from_u64(7);
-        let samples = draw(&mut rng, 2000, |s, m| 8.0 * (s - 0.6) - 20.0 * m);
+        let samples = draw(&mut rng, 2000, |r| -10.0 * (r - 0.5));
         let cal = fit_calibration(&samples, &CalibrationParams::default()).unwrap();
-        assert_eq!(cal.margin_slope(), 0.0, "{:?}", cal.summary());
-        assert!(cal.score_slope() > 0.0, "{:?}", cal.summary());
-        let mut scores: Vec<f32> = (0..40).map(|i| 0.25 + i as f32 * 0.02).collect();
-        let mut margins: Vec<f32> = (0..40).map(|i| i as f32 * 0.006).collect();
-        assert_monotone(&cal, &mut scores, &mut margins);
-        // Margin is ignored altogether, not just non-decreasing.
-        assert_eq!(cal.confidence(0.8, 0.0), cal.confidence(0.8, 0.2));
+        let low = cal.confidence(0.0);
+        let high = cal.confidence(1.0);
+        assert!(high - low < 0.05, "{low} {high}");
+        let base = samples.iter().filter(|s| s.correct).count() as f32 / 2000.0;
+        assert!((cal.confidence(0.5) - base).abs() < 0.05);
     }
 
-    #[test]
-    fn a_score_that_lowers_correctness_gets_slope_zero() {
-        let mut rng = StdRng::seed_from_u64(8);
-        let samples = draw(&mut rng, 2000, |s, m| -8.0 * (s - 0.6) + 20.0 * (m - 0.1));
-        let cal = fit_calibration(&samples, &CalibrationParams::default()).unwrap();
-        assert_eq!(cal.score_slope(), 0.0, "{:?}", cal.summary());
-        assert!(cal.margin_slope() > 0.0);
-    }
-
-    fn sample(score: f32, margin: f32, correct: bool) -> CalibrationSample {
+    fn sample(lead_share: f32, correct: bool) -> CalibrationSample {
         CalibrationSample {
-            score,
-            margin,
+            lead_share,
             correct,
+            condition: None,
         }
     }
 
@@ -990,7 +818,7 @@ mod tests {
         let params = CalibrationParams::default();
         let mixed = |n: usize, correct: usize| -> Vec<CalibrationSample> {
             (0..n)
-                .map(|i| sample(0.3 + 0.6 * i as f32 / n as f32, 0.05, i < correct))
+                .map(|i| sample(0.3 + 0.6 * i as f32 / n as f32, i < correct))
                 .collect()
         };
         assert_eq!(
@@ -1022,13 +850,13 @@ mod tests {
         assert!(fit_calibration(&[], &lax).is_err());
 
         let mut bad = mixed(100, 50);
-        bad[7].score = f32::NAN;
-        bad[9].margin = f32::INFINITY;
+        bad[7].lead_share = f32::NAN;
+        bad[9].lead_share = f32::INFINITY;
         assert_eq!(
             fit_calibration(&bad, &params),
             Err(CalibrationError::NonFinite { index: 7 })
         );
-        bad[7].score = 0.5;
+        bad[7].lead_share = 0.5;
         assert_eq!(
             fit_calibration(&bad, &params),
             Err(CalibrationError::NonFinite { index: 9 })
@@ -1063,7 +891,7 @@ mod tests {
         let cal = fit_calibration(&samples, &CalibrationParams::default()).unwrap();
         let pairs: Vec<(f32, bool)> = samples
             .iter()
-            .map(|s| (cal.confidence(s.score, s.margin), s.correct))
+            .map(|s| (cal.confidence(s.lead_share), s.correct))
             .collect();
         let mut levels: Vec<f32> = pairs.iter().map(|p| p.0).collect();
         levels.sort_by(|a, b| b.total_cmp(a));
@@ -1095,14 +923,95 @@ mod tests {
     }
 
     #[test]
+    fn a_hard_held_out_condition_binds_the_rule() {
+        // Condition 0 is always answered right; condition 1 only at high lead shares, and a
+        // third of its answers below 0.9 are wrong.
+        let mut samples: Vec<CalibrationSample> = (0..300)
+            .map(|i| CalibrationSample {
+                lead_share: i as f32 / 300.0,
+                correct: true,
+                condition: Some(0),
+            })
+            .collect();
+        samples.extend((0..100).map(|i| {
+            let lead_share = i as f32 / 100.0;
+            CalibrationSample {
+                lead_share,
+                correct: lead_share >= 0.9 || i % 3 != 0,
+                condition: Some(1),
+            }
+        }));
+        let target = 0.95;
+        let cal = fit_calibration(&samples, &CalibrationParams::default()).unwrap();
+        let pooled_samples: Vec<CalibrationSample> = samples
+            .iter()
+            .map(|s| CalibrationSample {
+                condition: None,
+                ..*s
+            })
+            .collect();
+        let pooled = fit_calibration(&pooled_samples, &CalibrationParams::default()).unwrap();
+        let rule = cal.threshold_for_precision(target).unwrap();
+        let pooled_rule = pooled.threshold_for_precision(target).unwrap();
+        assert!(!rule.accepts_nothing());
+        assert!(
+            rule.accepted_share < pooled_rule.accepted_share,
+            "{rule:?} {pooled_rule:?}"
+        );
+        // Brute force over the confidence levels: the rule's level is the lowest at which the
+        // pooled set and every condition with enough accepted samples reach the target.
+        let pairs: Vec<(f32, bool, Option<u32>)> = samples
+            .iter()
+            .map(|s| (cal.confidence(s.lead_share), s.correct, s.condition))
+            .collect();
+        let passes = |t: f32| {
+            let precision = |sel: Vec<bool>| {
+                let n = sel.len();
+                (
+                    n,
+                    sel.iter().filter(|&&ok| ok).count() as f64 / n.max(1) as f64,
+                )
+            };
+            let (n, p) = precision(pairs.iter().filter(|x| x.0 >= t).map(|x| x.1).collect());
+            let conditions_ok = [Some(0), Some(1)].iter().all(|&c| {
+                let (n, p) = precision(
+                    pairs
+                        .iter()
+                        .filter(|x| x.0 >= t && x.2 == c)
+                        .map(|x| x.1)
+                        .collect(),
+                );
+                n < MIN_JUDGED_PER_CONDITION || p >= target
+            });
+            n > 0 && p >= target && conditions_ok
+        };
+        let mut levels: Vec<f32> = pairs.iter().map(|p| p.0).collect();
+        levels.sort_by(f32::total_cmp);
+        levels.dedup();
+        let lowest = levels.iter().copied().find(|&t| passes(t));
+        assert_eq!(Some(rule.min_confidence), lowest);
+        // Pooled, the easy condition's 300 right answers buy acceptance where condition 1 is
+        // right only two times in three.
+        let hard_at_pooled: Vec<bool> = samples
+            .iter()
+            .filter(|s| {
+                s.condition == Some(1) && pooled_rule.accepts(pooled.confidence(s.lead_share))
+            })
+            .map(|s| s.correct)
+            .collect();
+        let hard_precision =
+            hard_at_pooled.iter().filter(|&&ok| ok).count() as f64 / hard_at_pooled.len() as f64;
+        assert!(hard_precision < target, "{hard_precision}");
+    }
+
+    #[test]
     fn an_unreachable_target_accepts_nothing() {
         // Identical inputs, half correct: one block at confidence (50 + 1) / (100 + 2) = 0.5.
-        let samples: Vec<CalibrationSample> =
-            (0..100).map(|i| sample(0.7, 0.05, i % 2 == 0)).collect();
+        let samples: Vec<CalibrationSample> = (0..100).map(|i| sample(0.7, i % 2 == 0)).collect();
         let cal = fit_calibration(&samples, &CalibrationParams::default()).unwrap();
         assert_eq!(cal.knots().len(), 1);
-        assert!((cal.confidence(0.7, 0.05) - 0.5).abs() < 1e-6);
-        assert_eq!(cal.confidence(0.1, 0.0), cal.confidence(1.0, 0.9));
+        assert!((cal.confidence(0.7) - 0.5).abs() < 1e-6);
+        assert_eq!(cal.confidence(0.1), cal.confidence(1.0));
         let rule = cal.threshold_for_precision(0.9).unwrap();
         assert!(rule.accepts_nothing());
         assert_eq!(rule.min_confidence, ACCEPT_NOTHING);
@@ -1126,13 +1035,13 @@ mod tests {
         // Perfectly separable: wrong below 0.6, correct above.
         let samples: Vec<CalibrationSample> = (0..200)
             .map(|i| {
-                let score = 0.3 + 0.7 * i as f32 / 200.0;
-                sample(score, 0.05, score > 0.6)
+                let share = i as f32 / 200.0;
+                sample(share, share > 0.4)
             })
             .collect();
         let cal = fit_calibration(&samples, &CalibrationParams::default()).unwrap();
-        let low = cal.confidence(0.3, 0.05);
-        let high = cal.confidence(1.0, 0.05);
+        let low = cal.confidence(0.0);
+        let high = cal.confidence(1.0);
         assert!(low > 0.0 && low < 0.05, "{low}");
         assert!(high < 1.0 && high > 0.95, "{high}");
         assert!(cal.knots().windows(2).all(|w| w[0].z < w[1].z));
@@ -1154,9 +1063,7 @@ mod tests {
         let back: Calibration = serde_json::from_str(&json).unwrap();
         // serde_json (without its float_roundtrip feature) may miss an f64 by an ulp.
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * (1.0 + a.abs());
-        assert!(close(back.score_slope(), cal.score_slope()));
-        assert!(close(back.margin_slope(), cal.margin_slope()));
-        assert!(close(back.intercept(), cal.intercept()));
+        assert_eq!(back.input(), cal.input());
         assert_eq!(back.knots().len(), cal.knots().len());
         for (a, b) in back.knots().iter().zip(cal.knots()) {
             assert!(
@@ -1169,9 +1076,17 @@ mod tests {
             (back.samples(), back.correct()),
             (cal.samples(), cal.correct())
         );
-        for (s, m) in [(0.4, 0.0), (0.6, 0.05), (0.9, 0.15)] {
-            assert!((back.confidence(s, m) - cal.confidence(s, m)).abs() < 1e-6);
+        for r in [0.0, 0.3, 0.6, 0.9] {
+            assert!((back.confidence(r) - cal.confidence(r)).abs() < 1e-6);
         }
+        // A calibration stored by an older build (of score and margin) does not read as one.
+        let mut old: serde_json::Value = serde_json::from_str(&json).unwrap();
+        if let Some(fields) = old.as_object_mut() {
+            fields.remove("input");
+            fields.insert("score_slope".into(), serde_json::json!(1.0));
+            fields.insert("margin_slope".into(), serde_json::json!(2.0));
+        }
+        assert!(serde_json::from_value::<Calibration>(old).is_err());
         let rule = cal.threshold_for_precision(1.0).unwrap();
         let rule_json = serde_json::to_string(&rule).unwrap();
         assert_eq!(

@@ -498,6 +498,21 @@ impl CompactIndex {
     /// where `raw(j, s)` estimates the centered inner product of query segment `j` with stored
     /// segment `s` (generic, so each storage kind gets its own inlined loop).
     #[inline]
+    /// [`Self::estimate_row`], or `-inf` for a row that is `held_out`.
+    fn estimate_kept_row<H: Fn(usize) -> bool, R: Fn(usize, usize) -> f32>(
+        &self,
+        q: &CompactQuery,
+        row: usize,
+        held_out: &H,
+        raw: &R,
+    ) -> f32 {
+        if held_out(row) {
+            f32::NEG_INFINITY
+        } else {
+            self.estimate_row(q, row, raw)
+        }
+    }
+
     fn estimate_row<R: Fn(usize, usize) -> f32>(
         &self,
         q: &CompactQuery,
@@ -519,39 +534,43 @@ impl CompactIndex {
 
     /// Shortlist for a full-length (unit) query: its segments at offset 0 estimate
     /// `<query, row> = sum_j <q_j, s_j> = (1/f) sum_j <sqrt(f) q_j, sqrt(f) s_j>`.
-    pub(crate) fn shortlist(
+    pub(crate) fn shortlist<H: Fn(usize) -> bool + Sync>(
         &self,
         index: &TemplateIndex,
         query: &[f32],
         mode: ScanMode,
+        held_out: H,
     ) -> Vec<usize> {
         let f = self.segments_per_row as f32;
         let q = self.compress_query(query, f.sqrt(), 1.0 / f);
-        self.shortlist_compressed(index, &q, mode)
+        self.shortlist_compressed(index, &q, mode, held_out)
     }
 
     /// Shortlist for a burst of `k <= segments_per_row` unit frames of `segment_len`
     /// (concatenated): estimates the best-alignment score of
     /// [`best_alignment`](super::alignment::best_alignment), the mean over the burst of the
     /// cosines of query frame and unit-scale stored frame.
-    pub(crate) fn shortlist_burst(
+    pub(crate) fn shortlist_burst<H: Fn(usize) -> bool + Sync>(
         &self,
         index: &TemplateIndex,
         burst: &[f32],
         mode: ScanMode,
+        held_out: H,
     ) -> Vec<usize> {
         let k = burst.len() / self.segment_len;
         let q = self.compress_query(burst, 1.0, 1.0 / k.max(1) as f32);
-        self.shortlist_compressed(index, &q, mode)
+        self.shortlist_compressed(index, &q, mode, held_out)
     }
 
-    /// Approximate score of every row, maximised per place; returns the place indices of the
-    /// `shortlist` best places.
-    fn shortlist_compressed(
+    /// Approximate score of every row not `held_out`, maximised per place; returns the place
+    /// indices of the `shortlist` best places. Queries hold out nothing (`|_| false`, which
+    /// compiles away); leave-one-out calibration holds out the rows of the query's condition.
+    fn shortlist_compressed<H: Fn(usize) -> bool + Sync>(
         &self,
         index: &TemplateIndex,
         q: &CompactQuery,
         mode: ScanMode,
+        held_out: H,
     ) -> Vec<usize> {
         if q.segments == 0 || q.segments > self.segments_per_row {
             return Vec::new();
@@ -584,30 +603,38 @@ impl CompactIndex {
                             );
                             d as f32 * scales[s] * qs[j] * widen
                         };
-                        let coarse_bests =
-                            index.best_per_place(mode, c + 8, |r| self.estimate_row(q, r, coarse));
+                        let coarse_bests = index.best_per_place(mode, c + 8, |r| {
+                            self.estimate_kept_row(q, r, &held_out, &coarse)
+                        });
                         let candidates = top_places(&coarse_bests, self.cfg.coarse_shortlist);
                         let fine: Vec<PlaceBest> = candidates
                             .par_iter()
                             .with_min_len(64)
-                            .map(|&p| index.place_best(p, |r| self.estimate_row(q, r, full)))
+                            .map(|&p| {
+                                index.place_best(p, |r| {
+                                    self.estimate_kept_row(q, r, &held_out, &full)
+                                })
+                            })
                             .collect();
                         return top_places(&fine, self.cfg.shortlist)
                             .into_iter()
                             .map(|i| candidates[i])
                             .collect();
                     }
-                    _ => index.best_per_place(mode, cdim + 8, |r| self.estimate_row(q, r, full)),
+                    _ => index.best_per_place(mode, cdim + 8, |r| {
+                        self.estimate_kept_row(q, r, &held_out, &full)
+                    }),
                 }
             }
             (CompactRows::F32(rows), QueryCodes::F32(qv)) => {
+                let raw = |j: usize, s: usize| {
+                    dot(
+                        &rows[s * cdim..(s + 1) * cdim],
+                        &qv[j * cdim..(j + 1) * cdim],
+                    )
+                };
                 index.best_per_place(mode, cdim * 4 + 4, |r| {
-                    self.estimate_row(q, r, |j, s| {
-                        dot(
-                            &rows[s * cdim..(s + 1) * cdim],
-                            &qv[j * cdim..(j + 1) * cdim],
-                        )
-                    })
+                    self.estimate_kept_row(q, r, &held_out, &raw)
                 })
             }
             // Rows and query are compressed by the same config, so the kinds always match.

@@ -166,6 +166,7 @@ impl IndexBuilder {
             compact: None,
             hub: None,
             calibration: None,
+            conditions: None,
             frame_transform: None,
         }
     }
@@ -196,6 +197,10 @@ pub struct TemplateIndex {
     pub(super) compact: Option<CompactIndex>,
     hub: Option<HubOffsets>,
     calibration: Option<Arc<MapCalibration>>,
+    /// Condition id per row, where known (`None` for the whole index or a row: unknown). Leave-one-
+    /// out calibration holds a row's whole condition out, as a query of an unseen condition
+    /// meets a map without it.
+    conditions: Option<Arc<Vec<Option<u32>>>>,
     /// The fusion the templates were built with, applied to every query frame before it is
     /// scored (`None`: frames are scored as described).
     frame_transform: Option<Arc<FrameTransform>>,
@@ -308,6 +313,36 @@ impl TemplateIndex {
     pub fn with_calibration(mut self, calibration: Option<Arc<MapCalibration>>) -> Self {
         self.calibration = calibration;
         self
+    }
+
+    /// Attaches the condition of each row, `condition_of(place, template)` (`None`: unknown), for
+    /// [`TemplateIndex::held_out_with`].
+    pub fn with_conditions<F: Fn(u64, u64) -> Option<u32>>(mut self, condition_of: F) -> Self {
+        let mut conditions = Vec::with_capacity(self.len());
+        for p in 0..self.places() {
+            for row in self.place_rows(p) {
+                conditions.push(condition_of(self.place_ids[p], self.templates[row]));
+            }
+        }
+        self.conditions = conditions
+            .iter()
+            .any(Option::is_some)
+            .then(|| Arc::new(conditions));
+        self
+    }
+
+    /// The condition id of row `row`, where known.
+    pub fn condition_of_row(&self, row: usize) -> Option<u32> {
+        self.conditions
+            .as_ref()
+            .and_then(|c| c.get(row).copied().flatten())
+    }
+
+    /// Whether a row is held out when row `row` is the leave-one-out query: the row itself and
+    /// every row of the same known condition, of any place.
+    pub fn held_out_with(&self, row: usize) -> impl Fn(usize) -> bool + Sync + '_ {
+        let condition = self.condition_of_row(row);
+        move |r| r == row || (condition.is_some() && self.condition_of_row(r) == condition)
     }
 
     /// Attaches the fusion the templates carry, so that queries of this snapshot are fused alike.
@@ -530,7 +565,7 @@ impl TemplateIndex {
         policy: &MatchPolicy,
         mode: ScanMode,
     ) -> Result<Recognition, IndexError> {
-        let (exact, shortlist) = self.two_stage_frames_exact(frames, frame_len, mode, None)?;
+        let (exact, shortlist) = self.two_stage_frames_exact(frames, frame_len, mode, |_| false)?;
         Ok(self.conclude(&exact, Some(&shortlist), top_k, policy))
     }
 
@@ -542,7 +577,7 @@ impl TemplateIndex {
         frame_len: usize,
     ) -> Result<Vec<PlaceScore>, IndexError> {
         let (exact, shortlist) =
-            self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto, None)?;
+            self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto, |_| false)?;
         Ok(self.rank(&exact, Some(&shortlist), exact.len()))
     }
 
@@ -558,7 +593,7 @@ impl TemplateIndex {
         let shortlist = if self.places() == 0 {
             Vec::new()
         } else {
-            compact.shortlist(self, &query, mode)
+            compact.shortlist(self, &query, mode, |_| false)
         };
         let exact = shortlist
             .iter()
@@ -567,27 +602,27 @@ impl TemplateIndex {
         Ok((exact, shortlist))
     }
 
-    /// Stage one and the exact re-ranking of a burst; `exclude` is a row the re-ranking leaves out
-    /// (leave-one-out calibration).
-    fn two_stage_frames_exact(
+    /// Stage one and the exact re-ranking of a burst, both without the rows that are `held_out`
+    /// (leave-one-out calibration; queries hold out nothing).
+    fn two_stage_frames_exact<H: Fn(usize) -> bool + Sync>(
         &self,
         frames: &[&[f32]],
         frame_len: usize,
         mode: ScanMode,
-        exclude: Option<usize>,
+        held_out: H,
     ) -> Result<(Vec<PlaceBest>, Vec<usize>), IndexError> {
         let compact = self.compact.as_ref().ok_or(IndexError::NoCompact)?;
         let burst = self.burst(frames, frame_len)?;
         let shortlist = if self.places() == 0 {
             Vec::new()
         } else if compact.segment_len() == frame_len {
-            compact.shortlist_burst(self, &burst, mode)
+            compact.shortlist_burst(self, &burst, mode, &held_out)
         } else if frames.len() * frame_len == self.dim {
             // A full burst scores as the cosine of its sequence feature (see `best_alignment`),
             // so a whole-row compact form can shortlist it.
             let scale = 1.0 / (frames.len() as f32).sqrt();
             let sequence: Vec<f32> = burst.iter().map(|x| x * scale).collect();
-            compact.shortlist(self, &sequence, mode)
+            compact.shortlist(self, &sequence, mode, &held_out)
         } else {
             return Err(IndexError::CompactFrameLen {
                 compact: compact.segment_len(),
@@ -598,7 +633,7 @@ impl TemplateIndex {
             .iter()
             .map(|&p| {
                 self.place_best(p, |row| {
-                    if Some(row) == exclude {
+                    if held_out(row) {
                         f32::NEG_INFINITY
                     } else {
                         best_alignment(self.row_unchecked(row), &burst, frame_len)
@@ -609,11 +644,10 @@ impl TemplateIndex {
         Ok((exact, shortlist))
     }
 
-    /// The `top` best places for a burst of frames with row `exclude` left out, sorted descending:
-    /// the map without one of its templates, for leave-one-out calibration. With `two_stage` and
-    /// a compact form that aligns the burst, stage one shortlists as for any query (the left-out
-    /// row may help shortlist its own place, which costs at most one shortlist slot) and only the
-    /// exact re-ranking leaves the row out.
+    /// The `top` best places for a burst of frames taken from row `exclude`, with that row and
+    /// every row of its condition held out ([`TemplateIndex::held_out_with`]), sorted descending:
+    /// the map as a query of an unseen condition meets it, for leave-one-out calibration. With
+    /// `two_stage` and a compact form that aligns the burst, both stages hold the rows out.
     pub fn score_places_frames_without(
         &self,
         frames: &[&[f32]],
@@ -627,13 +661,18 @@ impl TemplateIndex {
             .as_ref()
             .is_some_and(|c| c.segment_len() == frame_len || frames.len() * frame_len == self.dim);
         if two_stage && aligned {
-            let (exact, shortlist) =
-                self.two_stage_frames_exact(frames, frame_len, ScanMode::Auto, Some(exclude))?;
+            let (exact, shortlist) = self.two_stage_frames_exact(
+                frames,
+                frame_len,
+                ScanMode::Auto,
+                self.held_out_with(exclude),
+            )?;
             return Ok(self.rank(&exact, Some(&shortlist), top));
         }
         let burst = self.burst(frames, frame_len)?;
+        let held_out = self.held_out_with(exclude);
         let bests = self.best_per_place(ScanMode::Auto, self.dim * 4, |row| {
-            if row == exclude {
+            if held_out(row) {
                 f32::NEG_INFINITY
             } else {
                 best_alignment(self.row_unchecked(row), &burst, frame_len)

@@ -1,12 +1,14 @@
-//! Calibration samples from the map itself: each sampled template of a place that keeps at least
-//! two templates is queried (as a burst of its own middle frames) against the map without it. Its
-//! place then has to be found through its *other* templates, the situation of a query taken in a
-//! condition the map does not hold; whether the best place is its own place is the sample's label.
+//! Calibration samples from the map itself: each sampled template is queried (as a burst of its
+//! own middle frames) against the map without it and, where the index knows conditions
+//! ([`TemplateIndex::with_conditions`]), without every template of its condition, of any place.
+//! Its place then has to be found through templates of *other* conditions while no impostor can
+//! win on a shared condition: the situation of a query taken in a condition the map does not
+//! hold. Whether the best place is its own place is the sample's label.
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::calibration::CalibrationSample;
+use super::calibration::{lead_share, CalibrationSample, LEAD_SHARE_RANKS};
 use super::compact::SplitMix64;
 use super::index::{IndexError, TemplateIndex};
 
@@ -33,12 +35,17 @@ impl Default for LeaveOneOutConfig {
     }
 }
 
-/// Rows that can be left out: those of places with at least two rows.
+/// Rows that can be left out: those whose place keeps a row when the row is held out with its
+/// condition ([`TemplateIndex::held_out_with`]), so that the right answer is still in the map.
 pub fn candidate_rows(index: &TemplateIndex) -> Vec<usize> {
     (0..index.places())
-        .map(|p| index.place_rows(p))
-        .filter(|rows| rows.len() >= 2)
-        .flatten()
+        .flat_map(|p| {
+            let rows = index.place_rows(p);
+            rows.clone().filter(move |&row| {
+                let held_out = index.held_out_with(row);
+                rows.clone().any(|r| !held_out(r))
+            })
+        })
         .collect()
 }
 
@@ -84,21 +91,23 @@ pub fn leave_one_out_samples(
             if frames.iter().any(|f| f.iter().all(|&v| v == 0.0)) {
                 return Ok(None);
             }
-            let ranked =
-                index.score_places_frames_without(&frames, frame_len, row, two_stage, 2)?;
+            let ranked = index.score_places_frames_without(
+                &frames,
+                frame_len,
+                row,
+                two_stage,
+                LEAD_SHARE_RANKS,
+            )?;
             let Some(best) = ranked.first() else {
                 return Ok(None);
             };
             if !best.score.is_finite() {
                 return Ok(None);
             }
-            let margin = ranked
-                .get(1)
-                .filter(|r| r.score.is_finite())
-                .map_or(best.score, |r| best.score - r.score);
+            let scores: Vec<f32> = ranked.iter().map(|r| r.score).collect();
             Ok(Some(CalibrationSample {
-                score: best.score,
-                margin,
+                lead_share: lead_share(&scores),
+                condition: index.condition_of_row(row),
                 correct: best.place == index.place_ids()[place_of[row]],
             }))
         })
@@ -129,13 +138,67 @@ mod tests {
         let samples =
             leave_one_out_samples(&index, dim, 1, false, &LeaveOneOutConfig::default()).unwrap();
         assert_eq!(samples.len(), 4);
-        // Place 1's templates find each other; place 2's orthogonal templates find nothing of
-        // their own, and the map without them answers place 1 (score 0, a tie) or their sibling.
+        // Place 1's templates find each other, well ahead of place 2 (a lead share of 1 with two
+        // places); place 2's orthogonal templates find nothing of their own, and the map without
+        // them ties at 0 (share 0).
         assert!(samples[0].correct && samples[1].correct);
-        assert!(samples[0].score > 0.98);
-        assert!(samples[2].score.abs() < 1e-6 && samples[3].score.abs() < 1e-6);
-        // Were the row not left out, it would match itself at 1.
-        assert!(samples.iter().all(|s| s.score < 0.999));
+        assert_eq!((samples[0].lead_share, samples[1].lead_share), (1.0, 1.0));
+        assert_eq!((samples[2].lead_share, samples[3].lead_share), (0.0, 0.0));
+    }
+
+    /// Three places seen in conditions 0 and 1. A condition-1 template looks like every other
+    /// place's condition-1 template (the condition dominates), and like its own place's
+    /// condition-0 template only through a smaller place-specific part.
+    fn two_condition_map(with_conditions: bool) -> TemplateIndex {
+        let dim = 5;
+        let mut b = IndexBuilder::new(dim);
+        for place in 0..3u64 {
+            let mut own = [0.0f32; 5];
+            own[place as usize] = 1.0;
+            b.add(TemplateMeta { place, template: 0 }, &own).unwrap();
+            let mut night = [0.0f32; 5];
+            night[place as usize] = 0.4;
+            // A place-specific tilt in the shared dimension, so places do not tie.
+            night[4] = 1.0 + 0.1 * place as f32;
+            b.add(TemplateMeta { place, template: 1 }, &night).unwrap();
+        }
+        let index = b.build();
+        if with_conditions {
+            index.with_conditions(|_, template| u32::try_from(template).ok())
+        } else {
+            index
+        }
+    }
+
+    #[test]
+    fn a_known_condition_is_held_out_with_the_row() {
+        let cfg = LeaveOneOutConfig::default();
+        // Without conditions a condition-1 template finds another place's condition-1 template.
+        let plain = leave_one_out_samples(&two_condition_map(false), 5, 1, false, &cfg).unwrap();
+        assert_eq!(plain.len(), 6);
+        let night_right = |samples: &[CalibrationSample]| {
+            samples
+                .iter()
+                .skip(1)
+                .step_by(2)
+                .filter(|s| s.correct)
+                .count()
+        };
+        assert_eq!(night_right(&plain), 0);
+        // With them the whole condition is held out and its own place is found.
+        let index = two_condition_map(true);
+        assert!(index.held_out_with(1)(3) && !index.held_out_with(1)(2));
+        let held = leave_one_out_samples(&index, 5, 1, false, &cfg).unwrap();
+        assert_eq!(held.len(), 6);
+        assert_eq!(night_right(&held), 3);
+        assert!(held.iter().all(|s| s.correct));
+        // A place holding a single condition has nothing left once it is held out: no sample.
+        let mut b = IndexBuilder::new(2);
+        for (place, template, v) in [(1, 0, [1.0, 0.0]), (1, 1, [0.9, 0.1]), (2, 0, [0.0, 1.0])] {
+            b.add(TemplateMeta { place, template }, &v).unwrap();
+        }
+        let single = b.build().with_conditions(|_, _| Some(7));
+        assert!(candidate_rows(&single).is_empty());
     }
 
     #[test]
