@@ -12,6 +12,10 @@
 //! - `train_place_unmerged`: noise 7e-3 (cosine about 1 - 1.6e-5, just below the merge threshold):
 //!   nothing merges, so the cap (`lors.max_scenes`, 256) is what bounds the solve.
 //!
+//! Both groups pin `lors.merge_cosine` at 0.99999 ([`STRICT_MERGE`]), the strictest merge the
+//! service has shipped: scenes that just escape it are the most ill-conditioned solve the policy
+//! lets through. The default (0.94) merges both groups, so it can only be cheaper.
+//!
 //! Before criterion, a table shows what the policy did per case and, for s <= 500, the same place
 //! trained without it (no cap, merge only exact duplicates): the growth the policy removes.
 
@@ -90,6 +94,16 @@ fn train(store: &Store, place: u64, p: &TrainParams, pool: &rayon::ThreadPool) -
     train_place(store, place, p, pool, None, &|| false).expect("train")
 }
 
+/// The merge threshold both groups are measured at (see the module docs).
+const STRICT_MERGE: f64 = 0.99999;
+
+fn strict_policy() -> ScenePolicy {
+    ScenePolicy {
+        merge_cosine: STRICT_MERGE,
+        ..ScenePolicy::default()
+    }
+}
+
 /// Relative noise per group: 1e-3 merges, 7e-3 just escapes the merge threshold.
 const GROUPS: [(&str, f32); 2] = [
     ("train_place_near_duplicates", 1e-3),
@@ -107,8 +121,7 @@ fn summary() {
         for s in SIZES.iter().copied().chain([500]) {
             let (store, place) = place_with(s, noise, 7);
             let t = Instant::now();
-            let Trained::Model(model, _) =
-                train(&store, place, &params(ScenePolicy::default()), &pool)
+            let Trained::Model(model, _) = train(&store, place, &params(strict_policy()), &pool)
             else {
                 panic!("no model");
             };
@@ -138,7 +151,7 @@ fn summary() {
 fn bench_train(c: &mut Criterion) {
     summary();
     let pool = pool();
-    let p = params(ScenePolicy::default());
+    let p = params(strict_policy());
     for (name, noise) in GROUPS {
         let mut group = c.benchmark_group(name);
         group.sample_size(10);

@@ -81,8 +81,8 @@ pub struct LorsSettings {
     /// Most scenes of one place a LORS solve sees (>= 1); the rest are never templates. Bounds
     /// the cost of training a place (see `placerec::jobs::plan` for which scenes are taken).
     pub max_scenes: usize,
-    /// Cosine in (0, 1] at or above which a scene is merged into an already chosen near-duplicate
-    /// instead of being solved (1: only exact duplicates).
+    /// Cosine in (0, 1] at or above which a scene is merged into an already chosen scene of its
+    /// place that it repeats, instead of being solved (1: only exact duplicates). Default 0.94.
     pub merge_cosine: f64,
 }
 

@@ -458,7 +458,16 @@ async fn upload_train_query_unknown_gamma_and_restart() -> TestResult {
     assert_eq!(place["model"]["gamma"], 0.3);
     let kept_low = place["model"]["templates_kept"].as_u64().ok_or("kept")?;
     let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
-    assert_eq!(stats["templates_total"], 18);
+    // 18 scenes; a scene that repeats another of its place (lors.merge_cosine) is merged into it
+    // and is no template. Every place still has at least two.
+    let mut solved = 0u64;
+    for &id in &ids {
+        let (_, place) = ts.get(&format!("/v1/places/{id}"), &keys.query).await?;
+        let merged = place["model"]["merged"].as_array().map_or(0, Vec::len) as u64;
+        assert!(3 - merged >= 2, "{place}");
+        solved += 3 - merged;
+    }
+    assert_eq!(stats["templates_total"], solved, "{stats}");
     // The top rho is at least the mean (a third of the total), so gamma = 0.3 keeps exactly one scene.
     assert_eq!(kept_low, 1, "{place}");
     assert_eq!(stats["templates_kept"], 6, "{stats}");
@@ -473,7 +482,7 @@ async fn upload_train_query_unknown_gamma_and_restart() -> TestResult {
         .await?;
     assert_eq!(status, StatusCode::OK);
     let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
-    assert_eq!(stats["templates_kept"], 18, "{stats}");
+    assert_eq!(stats["templates_kept"], solved, "{stats}");
     // Fusion: a map of one modality has nothing to weigh; pinned weights that do not fit its
     // modalities are refused naming the field, and nothing changes (gamma included).
     assert_eq!(stats["fusion"]["in_use"]["source"], "equal", "{stats}");
@@ -510,13 +519,14 @@ async fn upload_train_query_unknown_gamma_and_restart() -> TestResult {
     assert_eq!(changed["fusion"]["settings"]["mode"], "learned");
     let note = changed["fusion"]["in_use"]["note"].as_str().unwrap_or("");
     assert!(note.contains("one modality"), "{changed}");
-    // The gamma change refitted the calibration on the 18 templates: one per query length, each
-    // with one leave-one-out sample per template (every place keeps 3), too few to fit here.
+    // The gamma change refitted the calibration on the kept templates: one per query length, each
+    // with one leave-one-out sample per template (every place keeps two or more conditions), too
+    // few to fit here.
     assert_eq!(stats["hub_k"], 10, "{stats}");
     let calibration = stats["calibration"].as_array().ok_or("calibration")?;
     assert!(!calibration.is_empty(), "{stats}");
     for c in calibration {
-        assert_eq!(c["samples"], 18, "{c}");
+        assert_eq!(c["samples"], solved, "{c}");
         assert_eq!(c["status"], "fallback", "{c}");
         assert!(
             c["fallback"]

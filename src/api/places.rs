@@ -52,7 +52,7 @@ pub struct ModelSummary {
     pub iterations: usize,
     pub final_objective: Option<f64>,
     pub trained_at_ms: i64,
-    /// Scenes left out of the solve as near-duplicates (`lors.merge_cosine`) of the scene `into`.
+    /// Scenes left out of the solve as repeats (cosine of at least `lors.merge_cosine`) of the scene `into`.
     pub merged: Vec<crate::store::MergedScene>,
     /// Scenes left out because the solve already held `lors.max_scenes` scenes.
     pub over_cap: Vec<u64>,

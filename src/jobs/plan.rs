@@ -6,11 +6,16 @@
 //! HOG length 3780): 100 scenes took 422 steps (0.12 s), 500 took 619 steps (7.3 s); a scratch
 //! run at d = 2048 needed 505 steps (36 s) for 800. Two rules bound it:
 //!
-//! 1. **Merge near-duplicates.** A scene whose cosine with an already chosen scene is at least
-//!    [`ScenePolicy::merge_cosine`] is not solved; it is represented by that scene. Any query's
-//!    cosine with the two differs by at most ||a - b|| = sqrt(2 (1 - cos)), i.e. 0.0045 at the
-//!    default 0.99999, so the merged scene would add nothing a template of its representative does
-//!    not already answer, and these are exactly the scenes that make the solve ill-conditioned.
+//! 1. **Merge redundant scenes.** A scene whose cosine with an already chosen scene is at least
+//!    [`ScenePolicy::merge_cosine`] is not solved; it is represented by that scene. Near-duplicates
+//!    (a robot parked in one spot) are the scenes that make the solve ill-conditioned, and a
+//!    condition that looks like one already kept adds nothing to recall: at the default 0.94,
+//!    measured with `placerec eval` (docs/eval, "Redundant conditions"), the synthetic set's
+//!    autumn, a near copy of its summer, merges and R@1 stays or rises on every protocol while
+//!    about a quarter of the templates go; on Nordland no winter frame comes that close to its
+//!    place's summer frame, so real seasons stay apart. LORS keeps the representative scenes of a
+//!    place and drops the outliers; this rule drops the redundant ones and keeps the outliers,
+//!    which are what an unseen condition tends to look like.
 //! 2. **Cap the solve.** At most [`ScenePolicy::max_scenes`] scenes enter the solve. They are taken
 //!    round-robin over the conditions (so every condition is represented before any has two),
 //!    each condition's newest first (`captured_at`, then upload time): LORS exists to cover the
@@ -38,8 +43,8 @@ pub struct ScenePolicy {
 /// within a few seconds per place (`cargo bench --bench train`).
 pub const DEFAULT_MAX_SOLVE_SCENES: usize = 256;
 
-/// Default of [`ScenePolicy::merge_cosine`] (a score change of at most 0.0045; see the module).
-pub const DEFAULT_MERGE_COSINE: f64 = 0.99999;
+/// Default of [`ScenePolicy::merge_cosine`] (see the module for what it merges and what not).
+pub const DEFAULT_MERGE_COSINE: f64 = 0.94;
 
 impl Default for ScenePolicy {
     fn default() -> Self {

@@ -127,7 +127,7 @@ pub struct ModelRecord {
     pub converged: bool,
     pub trained_at_ms: i64,
     pub train_ms: u64,
-    /// Scenes left out of the solve as near-duplicates of a solved scene (`lors.merge_cosine`),
+    /// Scenes left out of the solve as repeats of a solved scene (cosine of at least `lors.merge_cosine`),
     /// each with the solved scene that stands for it. Never templates themselves.
     #[serde(default)]
     pub merged: Vec<MergedScene>,
