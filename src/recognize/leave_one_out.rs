@@ -192,6 +192,29 @@ mod tests {
         assert_eq!(held.len(), 6);
         assert_eq!(night_right(&held), 3);
         assert!(held.iter().all(|s| s.correct));
+        // The two-stage scan holds the condition out as well: with a shortlist of 2 of the 3
+        // places it draws the exact scan's samples.
+        let compact = crate::recognize::CompactConfig {
+            projection_dim: None,
+            int8: true,
+            shortlist: 2,
+            center: false,
+            ..Default::default()
+        };
+        let two_stage = two_condition_map(true)
+            .with_compact_frames(compact, 5)
+            .unwrap();
+        let staged = leave_one_out_samples(&two_stage, 5, 1, true, &cfg).unwrap();
+        assert_eq!(staged, held);
+        // Row 1 is place 0's condition-1 template: its own place is found through its
+        // condition-0 template (cosine 0.4 / |row|), not through itself or another place's
+        // condition-1 template (both near 1).
+        let night = two_stage.row(1).unwrap().to_vec();
+        let ranked = two_stage
+            .score_places_frames_without(&[&night], 5, 1, true, 3)
+            .unwrap();
+        assert_eq!(ranked[0].place, 0, "{ranked:?}");
+        assert!(ranked.iter().all(|r| r.score < 0.5), "{ranked:?}");
         // A place holding a single condition has nothing left once it is held out: no sample.
         let mut b = IndexBuilder::new(2);
         for (place, template, v) in [(1, 0, [1.0, 0.0]), (1, 1, [0.9, 0.1]), (2, 0, [0.0, 1.0])] {
