@@ -225,10 +225,7 @@ impl TemplateCache {
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<u64, CachedPlace>> {
-        match self.places.lock() {
-            Ok(guard) => guard,
-            Err(poisoned) => poisoned.into_inner(),
-        }
+        super::lock(&self.places)
     }
 
     /// Sets a place's templates (an empty list removes the place). Projects them first, outside
@@ -267,10 +264,7 @@ impl TemplateCache {
         if names.is_empty() {
             return Vec::new();
         }
-        let mut ids = match self.condition_ids.lock() {
-            Ok(guard) => guard,
-            Err(poisoned) => poisoned.into_inner(),
-        };
+        let mut ids = super::lock(&self.condition_ids);
         names
             .iter()
             .map(|name| {
@@ -335,10 +329,7 @@ impl TemplateCache {
             return Ok(index);
         }
         let keys = row_keys(&index);
-        let mut stored = match self.levels.lock() {
-            Ok(guard) => guard,
-            Err(poisoned) => poisoned.into_inner(),
-        };
+        let mut stored = super::lock(&self.levels);
         let levels = if measure {
             let levels = hub_levels(&index, &hub);
             *stored = keys.iter().copied().zip(levels.iter().copied()).collect();

@@ -85,14 +85,15 @@ fn usable(scene: &SceneRecord, params: &TrainParams) -> bool {
     ok
 }
 
-/// Features of the scenes whose descriptors have the configured length.
-pub fn scene_features(
+/// Features of `scenes`, which must be usable (descriptors of the configured length; see
+/// [`model_templates`], which filters them once).
+fn scene_features(
     store: &Store,
     scenes: &[SceneRecord],
     params: &TrainParams,
 ) -> Result<Vec<(u64, Vec<f32>)>, TrainError> {
     let mut out = Vec::with_capacity(scenes.len());
-    for scene in scenes.iter().filter(|s| usable(s, params)) {
+    for scene in scenes {
         let descriptors = store.scene_descriptors(scene)?;
         out.push((
             scene.id,
