@@ -2,9 +2,12 @@
 //! matrix ([`gram`]), the solvers ([`lors`]), an independent reference solver used to check them
 //! ([`reference`]) and template selection from the representativeness rho ([`selection`]). SRAL
 //! (modality weights from a structured-sparse multimodal fit) is solved by [`sral`], checked
-//! against the independent proximal solver in [`sral_reference`].
+//! against the independent proximal solver in [`sral_reference`]. HALGE (a per-place projection
+//! from a graph of holistic images and landmark crops) is solved by [`halge`], in the span of a
+//! basis of node descriptors.
 
 pub mod gram;
+pub mod halge;
 pub mod lors;
 pub mod reference;
 pub mod selection;
@@ -12,6 +15,10 @@ pub mod sral;
 pub mod sral_reference;
 
 pub use gram::{gram_from_columns, gram_from_columns_f64, gram_from_columns_with, GramKernel};
+pub use halge::{
+    halge_objective, halge_stationarity_residual, solve_halge, HalgeEdge, HalgeError, HalgeParams,
+    HalgeSolution,
+};
 pub use lors::{
     lors_objective, optimality_residual, solve_lors, solve_lors_gram, solve_lors_gram_until,
     solve_lors_until, LorsError, LorsMethod, LorsParams, LorsSolution,
