@@ -10,7 +10,8 @@ use crate::eval::synthetic::{self, Condition, SynthConfig};
 /// Arguments of `placerec synth`.
 #[derive(Debug, clap::Args)]
 pub struct SynthArgs {
-    /// Output folder; gets one sub-folder per condition with frame-00000.png, ...
+    /// Output folder; gets one sub-folder per condition with frame-00000.png, ..., its label maps
+    /// in labels/ and its landmark boxes (signs, poles, windows, cars) in landmarks.json.
     #[arg(long)]
     pub out: PathBuf,
     /// Number of places (one frame per place and condition; the same index is the same place).

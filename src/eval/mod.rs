@@ -2,6 +2,7 @@
 //! ([`dataset`]), metrics ([`metrics`]), the SeqSLAM baseline ([`seqslam`]) and the
 //! `placerec eval` protocol ([`protocol`]) with its reports ([`report`]) and plots ([`plots`]).
 
+pub mod annotations;
 pub mod dataset;
 pub mod metrics;
 pub mod plots;

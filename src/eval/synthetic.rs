@@ -16,6 +16,8 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+use crate::features::LandmarkBox;
+
 /// Route distance between consecutive places, in world units (the view spans 2 units at depth 1).
 pub const PLACE_SPACING: f32 = 2.0;
 /// Route distance the camera moves between consecutive frames of one place.
@@ -401,6 +403,21 @@ struct Canvas {
     depth: Vec<f32>,
     /// Emissive pixels ignore the condition's brightness (lit windows at dusk).
     emissive: Vec<bool>,
+    /// The class id of every pixel ([`CLASS_NAMES`]), and which landmark instance drew it
+    /// (0: none; `k` is `instances[k - 1]`).
+    class: Vec<u8>,
+    instance: Vec<u32>,
+    instances: Vec<Instance>,
+    /// What `put` draws as: set by the object being drawn.
+    pen_class: u8,
+    pen_instance: u32,
+}
+
+/// A landmark the renderer drew: its class and its world identity (stable across conditions).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Instance {
+    class: u8,
+    world_id: u64,
 }
 
 impl Canvas {
@@ -409,13 +426,65 @@ impl Canvas {
         self.rgb[i] = colour;
         self.depth[i] = z;
         self.emissive[i] = false;
+        self.class[i] = self.pen_class;
+        self.instance[i] = self.pen_instance;
     }
     fn put_emissive(&mut self, x: usize, y: usize, colour: [f32; 3], z: f32) {
-        let i = y * self.width + x;
-        self.rgb[i] = colour;
-        self.depth[i] = z;
-        self.emissive[i] = true;
+        self.put(x, y, colour, z);
+        self.emissive[y * self.width + x] = true;
     }
+    /// Draw with `class`, as no landmark.
+    fn pen(&mut self, class: u8) {
+        self.pen_class = class;
+        self.pen_instance = 0;
+    }
+    /// Draw with `class`, as the landmark `world_id` (registered on first use).
+    fn pen_landmark(&mut self, class: u8, world_id: u64) {
+        self.pen_class = class;
+        let instance = Instance { class, world_id };
+        if self.pen_instance > 0 && self.instances[self.pen_instance as usize - 1] == instance {
+            return;
+        }
+        self.pen_instance = match self.instances.iter().position(|i| *i == instance) {
+            Some(k) => k as u32 + 1,
+            None => {
+                self.instances.push(instance);
+                self.instances.len() as u32
+            }
+        };
+    }
+}
+
+/// The classes the renderer draws, by id: the label map's pixel values.
+pub const CLASS_NAMES: [&str; 7] = [
+    "sky",
+    "road",
+    "building",
+    "vegetation",
+    "pole",
+    "sign",
+    "car",
+];
+/// The classes of the world that stay put across conditions (cars are parked per condition, the
+/// sky is no place's own).
+pub const STATIC_CLASSES: [&str; 5] = ["road", "building", "vegetation", "pole", "sign"];
+const SKY: u8 = 0;
+const ROAD: u8 = 1;
+const BUILDING: u8 = 2;
+const VEGETATION: u8 = 3;
+const POLE: u8 = 4;
+const SIGN: u8 = 5;
+const CAR: u8 = 6;
+/// A landmark smaller than this many visible pixels is not reported.
+const MIN_LANDMARK_PIXELS: usize = 6;
+
+/// A frame with what the renderer knows about it.
+pub struct AnnotatedFrame {
+    pub image: RgbImage,
+    /// One class id per pixel ([`CLASS_NAMES`]).
+    pub labels: image::GrayImage,
+    /// Signs, poles, windows and cars with at least a few visible pixels.
+    pub landmarks: Vec<LandmarkBox>,
 }
 
 const SNOW: [f32; 3] = [0.95, 0.96, 0.98];
@@ -465,6 +534,7 @@ fn draw_object(canvas: &mut Canvas, cam: &Camera, obj: &Object, cond: &Condition
             rows,
             pitched,
         } => {
+            canvas.pen(BUILDING);
             let top = cam.screen_y(obj.h, z);
             let (x0, x1) = span(left, right, canvas.width);
             let (y0, y1) = span(top, bottom, canvas.height);
@@ -482,11 +552,13 @@ fn draw_object(canvas: &mut Canvas, cam: &Camera, obj: &Object, cond: &Condition
                         && cv < rows as f32;
                     if in_window {
                         let window = hash3(obj.id, cu as u64, cv as u64);
+                        canvas.pen_landmark(BUILDING, window);
                         if unit(window) < cond.lit_windows {
                             canvas.put_emissive(x, y, [1.0, 0.82, 0.45], z);
                         } else {
                             canvas.put(x, y, [0.12, 0.15, 0.2], z);
                         }
+                        canvas.pen(BUILDING);
                         continue;
                     }
                     let texel = hash3(obj.id, (u * 14.0) as u64, (v * 20.0) as u64);
@@ -515,6 +587,7 @@ fn draw_object(canvas: &mut Canvas, cam: &Camera, obj: &Object, cond: &Condition
             }
         }
         Kind::Deciduous | Kind::Conifer => {
+            canvas.pen(VEGETATION);
             let trunk_half = (0.035 * obj.h * px_per_unit).max(0.5);
             let centre = (left + right) / 2.0;
             let trunk_top_h = if obj.kind == Kind::Conifer {
@@ -586,6 +659,7 @@ fn draw_object(canvas: &mut Canvas, cam: &Camera, obj: &Object, cond: &Condition
             }
         }
         Kind::Pole => {
+            canvas.pen_landmark(POLE, obj.id);
             let centre = (left + right) / 2.0;
             let half = (0.02 * px_per_unit).max(0.5);
             let top = cam.screen_y(obj.h, z);
@@ -607,6 +681,7 @@ fn draw_object(canvas: &mut Canvas, cam: &Camera, obj: &Object, cond: &Condition
             }
         }
         Kind::Sign => {
+            canvas.pen_landmark(SIGN, obj.id);
             let centre = (left + right) / 2.0;
             let half = (0.015 * px_per_unit).max(0.5);
             let board_bottom = cam.screen_y(obj.h - 0.3, z);
@@ -637,6 +712,7 @@ fn draw_object(canvas: &mut Canvas, cam: &Camera, obj: &Object, cond: &Condition
             }
         }
         Kind::Car => {
+            canvas.pen_landmark(CAR, obj.id);
             let body_top = cam.screen_y(obj.h * 0.6, z);
             let cabin_top = cam.screen_y(obj.h, z);
             let wheel = cam.screen_y(0.08, z);
@@ -699,10 +775,24 @@ fn ground_colour(seed: u64, wx: f32, z: f32, cond: &Condition) -> [f32; 3] {
 /// Deterministic render of `place` under `condition`, frame `frame` of a short sequence (the
 /// viewpoint moves a little along the route with each frame, plus a small per-frame jitter).
 pub fn render_frame(place: u64, condition: &Condition, frame: u32, cfg: &SynthConfig) -> RgbImage {
+    render_annotated(place, condition, frame, cfg).image
+}
+
+/// [`render_frame`] with the label map and the landmark boxes of what it drew.
+pub fn render_annotated(
+    place: u64,
+    condition: &Condition,
+    frame: u32,
+    cfg: &SynthConfig,
+) -> AnnotatedFrame {
     let width = cfg.width as usize;
     let height = cfg.height as usize;
     if width == 0 || height == 0 {
-        return RgbImage::new(cfg.width, cfg.height);
+        return AnnotatedFrame {
+            image: RgbImage::new(cfg.width, cfg.height),
+            labels: image::GrayImage::new(cfg.width, cfg.height),
+            landmarks: Vec::new(),
+        };
     }
     let mut jitter = Rng::new(hash3(
         cfg.seed ^ 0x1177,
@@ -727,6 +817,11 @@ pub fn render_frame(place: u64, condition: &Condition, frame: u32, cfg: &SynthCo
         rgb: vec![[0.0; 3]; width * height],
         depth: vec![f32::INFINITY; width * height],
         emissive: vec![false; width * height],
+        class: vec![SKY; width * height],
+        instance: vec![0; width * height],
+        instances: Vec::new(),
+        pen_class: SKY,
+        pen_instance: 0,
     };
     for y in 0..height {
         let row = y as f32 + 0.5;
@@ -737,6 +832,7 @@ pub fn render_frame(place: u64, condition: &Condition, frame: u32, cfg: &SynthCo
                 canvas.rgb[y * width + x] = c;
             }
         } else {
+            canvas.class[y * width..(y + 1) * width].fill(ROAD);
             let z = (CAMERA_HEIGHT * cam.focal / (row - cam.horizon).max(0.25)).min(60.0);
             for x in 0..width {
                 let wx = cam.x + (x as f32 + 0.5 - cam.centre_x) * z / cam.focal;
@@ -800,7 +896,51 @@ pub fn render_frame(place: u64, condition: &Condition, frame: u32, cfg: &SynthCo
         }
         px.0 = [to_u8(c[0]), to_u8(c[1]), to_u8(c[2])];
     }
-    img
+    let landmarks = visible_landmarks(&canvas);
+    let labels = image::GrayImage::from_raw(cfg.width, cfg.height, canvas.class)
+        .unwrap_or_else(|| image::GrayImage::new(cfg.width, cfg.height));
+    AnnotatedFrame {
+        image: img,
+        labels,
+        landmarks,
+    }
+}
+
+/// The bounding box of every landmark instance's visible pixels (occlusion included, since a
+/// nearer object overwrote them), in the order the instances were first drawn.
+fn visible_landmarks(canvas: &Canvas) -> Vec<LandmarkBox> {
+    let mut extent = vec![(usize::MAX, usize::MAX, 0usize, 0usize, 0usize); canvas.instances.len()];
+    for (i, &instance) in canvas.instance.iter().enumerate() {
+        if instance == 0 {
+            continue;
+        }
+        let (x, y) = (i % canvas.width, i / canvas.width);
+        let e = &mut extent[instance as usize - 1];
+        e.0 = e.0.min(x);
+        e.1 = e.1.min(y);
+        e.2 = e.2.max(x + 1);
+        e.3 = e.3.max(y + 1);
+        e.4 += 1;
+    }
+    canvas
+        .instances
+        .iter()
+        .zip(extent)
+        .filter(|(_, e)| e.4 >= MIN_LANDMARK_PIXELS)
+        .map(|(instance, (x0, y0, x1, y1, _))| {
+            let label = match instance.class {
+                BUILDING => "window",
+                class => CLASS_NAMES[class as usize],
+            };
+            LandmarkBox::new(
+                x0 as f32,
+                y0 as f32,
+                (x1 - x0) as f32,
+                (y1 - y0) as f32,
+                Some(label),
+            )
+        })
+        .collect()
 }
 
 fn to_u8(v: f32) -> u8 {
@@ -830,8 +970,10 @@ pub fn frame_file_name(index: u64) -> String {
 }
 
 /// Writes `out/<condition>/frame-NNNNN.png` for places `0..places` (frame 0 of each place), so the
-/// same file index is the same place in every condition. `on_frame` is called once per written
-/// frame (from worker threads) for progress reporting.
+/// same file index is the same place in every condition, with each frame's label map in
+/// `out/<condition>/labels/` and its landmark boxes in `out/<condition>/landmarks.json`
+/// ([`super::annotations`]). `on_frame` is called once per written frame (from worker threads)
+/// for progress reporting.
 pub fn write_dataset(
     out: &Path,
     places: u64,
@@ -839,6 +981,7 @@ pub fn write_dataset(
     cfg: &SynthConfig,
     on_frame: &(dyn Fn() + Sync),
 ) -> Result<(), SynthError> {
+    use super::annotations::{self, LandmarkFile};
     use rayon::prelude::*;
     if conditions.is_empty() {
         return Err(SynthError::Invalid("no conditions".into()));
@@ -850,7 +993,7 @@ pub fn write_dataset(
         )));
     }
     for cond in conditions {
-        let dir = out.join(&cond.name);
+        let dir = out.join(&cond.name).join(annotations::LABELS_DIR);
         std::fs::create_dir_all(&dir).map_err(|source| SynthError::CreateDir {
             path: dir.clone(),
             source,
@@ -859,15 +1002,50 @@ pub fn write_dataset(
     let jobs: Vec<(usize, u64)> = (0..conditions.len())
         .flat_map(|c| (0..places).map(move |p| (c, p)))
         .collect();
-    jobs.par_iter().try_for_each(|&(c, place)| {
-        let cond = &conditions[c];
-        let img = render_frame(place, cond, 0, cfg);
-        let path = out.join(&cond.name).join(frame_file_name(place));
-        img.save(&path)
-            .map_err(|source| SynthError::Write { path, source })?;
-        on_frame();
-        Ok(())
-    })
+    let boxes: Vec<Vec<LandmarkBox>> = jobs
+        .par_iter()
+        .map(|&(c, place)| {
+            let cond = &conditions[c];
+            let frame = render_annotated(place, cond, 0, cfg);
+            let folder = out.join(&cond.name);
+            let path = folder.join(frame_file_name(place));
+            frame
+                .image
+                .save(&path)
+                .map_err(|source| SynthError::Write {
+                    path: path.clone(),
+                    source,
+                })?;
+            let labels = annotations::label_map_path(&folder, &path);
+            frame
+                .labels
+                .save(&labels)
+                .map_err(|source| SynthError::Write {
+                    path: labels,
+                    source,
+                })?;
+            on_frame();
+            Ok(frame.landmarks)
+        })
+        .collect::<Result<_, SynthError>>()?;
+    for (c, cond) in conditions.iter().enumerate() {
+        let file = LandmarkFile {
+            classes: CLASS_NAMES.iter().map(|s| s.to_string()).collect(),
+            static_classes: STATIC_CLASSES.iter().map(|s| s.to_string()).collect(),
+            frames: jobs
+                .iter()
+                .zip(&boxes)
+                .filter(|((job_c, _), _)| *job_c == c)
+                .map(|((_, place), b)| (frame_file_name(*place), b.clone()))
+                .collect(),
+        };
+        let folder = out.join(&cond.name);
+        annotations::write_landmarks(&folder, &file).map_err(|source| SynthError::Write {
+            path: folder.join(annotations::LANDMARKS_FILE),
+            source: image::ImageError::IoError(source),
+        })?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -992,6 +1170,103 @@ mod tests {
         assert_eq!(
             img.as_raw(),
             render_frame(2, &conds[1], 0, &small()).as_raw()
+        );
+        let folder = dir.path().join("autumn");
+        let labels = image::open(folder.join("labels").join("frame-00002.png"))
+            .unwrap()
+            .to_luma8();
+        assert_eq!(labels.dimensions(), (64, 48));
+        let file = super::super::annotations::read_landmarks(&folder)
+            .unwrap()
+            .unwrap();
+        assert_eq!(file.frames.len(), 3);
+        assert_eq!(file.classes.len(), CLASS_NAMES.len());
+        for boxes in file.frames.values() {
+            assert!(crate::features::validate_boxes(boxes, 64, 48).is_ok());
+        }
+    }
+
+    #[test]
+    fn label_maps_and_boxes_describe_what_was_drawn() {
+        let cfg = SynthConfig {
+            width: 160,
+            height: 120,
+            ..small()
+        };
+        let cond = condition_by_name("summer").unwrap();
+        let mut labels_seen = std::collections::BTreeSet::new();
+        let mut classes_seen = std::collections::BTreeSet::new();
+        for place in 0..20 {
+            let frame = render_annotated(place, &cond, 0, &cfg);
+            // The annotations do not change the pixels.
+            assert_eq!(
+                frame.image.as_raw(),
+                render_frame(place, &cond, 0, &cfg).as_raw()
+            );
+            let labels = frame.labels.as_raw();
+            classes_seen.extend(labels.iter().copied());
+            // Sky stays above the horizon and road below it.
+            assert!(labels[..160].iter().all(|&c| c != ROAD));
+            assert!(labels[labels.len() - 160..].iter().all(|&c| c != SKY));
+            assert!(labels.iter().all(|&c| (c as usize) < CLASS_NAMES.len()));
+            for b in &frame.landmarks {
+                let label = b.label.clone().unwrap();
+                let class = match label.as_str() {
+                    "window" => BUILDING,
+                    name => CLASS_NAMES.iter().position(|c| *c == name).unwrap() as u8,
+                };
+                // Every box holds pixels of its class.
+                let [x, y, w, h] = b.bbox;
+                let mut inside = 0;
+                for yy in y as u32..(y + h) as u32 {
+                    for xx in x as u32..(x + w) as u32 {
+                        inside += usize::from(frame.labels.get_pixel(xx, yy).0[0] == class);
+                    }
+                }
+                assert!(
+                    inside >= MIN_LANDMARK_PIXELS,
+                    "{label} box without its pixels"
+                );
+                labels_seen.insert(label);
+            }
+        }
+        for name in ["window", "pole", "sign", "car"] {
+            assert!(labels_seen.contains(name), "no {name} box in 20 places");
+        }
+        assert_eq!(classes_seen.len(), CLASS_NAMES.len());
+    }
+
+    #[test]
+    fn a_landmark_keeps_its_box_across_conditions() {
+        let cfg = SynthConfig {
+            width: 160,
+            height: 120,
+            jitter_px: 0.0,
+            ..small()
+        };
+        let conds = standard_conditions();
+        let summer = render_annotated(4, &conds[0], 0, &cfg);
+        let winter = render_annotated(4, &conds[2], 0, &cfg);
+        let matched = summer
+            .landmarks
+            .iter()
+            .filter(|a| a.label.as_deref() != Some("car"))
+            .filter(|a| {
+                winter
+                    .landmarks
+                    .iter()
+                    .any(|b| b.label == a.label && a.iou(b) > 0.9)
+            })
+            .count();
+        let static_boxes = summer
+            .landmarks
+            .iter()
+            .filter(|a| a.label.as_deref() != Some("car"))
+            .count();
+        assert!(static_boxes > 0);
+        assert!(
+            matched * 10 >= static_boxes * 8,
+            "{matched} of {static_boxes}"
         );
     }
 }
