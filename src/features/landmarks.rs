@@ -183,7 +183,7 @@ mod tests {
     #[test]
     fn validation_names_the_bad_box() {
         let ok = LandmarkBox::new(1.0, 2.0, 10.0, 5.0, Some("sign"));
-        assert_eq!(validate_boxes(&[ok.clone()], 20, 10), Ok(()));
+        assert_eq!(validate_boxes(std::slice::from_ref(&ok), 20, 10), Ok(()));
         let outside = LandmarkBox::new(15.0, 2.0, 10.0, 5.0, None);
         assert!(matches!(
             validate_boxes(&[ok.clone(), outside], 20, 10),
