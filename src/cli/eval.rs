@@ -11,6 +11,7 @@ use anyhow::{bail, Context};
 use crate::cli::synth::parse_size;
 use crate::eval::protocol::{run_eval, EvalOptions, SeqSlamOptions, SeqSlamReference};
 use crate::eval::report::{markdown, write_outputs};
+use crate::eval::rerank_rows::RerankOptions;
 use crate::eval::two_stage::{StageOneSpec, TwoStageOptions};
 use crate::features::{DescriptorConfig, DescriptorKind, Prenormalise};
 use crate::recognize::CompactConfig;
@@ -98,6 +99,21 @@ pub struct EvalArgs {
     /// hub-corrected scoring, calibration), which runs by default.
     #[arg(long)]
     pub no_study: bool,
+    /// Second-stage rows on the "all templates" ranking (comma-separated): "halge".
+    #[arg(long, value_delimiter = ',')]
+    pub rerank: Vec<String>,
+    /// Places of the first stage that --rerank re-scores.
+    #[arg(long, default_value_t = 10)]
+    pub rerank_shortlist: usize,
+    /// Requested dimension r of the HALGE projections [default: the solver's].
+    #[arg(long)]
+    pub halge_rank: Option<usize>,
+    /// Ridge on the HALGE constraint, >= 0 [default: the solver's].
+    #[arg(long)]
+    pub halge_ridge: Option<f64>,
+    /// Do not centre HALGE's nodes and queries on the map mean.
+    #[arg(long)]
+    pub halge_no_center: bool,
 }
 
 /// 64 pixels wide (HOG's Nordland default) with the frame's aspect ratio, height a multiple of 8.
@@ -171,6 +187,32 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     } else {
         args.shortlist.clone()
     };
+    let mut rerank = RerankOptions {
+        shortlist: args.rerank_shortlist,
+        ..RerankOptions::default()
+    };
+    if let Some(rank) = args.halge_rank {
+        if rank < 1 {
+            bail!("--halge-rank must be at least 1");
+        }
+        rerank.rank = rank;
+    }
+    if let Some(ridge) = args.halge_ridge {
+        if !(ridge.is_finite() && ridge >= 0.0) {
+            bail!("--halge-ridge must be a finite number >= 0");
+        }
+        rerank.ridge = ridge;
+    }
+    rerank.center = !args.halge_no_center;
+    for mode in &args.rerank {
+        match mode.trim() {
+            "halge" => rerank.halge = true,
+            other => bail!("unknown --rerank {other:?}; known: halge"),
+        }
+    }
+    if rerank.shortlist < 1 {
+        bail!("--rerank-shortlist must be at least 1");
+    }
     let opts = EvalOptions {
         dataset: args.dataset.clone(),
         train: args.train.iter().map(|t| t.trim().to_string()).collect(),
@@ -200,6 +242,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             .iter()
             .map(|pair| super::setting_pair("--service-set", pair))
             .collect::<anyhow::Result<_>>()?,
+        rerank,
     };
     let report = run_eval(&opts)?;
     for w in &report.dataset.warnings {

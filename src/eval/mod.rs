@@ -9,6 +9,7 @@ pub mod plots;
 pub mod protocol;
 pub mod reliability;
 pub mod report;
+pub mod rerank_rows;
 pub mod seqslam;
 pub mod service_row;
 pub mod study;

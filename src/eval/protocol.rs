@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use super::dataset::{ConditionFolder, DatasetError, FolderDataset};
 use super::metrics::{evaluate, LatencyStats, Metrics, QueryOutcome, Tolerance};
+use super::rerank_rows::{halge_rows, RerankInput, RerankOptions};
 use super::seqslam::{difference_column, enhance_column, sequence_costs};
 use super::service_row::{service_row, ServiceInput, ServiceReport};
 use super::study::{run_study, StudyData, StudyReport, Weighting};
@@ -111,6 +112,9 @@ pub struct EvalOptions {
     /// setting does to the whole pipeline. Empty: the defaults.
     #[serde(default)]
     pub service_overrides: Vec<(String, String)>,
+    /// Second-stage (re-ranking) rows.
+    #[serde(default)]
+    pub rerank: RerankOptions,
 }
 
 fn default_true() -> bool {
@@ -735,6 +739,33 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         methods.push(exact);
     }
 
+    // 4b. Second-stage rows on the "all templates" ranking.
+    let mut rerank_notes = Vec::new();
+    if opts.rerank.halge {
+        let index = build_index(
+            dim,
+            (0..places).flat_map(|p| (0..s).map(move |c| (p, c))),
+            &scenes,
+        )?;
+        let bar = progress(places, "halge");
+        let (rows, notes) = halge_rows(&RerankInput {
+            options: &opts.rerank,
+            folders: &used[..s],
+            scenes: &scenes,
+            index: &index,
+            places,
+            stride: opts.stride,
+            seq_len: f,
+            size: opts.size,
+            descriptors: &opts.descriptors,
+            tolerance,
+            bar: &bar,
+        })?;
+        bar.finish_and_clear();
+        methods.extend(rows);
+        rerank_notes = notes;
+    }
+
     // 5. SeqSLAM against one (or each) training condition.
     let starts: Vec<usize> = (0..places).map(|p| p * opts.stride).collect();
     let query_thumbs = &data[s].thumbs;
@@ -908,7 +939,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         None
     };
 
-    let mut notes = Vec::new();
+    let mut notes = rerank_notes;
     if s == 1 {
         notes.push(
             "Only one training condition: every place has s = 1 scene, so LORS keeps that scene at every gamma and \

@@ -99,19 +99,11 @@ pub fn validate_boxes(boxes: &[LandmarkBox], width: u32, height: u32) -> Result<
 }
 
 /// The pixels of `bbox`, grown around its centre to at least `min_side` pixels per side (a thin
-/// pole's box holds too few pixels to describe) and clipped to the frame.
+/// pole's box holds too few pixels to describe) and clipped to the frame: the region of
+/// [`crop_region`].
 pub fn crop(frame: &Frame, bbox: &LandmarkBox, min_side: u32) -> Frame {
-    let [x, y, w, h] = bbox.bbox;
-    let grow = |start: f32, len: f32, limit: u32| -> (u32, u32) {
-        let centre = start + len / 2.0;
-        let len = len.max(min_side as f32).min(limit as f32);
-        let lo = (centre - len / 2.0).clamp(0.0, limit as f32 - len);
-        let lo = lo.floor() as u32;
-        let hi = ((lo as f32 + len).ceil() as u32).clamp(lo + 1, limit);
-        (lo, hi)
-    };
-    let (x0, x1) = grow(x, w.max(0.0), frame.width.max(1));
-    let (y0, y1) = grow(y, h.max(0.0), frame.height.max(1));
+    let [x0, y0, w, h] = crop_region(frame.width, frame.height, bbox, min_side).bbox;
+    let (x0, y0, x1, y1) = (x0 as u32, y0 as u32, (x0 + w) as u32, (y0 + h) as u32);
     let channels = frame.channels as usize;
     let mut data = Vec::with_capacity((x1 - x0) as usize * (y1 - y0) as usize * channels);
     for row in y0..y1 {
@@ -124,6 +116,26 @@ pub fn crop(frame: &Frame, bbox: &LandmarkBox, min_side: u32) -> Frame {
         height: y1 - y0,
         channels: frame.channels,
         data,
+    }
+}
+
+/// The whole-pixel region [`crop`] takes for `bbox` in a `width x height` frame (same label).
+pub fn crop_region(width: u32, height: u32, bbox: &LandmarkBox, min_side: u32) -> LandmarkBox {
+    let [x, y, w, h] = bbox.bbox;
+    let grow = |start: f32, len: f32, limit: u32| -> (u32, u32) {
+        let limit = limit.max(1);
+        let centre = start + len / 2.0;
+        let len = len.max(min_side as f32).min(limit as f32);
+        let lo = (centre - len / 2.0).clamp(0.0, limit as f32 - len);
+        let lo = (lo.floor() as u32).min(limit - 1);
+        let hi = ((lo as f32 + len).ceil() as u32).clamp(lo + 1, limit);
+        (lo, hi)
+    };
+    let (x0, x1) = grow(x, w.max(0.0), width);
+    let (y0, y1) = grow(y, h.max(0.0), height);
+    LandmarkBox {
+        bbox: [x0 as f32, y0 as f32, (x1 - x0) as f32, (y1 - y0) as f32],
+        label: bbox.label.clone(),
     }
 }
 

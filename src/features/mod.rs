@@ -30,7 +30,9 @@ pub use frame::Frame;
 pub use fusion::{FrameTransform, FusionError};
 pub use gist::{gist, GistConfig};
 pub use hog::{hog, HogConfig};
-pub use landmarks::{crop, propose_textured_cells, validate_boxes, LandmarkBox, LandmarkError};
+pub use landmarks::{
+    crop, crop_region, propose_textured_cells, validate_boxes, LandmarkBox, LandmarkError,
+};
 pub use lbp::{lbp, LbpConfig, LBP_BINS};
 pub use seqslam::{seqslam, SeqSlamConfig};
 pub use sequence::sequence_feature;

@@ -15,6 +15,7 @@ pub mod index;
 pub mod kernels;
 pub mod leave_one_out;
 pub mod policy;
+pub mod rerank;
 
 pub use answer::{
     answer_burst, uses_two_stage, Acceptance, Answer, AnswerPolicy, FrameCalibration,
@@ -32,6 +33,7 @@ pub use index::{
 };
 pub use leave_one_out::{LeaveOneOutConfig, DEFAULT_LOO_SAMPLES};
 pub use policy::{Decision, MatchPolicy, PlaceScore, Recognition, UnknownReason};
+pub use rerank::{rerank, RerankMode};
 
 #[cfg(test)]
 mod tests;

@@ -32,6 +32,17 @@
 //! smaller than the requested r (identical nodes, fewer nodes than r) the solution has the rank
 //! the range allows, reported in [`HalgeSolution::rank`].
 //!
+//! Ridge (`ridge` > 0, off by default in the solver). With fewer nodes than dimensions (always,
+//! for image descriptors) the constraint alone admits directions that fit the nodes exactly,
+//! e.g. w = X (X^T X)^-1 1, constant on every node: such a w has a huge norm and projects any
+//! other vector (a query) to noise. Regularised LPP adds mu I to X D X^T; in the span,
+//! W^T W = A^T (B^T B) A, so this needs the basis Gram B^T B, which is the first b columns of
+//! the coordinates when the basis is the first b nodes (required when `ridge` > 0). With the
+//! ridge, the span is part of the problem rather than without loss of generality: a direction
+//! orthogonal to every node meets mu w^T w = 1 with a zero objective and projects everything to
+//! 0, and W = B A excludes it (kernel LPP with a ridge on the kernel). As mu grows, W tends to an
+//! orthonormal basis of the directions of the span in which connected nodes differ least.
+//!
 //! Isolated nodes (no edge) have D_ii = 0: they enter neither the objective nor the constraint.
 //! A graph without any edge has no objective and is refused ([`HalgeError::NoEdges`]).
 
@@ -95,6 +106,9 @@ pub struct HalgeParams {
     pub eps: f64,
     /// Eigenvalues of X D X^T below `rank_tol` times the largest are outside the constraint's range.
     pub rank_tol: f64,
+    /// Ridge on the constraint, >= 0: W^T (X D X^T + mu I) W = I with mu = `ridge` times the mean
+    /// degree (the scale of X D X^T for unit descriptors). 0 is Eq. 1 exactly; see the module doc.
+    pub ridge: f64,
 }
 
 impl Default for HalgeParams {
@@ -110,6 +124,7 @@ impl Default for HalgeParams {
             tol: 1e-6,
             eps: 1e-6,
             rank_tol: 1e-10,
+            ridge: 0.0,
         }
     }
 }
@@ -183,7 +198,8 @@ pub fn solve_halge(
     let nodes = coords.ncols();
     check(coords, edges, nodes, params)?;
     let degrees = degrees(edges, nodes);
-    let whitening = Whitening::new(coords, &degrees, params.rank_tol)?;
+    let mu = params.ridge * degrees.iter().sum::<f64>() / nodes as f64;
+    let whitening = Whitening::new(coords, &degrees, mu, params.rank_tol)?;
     let rank = params.rank.min(whitening.z.nrows());
     let smoothing = params.eps * rank as f64 / degrees.iter().sum::<f64>();
 
@@ -260,6 +276,7 @@ pub fn halge_stationarity_residual(
     edges: &[HalgeEdge],
     solution: &HalgeSolution,
     p: f64,
+    ridge: f64,
 ) -> f64 {
     let a = solution.a_mat();
     let mut projected = Mat::zeros(solution.rank, coords.ncols());
@@ -279,7 +296,17 @@ pub fn halge_stationarity_residual(
         diag[(i, i)] = d;
     }
     let la = sandwich(coords, laplacian.as_ref()) * &a;
-    let na = sandwich(coords, diag.as_ref()) * &a;
+    let mut constraint = sandwich(coords, diag.as_ref());
+    let degrees_sum: f64 = (0..nodes).map(|i| diag[(i, i)]).sum();
+    let mu = ridge * degrees_sum / nodes as f64;
+    if mu > 0.0 {
+        for i in 0..coords.nrows() {
+            for j in 0..coords.nrows() {
+                constraint[(i, j)] += mu * 0.5 * (coords[(i, j)] + coords[(j, i)]);
+            }
+        }
+    }
+    let na = constraint * &a;
     let m = a.transpose() * &la;
     let residual = &la - &na * &m;
     let scale = la.norm_l2();
@@ -316,6 +343,18 @@ fn check(
         if !(value.is_finite() && value > 0.0) {
             return Err(HalgeError::BadParam { name, value });
         }
+    }
+    if !(params.ridge.is_finite() && params.ridge >= 0.0) {
+        return Err(HalgeError::BadParam {
+            name: "ridge",
+            value: params.ridge,
+        });
+    }
+    if params.ridge > 0.0 && coords.nrows() > nodes {
+        return Err(HalgeError::Mismatched {
+            expected: coords.nrows(),
+            got: nodes,
+        });
     }
     if nodes < 2 {
         return Err(HalgeError::TooFewNodes(nodes));
@@ -441,13 +480,27 @@ struct Step {
 }
 
 impl Whitening {
-    fn new(coords: MatRef<'_, f64>, degrees: &[f64], rank_tol: f64) -> Result<Self, HalgeError> {
+    fn new(
+        coords: MatRef<'_, f64>,
+        degrees: &[f64],
+        mu: f64,
+        rank_tol: f64,
+    ) -> Result<Self, HalgeError> {
         let nodes = coords.ncols();
         let mut diag = Mat::zeros(nodes, nodes);
         for (i, &d) in degrees.iter().enumerate() {
             diag[(i, i)] = d;
         }
-        let n = sandwich(coords, diag.as_ref());
+        let mut n = sandwich(coords, diag.as_ref());
+        if mu > 0.0 {
+            // W^T W = A^T (B^T B) A, and B^T B is the first b columns of the coordinates.
+            let b = coords.nrows();
+            for i in 0..b {
+                for j in 0..b {
+                    n[(i, j)] += mu * 0.5 * (coords[(i, j)] + coords[(j, i)]);
+                }
+            }
+        }
         let eigen = n
             .self_adjoint_eigen(Side::Lower)
             .map_err(|_| HalgeError::Numerical("eigendecomposition of X D X^T"))?;

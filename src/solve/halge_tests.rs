@@ -73,6 +73,19 @@ fn reference_direct(
     eps: f64,
     tol: f64,
 ) -> Mat<f64> {
+    reference_direct_ridge(x, edges, p, rank, eps, tol, 0.0)
+}
+
+/// [`reference_direct`] with the ridge: X D X^T + mu I, mu = ridge * mean degree.
+fn reference_direct_ridge(
+    x: &Mat<f64>,
+    edges: &[HalgeEdge],
+    p: f64,
+    rank: usize,
+    eps: f64,
+    tol: f64,
+    ridge: f64,
+) -> Mat<f64> {
     let (d, n) = (x.nrows(), x.ncols());
     let mut deg = vec![0.0; n];
     for e in edges {
@@ -99,7 +112,11 @@ fn reference_direct(
         }
         out
     };
-    let big_n = sandwich(&|i, j| if i == j { deg[i] } else { 0.0 });
+    let mut big_n = sandwich(&|i, j| if i == j { deg[i] } else { 0.0 });
+    let mu = ridge * deg.iter().sum::<f64>() / n as f64;
+    for (i, row) in big_n.iter_mut().enumerate() {
+        row[i] += mu;
+    }
     let chol = cholesky(&big_n);
     let mut weights: Vec<f64> = edges.iter().map(|e| e.weight).collect();
     let mut previous = f64::INFINITY;
@@ -356,12 +373,64 @@ fn a_direct_d_by_d_solve_spans_the_same_subspace() {
 }
 
 #[test]
+fn the_ridge_matches_the_direct_solver_and_holds_its_constraint() {
+    // n > d, so the span of the nodes is the whole feature space and the direct solve in it is
+    // the same problem (with d > n, directions outside the span meet the ridge constraint with a
+    // zero objective: the span form is what excludes them).
+    for (seed, p, ridge) in [(51, 1.5, 0.1), (52, 2.0, 1.0), (53, 1.2, 0.01)] {
+        let case = Case::random(seed, 5, 8, 5);
+        let params = HalgeParams {
+            ridge,
+            ..tight(p, 2)
+        };
+        let solution = case.solve(&params);
+        let gram = case.gram();
+        let degrees = degrees_of(&case.edges, 8);
+        let y = projections(&solution, gram.as_ref());
+        let a = solution.a_mat();
+        let mu = ridge * degrees.iter().sum::<f64>() / 8.0;
+        let wtw = a.transpose() * &gram * &a;
+        for i in 0..2 {
+            for j in 0..2 {
+                let value: f64 = (0..8)
+                    .map(|k| y[(i, k)] * degrees[k] * y[(j, k)])
+                    .sum::<f64>()
+                    + mu * wtw[(i, j)];
+                let expected = if i == j { 1.0 } else { 0.0 };
+                assert!((value - expected).abs() <= 1e-8, "seed {seed}: {value}");
+            }
+        }
+        let direct =
+            reference_direct_ridge(&case.x, &case.edges, p, 2, params.eps, params.tol, ridge);
+        let dist2 = |y: &Mat<f64>, i: usize, j: usize| {
+            (0..2).map(|k| (y[(k, i)] - y[(k, j)]).powi(2)).sum::<f64>()
+        };
+        let objective = |y: &Mat<f64>| {
+            case.edges
+                .iter()
+                .map(|e| 2.0 * e.weight * (dist2(y, e.i, e.j) + solution.smoothing).powf(p / 2.0))
+                .sum::<f64>()
+        };
+        let (ours, theirs) = (objective(&y), objective(&direct));
+        assert!(
+            (ours - theirs).abs() <= 1e-6 * theirs,
+            "seed {seed}: {ours} vs {theirs}"
+        );
+        let residual = halge_stationarity_residual(gram.as_ref(), &case.edges, &solution, p, ridge);
+        assert!(residual <= 1e-5, "seed {seed}: residual {residual}");
+        for pair in solution.objective.windows(2) {
+            assert!(pair[1] <= pair[0] * (1.0 + 1e-12));
+        }
+    }
+}
+
+#[test]
 fn the_stationarity_condition_holds_at_convergence() {
     for (seed, p) in [(21, 1.5), (22, 1.2), (23, 2.0)] {
         let case = Case::random(seed, 30, 12, 8);
         let solution = case.solve(&tight(p, 4));
         let gram = case.gram();
-        let residual = halge_stationarity_residual(gram.as_ref(), &case.edges, &solution, p);
+        let residual = halge_stationarity_residual(gram.as_ref(), &case.edges, &solution, p, 0.0);
         assert!(
             residual <= 1e-5,
             "seed {seed}, p = {p}: residual {residual}"

@@ -1,0 +1,414 @@
+//! `placerec eval --rerank halge`: the second stage on the "all templates" ranking, by the
+//! service's re-ranking code ([`crate::recognize::rerank`]).
+//!
+//! Per place, HALGE's graph is built from the place's training scenes (one holistic node per
+//! training condition) and landmark crops of each scene's middle frame: the boxes of the
+//! condition folder's `landmarks.json` when every training condition has one, otherwise the most
+//! textured cells of a grid ([`crate::features::propose_textured_cells`]). Boxes whose label is
+//! a non-static class of the landmarks file (cars) are dropped: they belong to one visit. A crop
+//! is described like a frame and placed in the middle frame's slot of the sequence feature, so
+//! its dot product with a template is the middle frames' cosine, scaled as the template's.
+
+use std::time::Instant;
+
+use indicatif::ProgressBar;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::annotations::{read_landmarks, LandmarkFile};
+use super::dataset::ConditionFolder;
+use super::metrics::{evaluate, LatencyStats, QueryOutcome, Tolerance};
+use super::protocol::{EvalError, MethodResult};
+use crate::features::{self, DecodeLimits, DescriptorConfig, LandmarkBox};
+use crate::recognize::rerank::{
+    rerank, HalgeConfig, HalgePlace, HalgeSpan, LandmarkNode, DEFAULT_SPATIAL_ALPHA,
+};
+use crate::recognize::TemplateIndex;
+use crate::solve::HalgeParams;
+
+/// Settings of the re-ranking rows.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RerankOptions {
+    /// Add the HALGE rows.
+    pub halge: bool,
+    /// Places of the first stage that the second stage re-scores.
+    pub shortlist: usize,
+    /// Landmark proposals where a dataset has no boxes: a `cols x rows` grid, the `k` most
+    /// textured cells.
+    pub grid: (u32, u32),
+    pub cells: usize,
+    /// A crop is grown to at least this many pixels per side before it is described.
+    pub crop_min_side: u32,
+    /// Requested dimension r of every HALGE projection.
+    pub rank: usize,
+    /// Ridge on HALGE's constraint ([`HalgeParams::ridge`]).
+    pub ridge: f64,
+    /// Centre nodes and queries on the map mean ([`HalgeConfig::center`]).
+    pub center: bool,
+}
+
+impl Default for RerankOptions {
+    fn default() -> Self {
+        RerankOptions {
+            halge: false,
+            shortlist: 10,
+            grid: (4, 4),
+            cells: 6,
+            crop_min_side: 16,
+            rank: HalgeConfig::default().params.rank,
+            ridge: HalgeConfig::default().params.ridge,
+            center: HalgeConfig::default().center,
+        }
+    }
+}
+
+/// What the HALGE rows need of the run.
+pub struct RerankInput<'a> {
+    pub options: &'a RerankOptions,
+    /// The training condition folders, in `scenes` order.
+    pub folders: &'a [&'a ConditionFolder],
+    /// scenes[condition][place]: the training conditions, then the query condition last.
+    pub scenes: &'a [Vec<Vec<f32>>],
+    /// The first stage: every training scene of every place.
+    pub index: &'a TemplateIndex,
+    pub places: usize,
+    pub stride: usize,
+    pub seq_len: usize,
+    pub size: Option<(u32, u32)>,
+    pub descriptors: &'a DescriptorConfig,
+    pub tolerance: Tolerance,
+    pub bar: &'a ProgressBar,
+}
+
+/// Where a variant's landmarks come from.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Source {
+    /// The dataset's boxes (or the proposals when it has none).
+    Dataset,
+    /// Proposed cells even where the dataset has boxes: to measure proposals against boxes.
+    Proposed,
+    /// No landmarks: templates only.
+    None,
+}
+
+struct Variant {
+    name: String,
+    config: HalgeConfig,
+    source: Source,
+    /// Rank by first-stage score + HALGE score instead of the HALGE score alone.
+    combine: bool,
+}
+
+/// One place's landmark crops per source, in the sequence-feature space.
+struct PlaceCrops {
+    dataset: Vec<(usize, LandmarkBox, Vec<f32>)>,
+    proposed: Vec<(usize, LandmarkBox, Vec<f32>)>,
+}
+
+/// The HALGE rows (family "halge") and notes on what they ran on.
+pub fn halge_rows(input: &RerankInput<'_>) -> Result<(Vec<MethodResult>, Vec<String>), EvalError> {
+    let opts = input.options;
+    let s = input.folders.len();
+    let landmark_files: Vec<Option<LandmarkFile>> = input
+        .folders
+        .iter()
+        .map(|folder| {
+            let dir = folder.files.first().and_then(|f| f.parent());
+            dir.map(read_landmarks).transpose().map(Option::flatten)
+        })
+        .collect::<Result<_, _>>()
+        .map_err(|e| EvalError::Invalid(e.to_string()))?;
+    let has_boxes = landmark_files.iter().all(Option::is_some);
+    let mut notes = vec![format!(
+        "halge: re-ranks the top {} places of \"all templates\"; rank r = {}, ridge {}, centred on the map mean: {}; landmarks: {}; crops \
+         of each scene's middle frame, grown to >= {} px a side.",
+        opts.shortlist,
+        opts.rank,
+        opts.ridge,
+        opts.center,
+        if has_boxes {
+            "the dataset's landmarks.json boxes (non-static classes dropped)".to_string()
+        } else {
+            format!(
+                "no landmarks.json, so the {} most textured cells of a {}x{} grid",
+                opts.cells, opts.grid.0, opts.grid.1
+            )
+        },
+        opts.crop_min_side
+    )];
+
+    let mut variants = Vec::new();
+    let base = |p: f64, span: HalgeSpan, alpha: f64| HalgeConfig {
+        params: HalgeParams {
+            p,
+            rank: opts.rank,
+            ridge: opts.ridge,
+            ..HalgeConfig::default().params
+        },
+        span,
+        spatial_alpha: alpha,
+        center: opts.center,
+        ..HalgeConfig::default()
+    };
+    let landmarks_name = if has_boxes { "boxes" } else { "proposed cells" };
+    let alpha = DEFAULT_SPATIAL_ALPHA;
+    for p in [1.5, 2.0] {
+        variants.push(Variant {
+            name: format!("HALGE p={p}, {landmarks_name}"),
+            config: base(p, HalgeSpan::Templates, alpha),
+            source: Source::Dataset,
+            combine: false,
+        });
+    }
+    variants.push(Variant {
+        name: format!("HALGE p=1.5 + first stage (sum of scores), {landmarks_name}"),
+        config: base(1.5, HalgeSpan::Templates, alpha),
+        source: Source::Dataset,
+        combine: true,
+    });
+    variants.push(Variant {
+        name: format!("HALGE p=1.5 spatial alpha=0.5, {landmarks_name}"),
+        config: base(1.5, HalgeSpan::Templates, 0.5),
+        source: Source::Dataset,
+        combine: false,
+    });
+    if has_boxes {
+        variants.push(Variant {
+            name: "HALGE p=1.5, proposed cells".into(),
+            config: base(1.5, HalgeSpan::Templates, alpha),
+            source: Source::Proposed,
+            combine: false,
+        });
+    }
+    variants.push(Variant {
+        name: "HALGE p=1.5, no landmarks".into(),
+        config: base(1.5, HalgeSpan::Templates, alpha),
+        source: Source::None,
+        combine: false,
+    });
+    if input.seq_len == 1 {
+        // The paper's span stores every crop; proposed cells keep that to a few per scene.
+        variants.push(Variant {
+            name: "HALGE p=1.5, proposed cells, paper span (templates + crops)".into(),
+            config: base(1.5, HalgeSpan::Nodes, alpha),
+            source: Source::Proposed,
+            combine: false,
+        });
+    }
+
+    // The map mean that centred models subtract: the mean of every training scene.
+    let dim = input.scenes[0][0].len();
+    let mut map_mean = vec![0.0f32; dim];
+    for condition in &input.scenes[..s] {
+        for scene in condition {
+            for (m, v) in map_mean.iter_mut().zip(scene) {
+                *m += v;
+            }
+        }
+    }
+    let count = (s * input.places).max(1) as f32;
+    map_mean.iter_mut().for_each(|m| *m /= count);
+
+    // Crops and fits, place by place (the crops of one place are dropped once it is fitted).
+    let started = Instant::now();
+    type Fitted = (Vec<Option<HalgePlace>>, Vec<f64>, usize, usize);
+    let fitted: Vec<Fitted> = (0..input.places)
+        .into_par_iter()
+        .map(|place| {
+            let crops = place_crops(input, &landmark_files, has_boxes, place)?;
+            let templates: Vec<&[f32]> =
+                (0..s).map(|c| input.scenes[c][place].as_slice()).collect();
+            let mut models = Vec::with_capacity(variants.len());
+            let mut seconds = Vec::with_capacity(variants.len());
+            for variant in &variants {
+                let chosen: &[(usize, LandmarkBox, Vec<f32>)] = match variant.source {
+                    Source::Dataset => &crops.dataset,
+                    Source::Proposed => &crops.proposed,
+                    Source::None => &[],
+                };
+                let nodes: Vec<LandmarkNode<'_>> = chosen
+                    .iter()
+                    .map(|(template, bbox, descriptor)| LandmarkNode {
+                        descriptor,
+                        template: *template,
+                        bbox: bbox.clone(),
+                    })
+                    .collect();
+                let t = Instant::now();
+                models.push(
+                    HalgePlace::fit(&templates, &nodes, &variant.config, Some(&map_mean)).ok(),
+                );
+                seconds.push(t.elapsed().as_secs_f64());
+            }
+            input.bar.inc(1);
+            Ok((models, seconds, crops.dataset.len(), crops.proposed.len()))
+        })
+        .collect::<Result<_, EvalError>>()?;
+    let crop_s = started.elapsed().as_secs_f64();
+    let dataset_crops: usize = fitted.iter().map(|f| f.2).sum();
+    let proposed_crops: usize = fitted.iter().map(|f| f.3).sum();
+    notes.push(format!(
+        "halge: {:.1} landmark crops per place ({:.1} proposed cells), crops and fits {:.1} s in all.",
+        dataset_crops as f64 / input.places as f64,
+        proposed_crops as f64 / input.places as f64,
+        crop_s
+    ));
+
+    let queries = &input.scenes[s];
+    let first_stage: Vec<Vec<crate::recognize::PlaceScore>> = queries
+        .iter()
+        .map(|q| input.index.score_places(q))
+        .collect::<Result<_, _>>()?;
+    let mut rows = Vec::new();
+    for (v, variant) in variants.iter().enumerate() {
+        let with_model = fitted.iter().filter(|f| f.0[v].is_some()).count();
+        let model_bytes: usize = fitted
+            .iter()
+            .filter_map(|f| f.0[v].as_ref())
+            .map(HalgePlace::bytes)
+            .sum();
+        let fit_s: f64 = fitted.iter().map(|f| f.1[v]).sum();
+        let mut outcomes = Vec::with_capacity(queries.len());
+        let mut micros = Vec::with_capacity(queries.len());
+        for (truth, (query, ranked)) in queries.iter().zip(&first_stage).enumerate() {
+            let t = Instant::now();
+            let query_mean_dot = dot(query, &map_mean);
+            let reranked = rerank(ranked, opts.shortlist, |candidate| {
+                let place = candidate.place as usize;
+                let model = fitted[place].0[v].as_ref()?;
+                let cosines: Vec<f32> = (0..s)
+                    .map(|c| dot(&input.scenes[c][place], query))
+                    .collect();
+                let score = model.score(&cosines, query_mean_dot, query);
+                Some(if variant.combine {
+                    score + candidate.score
+                } else {
+                    score
+                })
+            });
+            micros.push(t.elapsed().as_secs_f64() * 1e6);
+            outcomes.push(QueryOutcome {
+                truth,
+                ranked: reranked
+                    .iter()
+                    .take(5)
+                    .map(|p| (p.place as usize, p.score))
+                    .collect(),
+            });
+        }
+        let total = input.places * s;
+        rows.push(MethodResult {
+            name: variant.name.clone(),
+            family: "halge".into(),
+            gamma: None,
+            reference: None,
+            templates_kept: total,
+            templates_total: total,
+            kept_percent: 100.0,
+            bytes: input.index.bytes() + model_bytes,
+            train_total_s: fit_s,
+            train_per_place_ms: 1e3 * fit_s / input.places as f64,
+            latency: LatencyStats::from_micros(&micros),
+            latency_measures: format!(
+                "second stage only: HALGE scores of the top {} places from their template cosines \
+                 (the first stage is the \"all templates\" scan)",
+                opts.shortlist
+            ),
+            metrics: evaluate(&outcomes, input.tolerance),
+        });
+        notes.push(format!(
+            "{}: models for {with_model} of {} places, {:.0} bytes per place.",
+            variant.name,
+            input.places,
+            model_bytes as f64 / with_model.max(1) as f64
+        ));
+    }
+    Ok((rows, notes))
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// The landmark crops of one place: per training condition, its middle frame's boxes (dataset)
+/// and proposals, described and embedded in the sequence feature's middle slot.
+fn place_crops(
+    input: &RerankInput<'_>,
+    files: &[Option<LandmarkFile>],
+    has_boxes: bool,
+    place: usize,
+) -> Result<PlaceCrops, EvalError> {
+    let f = input.seq_len;
+    let index = place * input.stride + f / 2;
+    let opts = input.options;
+    let mut crops = PlaceCrops {
+        dataset: Vec::new(),
+        proposed: Vec::new(),
+    };
+    for (c, folder) in input.folders.iter().enumerate() {
+        let mut frames = folder.load(&[index], input.size, &DecodeLimits::default(), &|| {})?;
+        let Some(frame) = frames.pop() else {
+            continue;
+        };
+        // Crops of two visits are the same landmark when their (grown) regions overlap.
+        let relative = |b: &LandmarkBox| {
+            features::crop_region(frame.width, frame.height, b, opts.crop_min_side)
+                .scaled(1.0 / frame.width as f32, 1.0 / frame.height as f32)
+        };
+        let describe = |b: &LandmarkBox| -> Vec<f32> {
+            let crop = features::crop(&frame, b, opts.crop_min_side);
+            let descriptor = features::describe_frame(&crop, input.descriptors);
+            embed(&descriptor, f / 2, f)
+        };
+        let proposals =
+            features::propose_textured_cells(&frame, opts.grid.0, opts.grid.1, opts.cells);
+        for b in &proposals {
+            crops.proposed.push((c, relative(b), describe(b)));
+        }
+        if !has_boxes {
+            continue;
+        }
+        let Some(file) = &files[c] else { continue };
+        let path = &folder.files[index];
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+        let Some(boxes) = name.and_then(|n| file.frames.get(&n)) else {
+            continue;
+        };
+        // Boxes are in the file's pixels; the frame may have been resampled.
+        let (file_w, file_h) = image::image_dimensions(path)
+            .map_err(|e| EvalError::Invalid(format!("{}: {e}", path.display())))?;
+        let sx = frame.width as f32 / file_w as f32;
+        let sy = frame.height as f32 / file_h as f32;
+        for b in boxes {
+            let transient = b.label.as_ref().is_some_and(|label| {
+                file.classes.contains(label) && !file.static_classes.contains(label)
+            });
+            if transient {
+                continue;
+            }
+            let b = b.scaled(sx, sy);
+            crops.dataset.push((c, relative(&b), describe(&b)));
+        }
+    }
+    if !has_boxes {
+        crops.dataset = crops
+            .proposed
+            .iter()
+            .map(|(c, b, d)| (*c, b.clone(), d.clone()))
+            .collect();
+    }
+    Ok(crops)
+}
+
+/// A frame descriptor as a sequence feature of `f` frames with only frame `slot` set (unit).
+fn embed(descriptor: &[f32], slot: usize, f: usize) -> Vec<f32> {
+    let d = descriptor.len();
+    let mut out = vec![0.0; d * f];
+    out[slot * d..(slot + 1) * d].copy_from_slice(descriptor);
+    let norm = out.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        out.iter_mut().for_each(|v| *v /= norm);
+    }
+    out
+}
