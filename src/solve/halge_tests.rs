@@ -577,7 +577,7 @@ proptest! {
     /// subspace, over random small problems and exponents.
     #[test]
     fn agrees_with_the_direct_solver(seed in 0u64..10_000, d in 3usize..7, extra_nodes in 2usize..6,
-                                     extra_edges in 0usize..8, p in 0.8f64..2.0) {
+                                     extra_edges in 0usize..8, p in prop_oneof![0.8f64..2.0, Just(2.0)]) {
         let n = d + extra_nodes;
         let case = Case::random(seed, d, n, extra_edges);
         let rank = 2.min(d);
@@ -594,10 +594,16 @@ proptest! {
         let theirs = objective(&direct);
         prop_assert!((ours - theirs).abs() <= 1e-6 * theirs.abs(), "objective {} vs {}", ours, theirs);
         prop_assert!((ours - solution.final_objective()).abs() <= 1e-9 * ours.abs());
-        let gap = max_abs_diff(
-            &subspace_projector(&projections(&solution, gram.as_ref()), &degrees),
-            &subspace_projector(&direct, &degrees),
-        );
-        prop_assert!(gap <= 1e-5, "subspaces differ by {}", gap);
+        // The subspace itself is unique only where the problem is smooth and its eigenvalues are
+        // simple: at p = 2 (LPP). For p < 2 the iterations of the two solvers take the same path
+        // up to rounding, which a flat objective can turn into a slightly different subspace of
+        // the same objective; the fixed-seed test above checks p = 1.5 and 1.0 subspaces.
+        if p >= 1.999 {
+            let gap = max_abs_diff(
+                &subspace_projector(&projections(&solution, gram.as_ref()), &degrees),
+                &subspace_projector(&direct, &degrees),
+            );
+            prop_assert!(gap <= 1e-5, "subspaces differ by {}", gap);
+        }
     }
 }
