@@ -108,3 +108,16 @@ for variant in clahe none; do
     done
   done
 done
+# Second stage, HALGE (issue 9; docs/eval/README.md, "Second stage: HALGE re-ranking"). The synthetic
+# dataset must come from a placerec synth that writes landmarks.json (this version): the pixels are the
+# same as before, the boxes are new.
+H="--descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --lambda 1 --no-study --seqslam-reference none --rerank halge"
+$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 1 --gamma 1.0 $H --out $OUT/halge-nordland-f1 > /dev/null
+$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 5 --gamma 1.0 $H --out $OUT/halge-nordland-f5 > /dev/null
+for query in fog dusk; do
+  train=$(echo summer,autumn,winter,dusk,fog | tr ',' '\n' | grep -vx "$query" | paste -sd,)
+  for f in 1 3; do
+    $B eval --dataset "$SYNTH" --train "$train" --query $query --seq-len $f --gamma 0.5 $H \
+      --out $OUT/halge-synth-$query-f$f > /dev/null
+  done
+done

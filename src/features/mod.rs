@@ -14,6 +14,7 @@ pub mod hog;
 pub mod landmarks;
 pub mod lbp;
 pub mod resize;
+pub mod semantic_edges;
 pub mod seqslam;
 pub mod sequence;
 pub mod whitening;
