@@ -79,7 +79,7 @@ pub fn edge_descriptor(points: &[(f32, f32)]) -> Option<Vec<f32>> {
     ys[0] = 0.0;
     let mut out: Vec<f32> = xs.iter().chain(ys.iter()).copied().collect();
     let norm = out.iter().map(|v| v * v).sum::<f32>().sqrt();
-    if !(norm > 1e-6) {
+    if norm.is_nan() || norm <= 1e-6 {
         return None;
     }
     out.iter_mut().for_each(|v| *v /= norm);
@@ -143,7 +143,7 @@ pub fn semantic_edges(
     }
     borders.retain(|(_, p)| p.len() >= cfg.min_points);
     // Longest first; ties keep discovery order (deterministic).
-    borders.sort_by(|a, b| b.1.len().cmp(&a.1.len()));
+    borders.sort_by_key(|b| std::cmp::Reverse(b.1.len()));
     borders
         .into_iter()
         .filter_map(|(class, points)| {
