@@ -99,7 +99,8 @@ pub struct EvalArgs {
     /// hub-corrected scoring, calibration), which runs by default.
     #[arg(long)]
     pub no_study: bool,
-    /// Second-stage rows on the "all templates" ranking (comma-separated): "halge".
+    /// Second-stage rows on the "all templates" ranking (comma-separated): "halge",
+    /// "hierarchical".
     #[arg(long, value_delimiter = ',')]
     pub rerank: Vec<String>,
     /// Places of the first stage that --rerank re-scores.
@@ -207,7 +208,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     for mode in &args.rerank {
         match mode.trim() {
             "halge" => rerank.halge = true,
-            other => bail!("unknown --rerank {other:?}; known: halge"),
+            "hierarchical" => rerank.hierarchical = true,
+            other => bail!("unknown --rerank {other:?}; known: halge, hierarchical"),
         }
     }
     if rerank.shortlist < 1 {

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use super::dataset::{ConditionFolder, DatasetError, FolderDataset};
 use super::metrics::{evaluate, LatencyStats, Metrics, QueryOutcome, Tolerance};
-use super::rerank_rows::{halge_rows, RerankInput, RerankOptions};
+use super::rerank_rows::{halge_rows, hierarchical_rows, RerankInput, RerankOptions};
 use super::seqslam::{difference_column, enhance_column, sequence_costs};
 use super::service_row::{service_row, ServiceInput, ServiceReport};
 use super::study::{run_study, StudyData, StudyReport, Weighting};
@@ -741,14 +741,14 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
 
     // 4b. Second-stage rows on the "all templates" ranking.
     let mut rerank_notes = Vec::new();
-    if opts.rerank.halge {
+    if opts.rerank.halge || opts.rerank.hierarchical {
         let index = build_index(
             dim,
             (0..places).flat_map(|p| (0..s).map(move |c| (p, c))),
             &scenes,
         )?;
-        let bar = progress(places, "halge");
-        let (rows, notes) = halge_rows(&RerankInput {
+        let bar = progress(places * (s + 1), "rerank");
+        let input = RerankInput {
             options: &opts.rerank,
             folders: &used[..s],
             scenes: &scenes,
@@ -760,10 +760,18 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             descriptors: &opts.descriptors,
             tolerance,
             bar: &bar,
-        })?;
+        };
+        if opts.rerank.halge {
+            let (rows, notes) = halge_rows(&input)?;
+            methods.extend(rows);
+            rerank_notes.extend(notes);
+        }
+        if opts.rerank.hierarchical {
+            let (rows, notes) = hierarchical_rows(&input, used[s])?;
+            methods.extend(rows);
+            rerank_notes.extend(notes);
+        }
         bar.finish_and_clear();
-        methods.extend(rows);
-        rerank_notes = notes;
     }
 
     // 5. SeqSLAM against one (or each) training condition.

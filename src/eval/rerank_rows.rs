@@ -19,7 +19,11 @@ use super::annotations::{read_landmarks, LandmarkFile};
 use super::dataset::ConditionFolder;
 use super::metrics::{evaluate, LatencyStats, QueryOutcome, Tolerance};
 use super::protocol::{EvalError, MethodResult};
-use crate::features::{self, DecodeLimits, DescriptorConfig, LandmarkBox};
+use crate::features::pixel_classifier::{PixelClassifier, PixelClassifierConfig};
+use crate::features::semantic_edges::{
+    aggregate_by_class, edge_similarity, semantic_edges, EdgeConfig, SemanticEdge,
+};
+use crate::features::{self, DecodeLimits, DescriptorConfig, HogConfig, LandmarkBox};
 use crate::recognize::rerank::{
     rerank, HalgeConfig, HalgePlace, HalgeSpan, LandmarkNode, DEFAULT_SPATIAL_ALPHA,
 };
@@ -32,6 +36,8 @@ use crate::solve::HalgeParams;
 pub struct RerankOptions {
     /// Add the HALGE rows.
     pub halge: bool,
+    /// Add the hierarchical (coarse-to-fine semantic) rows.
+    pub hierarchical: bool,
     /// Places of the first stage that the second stage re-scores.
     pub shortlist: usize,
     /// Landmark proposals where a dataset has no boxes: a `cols x rows` grid, the `k` most
@@ -52,6 +58,7 @@ impl Default for RerankOptions {
     fn default() -> Self {
         RerankOptions {
             halge: false,
+            hierarchical: false,
             shortlist: 10,
             grid: (4, 4),
             cells: 6,
@@ -412,3 +419,334 @@ fn embed(descriptor: &[f32], slot: usize, f: usize) -> Vec<f32> {
     }
     out
 }
+
+/// One scene's hierarchical features: its semantic edges and its aggregation descriptor H.
+struct SceneSemantics {
+    edges: Vec<SemanticEdge>,
+    aggregate: Option<Vec<f32>>,
+}
+
+/// Edges and H of one frame, with or without its label map.
+fn scene_semantics(
+    frame: &features::Frame,
+    labels: Option<&image::GrayImage>,
+    static_ids: &[u8],
+) -> SceneSemantics {
+    let edge_cfg = EdgeConfig::default();
+    let edges = semantic_edges(frame, labels, static_ids, &edge_cfg);
+    // H from the frame's HOG blocks at the default working size; each block takes the class at
+    // its centre (one class, 0, without labels).
+    let hog_cfg = HogConfig::default();
+    let (ww, wh) = hog_cfg.working_size.unwrap_or((frame.width, frame.height));
+    let hog = features::hog(frame, &hog_cfg);
+    let cell = hog_cfg.cell;
+    let block_len = (hog_cfg.block * hog_cfg.block * hog_cfg.bins) as usize;
+    let blocks_x = (ww / cell).saturating_sub(hog_cfg.block - 1) as usize;
+    let blocks: Vec<&[f32]> = hog.chunks_exact(block_len.max(1)).collect();
+    let classes: Vec<u8> = (0..blocks.len())
+        .map(|i| match labels {
+            None => 0,
+            Some(map) => {
+                let (bx, by) = ((i % blocks_x.max(1)) as u32, (i / blocks_x.max(1)) as u32);
+                let cx = (bx * cell + cell) * map.width() / ww.max(1);
+                let cy = (by * cell + cell) * map.height() / wh.max(1);
+                map.get_pixel(cx.min(map.width() - 1), cy.min(map.height() - 1))
+                    .0[0]
+            }
+        })
+        .collect();
+    let aggregate = match labels {
+        None => aggregate_by_class(&blocks, &classes, &[0]),
+        Some(_) => aggregate_by_class(&blocks, &classes, static_ids),
+    };
+    SceneSemantics { edges, aggregate }
+}
+
+fn cosine(a: &Option<Vec<f32>>, b: &Option<Vec<f32>>) -> f32 {
+    match (a, b) {
+        (Some(a), Some(b)) => dot(a, b),
+        _ => 0.0,
+    }
+}
+
+/// The hierarchical rows (family "hierarchical"): the paper's coarse stage (aggregation
+/// descriptor) alone, its fine stage (semantic edges) alone, the hierarchy at n = 10 and 15, and
+/// the fine stage on the "all templates" shortlist. Unlabelled on every dataset; with label maps
+/// where every condition has them, the queries' own maps stand in for a pixel classifier (an
+/// upper bound, said in the row name).
+pub fn hierarchical_rows(
+    input: &RerankInput<'_>,
+    query_folder: &ConditionFolder,
+) -> Result<(Vec<MethodResult>, Vec<String>), EvalError> {
+    let s = input.folders.len();
+    let f = input.seq_len;
+    let all_folders: Vec<&ConditionFolder> = input
+        .folders
+        .iter()
+        .copied()
+        .chain(std::iter::once(query_folder))
+        .collect();
+    let landmark_file = input
+        .folders
+        .first()
+        .and_then(|folder| folder.files.first().and_then(|f| f.parent()))
+        .map(read_landmarks)
+        .transpose()
+        .map_err(|e| EvalError::Invalid(e.to_string()))?
+        .flatten();
+    let static_ids: Vec<u8> = landmark_file
+        .as_ref()
+        .map(|file| {
+            file.static_classes
+                .iter()
+                .filter_map(|name| file.classes.iter().position(|c| c == name))
+                .map(|id| id as u8)
+                .collect()
+        })
+        .unwrap_or_default();
+    let label_path = |folder: &ConditionFolder, index: usize| {
+        let path = &folder.files[index];
+        path.parent()
+            .map(|dir| super::annotations::label_map_path(dir, path))
+    };
+    let labelled = !static_ids.is_empty()
+        && all_folders
+            .iter()
+            .all(|folder| label_path(folder, 0).is_some_and(|p| p.exists()));
+    let load_labels = |folder: &ConditionFolder,
+                       index: usize,
+                       size: (u32, u32)|
+     -> Result<image::GrayImage, EvalError> {
+        let path =
+            label_path(folder, index).ok_or_else(|| EvalError::Invalid("no label path".into()))?;
+        let map = image::open(&path)
+            .map_err(|e| EvalError::Invalid(format!("{}: {e}", path.display())))?
+            .to_luma8();
+        // Label maps are at the file's size; the frame may have been resampled.
+        Ok(if map.dimensions() != size {
+            image::imageops::resize(&map, size.0, size.1, image::imageops::FilterType::Nearest)
+        } else {
+            map
+        })
+    };
+    let load_frame =
+        |folder: &ConditionFolder, index: usize| -> Result<features::Frame, EvalError> {
+            folder
+                .load(&[index], input.size, &DecodeLimits::default(), &|| {})?
+                .pop()
+                .ok_or_else(|| EvalError::Invalid(format!("frame {index} did not load")))
+        };
+    let started = Instant::now();
+    // The pixel classifier, from the training conditions' label maps (up to 200 scenes each).
+    let classifier = if labelled {
+        let step = input.places.div_ceil(200).max(1);
+        let mut pairs = Vec::new();
+        for folder in input.folders {
+            for place in (0..input.places).step_by(step) {
+                let index = place * input.stride + f / 2;
+                let frame = load_frame(folder, index)?;
+                let map = load_labels(folder, index, (frame.width, frame.height))?;
+                pairs.push((frame, map));
+            }
+        }
+        let refs: Vec<(&features::Frame, &image::GrayImage)> =
+            pairs.iter().map(|(f, l)| (f, l)).collect();
+        let classes = landmark_file.as_ref().map_or(0, |file| file.classes.len());
+        PixelClassifier::train(&refs, classes, &PixelClassifierConfig::default()).ok()
+    } else {
+        None
+    };
+    // Per condition and place: unlabelled, with the given label map, and (query condition) with
+    // the classifier's label map.
+    type Semantics = (
+        SceneSemantics,
+        Option<SceneSemantics>,
+        Option<SceneSemantics>,
+    );
+    let per_condition =
+        |folder: &ConditionFolder, is_query: bool| -> Result<Vec<Semantics>, EvalError> {
+            (0..input.places)
+                .into_par_iter()
+                .map(|place| {
+                    let index = place * input.stride + f / 2;
+                    let frame = load_frame(folder, index)?;
+                    let plain = scene_semantics(&frame, None, &[]);
+                    let given = if labelled {
+                        let map = load_labels(folder, index, (frame.width, frame.height))?;
+                        Some(scene_semantics(&frame, Some(&map), &static_ids))
+                    } else {
+                        None
+                    };
+                    let predicted = match (&classifier, is_query) {
+                        (Some(c), true) => Some(scene_semantics(
+                            &frame,
+                            Some(&c.predict(&frame)),
+                            &static_ids,
+                        )),
+                        _ => None,
+                    };
+                    input.bar.inc(1);
+                    Ok((plain, given, predicted))
+                })
+                .collect()
+        };
+    let semantics: Vec<Vec<Semantics>> = all_folders
+        .iter()
+        .enumerate()
+        .map(|(c, folder)| per_condition(folder, c == s))
+        .collect::<Result<_, _>>()?;
+    let extract_s = started.elapsed().as_secs_f64();
+    let mut notes = Vec::new();
+    if let Some(c) = &classifier {
+        notes.push(format!(
+            "hierarchical: pixel classifier (softmax on cell colour, gradient and position) labels {:.1}% of its \
+             training cells right.",
+            100.0 * c.training_accuracy
+        ));
+    }
+    notes.push(format!(
+        "hierarchical: CNN-free reading (HOG blocks for the coarse stage, label-map or Canny borders for the \
+         fine stage), middle frame of each scene; features of {} scenes in {extract_s:.1} s; label maps: {}.",
+        semantics.len() * input.places,
+        if labelled { "yes (static classes of landmarks.json)" } else { "none, so every edge and block is one class" }
+    ));
+
+    let queries = &input.scenes[s];
+    let first_stage: Vec<Vec<crate::recognize::PlaceScore>> = queries
+        .iter()
+        .map(|q| input.index.score_places(q))
+        .collect::<Result<_, _>>()?;
+    let fine_all_places = input.places <= FINE_ONLY_MAX_PLACES;
+    if !fine_all_places {
+        notes.push(format!(
+            "hierarchical: fine-only rows skipped above {FINE_ONLY_MAX_PLACES} places (every edge of every \
+             query against every scene)."
+        ));
+    }
+    let mut rows = Vec::new();
+    // 0: unlabelled; 1: references labelled, queries by the classifier; 2: queries' own maps.
+    for variant in 0..3 {
+        if variant > 0 && !labelled || variant == 1 && classifier.is_none() {
+            continue;
+        }
+        let pick = |c: usize, p: usize| -> &SceneSemantics {
+            let (plain, given, predicted) = &semantics[c][p];
+            match variant {
+                0 => plain,
+                1 if c == s => predicted.as_ref().unwrap_or(plain),
+                _ => given.as_ref().unwrap_or(plain),
+            }
+        };
+        let suffix = match variant {
+            0 => "unlabelled edges",
+            1 => "labelled edges, query labels by the pixel classifier",
+            _ => "labelled edges, query label maps given (an upper bound for the classifier)",
+        };
+        let coarse_score = |q: usize, place: usize| -> f32 {
+            (0..s)
+                .map(|c| cosine(&pick(s, q).aggregate, &pick(c, place).aggregate))
+                .fold(f32::NEG_INFINITY, f32::max)
+        };
+        let fine_score = |q: usize, place: usize| -> f32 {
+            (0..s)
+                .map(|c| edge_similarity(&pick(s, q).edges, &pick(c, place).edges))
+                .fold(f32::NEG_INFINITY, f32::max)
+        };
+        let coarse_ranking = |q: usize| -> Vec<crate::recognize::PlaceScore> {
+            let mut ranked: Vec<crate::recognize::PlaceScore> = (0..input.places)
+                .map(|p| {
+                    let score = coarse_score(q, p);
+                    crate::recognize::PlaceScore {
+                        place: p as u64,
+                        score,
+                        cosine: score,
+                        template: 0,
+                    }
+                })
+                .collect();
+            ranked.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.place.cmp(&b.place)));
+            ranked
+        };
+        let mut plans: Vec<(String, Ranking<'_>)> = vec![(
+            format!("hierarchical coarse only, {suffix}"),
+            Box::new(coarse_ranking),
+        )];
+        if fine_all_places {
+            plans.push((
+                format!("hierarchical fine only, {suffix}"),
+                Box::new(move |q| {
+                    let all: Vec<crate::recognize::PlaceScore> = (0..input.places)
+                        .map(|p| crate::recognize::PlaceScore {
+                            place: p as u64,
+                            score: 0.0,
+                            cosine: 0.0,
+                            template: 0,
+                        })
+                        .collect();
+                    rerank(&all, all.len(), |c| Some(fine_score(q, c.place as usize)))
+                }),
+            ));
+        }
+        for n in [10usize, 15] {
+            plans.push((
+                format!("hierarchical n={n}, {suffix}"),
+                Box::new(move |q| {
+                    rerank(&coarse_ranking(q), n, |c| {
+                        Some(fine_score(q, c.place as usize))
+                    })
+                }),
+            ));
+        }
+        let fs = &first_stage;
+        plans.push((
+            format!("all templates + fine n=10, {suffix}"),
+            Box::new(move |q| rerank(&fs[q], 10, |c| Some(fine_score(q, c.place as usize)))),
+        ));
+        for (name, plan) in plans {
+            let results: Vec<(QueryOutcome, f64)> = (0..queries.len())
+                .into_par_iter()
+                .map(|truth| {
+                    let t = Instant::now();
+                    let ranked = plan(truth);
+                    let micros = t.elapsed().as_secs_f64() * 1e6;
+                    let outcome = QueryOutcome {
+                        truth,
+                        ranked: ranked
+                            .iter()
+                            .take(5)
+                            .map(|p| (p.place as usize, p.score))
+                            .collect(),
+                    };
+                    (outcome, micros)
+                })
+                .collect();
+            let (outcomes, micros): (Vec<QueryOutcome>, Vec<f64>) = results.into_iter().unzip();
+            let total = input.places * s;
+            rows.push(MethodResult {
+                name,
+                family: "hierarchical".into(),
+                gamma: None,
+                reference: None,
+                templates_kept: total,
+                templates_total: total,
+                kept_percent: 100.0,
+                bytes: 0,
+                train_total_s: extract_s,
+                train_per_place_ms: 1e3 * extract_s / input.places as f64,
+                latency: LatencyStats::from_micros(&micros),
+                latency_measures:
+                    "matching only, from precomputed scene features (edges and H; their \
+                                   extraction is train_total_s), queries two at a time"
+                        .into(),
+                metrics: evaluate(&outcomes, input.tolerance),
+            });
+        }
+    }
+    Ok((rows, notes))
+}
+
+/// A way of ranking every place for query `q` (by index).
+type Ranking<'a> = Box<dyn Fn(usize) -> Vec<crate::recognize::PlaceScore> + Sync + 'a>;
+
+/// Above this many places the fine-only rows (every query edge against every scene) are skipped.
+pub const FINE_ONLY_MAX_PLACES: usize = 1000;
