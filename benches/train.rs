@@ -77,6 +77,7 @@ fn place_with(s: usize, noise: f32, seed: u64) -> (Store, u64) {
                 descriptors: vec![feature],
                 frame_sizes: Vec::new(),
                 raw_frames: Vec::new(),
+                label_maps: Vec::new(),
             })
             .expect("scene");
     }

@@ -160,6 +160,7 @@ pub fn seed_direct(
                     descriptors,
                     frame_sizes: Vec::new(),
                     raw_frames: Vec::new(),
+                    label_maps: Vec::new(),
                 })
                 .context("add scene")?;
         }

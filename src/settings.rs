@@ -68,6 +68,62 @@ pub struct Settings {
     pub jobs: JobSettings,
     pub index: IndexSettings,
     pub log: LogSettings,
+    pub labels: LabelSettings,
+}
+
+/// The classes of uploaded label maps (a map setting): a label map's pixel value `k` is class
+/// `classes[k]`; `static_classes` are those that stay put across conditions (what semantic
+/// re-rankers may use).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct LabelSettings {
+    pub classes: Vec<String>,
+    pub static_classes: Vec<String>,
+}
+
+impl Default for LabelSettings {
+    /// The classes `placerec synth` draws, and a person.
+    fn default() -> Self {
+        let names = |list: &[&str]| list.iter().map(|s| s.to_string()).collect();
+        LabelSettings {
+            classes: names(&[
+                "sky",
+                "road",
+                "building",
+                "vegetation",
+                "pole",
+                "sign",
+                "car",
+                "person",
+            ]),
+            static_classes: names(&["road", "building", "vegetation", "pole", "sign"]),
+        }
+    }
+}
+
+impl LabelSettings {
+    /// At most 256 classes (8-bit ids), names non-empty and unique, static classes among them.
+    pub fn check(&self) -> Result<(), String> {
+        if self.classes.is_empty() || self.classes.len() > 256 {
+            return Err(format!(
+                "labels.classes must name 1 to 256 classes (8-bit ids), got {}",
+                self.classes.len()
+            ));
+        }
+        for (i, name) in self.classes.iter().enumerate() {
+            if name.is_empty() || self.classes[..i].contains(name) {
+                return Err(format!("labels.classes[{i}] {name:?} is empty or repeated"));
+            }
+        }
+        for name in &self.static_classes {
+            if !self.classes.contains(name) {
+                return Err(format!(
+                    "labels.static_classes names {name:?}, which is not in labels.classes"
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// LORS training settings (lambda and gamma are also changeable at runtime).
@@ -248,6 +304,7 @@ impl Default for Settings {
             jobs: JobSettings::default(),
             index: IndexSettings::default(),
             log: LogSettings::default(),
+            labels: LabelSettings::default(),
         }
     }
 }
@@ -449,6 +506,7 @@ impl Settings {
         )
         .map_err(SettingsError::Invalid)?;
         check_target_precision(self.matching.target_precision).map_err(SettingsError::Invalid)?;
+        self.labels.check().map_err(SettingsError::Invalid)?;
         self.scene_policy()
             .check()
             .map_err(SettingsError::Invalid)?;

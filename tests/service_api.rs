@@ -7,7 +7,9 @@ use std::time::{Duration, Instant};
 
 use placerec::api::server::{open_engine, Server};
 use placerec::api::settings::Settings;
-use placerec::eval::synthetic::{render_frame, standard_conditions, Condition, SynthConfig};
+use placerec::eval::synthetic::{
+    render_annotated, render_frame, standard_conditions, Condition, SynthConfig,
+};
 use placerec::jobs::demo::{encode_jpeg, encode_png};
 use placerec::store::{JobKind, JobRecord, JobState, NewScene, Role, Store};
 use reqwest::multipart::{Form, Part};
@@ -617,6 +619,7 @@ async fn job_left_running_by_a_crash_resumes() -> TestResult {
                 descriptors: vec![placerec::features::describe_frame(&frame, &engine_cfg)],
                 frame_sizes: Vec::new(),
                 raw_frames: Vec::new(),
+                label_maps: Vec::new(),
             })?;
             places.push(record.id);
         }
@@ -1140,6 +1143,103 @@ async fn hostile_requests_get_problems_and_the_server_stays_up() -> TestResult {
 }
 
 /// Sends a request head and one body byte, then stalls; returns the (blocking) stream.
+fn png_of(image: &image::DynamicImage) -> Result<Vec<u8>, AnyError> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    image.write_to(&mut out, image::ImageFormat::Png)?;
+    Ok(out.into_inner())
+}
+
+#[tokio::test]
+async fn label_maps_are_checked_against_their_frames_and_stored() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    let place = create_place(&ts, &keys.robot, "labelled").await?;
+    let summer = &conditions()[0];
+    let frame = render_annotated(3, summer, 0, &synth());
+    let frame_png = encode_png(&frame.image)?;
+    let labels_png = png_of(&image::DynamicImage::ImageLuma8(frame.labels.clone()))?;
+    let (width, height) = frame.labels.dimensions();
+    let upload = |labels: Vec<Vec<u8>>| -> Result<reqwest::RequestBuilder, AnyError> {
+        let mut form = scene_form(
+            &json!({"condition": "summer"}).to_string(),
+            vec![frame_png.clone()],
+        )?;
+        for map in labels {
+            form = form.part(
+                "labels",
+                Part::bytes(map).file_name("labels").mime_str("image/png")?,
+            );
+        }
+        Ok(ts
+            .req(
+                Method::POST,
+                &format!("/v1/places/{place}/scenes"),
+                Some(&keys.robot),
+            )
+            .multipart(form))
+    };
+    let small = png_of(&image::DynamicImage::ImageLuma8(image::GrayImage::new(
+        width / 2,
+        height,
+    )))?;
+    let rgb = png_of(&image::DynamicImage::ImageRgb8(image::RgbImage::new(
+        width, height,
+    )))?;
+    let mut unknown = frame.labels.clone();
+    unknown.put_pixel(5, 7, image::Luma([200]));
+    let unknown = png_of(&image::DynamicImage::ImageLuma8(unknown))?;
+    for (what, labels, needle) in [
+        (
+            "wrong size",
+            vec![small],
+            "labels[0] (frame 0): the label map is",
+        ),
+        ("colour PNG", vec![rgb], "must be an 8-bit gray PNG"),
+        ("unknown class id", vec![unknown], "class id 200 at (5, 7)"),
+        (
+            "two maps for one frame",
+            vec![labels_png.clone(), labels_png.clone()],
+            "label maps for 1 frames",
+        ),
+        ("not a PNG", vec![b"not an image".to_vec()], "not a PNG"),
+    ] {
+        let response = upload(labels)?.send_checked().await?;
+        assert_eq!(
+            response.status(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{what}"
+        );
+        let body: Value = serde_json::from_str(&response.text().await?)?;
+        let detail = body["detail"].as_str().unwrap_or_default();
+        assert!(detail.contains(needle), "{what}: {detail}");
+    }
+    // Nothing of the refused uploads was stored.
+    let (status, scenes) = ts
+        .get(&format!("/v1/places/{place}/scenes"), &keys.query)
+        .await?;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(scenes.as_array().map(Vec::len), Some(0));
+
+    let response = upload(vec![labels_png.clone()])?.send_checked().await?;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let scene: Value = serde_json::from_str(&response.text().await?)?;
+    let hashes = scene["label_maps"].as_array().ok_or("label_maps")?;
+    assert_eq!(hashes.len(), 1);
+    use sha2::Digest;
+    assert_eq!(
+        hashes[0].as_str(),
+        Some(hex::encode(sha2::Sha256::digest(&labels_png)).as_str())
+    );
+    // Without label maps the scene lists none.
+    let response = upload(Vec::new())?.send_checked().await?;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let plain: Value = serde_json::from_str(&response.text().await?)?;
+    assert_eq!(plain["label_maps"].as_array().map(Vec::len), Some(0));
+    ts.stop().await?;
+    Ok(())
+}
+
 fn trickle(addr: std::net::SocketAddr, key: &str) -> Result<std::net::TcpStream, AnyError> {
     let mut stream = std::net::TcpStream::connect(addr)?;
     let head = format!(

@@ -43,6 +43,13 @@ pub struct SceneUploadForm {
     /// One part per frame (JPEG or PNG), named `frame`, in sequence order.
     #[schema(content_media_type = "image/jpeg")]
     frame: Vec<Vec<u8>>,
+    /// Optional label maps: none, or one part per frame named `labels`, in frame order. Each is an
+    /// 8-bit gray PNG at its frame's size whose pixel values are class ids: value k is class
+    /// `labels.classes[k]` of the server's settings (default sky, road, building, vegetation, pole,
+    /// sign, car, person). A map of the wrong size, another PNG type or an id beyond the classes is
+    /// a 422 naming the part, and nothing is stored.
+    #[schema(content_media_type = "image/png")]
+    labels: Vec<Vec<u8>>,
 }
 
 /// A stored scene.
@@ -58,6 +65,8 @@ pub struct Scene {
     pub frame_sizes: Vec<FrameSize>,
     /// sha256 of each raw frame kept (empty when raw frames are not kept).
     pub blobs: Vec<String>,
+    /// sha256 of each frame's label map (empty when the upload had none).
+    pub label_maps: Vec<String>,
     pub descriptor_len: u32,
     pub created_at_ms: i64,
 }
@@ -73,6 +82,7 @@ impl From<SceneRecord> for Scene {
             frames: s.frames,
             frame_sizes: s.frame_sizes,
             blobs: s.blobs,
+            label_maps: s.label_maps,
             descriptor_len: s.descriptor_len,
             created_at_ms: s.created_at_ms,
         }
@@ -168,6 +178,59 @@ fn check_landmarks(landmarks: &[Landmark], sizes: &[FrameSize]) -> Result<(), Ap
     })
 }
 
+/// Checks the label-map parts against the frames: none or one per frame, each an 8-bit gray PNG at
+/// its frame's size (read from the header before any pixel is decoded) with ids below `classes`.
+fn check_label_maps(
+    maps: &[bytes::Bytes],
+    sizes: &[FrameSize],
+    classes: usize,
+) -> Result<(), ApiError> {
+    if maps.is_empty() {
+        return Ok(());
+    }
+    if maps.len() != sizes.len() {
+        return Err(ApiError::InvalidBody(format!(
+            "labels: {} label maps for {} frames; send one per frame, in frame order, or none",
+            maps.len(),
+            sizes.len()
+        )));
+    }
+    for (i, (bytes, size)) in maps.iter().zip(sizes).enumerate() {
+        let field = format!("labels[{i}] (frame {i})");
+        let reader = image::ImageReader::with_format(
+            std::io::Cursor::new(bytes.as_ref()),
+            image::ImageFormat::Png,
+        );
+        let (width, height) = reader
+            .into_dimensions()
+            .map_err(|e| ApiError::InvalidBody(format!("{field}: not a PNG ({e})")))?;
+        if (width, height) != (size.width, size.height) {
+            return Err(ApiError::InvalidBody(format!(
+                "{field}: the label map is {width}x{height}, its frame {}x{}",
+                size.width, size.height
+            )));
+        }
+        let decoded = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+            .map_err(|e| ApiError::InvalidBody(format!("{field}: not a PNG ({e})")))?;
+        let image::DynamicImage::ImageLuma8(map) = decoded else {
+            return Err(ApiError::InvalidBody(format!(
+                "{field}: must be an 8-bit gray PNG of class ids, not {:?}",
+                decoded.color()
+            )));
+        };
+        if let Some((x, y, p)) = map
+            .enumerate_pixels()
+            .find(|(_, _, p)| p.0[0] as usize >= classes)
+        {
+            return Err(ApiError::InvalidBody(format!(
+                "{field}: class id {} at ({x}, {y}) is not one of the map's {classes} classes (labels.classes)",
+                p.0[0]
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Upload a scene of a place: multipart with a JSON `meta` part and 1..f `frame` parts. Answers 201 once
 /// the scene is durable; the place is then retrained by a debounced job.
 #[utoipa::path(post, path = "/v1/places/{id}/scenes", tag = "scenes", params(("id" = u64, Path)),
@@ -184,6 +247,7 @@ pub async fn upload_scene(
     let limits = state.settings().limits.clone();
     let mut meta: Option<SceneMeta> = None;
     let mut frames: Vec<bytes::Bytes> = Vec::new();
+    let mut label_maps: Vec<bytes::Bytes> = Vec::new();
     while let Some(field) = multipart.next_field().await? {
         let name = field.name().unwrap_or("").to_string();
         if name == "meta" {
@@ -210,9 +274,17 @@ pub async fn upload_scene(
                 });
             }
             frames.push(field.bytes().await?);
+        } else if name == "labels" {
+            if label_maps.len() == limits.frames_per_upload {
+                return Err(ApiError::InvalidBody(format!(
+                    "labels: more label maps than the {} frames an upload may carry",
+                    limits.frames_per_upload
+                )));
+            }
+            label_maps.push(field.bytes().await?);
         } else {
             return Err(ApiError::BadRequest(format!(
-                "unexpected multipart part {name:?} (expected meta and frame)"
+                "unexpected multipart part {name:?} (expected meta, frame and labels)"
             )));
         }
     }
@@ -225,6 +297,7 @@ pub async fn upload_scene(
     }
     let decode_limits = state.settings().decode_limits();
     let keep_raw = state.settings().keep_raw_frames;
+    let classes = state.settings().labels.classes.len();
     let _decoding = state
         .inner
         .upload_compute
@@ -240,6 +313,7 @@ pub async fn upload_scene(
             let (descriptors, frame_sizes) =
                 describe_sized(&frames, &decode_limits, engine.descriptor())?;
             check_landmarks(&meta.landmarks, &frame_sizes)?;
+            check_label_maps(&label_maps, &frame_sizes, classes)?;
             let raw_frames = if keep_raw {
                 frames.iter().map(|b| b.to_vec()).collect()
             } else {
@@ -253,6 +327,7 @@ pub async fn upload_scene(
                 descriptors,
                 frame_sizes,
                 raw_frames,
+                label_maps: label_maps.iter().map(|b| b.to_vec()).collect(),
             })?;
             engine.note_upload();
             Ok(record)

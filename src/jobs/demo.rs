@@ -6,7 +6,9 @@ use std::io::Cursor;
 use image::{ImageFormat, RgbImage};
 
 use super::{Engine, EngineError};
-use crate::eval::synthetic::{render_frame, standard_conditions, Condition, SynthConfig};
+use crate::eval::synthetic::{
+    render_annotated, render_frame, standard_conditions, Condition, SynthConfig,
+};
 use crate::features::{decode_image, describe_frame, DecodeLimits};
 use crate::store::{NewScene, StoreError};
 
@@ -93,8 +95,17 @@ pub fn seed(engine: &Engine, places: u64, frames: u32, keep_raw: bool) -> Result
         for condition in &conditions {
             let mut descriptors = Vec::new();
             let mut raw_frames = Vec::new();
+            let mut label_maps = Vec::new();
             for frame in 0..frames {
-                let png = encode_png(&render_frame(synth_place, condition, frame, &cfg))?;
+                let annotated = render_annotated(synth_place, condition, frame, &cfg);
+                let png = encode_png(&annotated.image)?;
+                // The renderer knows every pixel's class: the demo map carries label maps.
+                let mut labels = Cursor::new(Vec::new());
+                annotated
+                    .labels
+                    .write_to(&mut labels, ImageFormat::Png)
+                    .map_err(|e| DemoError::Image(e.to_string()))?;
+                label_maps.push(labels.into_inner());
                 let decoded =
                     decode_image(&png, &limits).map_err(|e| DemoError::Image(e.to_string()))?;
                 descriptors.push(describe_frame(&decoded, engine.descriptor()));
@@ -110,6 +121,7 @@ pub fn seed(engine: &Engine, places: u64, frames: u32, keep_raw: bool) -> Result
                 descriptors,
                 frame_sizes: Vec::new(),
                 raw_frames,
+                label_maps,
             })?;
         }
     }

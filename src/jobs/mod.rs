@@ -1303,6 +1303,7 @@ mod tests {
                     descriptors: vec![frame(p, c)],
                     frame_sizes: Vec::new(),
                     raw_frames: Vec::new(),
+                    label_maps: Vec::new(),
                 })?;
             }
             ids.push(id);
@@ -1469,6 +1470,7 @@ mod tests {
                     descriptors: vec![descriptor(p * 100 + s, len)],
                     frame_sizes: Vec::new(),
                     raw_frames: Vec::new(),
+                    label_maps: Vec::new(),
                 })?;
             }
             ids.push(id);
@@ -1879,6 +1881,7 @@ mod tests {
                 descriptors: vec![v],
                 frame_sizes: Vec::new(),
                 raw_frames: Vec::new(),
+                label_maps: Vec::new(),
             })?;
         }
         Ok(place)

@@ -7,7 +7,7 @@
 use super::{be_u64, StoreError};
 
 /// The newest schema version this binary understands.
-pub const LATEST_VERSION: u32 = 5;
+pub const LATEST_VERSION: u32 = 6;
 
 /// Key of the schema version in the `meta` tree.
 pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
@@ -46,7 +46,19 @@ pub const MIGRATIONS: &[Migration] = &[
         name: "0005_descriptor_prenormalise",
         apply: descriptor_prenormalise,
     },
+    Migration {
+        version: 6,
+        name: "0006_scene_label_maps",
+        apply: scene_label_maps,
+    },
 ];
+
+/// 0006: scenes may reference label maps (`label_maps`, sha256 per frame, in the `blobs` tree).
+/// Older scene records have none and parse as such, so nothing is rewritten; the version bump keeps a
+/// version-5 binary, which would drop the field when it rewrites a record, from opening the database.
+fn scene_label_maps(_db: &sled::Db) -> Result<(), StoreError> {
+    Ok(())
+}
 
 /// Key of the `meta` value that records how this database's frames are pre-normalised before they
 /// are described (JSON: `"none"` or `"clahe"`); queries must be described the same way.

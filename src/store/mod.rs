@@ -152,6 +152,9 @@ pub struct NewScene {
     pub frame_sizes: Vec<FrameSize>,
     /// Raw frame bytes to keep content-addressed (empty: keep none).
     pub raw_frames: Vec<Vec<u8>>,
+    /// One 8-bit PNG label map per frame, kept content-addressed whatever `raw_frames` is (they are
+    /// the uploader's knowledge, not derivable from the frames), or none.
+    pub label_maps: Vec<Vec<u8>>,
 }
 
 /// Counts and sizes for the stats endpoint.
@@ -455,7 +458,13 @@ impl Store {
                 "frame sizes and descriptors differ in count".into(),
             ));
         }
+        if !scene.label_maps.is_empty() && scene.label_maps.len() != scene.descriptors.len() {
+            return Err(StoreError::Invalid(
+                "label maps and frames differ in count".into(),
+            ));
+        }
         let blob_hashes: Vec<[u8; 32]> = scene.raw_frames.iter().map(|b| sha256(b)).collect();
+        let label_hashes: Vec<[u8; 32]> = scene.label_maps.iter().map(|b| sha256(b)).collect();
         let record = SceneRecord {
             id: self.next_id()?,
             place: scene.place,
@@ -465,6 +474,7 @@ impl Store {
             frames: frame_count,
             frame_sizes: scene.frame_sizes,
             blobs: blob_hashes.iter().map(hex::encode).collect(),
+            label_maps: label_hashes.iter().map(hex::encode).collect(),
             descriptor_len: u32::try_from(descriptor_len)
                 .map_err(|_| StoreError::Invalid("descriptor too long".into()))?,
             created_at_ms: now_ms(),
@@ -497,7 +507,8 @@ impl Store {
                 for (index, bytes) in (0u32..).zip(&encoded) {
                     frames.insert(&frame_key(record.id, index), bytes.as_slice())?;
                 }
-                for (hash, bytes) in blob_hashes.iter().zip(&scene.raw_frames) {
+                let kept = blob_hashes.iter().zip(&scene.raw_frames);
+                for (hash, bytes) in kept.chain(label_hashes.iter().zip(&scene.label_maps)) {
                     if blobs.get(hash)?.is_none() {
                         blobs.insert(hash, bytes.as_slice())?;
                     }
@@ -955,6 +966,7 @@ mod tests {
             descriptors: (0..frames).map(|i| vec![i as f32, 0.5, -1.0]).collect(),
             frame_sizes: Vec::new(),
             raw_frames: vec![b"raw".to_vec()],
+            label_maps: Vec::new(),
         }
     }
 
@@ -1251,13 +1263,13 @@ mod tests {
             db.flush()?;
         }
         let store = Store::open(with_scenes.path())?;
-        assert_eq!(store.schema_version()?, 5);
+        assert_eq!(store.schema_version()?, migrate::LATEST_VERSION);
         assert_eq!(
             store.meta_json::<String>(migrate::PRENORMALISE_KEY)?,
             Some("none".to_string())
         );
         let store = Store::open(empty.path())?;
-        assert_eq!(store.schema_version()?, 5);
+        assert_eq!(store.schema_version()?, migrate::LATEST_VERSION);
         assert_eq!(store.meta_json::<String>(migrate::PRENORMALISE_KEY)?, None);
         Ok(())
     }

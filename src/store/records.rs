@@ -101,6 +101,10 @@ pub struct SceneRecord {
     /// sha256 (hex) of each raw frame in the `blobs` tree; empty when raw frames are not kept.
     #[serde(default)]
     pub blobs: Vec<String>,
+    /// sha256 (hex) of each frame's label map (8-bit PNG) in the `blobs` tree; empty when the
+    /// upload had none (schema 6).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub label_maps: Vec<String>,
     pub descriptor_len: u32,
     pub created_at_ms: i64,
 }
