@@ -39,8 +39,24 @@ fn synth_then_eval_writes_reports_and_beats_chance() {
     let results = tmp.path().join("results");
     synth(&data, "20", "summer,autumn,winter");
     for cond in ["summer", "autumn", "winter"] {
-        let frames = std::fs::read_dir(data.join(cond)).unwrap().count();
+        let folder = data.join(cond);
+        let frames = std::fs::read_dir(&folder)
+            .unwrap()
+            .filter(|e| {
+                e.as_ref()
+                    .unwrap()
+                    .path()
+                    .extension()
+                    .is_some_and(|x| x == "png")
+            })
+            .count();
         assert_eq!(frames, 20, "{cond}");
+        // What the renderer knows: a label map per frame and the landmark boxes.
+        assert_eq!(
+            std::fs::read_dir(folder.join("labels")).unwrap().count(),
+            20
+        );
+        assert!(folder.join("landmarks.json").is_file());
     }
     assert!(data.join("summer").join("frame-00019.png").is_file());
 
@@ -388,4 +404,89 @@ fn eval_rejects_bad_two_stage_options() {
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(stderr.contains(message), "{extra:?}: {stderr}");
     }
+}
+
+#[test]
+fn eval_rerank_rows_come_from_the_dataset_annotations() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let results = tmp.path().join("results");
+    synth(&data, "12", "summer,winter,fog");
+    let out = placerec(&[
+        "eval",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--train",
+        "summer,winter",
+        "--query",
+        "fog",
+        "--gamma",
+        "1.0",
+        "--no-study",
+        "--seqslam-reference",
+        "none",
+        "--rerank",
+        "halge,hierarchical",
+        "--rerank-shortlist",
+        "5",
+        "--out",
+        results.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "eval failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("results.json")).unwrap())
+            .unwrap();
+    let rows = json["methods"].as_array().unwrap();
+    let family = |f: &str| rows.iter().filter(|m| m["family"] == f).count();
+    // p = 1.5, p = 2, the sum, spatial edges, proposed cells, no landmarks, the paper's span.
+    assert_eq!(family("halge"), 7);
+    // Three label sources x (coarse, fine, n = 10, n = 15, first stage + fine).
+    assert_eq!(family("hierarchical"), 15);
+    let notes: Vec<&str> = json["notes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|n| n.as_str())
+        .collect();
+    assert!(
+        notes.iter().any(|n| n.contains("landmarks.json boxes")),
+        "{notes:?}"
+    );
+    assert!(
+        notes.iter().any(|n| n.contains("pixel classifier")),
+        "{notes:?}"
+    );
+    // Every HALGE place got a model from its two conditions' boxes, and the re-ranked rows are
+    // real rankings of the 12 places.
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("HALGE p=1.5, boxes: models for 12 of 12 places")),
+        "{notes:?}"
+    );
+    for row in rows
+        .iter()
+        .filter(|m| m["family"] == "halge" || m["family"] == "hierarchical")
+    {
+        let r1 = row["metrics"]["recall_at_1"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&r1), "{}", row["name"]);
+        assert_eq!(row["metrics"]["queries"], 12);
+    }
+    let bad = placerec(&[
+        "eval",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--train",
+        "summer",
+        "--query",
+        "fog",
+        "--rerank",
+        "fomp",
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("known: halge, hierarchical"));
 }

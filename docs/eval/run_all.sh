@@ -121,3 +121,15 @@ for query in fog dusk; do
       --out $OUT/halge-synth-$query-f$f > /dev/null
   done
 done
+# Second stage, hierarchical (issue 9; "Second stage: the hierarchical semantic re-ranker"): the same
+# protocols with --rerank hierarchical; the synthetic label maps come from placerec synth's labels/.
+HH="--descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --lambda 1 --no-study --seqslam-reference none --rerank hierarchical"
+$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 1 --gamma 1.0 $HH --out $OUT/hierarchical-nordland-f1 > /dev/null
+$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 5 --gamma 1.0 $HH --out $OUT/hierarchical-nordland-f5 > /dev/null
+for query in fog dusk; do
+  train=$(echo summer,autumn,winter,dusk,fog | tr ',' '\n' | grep -vx "$query" | paste -sd,)
+  for f in 1 3; do
+    $B eval --dataset "$SYNTH" --train "$train" --query $query --seq-len $f --gamma 0.5 $HH \
+      --out $OUT/hierarchical-synth-$query-f$f > /dev/null
+  done
+done
