@@ -84,19 +84,11 @@ pub struct LabelSettings {
 impl Default for LabelSettings {
     /// The classes `placerec synth` draws, and a person.
     fn default() -> Self {
+        use crate::features::landmarks::{DEFAULT_CLASSES, DEFAULT_STATIC_CLASSES};
         let names = |list: &[&str]| list.iter().map(|s| s.to_string()).collect();
         LabelSettings {
-            classes: names(&[
-                "sky",
-                "road",
-                "building",
-                "vegetation",
-                "pole",
-                "sign",
-                "car",
-                "person",
-            ]),
-            static_classes: names(&["road", "building", "vegetation", "pole", "sign"]),
+            classes: names(&DEFAULT_CLASSES),
+            static_classes: names(&DEFAULT_STATIC_CLASSES),
         }
     }
 }

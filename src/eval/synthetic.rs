@@ -455,19 +455,14 @@ impl Canvas {
     }
 }
 
-/// The classes the renderer draws, by id: the label map's pixel values.
-pub const CLASS_NAMES: [&str; 7] = [
-    "sky",
-    "road",
-    "building",
-    "vegetation",
-    "pole",
-    "sign",
-    "car",
-];
-/// The classes of the world that stay put across conditions (cars are parked per condition, the
-/// sky is no place's own).
-pub const STATIC_CLASSES: [&str; 5] = ["road", "building", "vegetation", "pole", "sign"];
+/// The classes the renderer draws, by id (the label map's pixel values): the default classes
+/// without the person it never draws.
+pub const CLASS_NAMES: [&str; 7] = {
+    let all = crate::features::landmarks::DEFAULT_CLASSES;
+    [all[0], all[1], all[2], all[3], all[4], all[5], all[6]]
+};
+/// The classes of the world that stay put across conditions.
+pub const STATIC_CLASSES: [&str; 5] = crate::features::landmarks::DEFAULT_STATIC_CLASSES;
 const SKY: u8 = 0;
 const ROAD: u8 = 1;
 const BUILDING: u8 = 2;

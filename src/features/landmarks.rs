@@ -11,6 +11,21 @@ use serde::{Deserialize, Serialize};
 
 use super::Frame;
 
+/// Label-map classes by id (a pixel value k is class `DEFAULT_CLASSES[k]`): what `placerec synth`
+/// draws, plus a person; the service's default `labels.classes`.
+pub const DEFAULT_CLASSES: [&str; 8] = [
+    "sky",
+    "road",
+    "building",
+    "vegetation",
+    "pole",
+    "sign",
+    "car",
+    "person",
+];
+/// The classes that stay put across conditions (cars park per visit, the sky is no place's own).
+pub const DEFAULT_STATIC_CLASSES: [&str; 5] = ["road", "building", "vegetation", "pole", "sign"];
+
 /// A landmark box, `[x, y, w, h]` in pixels of its frame (left, top, width, height), with an
 /// optional label (e.g. "sign").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -255,7 +255,12 @@ pub fn halge_objective(
     smoothing: f64,
 ) -> f64 {
     let a = Mat::from_fn(coords.nrows(), rank, |i, k| a[i * rank + k]);
-    let mut projected = Mat::zeros(rank, coords.ncols());
+    smoothed_objective(&project_nodes(&a, coords), edges, p, smoothing)
+}
+
+/// The nodes' projections A^T C (rank x n).
+fn project_nodes(a: &Mat<f64>, coords: MatRef<'_, f64>) -> Mat<f64> {
+    let mut projected = Mat::zeros(a.ncols(), coords.ncols());
     matmul(
         projected.as_mut(),
         Accum::Replace,
@@ -264,7 +269,27 @@ pub fn halge_objective(
         1.0,
         Par::Seq,
     );
-    smoothed_objective(&projected, edges, p, smoothing)
+    projected
+}
+
+/// The constraint matrix N = C D C^T + mu B^T B (b x b), B^T B being the first b columns of the
+/// coordinates (the basis is the first b nodes whenever mu > 0).
+fn constraint_matrix(coords: MatRef<'_, f64>, degrees: &[f64], mu: f64) -> Mat<f64> {
+    let nodes = coords.ncols();
+    let mut diag = Mat::zeros(nodes, nodes);
+    for (i, &d) in degrees.iter().enumerate() {
+        diag[(i, i)] = d;
+    }
+    let mut n = sandwich(coords, diag.as_ref());
+    if mu > 0.0 {
+        let b = coords.nrows();
+        for i in 0..b {
+            for j in 0..b {
+                n[(i, j)] += mu * 0.5 * (coords[(i, j)] + coords[(j, i)]);
+            }
+        }
+    }
+    n
 }
 
 /// The residual of the stationarity condition (Eq. 4) at a solution, relative to the size of
@@ -279,34 +304,14 @@ pub fn halge_stationarity_residual(
     ridge: f64,
 ) -> f64 {
     let a = solution.a_mat();
-    let mut projected = Mat::zeros(solution.rank, coords.ncols());
-    matmul(
-        projected.as_mut(),
-        Accum::Replace,
-        a.transpose(),
-        coords,
-        1.0,
-        Par::Seq,
-    );
+    let projected = project_nodes(&a, coords);
     let reweighted = reweight(&projected, edges, p, solution.smoothing);
     let nodes = coords.ncols();
     let laplacian = laplacian(&reweighted, nodes);
-    let mut diag = Mat::zeros(nodes, nodes);
-    for (i, d) in degrees(edges, nodes).into_iter().enumerate() {
-        diag[(i, i)] = d;
-    }
+    let node_degrees = degrees(edges, nodes);
+    let mu = ridge * node_degrees.iter().sum::<f64>() / nodes as f64;
     let la = sandwich(coords, laplacian.as_ref()) * &a;
-    let mut constraint = sandwich(coords, diag.as_ref());
-    let degrees_sum: f64 = (0..nodes).map(|i| diag[(i, i)]).sum();
-    let mu = ridge * degrees_sum / nodes as f64;
-    if mu > 0.0 {
-        for i in 0..coords.nrows() {
-            for j in 0..coords.nrows() {
-                constraint[(i, j)] += mu * 0.5 * (coords[(i, j)] + coords[(j, i)]);
-            }
-        }
-    }
-    let na = constraint * &a;
+    let na = constraint_matrix(coords, &node_degrees, mu) * &a;
     let m = a.transpose() * &la;
     let residual = &la - &na * &m;
     let scale = la.norm_l2();
@@ -486,21 +491,8 @@ impl Whitening {
         mu: f64,
         rank_tol: f64,
     ) -> Result<Self, HalgeError> {
-        let nodes = coords.ncols();
-        let mut diag = Mat::zeros(nodes, nodes);
-        for (i, &d) in degrees.iter().enumerate() {
-            diag[(i, i)] = d;
-        }
-        let mut n = sandwich(coords, diag.as_ref());
-        if mu > 0.0 {
-            // W^T W = A^T (B^T B) A, and B^T B is the first b columns of the coordinates.
-            let b = coords.nrows();
-            for i in 0..b {
-                for j in 0..b {
-                    n[(i, j)] += mu * 0.5 * (coords[(i, j)] + coords[(j, i)]);
-                }
-            }
-        }
+        // W^T W = A^T (B^T B) A, and B^T B is the first b columns of the coordinates.
+        let n = constraint_matrix(coords, degrees, mu);
         let eigen = n
             .self_adjoint_eigen(Side::Lower)
             .map_err(|_| HalgeError::Numerical("eigendecomposition of X D X^T"))?;
