@@ -33,7 +33,7 @@ pub use index::{
 };
 pub use leave_one_out::{LeaveOneOutConfig, DEFAULT_LOO_SAMPLES};
 pub use policy::{Decision, MatchPolicy, PlaceScore, Recognition, UnknownReason};
-pub use rerank::{rerank, RerankMode};
+pub use rerank::rerank;
 
 #[cfg(test)]
 mod tests;

@@ -11,33 +11,11 @@
 
 pub mod halge;
 
-use serde::{Deserialize, Serialize};
-
 use super::PlaceScore;
 
 pub use halge::{
     HalgeConfig, HalgeFitError, HalgePlace, HalgeSpan, LandmarkNode, DEFAULT_SPATIAL_ALPHA,
 };
-
-/// Which second stage runs on the shortlist.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum RerankMode {
-    /// The first stage's ranking is the answer.
-    #[default]
-    None,
-    /// HALGE projections ([`halge`]).
-    Halge,
-}
-
-impl RerankMode {
-    pub fn name(self) -> &'static str {
-        match self {
-            RerankMode::None => "none",
-            RerankMode::Halge => "halge",
-        }
-    }
-}
 
 /// Re-scores the first `shortlist` places of `ranked` (sorted by first-stage score, best first)
 /// with `rescore` and returns every place, the re-scored ones first in their new order (ties
