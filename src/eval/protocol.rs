@@ -31,7 +31,7 @@ use super::two_stage::{
 };
 use crate::features::{self, DecodeLimits, DescriptorConfig, FeatureError, Frame, FrameTransform};
 use crate::jobs::modality::{learn_modality_weights, DEFAULT_SRAL_SAMPLES};
-use crate::recognize::{IndexBuilder, IndexError, TemplateIndex, TemplateMeta};
+use crate::recognize::{IndexBuilder, IndexError, PlaceScore, TemplateIndex, TemplateMeta};
 use crate::settings::Settings;
 use crate::solve::SralParams;
 use crate::solve::{solve_lors, LorsError, LorsParams};
@@ -367,7 +367,7 @@ fn describe_condition(
     })
 }
 
-fn load_one(
+pub(super) fn load_one(
     folder: &ConditionFolder,
     index: usize,
     size: Option<(u32, u32)>,
@@ -747,12 +747,17 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             (0..places).flat_map(|p| (0..s).map(move |c| (p, c))),
             &scenes,
         )?;
+        let first_stage: Vec<Vec<PlaceScore>> = scenes[s]
+            .iter()
+            .map(|q| index.score_places(q))
+            .collect::<Result<_, _>>()?;
         let bar = progress(places * (s + 1), "rerank");
         let input = RerankInput {
             options: &opts.rerank,
             folders: &used[..s],
             scenes: &scenes,
             index: &index,
+            first_stage: &first_stage,
             places,
             stride: opts.stride,
             seq_len: f,

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use super::annotations::{read_landmarks, LandmarkFile};
 use super::dataset::ConditionFolder;
 use super::metrics::{evaluate, LatencyStats, QueryOutcome, Tolerance};
-use super::protocol::{EvalError, MethodResult};
+use super::protocol::{load_one, EvalError, MethodResult};
 use crate::features::pixel_classifier::{PixelClassifier, PixelClassifierConfig};
 use crate::features::semantic_edges::{
     aggregate_by_class, edge_similarity, semantic_edges, EdgeConfig, SemanticEdge,
@@ -27,7 +27,7 @@ use crate::features::{self, DecodeLimits, DescriptorConfig, HogConfig, LandmarkB
 use crate::recognize::rerank::{
     rerank, HalgeConfig, HalgePlace, HalgeSpan, LandmarkNode, DEFAULT_SPATIAL_ALPHA,
 };
-use crate::recognize::TemplateIndex;
+use crate::recognize::{PlaceScore, TemplateIndex};
 use crate::solve::HalgeParams;
 
 /// Settings of the re-ranking rows.
@@ -79,6 +79,8 @@ pub struct RerankInput<'a> {
     pub scenes: &'a [Vec<Vec<f32>>],
     /// The first stage: every training scene of every place.
     pub index: &'a TemplateIndex,
+    /// The first stage's ranking of every place for each query (computed once for every re-ranker).
+    pub first_stage: &'a [Vec<PlaceScore>],
     pub places: usize,
     pub stride: usize,
     pub seq_len: usize,
@@ -229,9 +231,10 @@ pub fn halge_rows(input: &RerankInput<'_>) -> Result<(Vec<MethodResult>, Vec<Str
             let mut models = Vec::with_capacity(variants.len());
             let mut seconds = Vec::with_capacity(variants.len());
             for variant in &variants {
+                // A dataset without boxes has only the proposals.
                 let chosen: &[(usize, LandmarkBox, Vec<f32>)] = match variant.source {
-                    Source::Dataset => &crops.dataset,
-                    Source::Proposed => &crops.proposed,
+                    Source::Dataset if has_boxes => &crops.dataset,
+                    Source::Dataset | Source::Proposed => &crops.proposed,
                     Source::None => &[],
                 };
                 let nodes: Vec<LandmarkNode<'_>> = chosen
@@ -249,7 +252,12 @@ pub fn halge_rows(input: &RerankInput<'_>) -> Result<(Vec<MethodResult>, Vec<Str
                 seconds.push(t.elapsed().as_secs_f64());
             }
             input.bar.inc(1);
-            Ok((models, seconds, crops.dataset.len(), crops.proposed.len()))
+            let landmarks = if has_boxes {
+                crops.dataset.len()
+            } else {
+                crops.proposed.len()
+            };
+            Ok((models, seconds, landmarks, crops.proposed.len()))
         })
         .collect::<Result<_, EvalError>>()?;
     let crop_s = started.elapsed().as_secs_f64();
@@ -263,10 +271,7 @@ pub fn halge_rows(input: &RerankInput<'_>) -> Result<(Vec<MethodResult>, Vec<Str
     ));
 
     let queries = &input.scenes[s];
-    let first_stage: Vec<Vec<crate::recognize::PlaceScore>> = queries
-        .iter()
-        .map(|q| input.index.score_places(q))
-        .collect::<Result<_, _>>()?;
+    let first_stage = input.first_stage;
     let mut rows = Vec::new();
     for (v, variant) in variants.iter().enumerate() {
         let with_model = fitted.iter().filter(|f| f.0[v].is_some()).count();
@@ -278,7 +283,7 @@ pub fn halge_rows(input: &RerankInput<'_>) -> Result<(Vec<MethodResult>, Vec<Str
         let fit_s: f64 = fitted.iter().map(|f| f.1[v]).sum();
         let mut outcomes = Vec::with_capacity(queries.len());
         let mut micros = Vec::with_capacity(queries.len());
-        for (truth, (query, ranked)) in queries.iter().zip(&first_stage).enumerate() {
+        for (truth, (query, ranked)) in queries.iter().zip(first_stage).enumerate() {
             let t = Instant::now();
             let query_mean_dot = dot(query, &map_mean);
             let reranked = rerank(ranked, opts.shortlist, |candidate| {
@@ -334,6 +339,10 @@ pub fn halge_rows(input: &RerankInput<'_>) -> Result<(Vec<MethodResult>, Vec<Str
     Ok((rows, notes))
 }
 
+/// Sequential-sum dot product. Not `recognize::kernels::dot`: HALGE's whitening amplifies the
+/// last bits of a query's template cosines, and the SIMD kernel's summation order moves one query
+/// of 500 in the committed synthetic rows (dusk f = 1 R@1 0.388 -> 0.386); these rows are kept
+/// reproducible by the order they were measured with.
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
@@ -354,10 +363,7 @@ fn place_crops(
         proposed: Vec::new(),
     };
     for (c, folder) in input.folders.iter().enumerate() {
-        let mut frames = folder.load(&[index], input.size, &DecodeLimits::default(), &|| {})?;
-        let Some(frame) = frames.pop() else {
-            continue;
-        };
+        let frame = load_one(folder, index, input.size, &DecodeLimits::default())?;
         // Crops of two visits are the same landmark when their (grown) regions overlap.
         let relative = |b: &LandmarkBox| {
             features::crop_region(frame.width, frame.height, b, opts.crop_min_side)
@@ -397,13 +403,6 @@ fn place_crops(
             let b = b.scaled(sx, sy);
             crops.dataset.push((c, relative(&b), describe(&b)));
         }
-    }
-    if !has_boxes {
-        crops.dataset = crops
-            .proposed
-            .iter()
-            .map(|(c, b, d)| (*c, b.clone(), d.clone()))
-            .collect();
     }
     Ok(crops)
 }
@@ -529,13 +528,9 @@ pub fn hierarchical_rows(
             map
         })
     };
-    let load_frame =
-        |folder: &ConditionFolder, index: usize| -> Result<features::Frame, EvalError> {
-            folder
-                .load(&[index], input.size, &DecodeLimits::default(), &|| {})?
-                .pop()
-                .ok_or_else(|| EvalError::Invalid(format!("frame {index} did not load")))
-        };
+    let load_frame = |folder: &ConditionFolder, index: usize| {
+        load_one(folder, index, input.size, &DecodeLimits::default())
+    };
     let started = Instant::now();
     // The pixel classifier, from the training conditions' label maps (up to 200 scenes each).
     let classifier = if labelled {
@@ -612,10 +607,7 @@ pub fn hierarchical_rows(
     ));
 
     let queries = &input.scenes[s];
-    let first_stage: Vec<Vec<crate::recognize::PlaceScore>> = queries
-        .iter()
-        .map(|q| input.index.score_places(q))
-        .collect::<Result<_, _>>()?;
+    let first_stage = input.first_stage;
     let fine_all_places = input.places <= FINE_ONLY_MAX_PLACES;
     if !fine_all_places {
         notes.push(format!(
@@ -652,11 +644,11 @@ pub fn hierarchical_rows(
                 .map(|c| edge_similarity(&pick(s, q).edges, &pick(c, place).edges))
                 .fold(f32::NEG_INFINITY, f32::max)
         };
-        let coarse_ranking = |q: usize| -> Vec<crate::recognize::PlaceScore> {
-            let mut ranked: Vec<crate::recognize::PlaceScore> = (0..input.places)
+        let coarse_ranking = |q: usize| -> Vec<PlaceScore> {
+            let mut ranked: Vec<PlaceScore> = (0..input.places)
                 .map(|p| {
                     let score = coarse_score(q, p);
-                    crate::recognize::PlaceScore {
+                    PlaceScore {
                         place: p as u64,
                         score,
                         cosine: score,
@@ -675,8 +667,8 @@ pub fn hierarchical_rows(
             plans.push((
                 format!("hierarchical fine only, {suffix}"),
                 Box::new(move |q| {
-                    let all: Vec<crate::recognize::PlaceScore> = (0..input.places)
-                        .map(|p| crate::recognize::PlaceScore {
+                    let all: Vec<PlaceScore> = (0..input.places)
+                        .map(|p| PlaceScore {
                             place: p as u64,
                             score: 0.0,
                             cosine: 0.0,
@@ -697,7 +689,7 @@ pub fn hierarchical_rows(
                 }),
             ));
         }
-        let fs = &first_stage;
+        let fs = first_stage;
         plans.push((
             format!("all templates + fine n=10, {suffix}"),
             Box::new(move |q| rerank(&fs[q], 10, |c| Some(fine_score(q, c.place as usize)))),
@@ -746,7 +738,7 @@ pub fn hierarchical_rows(
 }
 
 /// A way of ranking every place for query `q` (by index).
-type Ranking<'a> = Box<dyn Fn(usize) -> Vec<crate::recognize::PlaceScore> + Sync + 'a>;
+type Ranking<'a> = Box<dyn Fn(usize) -> Vec<PlaceScore> + Sync + 'a>;
 
 /// Above this many places the fine-only rows (every query edge against every scene) are skipped.
 pub const FINE_ONLY_MAX_PLACES: usize = 1000;
