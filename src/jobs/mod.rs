@@ -2108,7 +2108,10 @@ mod tests {
             }
         }
         assert_eq!(reported, 1, "child ended early");
-        std::thread::sleep(3 * PROGRESS_FLUSH_EVERY);
+        // The flush comes at the first poll between the big place's steps once the progress is
+        // PROGRESS_FLUSH_EVERY old; on a loaded machine one step (the 1000-scene Gram) can take
+        // seconds, so wait well past it (the place itself takes minutes).
+        std::thread::sleep(20 * PROGRESS_FLUSH_EVERY);
         // Still on the big place (minutes of solving), then SIGKILL: no destructor, no flush.
         let still: Option<usize> = lines
             .next()
