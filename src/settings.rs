@@ -15,9 +15,11 @@ use std::time::Duration;
 
 use crate::features::{DecodeLimits, DescriptorConfig};
 use crate::jobs::{
-    check_target_precision, CompactPolicy, EngineConfig, RuntimeSettings, ScenePolicy,
-    DEFAULT_COMPACT_MIN_TEMPLATES, DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE,
+    check_rerank_shortlist, check_target_precision, CompactPolicy, EngineConfig, RerankTraining,
+    RuntimeSettings, ScenePolicy, DEFAULT_COMPACT_MIN_TEMPLATES, DEFAULT_MAX_SOLVE_SCENES,
+    DEFAULT_MERGE_COSINE,
 };
+use crate::recognize::rerank::{RerankMode, DEFAULT_RERANK_SHORTLIST};
 use crate::recognize::{
     Acceptance, CompactConfig, HubConfig, LeaveOneOutConfig, DEFAULT_LOO_SAMPLES,
     DEFAULT_TARGET_PRECISION,
@@ -159,6 +161,12 @@ pub struct MatchSettings {
     /// `top_k` when a query does not say.
     pub default_top_k: usize,
     pub max_top_k: usize,
+    /// The second stage on the shortlist: `none` (default), `halge` or `hierarchical` (see
+    /// `placerec::recognize::rerank`); an admin changes it at runtime. Measured in docs/eval:
+    /// neither beats the first stage on every protocol, hence the default.
+    pub rerank: RerankMode,
+    /// Places the second stage re-scores, 1 to 50. Default 10.
+    pub rerank_shortlist: usize,
 }
 
 /// Default of `limits.header_read_timeout_ms`: a real client sends its head in one write, so 5 s
@@ -328,6 +336,8 @@ impl Default for MatchSettings {
             calibration_samples: DEFAULT_LOO_SAMPLES,
             default_top_k: 5,
             max_top_k: 50,
+            rerank: RerankMode::None,
+            rerank_shortlist: DEFAULT_RERANK_SHORTLIST,
         }
     }
 }
@@ -498,6 +508,7 @@ impl Settings {
         )
         .map_err(SettingsError::Invalid)?;
         check_target_precision(self.matching.target_precision).map_err(SettingsError::Invalid)?;
+        check_rerank_shortlist(self.matching.rerank_shortlist).map_err(SettingsError::Invalid)?;
         self.labels.check().map_err(SettingsError::Invalid)?;
         self.scene_policy()
             .check()
@@ -627,6 +638,12 @@ impl Settings {
                     ..LeaveOneOutConfig::default()
                 },
                 scenes: self.scene_policy(),
+                rerank: RerankTraining {
+                    classes: self.labels.classes.clone(),
+                    static_classes: self.labels.static_classes.clone(),
+                    decode: self.decode_limits(),
+                    ..RerankTraining::default()
+                },
             },
             RuntimeSettings {
                 gamma: self.lors.gamma,
@@ -635,6 +652,8 @@ impl Settings {
                 margin: self.matching.margin,
                 acceptance: self.matching.acceptance,
                 target_precision: self.matching.target_precision,
+                rerank: self.matching.rerank,
+                rerank_shortlist: self.matching.rerank_shortlist,
             },
         )
     }

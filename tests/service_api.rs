@@ -639,6 +639,7 @@ async fn job_left_running_by_a_crash_resumes() -> TestResult {
             error: None,
             cancel_requested: false,
             resumed: 0,
+            rerank: None,
         })?;
     }
     let (ts, keys) = TestServer::start(settings).await?;
@@ -1147,6 +1148,162 @@ fn png_of(image: &image::DynamicImage) -> Result<Vec<u8>, AnyError> {
     let mut out = std::io::Cursor::new(Vec::new());
     image.write_to(&mut out, image::ImageFormat::Png)?;
     Ok(out.into_inner())
+}
+
+/// Waits for job `id` to end; returns its record.
+async fn wait_job(ts: &TestServer, admin: &str, id: u64) -> Result<Value, AnyError> {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let (status, job) = ts.get(&format!("/v1/admin/jobs/{id}"), admin).await?;
+        assert_eq!(status, StatusCode::OK);
+        if job["state"] != "queued" && job["state"] != "running" {
+            return Ok(job);
+        }
+        assert!(Instant::now() < deadline, "job did not finish: {job}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// The stats entry of one re-rank mode.
+fn rerank_stats<'a>(stats: &'a Value, mode: &str) -> Result<&'a Value, AnyError> {
+    stats["rerank"]
+        .as_array()
+        .and_then(|modes| modes.iter().find(|m| m["mode"] == mode))
+        .ok_or_else(|| format!("no {mode} in {stats}").into())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rerank_modes_are_trained_by_a_job_answer_with_timing_and_survive_a_restart() -> TestResult
+{
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    let ids = seed(&ts, &keys, 6, &["summer", "winter", "dusk"]).await?;
+    // One place also carries label maps, so the hierarchical phase trains a pixel classifier.
+    let labelled = create_place(&ts, &keys.robot, "labelled").await?;
+    for condition in &conditions()[..2] {
+        let frame = render_annotated(20, condition, 0, &synth());
+        let form = scene_form(
+            &json!({"condition": condition.name}).to_string(),
+            vec![encode_png(&frame.image)?],
+        )?
+        .part(
+            "labels",
+            Part::bytes(png_of(&image::DynamicImage::ImageLuma8(frame.labels))?)
+                .file_name("labels")
+                .mime_str("image/png")?,
+        );
+        let response = ts
+            .req(
+                Method::POST,
+                &format!("/v1/places/{labelled}/scenes"),
+                Some(&keys.robot),
+            )
+            .multipart(form)
+            .send_checked()
+            .await?;
+        assert_eq!(response.status(), StatusCode::CREATED);
+    }
+    ts.wait_trained(&keys.admin).await?;
+    let held_out = conditions()
+        .into_iter()
+        .find(|c| c.name == "autumn")
+        .ok_or("autumn")?;
+    let (_, answer) = query_jpeg(&ts, &keys.query, jpeg_frame(2, &held_out, 0)?).await?;
+    assert_eq!(answer["timing"]["rerank"], "none", "{answer}");
+    assert_eq!(answer["timing"]["reranked_places"], 0);
+
+    // Bad values are refused.
+    for bad in [
+        json!({"rerank_shortlist": 0}),
+        json!({"rerank_shortlist": 51}),
+    ] {
+        let (status, body) = ts
+            .json(Method::PUT, "/v1/admin/settings", &keys.admin, bad)
+            .await?;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+    }
+    let (status, _) = ts
+        .json(
+            Method::PUT,
+            "/v1/admin/settings",
+            &keys.admin,
+            json!({"rerank": "bogus"}),
+        )
+        .await?;
+    assert!(status.is_client_error());
+
+    let places = ids.len() as u64 + 1;
+    for mode in ["halge", "hierarchical"] {
+        let (status, changed) = ts
+            .json(
+                Method::PUT,
+                "/v1/admin/settings",
+                &keys.admin,
+                json!({"rerank": mode}),
+            )
+            .await?;
+        assert_eq!(status, StatusCode::OK, "{changed}");
+        assert_eq!(changed["settings"]["rerank"], mode);
+        let job = changed["rerank_job"]
+            .as_u64()
+            .ok_or("a retrain is queued")?;
+        let job = wait_job(&ts, &keys.admin, job).await?;
+        assert_eq!(job["state"], "succeeded", "{job}");
+        assert_eq!(job["rerank"]["mode"], mode, "{job}");
+        assert_eq!(job["rerank"]["done"], places, "{job}");
+        assert_eq!(job["rerank"]["total"], places, "{job}");
+        let without = job["rerank"]["without_model"].as_u64().ok_or("count")?;
+        for (place, &id) in ids.iter().enumerate() {
+            let (status, answer) =
+                query_jpeg(&ts, &keys.query, jpeg_frame(place as u64, &held_out, 0)?).await?;
+            assert_eq!(status, StatusCode::OK);
+            let timing = &answer["timing"];
+            assert_eq!(timing["rerank"], mode, "{answer}");
+            assert!(timing["reranked_places"].as_u64() >= Some(1), "{answer}");
+            assert!(timing["rerank_ms"].as_f64() > Some(0.0), "{answer}");
+            if mode == "halge" {
+                // The first stage gets these right, and HALGE adds to its score.
+                assert_eq!(answer["closest"]["id"].as_u64(), Some(id), "{answer}");
+            }
+        }
+        let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
+        let entry = rerank_stats(&stats, mode)?;
+        assert_eq!(entry["selected"], true, "{stats}");
+        assert_eq!(entry["measured"], "memory");
+        assert_eq!(entry["places"].as_u64(), Some(places - without), "{stats}");
+        let per_place = entry["bytes_per_place"].as_u64().ok_or("bytes")?;
+        assert!(per_place > 0, "{stats}");
+        if mode == "halge" {
+            assert!(
+                per_place <= 16 * 1024,
+                "HALGE adds {per_place} bytes a place"
+            );
+        }
+    }
+    let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
+    assert_eq!(rerank_stats(&stats, "halge")?["measured"], "stored");
+    assert!(rerank_stats(&stats, "halge")?["places"].as_u64() >= Some(6));
+
+    // The models are stored: after a restart the second stage answers before any job.
+    ts.stop().await?;
+    let (ts, _) = TestServer::start(test_settings(dir.path())).await?;
+    let (_, answer) = query_jpeg(&ts, &keys.query, jpeg_frame(3, &held_out, 0)?).await?;
+    assert_eq!(answer["timing"]["rerank"], "hierarchical", "{answer}");
+    let (status, changed) = ts
+        .json(
+            Method::PUT,
+            "/v1/admin/settings",
+            &keys.admin,
+            json!({"rerank": "none"}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(changed["rerank_job"], Value::Null);
+    let (_, answer) = query_jpeg(&ts, &keys.query, jpeg_frame(3, &held_out, 0)?).await?;
+    assert_eq!(answer["timing"]["rerank"], "none", "{answer}");
+    assert_eq!(answer["place"]["id"].as_u64(), Some(ids[3]), "{answer}");
+    ts.stop().await
 }
 
 #[tokio::test]

@@ -9,9 +9,11 @@ use super::auth::AdminRole;
 use super::places::PageParams;
 use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
 use crate::jobs::fusion::{FusionInUse, FusionSettings};
+use crate::jobs::rerank::mode_byte;
 use crate::jobs::{Engine, JobCounts, RuntimeSettings};
+use crate::recognize::rerank::RerankMode;
 use crate::recognize::Acceptance;
-use crate::store::{JobKind, JobRecord, JobState, PlaceFailure, Role, StoreStats};
+use crate::store::{JobKind, JobRecord, JobState, PlaceFailure, RerankProgress, Role, StoreStats};
 
 /// A retraining request.
 #[derive(Deserialize, Debug, Default, utoipa::ToSchema)]
@@ -44,6 +46,9 @@ pub struct Job {
     pub error: Option<String>,
     pub cancel_requested: bool,
     pub resumed: u32,
+    /// The re-rank phase (after every place is trained, when `rerank` is set): the second stage's
+    /// models fitted so far.
+    pub rerank: Option<RerankProgress>,
 }
 
 /// Places done out of total.
@@ -78,6 +83,7 @@ impl From<JobRecord> for Job {
             error: j.error,
             cancel_requested: j.cancel_requested,
             resumed: j.resumed,
+            rerank: j.rerank,
         }
     }
 }
@@ -99,6 +105,12 @@ pub struct SettingsUpdate {
     pub margin: Option<f32>,
     pub acceptance: Option<Acceptance>,
     pub target_precision: Option<f64>,
+    /// The second stage: `none`, `halge` or `hierarchical`. A mode other than `none` queues a
+    /// retrain of every place (`rerank_job`), whose re-rank phase fits the mode's models; queries
+    /// use them once it has.
+    pub rerank: Option<RerankMode>,
+    /// Places the second stage re-scores, 1 to 50.
+    pub rerank_shortlist: Option<usize>,
     /// Modality fusion: `mode` off (default), learned (SRAL at every retrain) or pinned (these
     /// `weights`, one per `descriptor.kinds` modality, >= 0, summing to 1). Replaces the whole
     /// fusion setting; checked before anything is changed.
@@ -134,8 +146,11 @@ pub struct SettingsChanged {
     pub fusion: FusionView,
     /// Places whose kept templates changed (a gamma change re-selects from stored W; no solve).
     pub reselected_places: usize,
-    /// A lambda change takes effect at the next training; retrain to apply it now.
+    /// A lambda change takes effect at the next training, and a re-ranked place whose templates a
+    /// gamma change re-selected is answered by the first stage until then; retrain to apply both now.
     pub retrain_needed: bool,
+    /// The retrain queued by a change of `rerank`.
+    pub rerank_job: Option<u64>,
 }
 
 /// Service statistics.
@@ -161,6 +176,24 @@ pub struct Stats {
     /// The map's calibration, one entry per query length it was fitted for (absent before the
     /// first training).
     pub calibration: Vec<CalibrationStats>,
+    /// The second stage's memory, one entry per `rerank` mode.
+    pub rerank: Vec<RerankStats>,
+}
+
+/// What one re-rank mode's models cost.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct RerankStats {
+    /// `none`, `halge` or `hierarchical`.
+    pub mode: RerankMode,
+    /// Whether it is the `rerank` setting.
+    pub selected: bool,
+    /// Places with a model: in the live index for the mode it carries, else stored.
+    pub places: usize,
+    pub bytes: usize,
+    pub bytes_per_place: usize,
+    /// `memory` (the models the live index holds: their numbers, template ids and the map-wide
+    /// mean or classifier) or `stored` (their size in the database, for a mode not loaded).
+    pub measured: String,
 }
 
 /// One calibration of the map, and the acceptance it gives at the current target precision.
@@ -279,16 +312,20 @@ pub async fn put_settings(
                 margin: body.margin.unwrap_or(old.margin),
                 acceptance: body.acceptance.unwrap_or(old.acceptance),
                 target_precision: body.target_precision.unwrap_or(old.target_precision),
+                rerank: body.rerank.unwrap_or(old.rerank),
+                rerank_shortlist: body.rerank_shortlist.unwrap_or(old.rerank_shortlist),
             };
-            let reselected_places = engine.set_runtime(new)?;
+            let change = engine.set_runtime(new)?;
             if let Some(fusion) = body.fusion {
                 engine.set_fusion(fusion)?;
             }
             Ok(SettingsChanged {
                 settings: new,
                 fusion: FusionView::of(engine),
-                reselected_places,
-                retrain_needed: new.lambda != old.lambda,
+                reselected_places: change.reselected,
+                retrain_needed: new.lambda != old.lambda
+                    || (new.rerank != RerankMode::None && change.reselected > 0),
+                rerank_job: change.rerank_job,
             })
         })
         .await?;
@@ -406,7 +443,33 @@ pub async fn stats(
                         .collect()
                 })
                 .unwrap_or_default();
+            let selected = engine.runtime().rerank;
+            let mut rerank = Vec::new();
+            for mode in [
+                RerankMode::None,
+                RerankMode::Halge,
+                RerankMode::Hierarchical,
+            ] {
+                let loaded = index.rerank_models().filter(|m| m.mode() == mode);
+                let (places, bytes, measured) = match (mode, loaded) {
+                    (RerankMode::None, _) => (0, 0, "memory"),
+                    (_, Some(m)) => (m.places(), m.bytes(), "memory"),
+                    (_, None) => {
+                        let (places, bytes) = engine.store().rerank_model_bytes(mode_byte(mode))?;
+                        (places, bytes, "stored")
+                    }
+                };
+                rerank.push(RerankStats {
+                    mode,
+                    selected: mode == selected,
+                    places,
+                    bytes,
+                    bytes_per_place: bytes / places.max(1),
+                    measured: measured.into(),
+                });
+            }
             Ok(Stats {
+                rerank,
                 hub_k: index.hub_k(),
                 calibration,
                 store: engine.store().stats()?,

@@ -11,8 +11,9 @@ use serde::{Deserialize, Serialize};
 
 use super::auth::QueryRole;
 use super::places::Annotation;
-use super::scenes::{check_image_type, describe_all};
+use super::scenes::{check_image_type, describe_keeping};
 use super::{ApiError, ApiQuery, AppState, Problem};
+use crate::recognize::rerank::RerankMode;
 use crate::recognize::{answer_burst, Decision, PlaceScore, UnknownReason};
 
 /// Query parameters.
@@ -81,6 +82,13 @@ pub struct Timing {
     /// `exact` (every template, f32), `two_stage` (compact scan, exact re-ranking of a shortlist;
     /// large indexes) or `none` (empty index or featureless query).
     pub scan: String,
+    /// The second stage that re-scored the shortlist: `none`, `halge` or `hierarchical`. `none`
+    /// also while the `rerank` setting's models are not trained yet.
+    pub rerank: String,
+    /// Shortlisted places the second stage re-scored (those with a model).
+    pub reranked_places: usize,
+    /// Time of the second stage (inside `match_ms`), the query frame's edges included.
+    pub rerank_ms: f64,
 }
 
 /// The answer to a query: `status` is `match` or `unknown`.
@@ -206,14 +214,22 @@ pub async fn query(
     let mut answer = state
         .blocking(move |engine| {
             let decode_started = Instant::now();
-            let descriptors = describe_all(&frames, &limits, engine.descriptor())?;
-            let decode_ms = ms(decode_started);
-            let match_started = Instant::now();
             let index = engine.snapshot();
             let runtime = engine.runtime();
+            // The hierarchical stage reads the burst's middle frame itself.
+            let keep = (runtime.rerank == RerankMode::Hierarchical
+                && index
+                    .rerank_models()
+                    .is_some_and(|m| m.mode() == RerankMode::Hierarchical))
+            .then_some(frames.len() / 2);
+            let (descriptors, kept_frame) =
+                describe_keeping(&frames, &limits, engine.descriptor(), keep)?;
+            let decode_ms = ms(decode_started);
+            let match_started = Instant::now();
             let answered = answer_burst(
                 &index,
                 &descriptors,
+                kept_frame.as_ref(),
                 engine.frame_len(),
                 engine.frames_per_scene(),
                 top_k,
@@ -252,6 +268,9 @@ pub async fn query(
                     match_ms,
                     total_ms: 0.0,
                     scan: answered.scan.as_str().into(),
+                    rerank: answered.rerank.mode.as_str().into(),
+                    reranked_places: answered.rerank.rescored,
+                    rerank_ms: answered.rerank.ms,
                 },
             };
             match (answered.decision, best) {
@@ -302,8 +321,12 @@ pub async fn query(
     answer.timing.total_ms = ms(started);
     metrics::counter!("placerec_queries_total", "status" => answer.status.clone()).increment(1);
     let timing = format!(
-        "decode;dur={:.2}, match;dur={:.2}, total;dur={:.2}",
-        answer.timing.decode_ms, answer.timing.match_ms, answer.timing.total_ms
+        "decode;dur={:.2}, match;dur={:.2}, rerank;dur={:.2};desc=\"{}\", total;dur={:.2}",
+        answer.timing.decode_ms,
+        answer.timing.match_ms,
+        answer.timing.rerank_ms,
+        answer.timing.rerank,
+        answer.timing.total_ms
     );
     let mut response = Json(answer).into_response();
     if let Ok(value) = HeaderValue::from_str(&timing) {

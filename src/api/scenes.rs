@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::auth::{QueryRole, RobotRole};
 use super::checks::{check_box, check_frame, check_text};
 use super::{ApiError, ApiPath, AppState, Problem};
-use crate::features::{decode_image, describe_frame, DecodeLimits, DescriptorConfig};
+use crate::features::{decode_image, describe_frame, DecodeLimits, DescriptorConfig, Frame};
 use crate::store::{FrameSize, Landmark, NewScene, SceneRecord};
 
 /// Longest `captured_at` accepted: an RFC 3339 time with nanoseconds and an offset is 35 bytes.
@@ -113,16 +113,38 @@ pub fn check_image_type(content_type: Option<&str>) -> Result<(), ApiError> {
     }
 }
 
-/// Decodes and describes frames (CPU work: call from a blocking thread).
-pub fn describe_all(
+/// Decodes and describes frames (CPU work: call from a blocking thread), also returning the decoded
+/// frame number `keep` (for a second stage that reads pixels).
+pub fn describe_keeping(
     frames: &[bytes::Bytes],
     limits: &DecodeLimits,
     cfg: &DescriptorConfig,
-) -> Result<Vec<Vec<f32>>, ApiError> {
-    Ok(describe_sized(frames, limits, cfg)?.0)
+    keep: Option<usize>,
+) -> Result<(Vec<Vec<f32>>, Option<Frame>), ApiError> {
+    let mut kept = None;
+    let descriptors = frames
+        .iter()
+        .enumerate()
+        .map(|(i, bytes)| {
+            let frame = decode_frame(i, bytes, limits)?;
+            let descriptor = describe_frame(&frame, cfg);
+            if keep == Some(i) {
+                kept = Some(frame);
+            }
+            Ok(descriptor)
+        })
+        .collect::<Result<Vec<_>, ApiError>>()?;
+    Ok((descriptors, kept))
 }
 
-/// [`describe_all`], also returning each frame's decoded size.
+fn decode_frame(i: usize, bytes: &[u8], limits: &DecodeLimits) -> Result<Frame, ApiError> {
+    decode_image(bytes, limits).map_err(|e| match ApiError::from(e) {
+        ApiError::InvalidImage(m) => ApiError::InvalidImage(format!("frame {i}: {m}")),
+        other => other,
+    })
+}
+
+/// Decodes and describes frames, also returning each frame's decoded size.
 pub fn describe_sized(
     frames: &[bytes::Bytes],
     limits: &DecodeLimits,
@@ -132,10 +154,7 @@ pub fn describe_sized(
         .iter()
         .enumerate()
         .map(|(i, bytes)| {
-            let frame = decode_image(bytes, limits).map_err(|e| match ApiError::from(e) {
-                ApiError::InvalidImage(m) => ApiError::InvalidImage(format!("frame {i}: {m}")),
-                other => other,
-            })?;
+            let frame = decode_frame(i, bytes, limits)?;
             let size = FrameSize {
                 width: frame.width,
                 height: frame.height,

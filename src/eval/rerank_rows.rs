@@ -20,12 +20,12 @@ use super::dataset::ConditionFolder;
 use super::metrics::{evaluate, LatencyStats, QueryOutcome, Tolerance};
 use super::protocol::{load_one, EvalError, MethodResult};
 use crate::features::pixel_classifier::{PixelClassifier, PixelClassifierConfig};
-use crate::features::semantic_edges::{
-    aggregate_by_class, edge_similarity, semantic_edges, EdgeConfig, SemanticEdge,
-};
-use crate::features::{self, DecodeLimits, DescriptorConfig, HogConfig, LandmarkBox};
+use crate::features::semantic_edges::edge_similarity;
+use crate::features::{self, DecodeLimits, DescriptorConfig, LandmarkBox};
+use crate::recognize::rerank::hierarchical::{scene_semantics, SceneSemantics};
 use crate::recognize::rerank::{
-    rerank, HalgeConfig, HalgePlace, HalgeSpan, LandmarkNode, DEFAULT_SPATIAL_ALPHA,
+    embed_in_slot, halge_rescore, rerank, HalgeConfig, HalgePlace, HalgeSpan, LandmarkNode,
+    DEFAULT_SPATIAL_ALPHA,
 };
 use crate::recognize::{PlaceScore, TemplateIndex};
 use crate::solve::HalgeParams;
@@ -292,11 +292,10 @@ pub fn halge_rows(input: &RerankInput<'_>) -> Result<(Vec<MethodResult>, Vec<Str
                 let cosines: Vec<f32> = (0..s)
                     .map(|c| dot(&input.scenes[c][place], query))
                     .collect();
-                let score = model.score(&cosines, query_mean_dot, query);
                 Some(if variant.combine {
-                    score + candidate.score
+                    halge_rescore(model, &cosines, query_mean_dot, candidate.score)
                 } else {
-                    score
+                    model.score(&cosines, query_mean_dot, query)
                 })
             });
             micros.push(t.elapsed().as_secs_f64() * 1e6);
@@ -372,7 +371,7 @@ fn place_crops(
         let describe = |b: &LandmarkBox| -> Vec<f32> {
             let crop = features::crop(&frame, b, opts.crop_min_side);
             let descriptor = features::describe_frame(&crop, input.descriptors);
-            embed(&descriptor, f / 2, f)
+            embed_in_slot(&descriptor, f / 2, f)
         };
         let proposals =
             features::propose_textured_cells(&frame, opts.grid.0, opts.grid.1, opts.cells);
@@ -405,60 +404,6 @@ fn place_crops(
         }
     }
     Ok(crops)
-}
-
-/// A frame descriptor as a sequence feature of `f` frames with only frame `slot` set (unit).
-fn embed(descriptor: &[f32], slot: usize, f: usize) -> Vec<f32> {
-    let d = descriptor.len();
-    let mut out = vec![0.0; d * f];
-    out[slot * d..(slot + 1) * d].copy_from_slice(descriptor);
-    let norm = out.iter().map(|v| v * v).sum::<f32>().sqrt();
-    if norm > 0.0 {
-        out.iter_mut().for_each(|v| *v /= norm);
-    }
-    out
-}
-
-/// One scene's hierarchical features: its semantic edges and its aggregation descriptor H.
-struct SceneSemantics {
-    edges: Vec<SemanticEdge>,
-    aggregate: Option<Vec<f32>>,
-}
-
-/// Edges and H of one frame, with or without its label map.
-fn scene_semantics(
-    frame: &features::Frame,
-    labels: Option<&image::GrayImage>,
-    static_ids: &[u8],
-) -> SceneSemantics {
-    let edge_cfg = EdgeConfig::default();
-    let edges = semantic_edges(frame, labels, static_ids, &edge_cfg);
-    // H from the frame's HOG blocks at the default working size; each block takes the class at
-    // its centre (one class, 0, without labels).
-    let hog_cfg = HogConfig::default();
-    let (ww, wh) = hog_cfg.working_size.unwrap_or((frame.width, frame.height));
-    let hog = features::hog(frame, &hog_cfg);
-    let cell = hog_cfg.cell;
-    let block_len = (hog_cfg.block * hog_cfg.block * hog_cfg.bins) as usize;
-    let blocks_x = (ww / cell).saturating_sub(hog_cfg.block - 1) as usize;
-    let blocks: Vec<&[f32]> = hog.chunks_exact(block_len.max(1)).collect();
-    let classes: Vec<u8> = (0..blocks.len())
-        .map(|i| match labels {
-            None => 0,
-            Some(map) => {
-                let (bx, by) = ((i % blocks_x.max(1)) as u32, (i / blocks_x.max(1)) as u32);
-                let cx = (bx * cell + cell) * map.width() / ww.max(1);
-                let cy = (by * cell + cell) * map.height() / wh.max(1);
-                map.get_pixel(cx.min(map.width() - 1), cy.min(map.height() - 1))
-                    .0[0]
-            }
-        })
-        .collect();
-    let aggregate = match labels {
-        None => aggregate_by_class(&blocks, &classes, &[0]),
-        Some(_) => aggregate_by_class(&blocks, &classes, static_ids),
-    };
-    SceneSemantics { edges, aggregate }
 }
 
 fn cosine(a: &Option<Vec<f32>>, b: &Option<Vec<f32>>) -> f32 {

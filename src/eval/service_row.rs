@@ -155,7 +155,7 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
     for q in 0..input.places {
         let descriptors: Vec<Vec<f32>> = window(s, q).to_vec();
         let t = Instant::now();
-        let answer = answer_burst(&index, &descriptors, frame_len, f, 5, &policy)
+        let answer = answer_burst(&index, &descriptors, None, frame_len, f, 5, &policy)
             .map_err(EvalError::Index)?;
         micros.push(t.elapsed().as_secs_f64() * 1e6);
         let ranked: Vec<(usize, f32)> = answer

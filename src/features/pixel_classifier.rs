@@ -251,6 +251,11 @@ impl PixelClassifier {
 
     /// The label map of a frame (the frame's size; pixels past the last whole cell take the
     /// nearest cell's class).
+    /// Bytes of its numbers (standardisation and weights).
+    pub fn bytes(&self) -> usize {
+        4 * (self.mean.len() + self.scale.len() + self.weights.len())
+    }
+
     pub fn predict(&self, frame: &Frame) -> GrayImage {
         let block = self.config.block.max(1);
         let (cx, cy, features) = cell_features(frame, block);

@@ -47,7 +47,7 @@ impl Default for EdgeConfig {
 }
 
 /// One described edge and its class (0 for edges of a frame without labels).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SemanticEdge {
     pub class: u8,
     pub descriptor: Vec<f32>,

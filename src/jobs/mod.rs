@@ -32,6 +32,7 @@ pub mod fusion;
 pub mod index;
 pub mod modality;
 pub mod plan;
+pub mod rerank;
 pub mod train;
 
 use std::collections::{HashSet, VecDeque};
@@ -41,12 +42,15 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::features::{DescriptorConfig, FrameTransform, Prenormalise};
+use crate::recognize::rerank::{
+    RerankMode, RerankModels, DEFAULT_RERANK_SHORTLIST, MAX_RERANK_SHORTLIST,
+};
 use crate::recognize::{
     Acceptance, AnswerPolicy, HubConfig, LeaveOneOutConfig, MapCalibration, MatchPolicy,
     TemplateIndex, DEFAULT_TARGET_PRECISION,
 };
 use crate::store::migrate::PRENORMALISE_KEY;
-use crate::store::{now_ms, JobKind, JobRecord, JobState, Store, StoreError};
+use crate::store::{now_ms, JobKind, JobRecord, JobState, RerankProgress, Store, StoreError};
 use fusion::{FusionInUse, FusionMode, FusionSettings, LearnedWeights};
 
 pub use index::{
@@ -54,6 +58,7 @@ pub use index::{
     DEFAULT_COMPACT_MIN_TEMPLATES,
 };
 pub use plan::{ScenePolicy, DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE};
+pub use rerank::RerankTraining;
 pub use train::{TrainError, TrainParams};
 
 /// Key of the runtime settings in the store's meta tree.
@@ -145,10 +150,32 @@ pub struct RuntimeSettings {
     /// Precision the calibrated acceptance aims for, in (0, 1].
     #[serde(default = "default_target_precision")]
     pub target_precision: f64,
+    /// The second stage on the shortlist: `none` (default), `halge` or `hierarchical`. A change
+    /// queues a retrain of every place, which trains the models the mode needs; until it has,
+    /// queries answer by the first stage.
+    #[serde(default)]
+    pub rerank: RerankMode,
+    /// Places the second stage re-scores: 1 to 50 (default 10).
+    #[serde(default = "default_rerank_shortlist")]
+    pub rerank_shortlist: usize,
 }
 
 fn default_target_precision() -> f64 {
     DEFAULT_TARGET_PRECISION
+}
+
+fn default_rerank_shortlist() -> usize {
+    DEFAULT_RERANK_SHORTLIST
+}
+
+/// The second stage's shortlist must lie in 1..=[`MAX_RERANK_SHORTLIST`].
+pub fn check_rerank_shortlist(shortlist: usize) -> Result<(), String> {
+    if !(1..=MAX_RERANK_SHORTLIST).contains(&shortlist) {
+        return Err(format!(
+            "rerank_shortlist {shortlist} must be in 1..={MAX_RERANK_SHORTLIST}"
+        ));
+    }
+    Ok(())
 }
 
 impl RuntimeSettings {
@@ -166,8 +193,19 @@ impl RuntimeSettings {
             threshold: self.policy(),
             acceptance: self.acceptance,
             target_precision: self.target_precision,
+            rerank: self.rerank,
+            rerank_shortlist: self.rerank_shortlist,
         }
     }
+}
+
+/// What a change of runtime settings did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RuntimeChange {
+    /// Places whose kept templates changed (gamma).
+    pub reselected: usize,
+    /// The retrain queued to fit the models of a new `rerank` mode.
+    pub rerank_job: Option<u64>,
 }
 
 /// Fixed configuration of the engine.
@@ -184,6 +222,8 @@ pub struct EngineConfig {
     pub calibration: LeaveOneOutConfig,
     /// Which of a place's scenes one solve sees (bounds the cost of a place; see [`plan`]).
     pub scenes: ScenePolicy,
+    /// How the second stage's models are trained.
+    pub rerank: RerankTraining,
 }
 
 /// Job counts by state.
@@ -221,6 +261,8 @@ pub struct Engine {
     last_build: Mutex<Duration>,
     /// The map's calibration, refitted after every job and every gamma change.
     calibration: RwLock<Option<Arc<MapCalibration>>>,
+    /// The second stage's models published with every index (those of the `rerank` setting).
+    rerank: RwLock<Option<Arc<RerankModels>>>,
     /// Fusion settings, the weights last learned and why the last learning failed (if it did).
     fusion: RwLock<FusionState>,
     /// The fusion the cached templates carry (`None`: equal weights, the stored descriptors as
@@ -421,6 +463,7 @@ impl Engine {
             .1
             .map(Arc::new);
         let engine = Engine {
+            rerank: RwLock::new(None),
             fusion: RwLock::new(fusion),
             transform: RwLock::new(transform),
             cache_writer: Mutex::new(()),
@@ -476,6 +519,7 @@ impl Engine {
                 self.cache_fused(model.place, templates);
             }
         }
+        self.load_rerank()?;
         // A map trained before calibration existed (or whose calibration was lost) calibrates
         // now rather than answering with the fallback until its next job.
         if self.calibration_snapshot().is_none() && self.cache.template_count() > 0 {
@@ -543,8 +587,94 @@ impl Engine {
             calibrated = calibrate,
             "index rebuilt"
         );
-        self.index.publish(index.with_frame_transform(transform));
+        self.index.publish(
+            index
+                .with_frame_transform(transform)
+                .with_rerank(read_lock(&self.rerank).clone()),
+        );
         Ok(())
+    }
+
+    /// Loads the stored models of the `rerank` setting for the trained places (publish with the
+    /// next build).
+    fn load_rerank(&self) -> Result<(), EngineError> {
+        let mode = self.runtime().rerank;
+        let indexed: HashSet<u64> = self.store.models()?.iter().map(|m| m.place).collect();
+        let models = rerank::load_models(
+            &self.store,
+            self.frame_len * self.config.frames_per_scene,
+            &indexed,
+            mode,
+            &self.config.rerank,
+        )?;
+        if let Some(m) = &models {
+            tracing::info!(
+                mode = mode.as_str(),
+                places = m.places(),
+                bytes = m.bytes(),
+                "re-rank models loaded"
+            );
+        }
+        *write_lock(&self.rerank) = models.map(Arc::new);
+        Ok(())
+    }
+
+    /// The re-rank phase of job `id`: fits and stores the models of `mode` for `places` on the
+    /// published index, with progress in the job record, then publishes them. `false` if it
+    /// stopped for a shutdown or cancel before the end.
+    fn rerank_phase(&self, id: u64, mode: RerankMode, places: &[u64]) -> Result<bool, EngineError> {
+        let index = self.snapshot();
+        let all = self.store.place_ids()?;
+        let in_job: HashSet<u64> = places.iter().copied().collect();
+        let full = all.iter().all(|p| in_job.contains(p));
+        let transform = self.transform_snapshot();
+        let ctx = rerank::FitContext {
+            store: &self.store,
+            index: &index,
+            transform: transform.as_deref(),
+            descriptor: &self.config.descriptor,
+            frame_len: self.frame_len,
+            config: &self.config.rerank,
+        };
+        let total = places.len();
+        let record = |done: usize, without_model: usize| {
+            let progress = RerankProgress {
+                mode: mode.as_str().into(),
+                done,
+                total,
+                without_model,
+            };
+            if let Err(e) = self.update_job(id, |job| job.rerank = Some(progress)) {
+                tracing::warn!(job = id, error = %e, "re-rank progress not recorded");
+            }
+        };
+        record(0, 0);
+        let last = Mutex::new(Instant::now());
+        let progress = |done: usize, without: usize| {
+            let mut last = lock(&last);
+            if done == total || last.elapsed() >= PROGRESS_FLUSH_EVERY {
+                record(done, without);
+                *last = Instant::now();
+            }
+        };
+        let stop = || self.is_shutting_down() || lock(&self.cancel).contains(&id);
+        let started = Instant::now();
+        let without = self
+            .pool
+            .install(|| rerank::fit_and_store(&ctx, mode, places, full, &all, &progress, &stop))?;
+        let finished = !stop();
+        tracing::info!(
+            job = id,
+            mode = mode.as_str(),
+            places = total,
+            without_model = without,
+            ms = started.elapsed().as_millis(),
+            finished,
+            "re-rank models fitted"
+        );
+        self.load_rerank()?;
+        self.rebuild_index()?;
+        Ok(finished)
     }
 
     fn transform_snapshot(&self) -> Option<Arc<FrameTransform>> {
@@ -781,10 +911,13 @@ impl Engine {
     }
 
     /// Replaces the runtime settings (persisted). A gamma change re-selects every model's templates from its
-    /// stored rho (no solve) and publishes the new index; returns how many places changed templates.
-    pub fn set_runtime(&self, new: RuntimeSettings) -> Result<usize, EngineError> {
+    /// stored rho (no solve) and publishes the new index. A `rerank` change publishes the stored models of
+    /// the new mode at once and, for a mode other than `none`, queues a retrain of every place, whose
+    /// re-rank phase fits them anew.
+    pub fn set_runtime(&self, new: RuntimeSettings) -> Result<RuntimeChange, EngineError> {
         check_runtime(new.lambda, new.gamma, new.threshold, new.margin)
             .and_then(|()| check_target_precision(new.target_precision))
+            .and_then(|()| check_rerank_shortlist(new.rerank_shortlist))
             .map_err(EngineError::Invalid)?;
         let old = self.runtime();
         self.store.put_meta_json(RUNTIME_KEY, &new)?;
@@ -792,18 +925,27 @@ impl Engine {
             Ok(mut g) => *g = new,
             Err(poisoned) => *poisoned.into_inner() = new,
         }
+        let mut change = RuntimeChange::default();
+        if old.rerank != new.rerank {
+            self.load_rerank()?;
+            if new.rerank != RerankMode::None {
+                change.rerank_job = Some(self.enqueue_retrain(None, None)?.id);
+            }
+            if old.gamma == new.gamma {
+                self.rebuild_index()?;
+            }
+        }
         if old.gamma == new.gamma {
-            return Ok(0);
+            return Ok(change);
         }
         let params = self.train_params(None);
         let mut models = self.store.models()?;
-        let mut reselected = 0;
         for model in &mut models {
             let kept = train::reselect(model, new.gamma)?;
             model.gamma = new.gamma;
             if kept != model.kept {
                 model.kept = kept;
-                reselected += 1;
+                change.reselected += 1;
                 self.set_templates(
                     model.place,
                     train::model_templates(&self.store, model, &params)?,
@@ -812,7 +954,7 @@ impl Engine {
         }
         self.store.update_model_selections(&models)?;
         self.rebuild_and_calibrate()?;
-        Ok(reselected)
+        Ok(change)
     }
 
     /// Drops a deleted place from the index at once.
@@ -872,6 +1014,7 @@ impl Engine {
             error: None,
             cancel_requested: false,
             resumed: 0,
+            rerank: None,
         };
         self.store.put_job(&job)?;
         lock(&self.queue).queued.push_back(job.id);
@@ -1102,6 +1245,13 @@ impl Engine {
         let trained_at = Instant::now();
         self.learn_fusion()?;
         self.rebuild_and_calibrate()?;
+        let mode = self.runtime().rerank;
+        if mode != RerankMode::None && !cancelled && !self.rerank_phase(id, mode, &job.places)? {
+            if self.is_shutting_down() {
+                return self.requeue_at_shutdown(id);
+            }
+            cancelled = true;
+        }
         // A cancel that arrived after the last place has nothing left to stop.
         lock(&self.cancel).remove(&id);
         let _records = lock(&self.job_records);
@@ -1195,6 +1345,7 @@ mod tests {
             hub: HubConfig::default(),
             calibration: LeaveOneOutConfig::default(),
             scenes,
+            rerank: RerankTraining::default(),
         };
         let runtime = RuntimeSettings {
             gamma: 0.9,
@@ -1203,6 +1354,8 @@ mod tests {
             margin: 0.0,
             acceptance: Acceptance::default(),
             target_precision: DEFAULT_TARGET_PRECISION,
+            rerank: RerankMode::None,
+            rerank_shortlist: DEFAULT_RERANK_SHORTLIST,
         };
         Engine::open(store, config, runtime)
     }
@@ -1262,6 +1415,7 @@ mod tests {
             hub: HubConfig::default(),
             calibration: LeaveOneOutConfig::default(),
             scenes: ScenePolicy::default(),
+            rerank: RerankTraining::default(),
         };
         let runtime = RuntimeSettings {
             gamma: 1.0,
@@ -1270,6 +1424,8 @@ mod tests {
             margin: 0.0,
             acceptance: Acceptance::Threshold,
             target_precision: DEFAULT_TARGET_PRECISION,
+            rerank: RerankMode::None,
+            rerank_shortlist: DEFAULT_RERANK_SHORTLIST,
         };
         (config, runtime)
     }
@@ -1328,6 +1484,7 @@ mod tests {
                 let a = crate::recognize::answer_burst(
                     &engine.snapshot(),
                     std::slice::from_ref(q),
+                    None,
                     engine.frame_len(),
                     1,
                     5,
@@ -1652,6 +1809,7 @@ mod tests {
             error: None,
             cancel_requested: false,
             resumed: 0,
+            rerank: None,
         };
         store.put_job(&job)?;
         let earlier = TrainParams {

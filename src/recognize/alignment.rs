@@ -37,6 +37,27 @@ pub fn best_alignment(template: &[f32], frames: &[f32], frame_len: usize) -> f32
     best
 }
 
+/// The score of `frames` against `template` at one `offset` (in frames), scaled as
+/// [`best_alignment`]'s; `NEG_INFINITY` when the burst does not fit there.
+pub fn alignment_at(template: &[f32], frames: &[f32], frame_len: usize, offset: usize) -> f32 {
+    if frame_len == 0 {
+        return f32::NEG_INFINITY;
+    }
+    let f = template.len() / frame_len;
+    let k = frames.len() / frame_len;
+    if k == 0 || offset + k > f {
+        return f32::NEG_INFINITY;
+    }
+    let scale = (f as f32).sqrt() / k as f32;
+    let window = &template[offset * frame_len..(offset + k) * frame_len];
+    let total: f32 = frames
+        .chunks_exact(frame_len)
+        .zip(window.chunks_exact(frame_len))
+        .map(|(q, s)| dot(q, s))
+        .sum();
+    total * scale
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -50,6 +71,24 @@ mod tests {
     fn template_of(frames: &[Vec<f32>]) -> Vec<f32> {
         let s = 1.0 / (frames.len() as f32).sqrt();
         frames.iter().flatten().map(|x| x * s).collect()
+    }
+
+    #[test]
+    fn the_best_alignment_is_the_best_single_offset() {
+        let frames: Vec<Vec<f32>> = (0..4)
+            .map(|i| unit(&[1.0 + i as f32, 0.5, (i * i) as f32, 0.1]))
+            .collect();
+        let t = template_of(&frames);
+        let q: Vec<f32> = [unit(&[0.3, 1.0, 2.0, 0.0]), unit(&[1.0, 0.0, 0.5, 0.5])].concat();
+        let by_offset: Vec<f32> = (0..3).map(|o| alignment_at(&t, &q, 4, o)).collect();
+        let best = by_offset.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        assert!((best - best_alignment(&t, &q, 4)).abs() < 1e-6);
+        assert_eq!(
+            alignment_at(&t, &q, 4, 3),
+            f32::NEG_INFINITY,
+            "the burst does not fit"
+        );
+        assert_eq!(alignment_at(&t, &q, 0, 0), f32::NEG_INFINITY);
     }
 
     #[test]

@@ -12,6 +12,8 @@ use super::calibration::{
 use super::index::{IndexError, TemplateIndex};
 use super::leave_one_out::{leave_one_out_samples, LeaveOneOutConfig};
 use super::policy::{Decision, MatchPolicy, PlaceScore, UnknownReason};
+use super::rerank::{self, halge_rescore, hierarchical, RerankMode, RerankModels};
+use crate::features::Frame;
 
 /// Default precision the calibrated acceptance aims for.
 pub const DEFAULT_TARGET_PRECISION: f64 = 0.95;
@@ -36,6 +38,21 @@ pub struct AnswerPolicy {
     pub acceptance: Acceptance,
     /// In (0, 1].
     pub target_precision: f64,
+    /// The second stage to run on the first `rerank_shortlist` places; it runs when the index
+    /// carries models of that mode ([`TemplateIndex::with_rerank`]).
+    pub rerank: RerankMode,
+    pub rerank_shortlist: usize,
+}
+
+/// What the second stage did for one answer.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct RerankRun {
+    /// The mode that ran (`None` also when the setting asked for one whose models the index does
+    /// not carry yet).
+    pub mode: RerankMode,
+    /// Shortlisted places that had a model and were re-scored.
+    pub rescored: usize,
+    pub ms: f64,
 }
 
 /// The calibration of one query length.
@@ -136,9 +153,10 @@ pub struct Answer {
     /// Lead of the best place's score over the runner-up's (the best score when alone).
     pub margin: f32,
     /// The calibrated probability that `best` is right, or the heuristic of threshold and
-    /// margin when the map has no calibration (`calibrated = false`).
+    /// margin when the map has no calibration or a second stage re-ranked (`calibrated = false`).
     pub confidence: f32,
     pub calibrated: bool,
+    pub rerank: RerankRun,
 }
 
 /// Whether a query of `frames` frames is served by the two-stage search of `index`: it needs a
@@ -180,10 +198,17 @@ pub fn heuristic_confidence(cosine: f32, lead: Option<f32>, policy: &MatchPolicy
 }
 
 /// Answers a burst of 1..=f frame descriptors against `index` with the calibration it carries
-/// ([`TemplateIndex::with_calibration`]).
+/// ([`TemplateIndex::with_calibration`]) and, when `policy.rerank` asks for it and the index
+/// carries its models, the second stage on the shortlist. `query_frame` (the burst's middle
+/// frame, decoded) is what the hierarchical re-ranker reads; without it that stage does not run.
+///
+/// A re-ranked answer is decided by threshold (on the best place's first-stage cosine) and margin
+/// (on the new scores), with the heuristic confidence: the map's calibration was fitted on the
+/// first stage's scores, whose scale a re-ranker changes.
 pub fn answer_burst(
     index: &TemplateIndex,
     descriptors: &[Vec<f32>],
+    query_frame: Option<&Frame>,
     frame_len: usize,
     frames_per_template: usize,
     top_k: usize,
@@ -204,6 +229,7 @@ pub fn answer_burst(
             margin: 0.0,
             confidence: 0.0,
             calibrated: false,
+            rerank: RerankRun::default(),
         });
     }
     // A fused map scores fused frames: the query is fused by the snapshot's own weights.
@@ -226,7 +252,16 @@ pub fn answer_burst(
     let refs: Vec<&[f32]> = descriptors.iter().map(Vec::as_slice).collect();
     // The confidence reads the lead share of the first LEAD_SHARE_RANKS places, whatever the
     // caller's top_k.
-    let ranks = top_k.max(LEAD_SHARE_RANKS);
+    let second = index
+        .rerank_models()
+        .filter(|m| m.mode() == policy.rerank && policy.rerank_shortlist > 0)
+        .filter(|m| m.mode() != RerankMode::Hierarchical || query_frame.is_some());
+    let shortlist = if second.is_some() {
+        policy.rerank_shortlist
+    } else {
+        0
+    };
+    let ranks = top_k.max(LEAD_SHARE_RANKS).max(shortlist);
     let (mut recognition, scan) =
         if uses_two_stage(index, descriptors, frame_len, frames_per_template) {
             (
@@ -239,6 +274,32 @@ pub fn answer_burst(
                 Scan::Exact,
             )
         };
+    let mut run = RerankRun::default();
+    if let Some(models) = second {
+        let started = std::time::Instant::now();
+        let (ranked, rescored) = second_stage(
+            index,
+            models,
+            &refs,
+            query_frame,
+            frame_len,
+            &recognition.ranked,
+            shortlist,
+        )?;
+        run = RerankRun {
+            mode: models.mode(),
+            rescored,
+            ms: started.elapsed().as_secs_f64() * 1e3,
+        };
+        if rescored > 0 {
+            recognition.best = ranked.first().copied();
+            recognition.decision = policy.threshold.decide_scores(
+                recognition.best.map(|b| (b.cosine, b.score)),
+                ranked.get(1).map(|r| r.score),
+            );
+            recognition.ranked = ranked;
+        }
+    }
     let ranked_scores: Vec<f32> = recognition.ranked.iter().map(|r| r.score).collect();
     recognition.ranked.truncate(top_k);
     let best = recognition.best;
@@ -253,7 +314,9 @@ pub fn answer_burst(
         (None, None) => 0.0,
     };
     let calibrated = match (policy.acceptance, index.calibration()) {
-        (Acceptance::Calibrated, Some(map)) => map.for_frames(descriptors.len()),
+        (Acceptance::Calibrated, Some(map)) if run.rescored == 0 => {
+            map.for_frames(descriptors.len())
+        }
         _ => None,
     };
     let (decision, confidence) = match (calibrated, &best) {
@@ -285,5 +348,53 @@ pub fn answer_burst(
         margin,
         confidence,
         calibrated: calibrated.is_some() && best.is_some(),
+        rerank: run,
     })
+}
+
+/// Re-scores the first `shortlist` places of `ranked` with `models`; returns the new ranking and
+/// how many places had a model.
+fn second_stage(
+    index: &TemplateIndex,
+    models: &RerankModels,
+    frames: &[&[f32]],
+    query_frame: Option<&Frame>,
+    frame_len: usize,
+    ranked: &[PlaceScore],
+    shortlist: usize,
+) -> Result<(Vec<PlaceScore>, usize), IndexError> {
+    let mut rescored = 0usize;
+    let reranked = match models {
+        RerankModels::Halge(halge) => {
+            let burst = index.query_burst(frames, frame_len)?;
+            let mean_dot = index.burst_dot(&halge.mean, &burst, frame_len);
+            rerank::rerank(ranked, shortlist, |candidate| {
+                let fitted = halge.places.get(&candidate.place)?;
+                if index.templates_of(candidate.place)? != fitted.templates.as_slice() {
+                    return None;
+                }
+                let cosines = index.template_cosines(candidate.place, &burst, frame_len)?;
+                rescored += 1;
+                Some(halge_rescore(
+                    &fitted.model,
+                    &cosines,
+                    mean_dot,
+                    candidate.score,
+                ))
+            })
+        }
+        RerankModels::Hierarchical(hier) => {
+            let Some(frame) = query_frame else {
+                return Ok((ranked.to_vec(), 0));
+            };
+            let edges =
+                hierarchical::query_edges(frame, hier.classifier.as_ref(), &hier.static_ids);
+            rerank::rerank(ranked, shortlist, |candidate| {
+                let score = hier.places.get(&candidate.place)?.score(&edges)?;
+                rescored += 1;
+                Some(score)
+            })
+        }
+    };
+    Ok((reranked, rescored))
 }

@@ -7,11 +7,12 @@ use std::sync::Arc;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::alignment::best_alignment;
+use super::alignment::{alignment_at, best_alignment};
 use super::answer::MapCalibration;
 use super::compact::{CompactConfig, CompactIndex};
 use super::kernels::dot;
 use super::policy::{MatchPolicy, PlaceScore, Recognition};
+use super::rerank::RerankModels;
 use crate::features::FrameTransform;
 
 /// Identifies one stored template.
@@ -168,6 +169,7 @@ impl IndexBuilder {
             calibration: None,
             conditions: None,
             frame_transform: None,
+            rerank: None,
         }
     }
 }
@@ -204,6 +206,8 @@ pub struct TemplateIndex {
     /// The fusion the templates were built with, applied to every query frame before it is
     /// scored (`None`: frames are scored as described).
     frame_transform: Option<Arc<FrameTransform>>,
+    /// The second stage's models (`None`: the first stage answers alone).
+    rerank: Option<Arc<RerankModels>>,
 }
 
 impl std::fmt::Debug for TemplateIndex {
@@ -352,6 +356,61 @@ impl TemplateIndex {
     }
 
     /// The attached fusion.
+    /// Attaches the second stage's models (see [`super::rerank`]).
+    pub fn with_rerank(mut self, models: Option<Arc<RerankModels>>) -> Self {
+        self.rerank = models;
+        self
+    }
+
+    pub fn rerank_models(&self) -> Option<&RerankModels> {
+        self.rerank.as_deref()
+    }
+
+    /// A burst of query frames as the index scores them: each frame at unit norm, concatenated.
+    pub fn query_burst(&self, frames: &[&[f32]], frame_len: usize) -> Result<Vec<f32>, IndexError> {
+        self.burst(frames, frame_len)
+    }
+
+    /// The best-alignment cosine of a [`TemplateIndex::query_burst`] with every template of
+    /// `place`, in [`TemplateIndex::templates_of`] order, without the hub correction; `None` if
+    /// the place is not indexed.
+    pub fn template_cosines(
+        &self,
+        place: u64,
+        burst: &[f32],
+        frame_len: usize,
+    ) -> Option<Vec<f32>> {
+        let p = self.place_ids.binary_search(&place).ok()?;
+        Some(
+            self.place_rows(p)
+                .map(|row| best_alignment(self.row_unchecked(row), burst, frame_len))
+                .collect(),
+        )
+    }
+
+    /// How a burst reads a row-length vector (such as a map mean) that is no template: aligned at
+    /// the middle offset, scaled as a template's cosine.
+    pub fn burst_dot(&self, vector: &[f32], burst: &[f32], frame_len: usize) -> f32 {
+        if frame_len == 0 || vector.len() != self.dim {
+            return 0.0;
+        }
+        let f = self.dim / frame_len;
+        let k = burst.len() / frame_len;
+        alignment_at(vector, burst, frame_len, f.saturating_sub(k) / 2)
+    }
+
+    /// The mean of every stored row.
+    pub fn mean_row(&self) -> Vec<f32> {
+        let mut mean = vec![0.0f64; self.dim];
+        for row in self.data.chunks_exact(self.dim.max(1)) {
+            for (m, &v) in mean.iter_mut().zip(row) {
+                *m += f64::from(v);
+            }
+        }
+        let n = self.len().max(1) as f64;
+        mean.into_iter().map(|m| (m / n) as f32).collect()
+    }
+
     pub fn frame_transform(&self) -> Option<&FrameTransform> {
         self.frame_transform.as_deref()
     }

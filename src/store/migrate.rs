@@ -7,7 +7,7 @@
 use super::{be_u64, StoreError};
 
 /// The newest schema version this binary understands.
-pub const LATEST_VERSION: u32 = 6;
+pub const LATEST_VERSION: u32 = 7;
 
 /// Key of the schema version in the `meta` tree.
 pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
@@ -51,7 +51,21 @@ pub const MIGRATIONS: &[Migration] = &[
         name: "0006_scene_label_maps",
         apply: scene_label_maps,
     },
+    Migration {
+        version: 7,
+        name: "0007_rerank_models",
+        apply: rerank_models,
+    },
 ];
+
+/// 0007: the `rerank` tree holds the second stage's models, and job records may carry the
+/// progress of their re-rank phase (`rerank`). The tree is created empty; job records without
+/// the field read as having none, so nothing is rewritten. The bump keeps a version-6 binary,
+/// which would drop the field, from opening the database.
+fn rerank_models(db: &sled::Db) -> Result<(), StoreError> {
+    db.open_tree("rerank")?;
+    Ok(())
+}
 
 /// 0006: scenes may reference label maps (`label_maps`, sha256 per frame, in the `blobs` tree).
 /// Older scene records have none and parse as such, so nothing is rewritten; the version bump keeps a

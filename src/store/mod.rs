@@ -18,6 +18,7 @@
 //! | `keys`        | sha256 of the API key (32)            | JSON [`KeyRecord`]                            |
 //! | `meta`        | `schema_version`                      | u32 BE                                        |
 //! | `meta`        | `runtime_settings`                    | JSON (gamma, lambda, threshold, margin)       |
+//! | `rerank`      | place (8) ++ mode (1: HALGE, 2: hier.)| JSON `FittedHalge` or edges (`jobs::rerank`) |
 //!
 //! The dirty generation changes on every upload to a place; a training run clears the mark only if the
 //! generation is still the one it read (compare-and-swap), so a scene uploaded during training is not lost.
@@ -71,6 +72,14 @@ pub enum StoreError {
 }
 
 /// The key of an entity id.
+/// Key of a place's second-stage model of one mode.
+fn rerank_key(place: u64, mode: u8) -> [u8; 9] {
+    let mut key = [0u8; 9];
+    key[..8].copy_from_slice(&be_u64(place));
+    key[8] = mode;
+    key
+}
+
 pub fn be_u64(id: u64) -> [u8; 8] {
     id.to_be_bytes()
 }
@@ -168,6 +177,8 @@ pub struct StoreStats {
     pub blobs: usize,
     pub jobs: usize,
     pub keys: usize,
+    /// Stored second-stage models (one per place and re-rank mode).
+    pub rerank_models: usize,
     pub bytes_on_disk: u64,
 }
 
@@ -185,6 +196,8 @@ pub struct Store {
     job_progress: sled::Tree,
     keys: sled::Tree,
     meta: sled::Tree,
+    /// Second-stage models: key place (be u64) + mode byte, value the model's bytes.
+    rerank: sled::Tree,
     /// Every key record by hash, as last read from the `keys` tree (see [`Store::cached_keys`]).
     key_cache: RwLock<Arc<KeyList>>,
     /// Serialises writes that first scan a prefix and then delete it (sled transactions cannot scan), and
@@ -230,6 +243,7 @@ impl Store {
             job_progress: db.open_tree("job_progress")?,
             keys: db.open_tree("keys")?,
             meta: db.open_tree("meta")?,
+            rerank: db.open_tree("rerank")?,
             key_cache: RwLock::new(Arc::new(Vec::new())),
             structure_lock: Mutex::new(()),
             db,
@@ -380,8 +394,54 @@ impl Store {
                 Ok(())
             });
         tx_result(result)?;
+        // Derived data: a crash before this leaves models of a place that no longer exists, which
+        // nothing reads (they are looked up by indexed place) and the next write of the place's
+        // id never reuses.
+        for key in self.rerank.scan_prefix(place_key).keys() {
+            self.rerank.remove(key?)?;
+        }
         self.flush()?;
         Ok(true)
+    }
+
+    // ---- second-stage models ---------------------------------------------------------------------
+
+    /// Stores second-stage models of re-rank mode `mode` (place, bytes), durably.
+    pub fn put_rerank_models(&self, mode: u8, models: &[(u64, Vec<u8>)]) -> Result<(), StoreError> {
+        let mut batch = sled::Batch::default();
+        for (place, bytes) in models {
+            batch.insert(&rerank_key(*place, mode)[..], bytes.as_slice());
+        }
+        self.rerank.apply_batch(batch)?;
+        self.flush()?;
+        Ok(())
+    }
+
+    /// Every stored model of mode `mode`, by ascending place.
+    pub fn rerank_models(&self, mode: u8) -> Result<Vec<(u64, Vec<u8>)>, StoreError> {
+        let mut out = Vec::new();
+        for entry in self.rerank.iter() {
+            let (key, value) = entry?;
+            if key.len() == 9 && key[8] == mode {
+                let place = u64::from_be_bytes(key[..8].try_into().unwrap_or([0; 8]));
+                out.push((place, value.to_vec()));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Count and total bytes of the stored models of mode `mode`.
+    pub fn rerank_model_bytes(&self, mode: u8) -> Result<(usize, usize), StoreError> {
+        let mut count = 0;
+        let mut bytes = 0;
+        for entry in self.rerank.iter() {
+            let (key, value) = entry?;
+            if key.len() == 9 && key[8] == mode {
+                count += 1;
+                bytes += value.len();
+            }
+        }
+        Ok((count, bytes))
     }
 
     // ---- annotations --------------------------------------------------------------------------
@@ -948,6 +1008,7 @@ impl Store {
             blobs: self.blobs.len(),
             jobs: self.jobs.len(),
             keys: self.keys.len(),
+            rerank_models: self.rerank.len(),
             bytes_on_disk: self.db.size_on_disk()?,
         })
     }
@@ -1099,6 +1160,7 @@ mod tests {
             error: None,
             cancel_requested: false,
             resumed: 0,
+            rerank: None,
         }
     }
 

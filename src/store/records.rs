@@ -234,6 +234,21 @@ pub struct JobRecord {
     /// How often the job was resumed after a crash or restart.
     #[serde(default)]
     pub resumed: u32,
+    /// The re-rank phase, once the job's places are trained (absent when no re-ranker is set).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rerank: Option<RerankProgress>,
+}
+
+/// Progress of a job's re-rank phase: the second stage's models of its places.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq, utoipa::ToSchema)]
+pub struct RerankProgress {
+    /// `halge` or `hierarchical`.
+    pub mode: String,
+    /// Places whose model was fitted (or found impossible) so far, of `total`.
+    pub done: usize,
+    pub total: usize,
+    /// Places left without a model (e.g. one template, or no stored frames for edges).
+    pub without_model: usize,
 }
 
 /// API key roles; a higher role includes every lower one (admin may query and upload).

@@ -131,6 +131,20 @@ pub struct HalgePlace {
     pub iterations: usize,
 }
 
+/// A frame descriptor as a sequence feature of `f` frames with only frame `slot` set (unit): a
+/// landmark crop of a template's middle frame, so that its dot product with a template is the
+/// middle frames' cosine, scaled as the template's.
+pub fn embed_in_slot(descriptor: &[f32], slot: usize, f: usize) -> Vec<f32> {
+    let d = descriptor.len();
+    let mut out = vec![0.0; d * f];
+    out[slot * d..(slot + 1) * d].copy_from_slice(descriptor);
+    let norm = out.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        out.iter_mut().for_each(|v| *v /= norm);
+    }
+    out
+}
+
 fn dot(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum()
 }
