@@ -1,100 +1,198 @@
-//! Second-stage cost: HALGE re-ranking of a 50-place shortlist, one query, one core.
+//! Second-stage cost per query, one core: the service's `answer_burst` on a 50-place map with a
+//! 50-place re-rank shortlist, with and without each re-ranker, in the same run.
 //!
 //! Run: `cargo bench --bench rerank -- --warm-up-time 1 --measurement-time 3`
 //!
-//! Group `halge_shortlist_50`: for each of the 50 shortlisted places, the query's cosines with
-//! its 4 templates (3780-value HOG rows, recomputed here as the service's exact stage would) and
-//! the HALGE score from them (`HalgePlace::score`, templates span, centred), then the reorder
-//! (`rerank`). Baseline in the same group: the template cosines alone, so the HALGE part is the
-//! difference. The models are fitted on random descriptor-like unit vectors with 6 landmark
-//! crops per template; fitting is not timed.
+//! The map: 50 synthetic places x 4 conditions (160x120 frames, HOG 3780 values, the service's
+//! default descriptor), one template per scene. Each place's HALGE model is fitted over its 4
+//! templates and 6 proposed-cell crops per template (the service's fit); its hierarchical model
+//! holds the edges of each template by its label map. The pixel classifier is trained on those
+//! label maps. The query is one 640x480 frame of an unseen condition: `first_stage_only` answers
+//! it by the exact scan alone; `with_halge` adds HALGE on all 50 places; `with_hierarchical`
+//! adds the pixel classifier on the query frame, its edges and their matching against all 50
+//! places. The difference to `first_stage_only` is the second stage's cost. Fitting is not timed.
 
+use std::collections::HashMap;
 use std::hint::black_box;
+use std::sync::Arc;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use placerec::features::LandmarkBox;
-use placerec::recognize::rerank::{rerank, HalgeConfig, HalgePlace, LandmarkNode};
-use placerec::recognize::PlaceScore;
-use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
+use placerec::eval::synthetic::{render_annotated, standard_conditions, SynthConfig};
+use placerec::features::pixel_classifier::{PixelClassifier, PixelClassifierConfig};
+use placerec::features::{self, describe_frame, DescriptorConfig, Frame};
+use placerec::recognize::rerank::hierarchical::{template_edges, working_frame, TemplateEdges};
+use placerec::recognize::rerank::{
+    embed_in_slot, FittedHalge, HalgeConfig, HalgeModels, HalgePlace, HierarchicalModels,
+    HierarchicalPlace, LandmarkNode, RerankMode, RerankModels,
+};
+use placerec::recognize::{
+    answer_burst, Acceptance, AnswerPolicy, IndexBuilder, MatchPolicy, TemplateIndex, TemplateMeta,
+};
 
-const DIM: usize = 3780;
+const PLACES: u64 = 50;
 const SHORTLIST: usize = 50;
-const TEMPLATES: usize = 4;
 const CROPS: usize = 6;
+/// The default static classes of `labels.classes` (road, building, vegetation, pole, sign).
+const STATIC_IDS: [u8; 5] = [1, 2, 3, 4, 5];
 
-fn unit(rng: &mut StdRng) -> Vec<f32> {
-    let mut v: Vec<f32> = (0..DIM).map(|_| rng.random::<f32>()).collect();
-    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-    v.iter_mut().for_each(|x| *x /= n);
-    v
+struct Map {
+    index: TemplateIndex,
+    halge: RerankModels,
+    hierarchical: RerankModels,
+    query: Vec<f32>,
+    query_frame: Frame,
 }
 
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+fn build_map() -> Map {
+    let conditions = standard_conditions();
+    let (train, held_out) = conditions.split_at(4);
+    let cfg = SynthConfig::default();
+    let descriptor = DescriptorConfig::default();
+    let mut builder = IndexBuilder::new(descriptor.frame_len());
+    // Per place: (template rows, frames, label maps).
+    let mut scenes: Vec<Vec<(Vec<f32>, Frame, image::GrayImage)>> = Vec::new();
+    for place in 0..PLACES {
+        let mut of_place = Vec::new();
+        for (c, condition) in train.iter().enumerate() {
+            let annotated = render_annotated(place, condition, 0, &cfg);
+            let frame = Frame::from_rgb8(&annotated.image);
+            let row = describe_frame(&frame, &descriptor);
+            let meta = TemplateMeta {
+                place,
+                template: place * 10 + c as u64,
+            };
+            builder.add(meta, &row).expect("a described frame");
+            of_place.push((row, frame, annotated.labels));
+        }
+        scenes.push(of_place);
+    }
+    let index = builder.build();
+    let mean = index.mean_row();
+
+    let pairs: Vec<(Frame, image::GrayImage)> = scenes
+        .iter()
+        .flatten()
+        .map(|(_, frame, labels)| {
+            let (small, map) = working_frame(frame, Some(labels));
+            (small.into_owned(), map.expect("labels").into_owned())
+        })
+        .collect();
+    let refs: Vec<(&Frame, &image::GrayImage)> = pairs.iter().map(|(f, l)| (f, l)).collect();
+    let classifier = PixelClassifier::train(&refs, 8, &PixelClassifierConfig::default())
+        .expect("the synthetic label maps train a classifier");
+
+    let mut halge = HashMap::new();
+    let mut hierarchical = HashMap::new();
+    for (place, of_place) in scenes.iter().enumerate() {
+        let place = place as u64;
+        let mut crops = Vec::new();
+        for (t, (_, frame, _)) in of_place.iter().enumerate() {
+            for b in features::propose_textured_cells(frame, 4, 4, CROPS) {
+                let crop = features::crop(frame, &b, 16);
+                let region = features::crop_region(frame.width, frame.height, &b, 16)
+                    .scaled(1.0 / frame.width as f32, 1.0 / frame.height as f32);
+                crops.push((
+                    t,
+                    region,
+                    embed_in_slot(&describe_frame(&crop, &descriptor), 0, 1),
+                ));
+            }
+        }
+        let nodes: Vec<LandmarkNode<'_>> = crops
+            .iter()
+            .map(|(t, bbox, d)| LandmarkNode {
+                descriptor: d,
+                template: *t,
+                bbox: bbox.clone(),
+            })
+            .collect();
+        let rows: Vec<&[f32]> = of_place.iter().map(|(r, _, _)| r.as_slice()).collect();
+        let model = HalgePlace::fit(&rows, &nodes, &HalgeConfig::default(), Some(&mean))
+            .expect("a place of 4 templates fits");
+        let templates = index.templates_of(place).expect("indexed").to_vec();
+        halge.insert(place, FittedHalge { templates, model });
+        let edges = of_place
+            .iter()
+            .enumerate()
+            .map(|(t, (_, frame, labels))| TemplateEdges {
+                template: place * 10 + t as u64,
+                edges: template_edges(frame, Some(labels), Some(&classifier), &STATIC_IDS),
+            })
+            .collect();
+        hierarchical.insert(place, HierarchicalPlace { templates: edges });
+    }
+    let query_cfg = SynthConfig {
+        width: 640,
+        height: 480,
+        ..SynthConfig::default()
+    };
+    let query_frame = Frame::from_rgb8(&render_annotated(7, &held_out[0], 0, &query_cfg).image);
+    let query = describe_frame(&query_frame, &descriptor);
+    Map {
+        index,
+        halge: RerankModels::Halge(HalgeModels {
+            mean,
+            places: halge,
+        }),
+        hierarchical: RerankModels::Hierarchical(HierarchicalModels {
+            classifier: Some(classifier),
+            static_ids: STATIC_IDS.to_vec(),
+            places: hierarchical,
+        }),
+        query,
+        query_frame,
+    }
 }
 
-fn bench_halge(c: &mut Criterion) {
-    let mut rng = StdRng::seed_from_u64(9);
-    let mean = unit(&mut rng);
-    let places: Vec<(Vec<Vec<f32>>, HalgePlace)> = (0..SHORTLIST)
-        .map(|_| {
-            let templates: Vec<Vec<f32>> = (0..TEMPLATES).map(|_| unit(&mut rng)).collect();
-            let crops: Vec<Vec<f32>> = (0..TEMPLATES * CROPS).map(|_| unit(&mut rng)).collect();
-            let nodes: Vec<LandmarkNode<'_>> = crops
-                .iter()
-                .enumerate()
-                .map(|(k, d)| LandmarkNode {
-                    descriptor: d,
-                    template: k / CROPS,
-                    bbox: LandmarkBox::new(
-                        (k % CROPS) as f32 / CROPS as f32,
-                        0.0,
-                        0.1,
-                        0.1,
-                        Some("cell"),
-                    ),
-                })
-                .collect();
-            let refs: Vec<&[f32]> = templates.iter().map(|t| t.as_slice()).collect();
-            let model = HalgePlace::fit(&refs, &nodes, &HalgeConfig::default(), Some(&mean))
-                .expect("random places fit");
-            (templates, model)
-        })
-        .collect();
-    let query = unit(&mut rng);
-    let ranked: Vec<PlaceScore> = (0..SHORTLIST as u64)
-        .map(|p| PlaceScore {
-            place: p,
-            score: 1.0 - p as f32 * 0.01,
-            cosine: 1.0 - p as f32 * 0.01,
-            template: p,
-        })
-        .collect();
+fn policy(rerank: RerankMode) -> AnswerPolicy {
+    AnswerPolicy {
+        threshold: MatchPolicy {
+            threshold: 0.7,
+            margin: 0.02,
+        },
+        acceptance: Acceptance::Threshold,
+        target_precision: 0.95,
+        rerank,
+        rerank_shortlist: SHORTLIST,
+    }
+}
 
-    let mut group = c.benchmark_group("halge_shortlist_50");
-    group.bench_function("template_cosines_only", |b| {
-        b.iter(|| {
-            let total: f32 = places
-                .iter()
-                .flat_map(|(templates, _)| templates.iter().map(|t| dot(t, &query)))
-                .sum();
-            black_box(total)
-        })
+fn bench_rerank(c: &mut Criterion) {
+    let map = build_map();
+    let frame_len = map.index.dim();
+    let queries = std::slice::from_ref(&map.query);
+    let plain = map.index.clone();
+    let with_halge = map.index.clone().with_rerank(Some(Arc::new(map.halge)));
+    let with_hier = map
+        .index
+        .clone()
+        .with_rerank(Some(Arc::new(map.hierarchical)));
+    let run = |index: &TemplateIndex, mode: RerankMode| {
+        let answer = answer_burst(
+            index,
+            queries,
+            Some(&map.query_frame),
+            frame_len,
+            1,
+            5,
+            &policy(mode),
+        )
+        .expect("an answer");
+        assert_eq!(answer.rerank.mode, mode);
+        answer
+    };
+    let mut group = c.benchmark_group("rerank_shortlist_50");
+    group.bench_function("first_stage_only", |b| {
+        b.iter(|| black_box(run(&plain, RerankMode::None)))
     });
-    group.bench_function("cosines_and_halge_rerank", |b| {
-        b.iter(|| {
-            let query_mean_dot = dot(&query, &mean);
-            let out = rerank(&ranked, SHORTLIST, |candidate| {
-                let (templates, model) = &places[candidate.place as usize];
-                let cosines: Vec<f32> = templates.iter().map(|t| dot(t, &query)).collect();
-                Some(model.score(&cosines, query_mean_dot, &query) + candidate.score)
-            });
-            black_box(out)
-        })
+    group.bench_function("with_halge", |b| {
+        b.iter(|| black_box(run(&with_halge, RerankMode::Halge)))
+    });
+    group.bench_function("with_hierarchical", |b| {
+        b.iter(|| black_box(run(&with_hier, RerankMode::Hierarchical)))
     });
     group.finish();
 }
 
-criterion_group!(benches, bench_halge);
+criterion_group!(benches, bench_rerank);
 criterion_main!(benches);

@@ -56,6 +56,11 @@ struct Args {
     /// Seed through HTTP (create place + multipart upload) instead of the library.
     #[arg(long)]
     seed_http: bool,
+    /// Library seeding also stores each frame as JPEG and its label map as PNG, as an upload
+    /// with `keep_raw_frames` and `labels` parts does, and the server keeps raw frames: what a
+    /// `matching.rerank` mode needs to train its models.
+    #[arg(long)]
+    keep_frames: bool,
     /// Size of the query frames (WxH).
     #[arg(long, default_value = "640x480", value_parser = parse_size)]
     query_size: (u32, u32),
@@ -313,7 +318,12 @@ async fn run(args: Args) -> anyhow::Result<()> {
         report.seeding =
             "HTTP (POST /v1/places + multipart POST /v1/places/{id}/scenes, JPEG frames)".into();
     } else {
-        report.seeding = "library (Store::add_scene with descriptors of the rendered frames; no raw frames kept)".into();
+        report.seeding = if args.keep_frames {
+            "library (Store::add_scene with descriptors of the rendered frames, their JPEGs and PNG label maps)"
+        } else {
+            "library (Store::add_scene with descriptors of the rendered frames; no raw frames kept)"
+        }
+        .into();
     }
     report.seed_s = target.seed_s;
     eprintln!(
@@ -416,7 +426,7 @@ async fn start_in_process(args: &Args) -> anyhow::Result<Service> {
         // `listen` and `data_dir` are taken as plain strings by the override parser.
         ("listen".into(), "127.0.0.1:0".into()),
         ("data_dir".into(), dir.path().display().to_string()),
-        ("keep_raw_frames".into(), "false".into()),
+        ("keep_raw_frames".into(), args.keep_frames.to_string()),
         ("frames_per_scene".into(), f.clone()),
         ("limits.frames_per_upload".into(), f.clone()),
         ("limits.frames_per_query".into(), f),
@@ -445,8 +455,9 @@ async fn start_in_process(args: &Args) -> anyhow::Result<Service> {
         let seeded = Arc::clone(&engine);
         let (places, frames, size) = (args.places, args.frames_per_scene as u32, args.seed_size);
         let train = workload::conditions(&args.train_conditions)?;
+        let keep = args.keep_frames;
         place_ids = tokio::task::spawn_blocking(move || {
-            workload::seed_direct(&seeded, places, &train, frames, size)
+            workload::seed_direct(&seeded, places, &train, frames, size, keep)
         })
         .await??;
         seed_s = t.elapsed().as_secs_f64();

@@ -4,11 +4,13 @@
 use std::time::Instant;
 
 use anyhow::{anyhow, Context};
-use placerec::eval::synthetic::{render_frame, standard_conditions, Condition, SynthConfig};
+use placerec::eval::synthetic::{
+    render_annotated, render_frame, standard_conditions, Condition, SynthConfig,
+};
 use placerec::features::{describe_frame, Frame};
 use placerec::jobs::demo::encode_jpeg;
 use placerec::jobs::Engine;
-use placerec::store::NewScene;
+use placerec::store::{FrameSize, NewScene};
 use rayon::prelude::*;
 
 /// A query image and the synthetic place it shows.
@@ -118,7 +120,8 @@ pub fn scene_frames(
 }
 
 /// Seeds `places` places with one scene per condition directly through the library (the same
-/// render -> describe -> `Store::add_scene` path as an upload minus HTTP, JPEG and raw-frame storage).
+/// render -> describe -> `Store::add_scene` path as an upload minus HTTP; with `keep_frames` the
+/// frames are also stored as JPEG with their PNG label maps, as an upload with `labels` parts).
 /// Returns the store's place id of each synthetic place, in order.
 pub fn seed_direct(
     engine: &Engine,
@@ -126,6 +129,7 @@ pub fn seed_direct(
     conditions: &[Condition],
     frames: u32,
     size: (u32, u32),
+    keep_frames: bool,
 ) -> anyhow::Result<Vec<u64>> {
     let started = Instant::now();
     let store = engine.store();
@@ -147,10 +151,33 @@ pub fn seed_direct(
     let done = std::sync::atomic::AtomicU64::new(0);
     ids.par_iter().enumerate().try_for_each(|(p, &id)| {
         for condition in conditions {
-            let descriptors: Vec<Vec<f32>> = scene_frames(p as u64, condition, frames, size)
-                .iter()
-                .map(|img| describe_frame(&Frame::from_rgb8(img), engine.descriptor()))
+            let cfg = SynthConfig {
+                width: size.0,
+                height: size.1,
+                ..SynthConfig::default()
+            };
+            let rendered: Vec<_> = (0..frames)
+                .map(|f| render_annotated(p as u64, condition, f, &cfg))
                 .collect();
+            let descriptors: Vec<Vec<f32>> = rendered
+                .iter()
+                .map(|a| describe_frame(&Frame::from_rgb8(&a.image), engine.descriptor()))
+                .collect();
+            let (raw_frames, label_maps) = if keep_frames {
+                let mut raw = Vec::with_capacity(rendered.len());
+                let mut labels = Vec::with_capacity(rendered.len());
+                for a in &rendered {
+                    raw.push(encode_jpeg(&a.image)?);
+                    let mut png = std::io::Cursor::new(Vec::new());
+                    a.labels
+                        .write_to(&mut png, image::ImageFormat::Png)
+                        .context("label map PNG")?;
+                    labels.push(png.into_inner());
+                }
+                (raw, labels)
+            } else {
+                (Vec::new(), Vec::new())
+            };
             store
                 .add_scene(NewScene {
                     place: id,
@@ -158,9 +185,15 @@ pub fn seed_direct(
                     captured_at: None,
                     landmarks: Vec::new(),
                     descriptors,
-                    frame_sizes: Vec::new(),
-                    raw_frames: Vec::new(),
-                    label_maps: Vec::new(),
+                    frame_sizes: rendered
+                        .iter()
+                        .map(|a| FrameSize {
+                            width: a.image.width(),
+                            height: a.image.height(),
+                        })
+                        .collect(),
+                    raw_frames,
+                    label_maps,
                 })
                 .context("add scene")?;
         }

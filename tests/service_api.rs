@@ -1056,6 +1056,36 @@ async fn hostile_requests_get_problems_and_the_server_stays_up() -> TestResult {
             "invalid-body",
         ),
         (
+            "landmark box with three values",
+            upload_meta(json!({"condition": "x", "landmarks": [{"box": [0, 0, 4]}]}))?,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "landmark box leaves its frame",
+            upload_meta(json!({"condition": "x", "landmarks": [{"box": [width as f64 - 2.5, 0, 4, 4], "label": "sign"}]}))?,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "landmark box with a negative width",
+            upload_meta(json!({"condition": "x", "landmarks": [{"box": [0, 0, -4, 4]}]}))?,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "landmark given as box and as x, y, width, height",
+            upload_meta(json!({"condition": "x", "landmarks": [{"box": [0, 0, 4, 4], "x": 0, "y": 0, "width": 4, "height": 4}]}))?,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
+            "landmark without a box",
+            upload_meta(json!({"condition": "x", "landmarks": [{"label": "sign"}]}))?,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-body",
+        ),
+        (
             "landmark label of 5 KB",
             upload_meta(json!({"condition": "x", "landmarks": [landmark(0, 0, &"s".repeat(5000))]}))?,
             StatusCode::UNPROCESSABLE_ENTITY,
@@ -1183,11 +1213,12 @@ async fn rerank_modes_are_trained_by_a_job_answer_with_timing_and_survive_a_rest
     let labelled = create_place(&ts, &keys.robot, "labelled").await?;
     for condition in &conditions()[..2] {
         let frame = render_annotated(20, condition, 0, &synth());
-        let form = scene_form(
-            &json!({"condition": condition.name}).to_string(),
-            vec![encode_png(&frame.image)?],
-        )?
-        .part(
+        // Boxes as [x, y, w, h], one unlabelled with fractions, one of a transient class.
+        let meta = json!({"condition": condition.name, "landmarks": [
+            {"box": [10.5, 20.0, 8.2, 6.0]},
+            {"box": [1, 2, 30, 40], "label": "car", "frame": 0},
+        ]});
+        let form = scene_form(&meta.to_string(), vec![encode_png(&frame.image)?])?.part(
             "labels",
             Part::bytes(png_of(&image::DynamicImage::ImageLuma8(frame.labels))?)
                 .file_name("labels")
@@ -1203,6 +1234,15 @@ async fn rerank_modes_are_trained_by_a_job_answer_with_timing_and_survive_a_rest
             .send_checked()
             .await?;
         assert_eq!(response.status(), StatusCode::CREATED);
+        let scene: Value = serde_json::from_str(&response.text().await?)?;
+        assert_eq!(
+            scene["landmarks"],
+            json!([
+                {"frame": 0, "x": 10, "y": 20, "width": 9, "height": 6},
+                {"frame": 0, "x": 1, "y": 2, "width": 30, "height": 40, "label": "car"},
+            ]),
+            "a fractional box is stored as the whole pixels it touches"
+        );
     }
     ts.wait_trained(&keys.admin).await?;
     let held_out = conditions()

@@ -31,7 +31,80 @@ pub struct SceneMeta {
     /// Landmark boxes; each must lie inside the frame it names.
     #[serde(default)]
     #[schema(max_items = 256)]
-    pub landmarks: Vec<Landmark>,
+    pub landmarks: Vec<LandmarkInput>,
+}
+
+/// A landmark box of an upload: `box` as `[x, y, w, h]` in pixels of its frame (left, top, width,
+/// height; fractions allowed), or the older `x`, `y`, `width`, `height` in whole pixels; either
+/// with an optional `label`. A fractional box is stored as the whole pixels it touches.
+#[derive(Deserialize, Debug, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LandmarkInput {
+    /// Index of the frame in the upload (default 0).
+    #[serde(default)]
+    pub frame: u32,
+    /// `[x, y, w, h]` in pixels.
+    #[serde(rename = "box")]
+    #[schema(min_items = 4, max_items = 4)]
+    pub bbox: Option<Vec<f64>>,
+    /// 1 to `limits.max_text_bytes` (default 4096) bytes.
+    #[schema(min_length = 1, max_length = 4096)]
+    pub label: Option<String>,
+    pub x: Option<u32>,
+    pub y: Option<u32>,
+    pub width: Option<u32>,
+    pub height: Option<u32>,
+}
+
+impl LandmarkInput {
+    /// The stored box, or a 422 naming `field` when the box is given both ways, neither way, in
+    /// part, with a value that is not a finite pixel count, or empty.
+    fn to_landmark(&self, field: &str) -> Result<Landmark, ApiError> {
+        let invalid = |m: String| Err(ApiError::InvalidBody(format!("{field}: {m}")));
+        let fields = [self.x, self.y, self.width, self.height];
+        let (x, y, width, height) = match (&self.bbox, fields) {
+            (Some(_), f) if f.iter().any(Option::is_some) => {
+                return invalid("give either box or x, y, width and height, not both".into())
+            }
+            (Some(b), _) => {
+                let [x, y, w, h] = b.as_slice() else {
+                    return invalid(format!("box has {} values; expected [x, y, w, h]", b.len()));
+                };
+                if ![*x, *y, *w, *h].iter().all(|v| v.is_finite() && *v >= 0.0) {
+                    return invalid(format!(
+                        "box [{x}, {y}, {w}, {h}] must hold finite values >= 0"
+                    ));
+                }
+                if *w <= 0.0 || *h <= 0.0 {
+                    return invalid(format!("box [{x}, {y}, {w}, {h}] is empty"));
+                }
+                let whole = |v: f64| -> Result<u32, ApiError> {
+                    if v > f64::from(u32::MAX) {
+                        return Err(ApiError::InvalidBody(format!(
+                            "{field}: box [{x}, {y}, {w}, {h}] is beyond any frame"
+                        )));
+                    }
+                    Ok(v as u32)
+                };
+                let (x0, y0) = (whole(x.floor())?, whole(y.floor())?);
+                let (x1, y1) = (whole((x + w).ceil())?, whole((y + h).ceil())?);
+                (x0, y0, x1 - x0, y1 - y0)
+            }
+            (None, [Some(x), Some(y), Some(width), Some(height)]) => (x, y, width, height),
+            (None, [None, None, None, None]) => {
+                return invalid("no box: give box as [x, y, w, h]".into())
+            }
+            (None, _) => return invalid("x, y, width and height must all be given".into()),
+        };
+        Ok(Landmark {
+            label: self.label.clone(),
+            frame: self.frame,
+            x,
+            y,
+            width,
+            height,
+        })
+    }
 }
 
 /// The multipart form of an upload (for the OpenAPI document).
@@ -177,14 +250,29 @@ fn check_meta_text(meta: &SceneMeta, max_text: usize) -> Result<(), ApiError> {
             meta.landmarks.len()
         )));
     }
-    meta.landmarks.iter().enumerate().try_for_each(|(i, l)| {
-        check_text(
-            &format!("meta.landmarks[{i}].label"),
-            &l.label,
-            max_text,
-            false,
-        )
-    })
+    // Shapes first, so a bad box is refused before any frame is decoded.
+    landmarks_of(meta)?;
+    meta.landmarks
+        .iter()
+        .enumerate()
+        .try_for_each(|(i, l)| match &l.label {
+            Some(label) => check_text(
+                &format!("meta.landmarks[{i}].label"),
+                label,
+                max_text,
+                false,
+            ),
+            None => Ok(()),
+        })
+}
+
+/// The stored form of every landmark of `meta` (see [`LandmarkInput`]).
+fn landmarks_of(meta: &SceneMeta) -> Result<Vec<Landmark>, ApiError> {
+    meta.landmarks
+        .iter()
+        .enumerate()
+        .map(|(i, l)| l.to_landmark(&format!("meta.landmarks[{i}]")))
+        .collect()
 }
 
 /// Checks every landmark against the frames actually uploaded: it names one of them and lies inside it.
@@ -331,7 +419,8 @@ pub async fn upload_scene(
             }
             let (descriptors, frame_sizes) =
                 describe_sized(&frames, &decode_limits, engine.descriptor())?;
-            check_landmarks(&meta.landmarks, &frame_sizes)?;
+            let landmarks = landmarks_of(&meta)?;
+            check_landmarks(&landmarks, &frame_sizes)?;
             check_label_maps(&label_maps, &frame_sizes, classes)?;
             let raw_frames = if keep_raw {
                 frames.iter().map(|b| b.to_vec()).collect()
@@ -342,7 +431,7 @@ pub async fn upload_scene(
                 place: id,
                 condition: meta.condition,
                 captured_at: meta.captured_at,
-                landmarks: meta.landmarks,
+                landmarks,
                 descriptors,
                 frame_sizes,
                 raw_frames,

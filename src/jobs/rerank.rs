@@ -183,14 +183,17 @@ fn template_crops(
     let given: Vec<LandmarkBox> = scene
         .landmarks
         .iter()
-        .filter(|l| l.frame as usize == frame_index && !config.transient(&l.label))
+        .filter(|l| {
+            l.frame as usize == frame_index
+                && !l.label.as_deref().is_some_and(|t| config.transient(t))
+        })
         .map(|l| {
             LandmarkBox::new(
                 l.x as f32,
                 l.y as f32,
                 l.width as f32,
                 l.height as f32,
-                Some(&l.label),
+                l.label.as_deref(),
             )
         })
         .collect();

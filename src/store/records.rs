@@ -68,13 +68,14 @@ pub struct FrameSize {
     pub height: u32,
 }
 
-/// A labelled landmark box in one frame of an uploaded scene.
+/// A landmark box in one frame of an uploaded scene, in whole pixels, with an optional label.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Landmark {
-    /// 1 to `limits.max_text_bytes` (default 4096) bytes.
+    /// 1 to `limits.max_text_bytes` (default 4096) bytes; absent for an unlabelled box.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(min_length = 1, max_length = 4096)]
-    pub label: String,
+    pub label: Option<String>,
     #[serde(default)]
     pub frame: u32,
     pub x: u32,
