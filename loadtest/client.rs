@@ -223,6 +223,7 @@ impl Api {
                 outcome: Outcome::Error,
                 closest_correct: false,
                 server_ms: None,
+                rerank: None,
             };
         };
         let outcome = match answer["status"].as_str() {
@@ -246,6 +247,12 @@ impl Api {
                     total,
                     answer["timing"]["decode_ms"].as_f64().unwrap_or(0.0),
                     answer["timing"]["match_ms"].as_f64().unwrap_or(0.0),
+                )
+            }),
+            rerank: answer["timing"]["rerank"].as_str().map(|mode| {
+                (
+                    mode.to_string(),
+                    answer["timing"]["rerank_ms"].as_f64().unwrap_or(0.0),
                 )
             }),
         }

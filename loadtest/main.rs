@@ -147,6 +147,10 @@ struct Report {
     prepare_queries_s: f64,
     seed_s: f64,
     train_s: f64,
+    /// The first training's re-rank phase (part of `train_s`), from its job record; 0 without one.
+    rerank_phase_s: f64,
+    /// Its places left without a second-stage model.
+    rerank_without_model: u64,
     templates_kept: u64,
     templates_total: u64,
     index_bytes: u64,
@@ -340,6 +344,18 @@ async fn run(args: Args) -> anyhow::Result<()> {
     let train_timeout = Duration::from_secs_f64(args.train_timeout);
     let finished = wait_job(&api, &target.admin, job, train_timeout).await?;
     report.train_s = t.elapsed().as_secs_f64();
+    let phase = &finished["rerank"];
+    if let (Some(start), Some(end)) = (
+        phase["started_at_ms"].as_i64(),
+        phase["finished_at_ms"].as_i64(),
+    ) {
+        report.rerank_phase_s = (end - start) as f64 / 1000.0;
+        report.rerank_without_model = phase["without_model"].as_u64().unwrap_or(0);
+        eprintln!(
+            "re-rank phase ({}) {:.1} s of the training; {} places without a model",
+            phase["mode"], report.rerank_phase_s, report.rerank_without_model
+        );
+    }
     let stats = api.wait_trained(&target.admin, train_timeout).await?;
     report.templates_kept = stats["templates_kept"].as_u64().unwrap_or(0);
     report.templates_total = stats["templates_total"].as_u64().unwrap_or(0);

@@ -29,6 +29,8 @@ pub struct Sample {
     pub closest_correct: bool,
     /// Server-side (total, decode + describe, match) times reported in the answer (ms), if any.
     pub server_ms: Option<(f64, f64, f64)>,
+    /// The answer's `timing.rerank` (the second stage that ran) and `timing.rerank_ms`.
+    pub rerank: Option<(String, f64)>,
 }
 
 /// Latency figures in milliseconds.
@@ -79,6 +81,10 @@ pub struct PhaseReport {
     pub server_decode_ms: Latency,
     /// Server-reported index scan + decision time of the 200 answers.
     pub server_match_ms: Latency,
+    /// Server-reported second-stage time (inside the match time) of the 200 answers.
+    pub server_rerank_ms: Latency,
+    /// The 200 answers by the second stage that ran (`timing.rerank`).
+    pub rerank_counts: BTreeMap<String, usize>,
     /// Requests by HTTP status ("0" = transport error).
     pub status_counts: BTreeMap<String, usize>,
     pub errors: usize,
@@ -112,6 +118,14 @@ impl PhaseReport {
             .iter()
             .filter_map(|s| s.server_ms.map(|t| t.2))
             .collect();
+        let mut reranking: Vec<f64> = samples
+            .iter()
+            .filter_map(|s| s.rerank.as_ref().map(|r| r.1))
+            .collect();
+        let mut rerank_counts = BTreeMap::new();
+        for (mode, _) in samples.iter().filter_map(|s| s.rerank.as_ref()) {
+            *rerank_counts.entry(mode.clone()).or_insert(0) += 1;
+        }
         let mut status_counts = BTreeMap::new();
         for s in samples {
             *status_counts.entry(s.status.to_string()).or_insert(0) += 1;
@@ -141,6 +155,8 @@ impl PhaseReport {
             server_latency_ms: Latency::of(&mut server),
             server_decode_ms: Latency::of(&mut decode),
             server_match_ms: Latency::of(&mut matching),
+            server_rerank_ms: Latency::of(&mut reranking),
+            rerank_counts,
             status_counts,
             errors: count(Outcome::Error),
             correct,
@@ -174,6 +190,10 @@ impl PhaseReport {
             self.server_decode_ms.p99,
             self.server_match_ms.p50,
             self.server_match_ms.p99
+        );
+        println!(
+            "  second stage: {:?}; rerank ms p50 {:.2} p99 {:.2}",
+            self.rerank_counts, self.server_rerank_ms.p50, self.server_rerank_ms.p99
         );
         println!(
             "  status {:?}; errors {}; answers: {} correct, {} wrong, {} unknown (accuracy {:.3}, top-1 {:.3})",

@@ -1293,6 +1293,11 @@ async fn rerank_modes_are_trained_by_a_job_answer_with_timing_and_survive_a_rest
         assert_eq!(job["rerank"]["mode"], mode, "{job}");
         assert_eq!(job["rerank"]["done"], places, "{job}");
         assert_eq!(job["rerank"]["total"], places, "{job}");
+        assert!(
+            job["rerank"]["finished_at_ms"].as_i64() >= job["rerank"]["started_at_ms"].as_i64(),
+            "{job}"
+        );
+        assert!(job["rerank"]["started_at_ms"].as_i64() >= job["started_at_ms"].as_i64());
         let without = job["rerank"]["without_model"].as_u64().ok_or("count")?;
         for (place, &id) in ids.iter().enumerate() {
             let (status, answer) =

@@ -637,12 +637,15 @@ impl Engine {
             config: &self.config.rerank,
         };
         let total = places.len();
+        let started_at_ms = now_ms();
         let record = |done: usize, without_model: usize| {
             let progress = RerankProgress {
                 mode: mode.as_str().into(),
                 done,
                 total,
                 without_model,
+                started_at_ms,
+                finished_at_ms: (done == total).then(now_ms),
             };
             if let Err(e) = self.update_job(id, |job| job.rerank = Some(progress)) {
                 tracing::warn!(job = id, error = %e, "re-rank progress not recorded");

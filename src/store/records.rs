@@ -250,6 +250,10 @@ pub struct RerankProgress {
     pub total: usize,
     /// Places left without a model (e.g. one template, or no stored frames for edges).
     pub without_model: usize,
+    pub started_at_ms: i64,
+    /// When the phase ended (absent while it runs).
+    #[serde(default)]
+    pub finished_at_ms: Option<i64>,
 }
 
 /// API key roles; a higher role includes every lower one (admin may query and upload).
