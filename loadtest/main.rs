@@ -154,6 +154,8 @@ struct Report {
     templates_kept: u64,
     templates_total: u64,
     index_bytes: u64,
+    /// `GET /v1/admin/stats` `rerank` after the first training: each mode's places and bytes.
+    rerank_stats: Value,
     load_average_start: [f64; 3],
     phases: Vec<PhaseReport>,
     mixed: Option<MixedReport>,
@@ -360,6 +362,18 @@ async fn run(args: Args) -> anyhow::Result<()> {
     report.templates_kept = stats["templates_kept"].as_u64().unwrap_or(0);
     report.templates_total = stats["templates_total"].as_u64().unwrap_or(0);
     report.index_bytes = stats["index_bytes"].as_u64().unwrap_or(0);
+    report.rerank_stats = stats["rerank"].clone();
+    if let Some(modes) = stats["rerank"].as_array() {
+        for m in modes
+            .iter()
+            .filter(|m| m["selected"] == true && m["mode"] != "none")
+        {
+            eprintln!(
+                "second stage {}: {} places with a model, {} bytes per place ({})",
+                m["mode"], m["places"], m["bytes_per_place"], m["measured"]
+            );
+        }
+    }
     eprintln!(
         "trained (job {job}: {}) in {:.1} s: {} of {} templates kept, index {:.1} MB",
         finished["state"],

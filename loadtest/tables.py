@@ -2,6 +2,7 @@
 """Prints the markdown tables of loadtest/README.md from the results-*.json files given.
 
 Usage: python3 loadtest/tables.py loadtest/results-10000-f3-c2.json [FILE[=SETTINGS LABEL] ...]
+       python3 loadtest/tables.py --rerank FILE ...   (the second-stage table: one row per rerank mode)
 """
 import json
 import sys
@@ -48,5 +49,30 @@ def main(paths):
     print("\n".join(mixed_rows))
 
 
+def rerank_table(paths):
+    print("| rerank | train s | of which re-rank phase s | places without a model | bytes per place | idle q/s "
+          "| p50 | p99 | rerank ms p50 / p99 | answers re-ranked | accuracy (top-1) | p99 during retrain / idle "
+          "| errors |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for path in paths:
+        d = json.load(open(path))
+        i = {p["name"]: p for p in d["phases"]}["idle"]
+        mode = dict(d["args"].get("settings", [])).get("matching.rerank", "none")
+        selected = [m for m in d.get("rerank_stats") or [] if m.get("selected")]
+        per_place = selected[0]["bytes_per_place"] if selected and mode != "none" else 0
+        counts = i.get("rerank_counts", {})
+        reranked = sum(v for k, v in counts.items() if k != "none")
+        answered = sum(counts.values())
+        print(
+            f"| {mode} | {fmt(d['train_s'])} | {fmt(d.get('rerank_phase_s', 0.0))} | {d.get('rerank_without_model', 0):,} "
+            f"| {per_place:,} | {fmt(i['queries_per_s'])} | {fmt(i['latency_ms']['p50'])} | {fmt(i['latency_ms']['p99'])} "
+            f"| {fmt(i['server_rerank_ms']['p50'], 2)} / {fmt(i['server_rerank_ms']['p99'], 2)} | {reranked:,} of {answered:,} "
+            f"| {i['accuracy']:.3f} ({i['top1_accuracy']:.3f}) | {d['mixed']['p99_ratio']:.2f} | {i['errors']} |"
+        )
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    if sys.argv[1:2] == ["--rerank"]:
+        rerank_table(sys.argv[2:])
+    else:
+        main(sys.argv[1:])

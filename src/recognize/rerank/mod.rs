@@ -323,6 +323,29 @@ mod tests {
             .into_iter()
             .collect(),
         };
+        // The two-stage scan's shortlist is re-ranked alike.
+        let compact = index
+            .clone()
+            .with_compact(crate::recognize::CompactConfig {
+                projection_dim: None,
+                int8: true,
+                shortlist: 3,
+                ..crate::recognize::CompactConfig::default()
+            })
+            .expect("compact form")
+            .with_rerank(Some(Arc::new(RerankModels::Halge(halge.clone()))));
+        let two_stage = answer_burst(
+            &compact,
+            std::slice::from_ref(&query),
+            None,
+            6,
+            1,
+            3,
+            &policy(RerankMode::Halge),
+        )
+        .expect("answer");
+        assert_eq!(two_stage.scan, crate::recognize::Scan::TwoStage);
+        assert_eq!(two_stage.rerank.rescored, 1);
         let with_halge = index.with_rerank(Some(Arc::new(RerankModels::Halge(halge))));
         let answer = answer_burst(
             &with_halge,
