@@ -1194,6 +1194,16 @@ async fn wait_job(ts: &TestServer, admin: &str, id: u64) -> Result<Value, AnyErr
     }
 }
 
+/// `PUT /v1/admin/settings` with `body`.
+async fn put_settings(
+    ts: &TestServer,
+    admin: &str,
+    body: Value,
+) -> Result<(StatusCode, Value), AnyError> {
+    ts.json(Method::PUT, "/v1/admin/settings", admin, body)
+        .await
+}
+
 /// The stats entry of one re-rank mode.
 fn rerank_stats<'a>(stats: &'a Value, mode: &str) -> Result<&'a Value, AnyError> {
     stats["rerank"]
@@ -1258,31 +1268,15 @@ async fn rerank_modes_are_trained_by_a_job_answer_with_timing_and_survive_a_rest
         json!({"rerank_shortlist": 0}),
         json!({"rerank_shortlist": 51}),
     ] {
-        let (status, body) = ts
-            .json(Method::PUT, "/v1/admin/settings", &keys.admin, bad)
-            .await?;
+        let (status, body) = put_settings(&ts, &keys.admin, bad).await?;
         assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{body}");
     }
-    let (status, _) = ts
-        .json(
-            Method::PUT,
-            "/v1/admin/settings",
-            &keys.admin,
-            json!({"rerank": "bogus"}),
-        )
-        .await?;
+    let (status, _) = put_settings(&ts, &keys.admin, json!({"rerank": "bogus"})).await?;
     assert!(status.is_client_error());
 
     let places = ids.len() as u64 + 1;
     for mode in ["halge", "hierarchical"] {
-        let (status, changed) = ts
-            .json(
-                Method::PUT,
-                "/v1/admin/settings",
-                &keys.admin,
-                json!({"rerank": mode}),
-            )
-            .await?;
+        let (status, changed) = put_settings(&ts, &keys.admin, json!({"rerank": mode})).await?;
         assert_eq!(status, StatusCode::OK, "{changed}");
         assert_eq!(changed["settings"]["rerank"], mode);
         let job = changed["rerank_job"]
@@ -1335,14 +1329,7 @@ async fn rerank_modes_are_trained_by_a_job_answer_with_timing_and_survive_a_rest
     let (ts, _) = TestServer::start(test_settings(dir.path())).await?;
     let (_, answer) = query_jpeg(&ts, &keys.query, jpeg_frame(3, &held_out, 0)?).await?;
     assert_eq!(answer["timing"]["rerank"], "hierarchical", "{answer}");
-    let (status, changed) = ts
-        .json(
-            Method::PUT,
-            "/v1/admin/settings",
-            &keys.admin,
-            json!({"rerank": "none"}),
-        )
-        .await?;
+    let (status, changed) = put_settings(&ts, &keys.admin, json!({"rerank": "none"})).await?;
     assert_eq!(status, StatusCode::OK);
     assert_eq!(changed["rerank_job"], Value::Null);
     let (_, answer) = query_jpeg(&ts, &keys.query, jpeg_frame(3, &held_out, 0)?).await?;

@@ -24,7 +24,7 @@ use crate::features::semantic_edges::edge_similarity;
 use crate::features::{self, DecodeLimits, DescriptorConfig, LandmarkBox};
 use crate::recognize::rerank::hierarchical::{scene_semantics, SceneSemantics};
 use crate::recognize::rerank::{
-    embed_in_slot, halge_rescore, rerank, HalgeConfig, HalgePlace, HalgeSpan, LandmarkNode,
+    embed_in_slot, halge_rescore, landmark_nodes, rerank, Crop, HalgeConfig, HalgePlace, HalgeSpan,
     DEFAULT_SPATIAL_ALPHA,
 };
 use crate::recognize::{PlaceScore, TemplateIndex};
@@ -111,8 +111,8 @@ struct Variant {
 
 /// One place's landmark crops per source, in the sequence-feature space.
 struct PlaceCrops {
-    dataset: Vec<(usize, LandmarkBox, Vec<f32>)>,
-    proposed: Vec<(usize, LandmarkBox, Vec<f32>)>,
+    dataset: Vec<Crop>,
+    proposed: Vec<Crop>,
 }
 
 /// The HALGE rows (family "halge") and notes on what they ran on.
@@ -232,19 +232,12 @@ pub fn halge_rows(input: &RerankInput<'_>) -> Result<(Vec<MethodResult>, Vec<Str
             let mut seconds = Vec::with_capacity(variants.len());
             for variant in &variants {
                 // A dataset without boxes has only the proposals.
-                let chosen: &[(usize, LandmarkBox, Vec<f32>)] = match variant.source {
+                let chosen: &[Crop] = match variant.source {
                     Source::Dataset if has_boxes => &crops.dataset,
                     Source::Dataset | Source::Proposed => &crops.proposed,
                     Source::None => &[],
                 };
-                let nodes: Vec<LandmarkNode<'_>> = chosen
-                    .iter()
-                    .map(|(template, bbox, descriptor)| LandmarkNode {
-                        descriptor,
-                        template: *template,
-                        bbox: bbox.clone(),
-                    })
-                    .collect();
+                let nodes = landmark_nodes(chosen);
                 let t = Instant::now();
                 models.push(
                     HalgePlace::fit(&templates, &nodes, &variant.config, Some(&map_mean)).ok(),

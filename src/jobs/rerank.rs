@@ -9,7 +9,10 @@
 //!   measured when a job covers every place (or there is none) and kept for partial jobs, so
 //!   every model and every query read the same mean.
 //! - **Hierarchical**: the pixel classifier, trained on the scenes that carry label maps (an
-//!   evenly spaced sample), and per place the edges of each kept template's middle frame.
+//!   evenly spaced sample) at every job, and per place the edges of each kept template's middle
+//!   frame. Templates without a label map are labelled by the classifier of their place's last
+//!   job, so after a partial job they may have met an older classifier than the queries do; a
+//!   retrain of every place makes them agree again.
 //!
 //! Models are stored per place and mode (`rerank` tree); a place's model records the templates it
 //! was fitted on, so a place retrained or re-selected since is answered by the first stage until
@@ -28,8 +31,8 @@ use crate::features::{
 };
 use crate::recognize::rerank::hierarchical::{template_edges, working_frame, TemplateEdges};
 use crate::recognize::rerank::{
-    embed_in_slot, FittedHalge, HalgeConfig, HalgeModels, HalgePlace, HierarchicalModels,
-    HierarchicalPlace, LandmarkNode, RerankMode, RerankModels,
+    embed_in_slot, landmark_nodes, Crop, FittedHalge, HalgeConfig, HalgeModels, HalgePlace,
+    HierarchicalModels, HierarchicalPlace, RerankMode, RerankModels,
 };
 use crate::recognize::TemplateIndex;
 use crate::store::{SceneRecord, Store, StoreError};
@@ -166,9 +169,6 @@ fn template_frame(
     Ok(frame.map(|frame| (scene, slot, frame_index, frame)))
 }
 
-/// One crop node: the template it came from, its frame-relative box, its descriptor.
-type Crop = (usize, LandmarkBox, Vec<f32>);
-
 /// The landmark crops of one template's middle frame, in the index's row space.
 fn template_crops(
     ctx: &FitContext<'_>,
@@ -246,14 +246,7 @@ pub fn fit_halge_place(
             crops.extend(template_crops(ctx, t, &scene, slot, frame_index, &frame));
         }
     }
-    let nodes: Vec<LandmarkNode<'_>> = crops
-        .iter()
-        .map(|(template, bbox, descriptor)| LandmarkNode {
-            descriptor,
-            template: *template,
-            bbox: bbox.clone(),
-        })
-        .collect();
+    let nodes = landmark_nodes(&crops);
     Ok(
         HalgePlace::fit(&rows, &nodes, &ctx.config.halge, Some(mean))
             .ok()

@@ -23,18 +23,9 @@ pub fn best_alignment(template: &[f32], frames: &[f32], frame_len: usize) -> f32
     if k == 0 || k > f {
         return f32::NEG_INFINITY;
     }
-    let scale = (f as f32).sqrt() / k as f32;
-    let mut best = f32::NEG_INFINITY;
-    for offset in 0..=f - k {
-        let window = &template[offset * frame_len..(offset + k) * frame_len];
-        let total: f32 = frames
-            .chunks_exact(frame_len)
-            .zip(window.chunks_exact(frame_len))
-            .map(|(q, s)| dot(q, s))
-            .sum();
-        best = best.max(total * scale);
-    }
-    best
+    (0..=f - k)
+        .map(|offset| alignment_at(template, frames, frame_len, offset))
+        .fold(f32::NEG_INFINITY, f32::max)
 }
 
 /// The score of `frames` against `template` at one `offset` (in frames), scaled as

@@ -84,6 +84,22 @@ pub struct LandmarkNode<'a> {
     pub bbox: LandmarkBox,
 }
 
+/// A landmark crop as the re-rank code keeps it: the template it was cut from, its frame-relative
+/// box, its descriptor in the templates' space.
+pub type Crop = (usize, LandmarkBox, Vec<f32>);
+
+/// The graph nodes of `crops`.
+pub fn landmark_nodes(crops: &[Crop]) -> Vec<LandmarkNode<'_>> {
+    crops
+        .iter()
+        .map(|(template, bbox, descriptor)| LandmarkNode {
+            descriptor,
+            template: *template,
+            bbox: bbox.clone(),
+        })
+        .collect()
+}
+
 /// Why a place has no HALGE model.
 #[derive(thiserror::Error, Debug, Clone, PartialEq)]
 pub enum HalgeFitError {

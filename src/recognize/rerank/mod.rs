@@ -21,8 +21,8 @@ use super::PlaceScore;
 use crate::features::pixel_classifier::PixelClassifier;
 
 pub use halge::{
-    embed_in_slot, HalgeConfig, HalgeFitError, HalgePlace, HalgeSpan, LandmarkNode,
-    DEFAULT_SPATIAL_ALPHA,
+    embed_in_slot, landmark_nodes, Crop, HalgeConfig, HalgeFitError, HalgePlace, HalgeSpan,
+    LandmarkNode, DEFAULT_SPATIAL_ALPHA,
 };
 pub use hierarchical::HierarchicalPlace;
 
@@ -223,21 +223,21 @@ mod tests {
         }
     }
 
+    /// The service's answer to one frame descriptor with `mode` set.
+    fn answer(
+        index: &crate::recognize::TemplateIndex,
+        query: &[f32],
+        mode: RerankMode,
+    ) -> crate::recognize::Answer {
+        crate::recognize::answer_burst(index, &[query.to_vec()], None, 6, 1, 3, &policy(mode))
+            .expect("answer")
+    }
+
     #[test]
     fn the_service_answer_runs_the_set_mode_and_skips_stale_or_missing_models() {
-        use crate::recognize::answer_burst;
         use std::sync::Arc;
         let (index, query) = index_and_query();
-        let first = answer_burst(
-            &index,
-            std::slice::from_ref(&query),
-            None,
-            6,
-            1,
-            3,
-            &policy(RerankMode::Halge),
-        )
-        .expect("answer");
+        let first = answer(&index, &query, RerankMode::Halge);
         assert_eq!(
             first.rerank.mode,
             RerankMode::None,
@@ -271,27 +271,9 @@ mod tests {
         let with_hier = index
             .clone()
             .with_rerank(Some(Arc::new(RerankModels::Hierarchical(hier))));
-        let no_frame = answer_burst(
-            &with_hier,
-            std::slice::from_ref(&query),
-            None,
-            6,
-            1,
-            3,
-            &policy(RerankMode::Hierarchical),
-        )
-        .expect("answer");
+        let no_frame = answer(&with_hier, &query, RerankMode::Hierarchical);
         assert_eq!(no_frame.rerank.mode, RerankMode::None);
-        let other_mode = answer_burst(
-            &with_hier,
-            std::slice::from_ref(&query),
-            None,
-            6,
-            1,
-            3,
-            &policy(RerankMode::Halge),
-        )
-        .expect("answer");
+        let other_mode = answer(&with_hier, &query, RerankMode::Halge);
         assert_eq!(other_mode.rerank.mode, RerankMode::None);
         assert_eq!(other_mode.best, first.best);
 
@@ -334,36 +316,18 @@ mod tests {
             })
             .expect("compact form")
             .with_rerank(Some(Arc::new(RerankModels::Halge(halge.clone()))));
-        let two_stage = answer_burst(
-            &compact,
-            std::slice::from_ref(&query),
-            None,
-            6,
-            1,
-            3,
-            &policy(RerankMode::Halge),
-        )
-        .expect("answer");
+        let two_stage = answer(&compact, &query, RerankMode::Halge);
         assert_eq!(two_stage.scan, crate::recognize::Scan::TwoStage);
         assert_eq!(two_stage.rerank.rescored, 1);
         let with_halge = index.with_rerank(Some(Arc::new(RerankModels::Halge(halge))));
-        let answer = answer_burst(
-            &with_halge,
-            &[query],
-            None,
-            6,
-            1,
-            3,
-            &policy(RerankMode::Halge),
-        )
-        .expect("answer");
-        assert_eq!(answer.rerank.mode, RerankMode::Halge);
+        let reranked = answer(&with_halge, &query, RerankMode::Halge);
+        assert_eq!(reranked.rerank.mode, RerankMode::Halge);
         assert_eq!(
-            answer.rerank.rescored, 1,
+            reranked.rerank.rescored, 1,
             "only place 1's templates match its model"
         );
-        assert!(!answer.calibrated);
-        let rescored = answer
+        assert!(!reranked.calibrated);
+        let rescored = reranked
             .ranked
             .iter()
             .find(|p| p.place == 1)
