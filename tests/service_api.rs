@@ -1056,6 +1056,24 @@ async fn hostile_requests_get_problems_and_the_server_stays_up() -> TestResult {
             "invalid-body",
         ),
         (
+            "landmark box with NaN (JSON has none: a syntax error)",
+            ts.req(Method::POST, &scenes, r).multipart(scene_form(
+                r#"{"condition": "x", "landmarks": [{"box": [NaN, 0, 4, 4]}]}"#,
+                vec![good_png.clone()],
+            )?),
+            StatusCode::BAD_REQUEST,
+            "malformed-json",
+        ),
+        (
+            "landmark box beyond f64",
+            ts.req(Method::POST, &scenes, r).multipart(scene_form(
+                r#"{"condition": "x", "landmarks": [{"box": [1e999, 0, 4, 4]}]}"#,
+                vec![good_png.clone()],
+            )?),
+            StatusCode::BAD_REQUEST,
+            "malformed-json",
+        ),
+        (
             "landmark box with three values",
             upload_meta(json!({"condition": "x", "landmarks": [{"box": [0, 0, 4]}]}))?,
             StatusCode::UNPROCESSABLE_ENTITY,
