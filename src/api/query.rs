@@ -13,8 +13,7 @@ use super::auth::QueryRole;
 use super::places::Annotation;
 use super::scenes::{check_image_type, describe_keeping};
 use super::{ApiError, ApiQuery, AppState, Problem};
-use crate::recognize::rerank::RerankMode;
-use crate::recognize::{answer_burst, Decision, PlaceScore, UnknownReason};
+use crate::recognize::{answer_burst, reads_query_frame, Decision, PlaceScore, UnknownReason};
 
 /// Query parameters.
 #[derive(Deserialize, Debug, utoipa::IntoParams)]
@@ -216,12 +215,9 @@ pub async fn query(
             let decode_started = Instant::now();
             let index = engine.snapshot();
             let runtime = engine.runtime();
+            let policy = runtime.answer_policy();
             // The hierarchical stage reads the burst's middle frame itself.
-            let keep = (runtime.rerank == RerankMode::Hierarchical
-                && index
-                    .rerank_models()
-                    .is_some_and(|m| m.mode() == RerankMode::Hierarchical))
-            .then_some(frames.len() / 2);
+            let keep = reads_query_frame(&index, &policy).then_some(frames.len() / 2);
             let (descriptors, kept_frame) =
                 describe_keeping(&frames, &limits, engine.descriptor(), keep)?;
             let decode_ms = ms(decode_started);
@@ -233,7 +229,7 @@ pub async fn query(
                 engine.frame_len(),
                 engine.frames_per_scene(),
                 top_k,
-                &runtime.answer_policy(),
+                &policy,
             )
             .map_err(|e| ApiError::InvalidBody(format!("query: {e}")))?;
             let match_ms = ms(match_started);

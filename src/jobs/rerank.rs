@@ -496,10 +496,10 @@ pub fn load_models(
     mode: RerankMode,
     config: &RerankTraining,
 ) -> Result<Option<RerankModels>, StoreError> {
-    let stored = match mode {
-        RerankMode::None => return Ok(None),
-        _ => store.rerank_models(mode_byte(mode))?,
-    };
+    if mode == RerankMode::None {
+        return Ok(None);
+    }
+    let stored = store.rerank_models(mode_byte(mode))?;
     let stored = stored.into_iter().filter(|(p, _)| indexed.contains(p));
     Ok(Some(match mode {
         RerankMode::None => return Ok(None),

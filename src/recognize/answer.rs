@@ -252,9 +252,7 @@ pub fn answer_burst(
     let refs: Vec<&[f32]> = descriptors.iter().map(Vec::as_slice).collect();
     // The confidence reads the lead share of the first LEAD_SHARE_RANKS places, whatever the
     // caller's top_k.
-    let second = index
-        .rerank_models()
-        .filter(|m| m.mode() == policy.rerank && policy.rerank_shortlist > 0)
+    let second = second_stage_models(index, policy)
         .filter(|m| m.mode() != RerankMode::Hierarchical || query_frame.is_some());
     let shortlist = if second.is_some() {
         policy.rerank_shortlist
@@ -350,6 +348,22 @@ pub fn answer_burst(
         calibrated: calibrated.is_some() && best.is_some(),
         rerank: run,
     })
+}
+
+/// The models of the second stage `policy` asks for, if `index` carries them.
+fn second_stage_models<'a>(
+    index: &'a TemplateIndex,
+    policy: &AnswerPolicy,
+) -> Option<&'a RerankModels> {
+    index
+        .rerank_models()
+        .filter(|m| m.mode() == policy.rerank && policy.rerank_shortlist > 0)
+}
+
+/// Whether [`answer_burst`] would read the decoded query frame: the hierarchical stage runs. A
+/// caller keeps the frame only then.
+pub fn reads_query_frame(index: &TemplateIndex, policy: &AnswerPolicy) -> bool {
+    second_stage_models(index, policy).is_some_and(|m| m.mode() == RerankMode::Hierarchical)
 }
 
 /// Re-scores the first `shortlist` places of `ranked` with `models`; returns the new ranking and

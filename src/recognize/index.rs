@@ -355,7 +355,6 @@ impl TemplateIndex {
         self
     }
 
-    /// The attached fusion.
     /// Attaches the second stage's models (see [`super::rerank`]).
     pub fn with_rerank(mut self, models: Option<Arc<RerankModels>>) -> Self {
         self.rerank = models;
@@ -411,6 +410,7 @@ impl TemplateIndex {
         mean.into_iter().map(|m| (m / n) as f32).collect()
     }
 
+    /// The attached fusion.
     pub fn frame_transform(&self) -> Option<&FrameTransform> {
         self.frame_transform.as_deref()
     }

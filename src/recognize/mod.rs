@@ -18,8 +18,8 @@ pub mod policy;
 pub mod rerank;
 
 pub use answer::{
-    answer_burst, uses_two_stage, Acceptance, Answer, AnswerPolicy, FrameCalibration,
-    MapCalibration, Scan, DEFAULT_TARGET_PRECISION,
+    answer_burst, reads_query_frame, uses_two_stage, Acceptance, Answer, AnswerPolicy,
+    FrameCalibration, MapCalibration, Scan, DEFAULT_TARGET_PRECISION,
 };
 pub use calibration::{
     expected_calibration_error, fit_calibration, reliability_bins, AcceptanceRule, Calibration,

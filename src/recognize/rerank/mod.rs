@@ -273,6 +273,13 @@ mod tests {
             .with_rerank(Some(Arc::new(RerankModels::Hierarchical(hier))));
         let no_frame = answer(&with_hier, &query, RerankMode::Hierarchical);
         assert_eq!(no_frame.rerank.mode, RerankMode::None);
+        let reads = |index, mode| crate::recognize::reads_query_frame(index, &policy(mode));
+        assert!(reads(&with_hier, RerankMode::Hierarchical));
+        assert!(
+            !reads(&with_hier, RerankMode::Halge),
+            "the set mode has no models"
+        );
+        assert!(!reads(&index, RerankMode::Hierarchical), "no models at all");
         let other_mode = answer(&with_hier, &query, RerankMode::Halge);
         assert_eq!(other_mode.rerank.mode, RerankMode::None);
         assert_eq!(other_mode.best, first.best);
