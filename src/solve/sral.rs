@@ -447,7 +447,7 @@ impl Problem {
     }
 
     /// X^T W - Y, n x c.
-    fn residual_matrix(&self, w: MatRef<'_, f64>) -> Mat<f64> {
+    pub(super) fn residual_matrix(&self, w: MatRef<'_, f64>) -> Mat<f64> {
         let mut r = Mat::<f64>::zeros(self.n(), self.c());
         matmul(
             r.as_mut(),
@@ -534,7 +534,7 @@ impl Problem {
     }
 
     /// The largest squared sample norm: the scale of X X^T (and X^T X) for the ridge.
-    fn max_sample_sq(&self) -> f64 {
+    pub(super) fn max_sample_sq(&self) -> f64 {
         (0..self.n())
             .map(|k| self.x.col(k).norm_l2().powi(2))
             .fold(0.0, f64::max)
@@ -786,14 +786,14 @@ fn violated_zeros(
 }
 
 /// The data-only parts of the reweighted systems, computed once.
-enum Factor {
+pub(super) enum Factor {
     /// X X^T, d x d.
     Primal(Mat<f64>),
     Dual,
 }
 
 impl Factor {
-    fn new(problem: &Problem, system: System) -> Factor {
+    pub(super) fn new(problem: &Problem, system: System) -> Factor {
         match system {
             System::Primal => {
                 let (d, n) = (problem.d(), problem.n());
@@ -814,7 +814,7 @@ impl Factor {
 
     /// Solves (X X^T + diag(shift)) W = X Y with the rows outside `active` fixed at zero (the
     /// system restricted to the active rows). Every entry of `shift` must be > 0.
-    fn solve(
+    pub(super) fn solve(
         &self,
         problem: &Problem,
         shift: &[f64],
@@ -908,7 +908,7 @@ fn spd_solve(a: &Mat<f64>, b: &Mat<f64>) -> Result<Mat<f64>, SralError> {
     }
 }
 
-fn norm(v: &[f64]) -> f64 {
+pub(super) fn norm(v: &[f64]) -> f64 {
     v.iter().map(|x| x * x).sum::<f64>().sqrt()
 }
 
