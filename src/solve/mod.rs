@@ -4,8 +4,12 @@
 //! (modality weights from a structured-sparse multimodal fit) is solved by [`sral`], checked
 //! against the independent proximal solver in [`sral_reference`]. HALGE (a per-place projection
 //! from a graph of holistic images and landmark crops) is solved by [`halge`], in the span of a
-//! basis of node descriptors.
+//! basis of node descriptors. FOMP (view and modality weights from a least-squares fit with a
+//! cone-structured penalty over the views and a modality penalty) is solved by [`fomp`], checked
+//! against the independent ADMM solver in [`fomp_reference`].
 
+pub mod fomp;
+pub mod fomp_reference;
 pub mod gram;
 pub mod halge;
 pub mod lors;
@@ -14,6 +18,11 @@ pub mod selection;
 pub mod sral;
 pub mod sral_reference;
 
+pub use fomp::{
+    fomp_objective, fomp_optimality_residual, fomp_row_groups, solve_fomp, ConeNode, FompCone,
+    FompError, FompLayout, FompParams, FompSolution, Penalty, RowGroup,
+};
+pub use fomp_reference::solve_fomp_admm;
 pub use gram::{gram_from_columns, gram_from_columns_f64, gram_from_columns_with, GramKernel};
 pub use halge::{
     halge_objective, halge_stationarity_residual, solve_halge, HalgeEdge, HalgeError, HalgeParams,
