@@ -35,6 +35,12 @@
 //!   its typeset formula (as converted) puts the two weights the other way round, which would
 //!   contradict that text, so we follow the text: at the bottom the node's own Frobenius norm
 //!   dominates, at the root (h = 1) only the sum of the children's norms is left.
+//!   When a is not a power of two, a node carried up alone adds its rows' norm once more on
+//!   every level it is carried through ((1 - h) + h = 1 each), so the views at the end of the
+//!   sequence are penalised somewhat more than the others (a = 18: views 16 and 17 on three extra
+//!   levels). That is the construction as specified. In one synthetic check (a = 18, unit
+//!   blocks, default lambdas) place views 16 and 17 got normalised weights of about 0.10, the
+//!   other place views 0.11 to 0.20 and the noise views below 0.01.
 //!
 //! Every term of both penalties is thus a nonnegative coefficient times the Frobenius norm of a
 //! set of rows. The penalty is represented generically as a list of such weighted row groups
