@@ -21,26 +21,32 @@
 //!   norm of a column block); like [`super::sral`] we share it across the classes, which keeps one
 //!   reweighted linear system per step instead of one per class, and makes a modality's weight a
 //!   property of the modality rather than of a class.
-//! - Cone norm ||W||_C = sum_v w(v) over the nodes of a cone ([`FompCone`]), a tree over the
-//!   sequence of views built bottom-up: the leaves (level 0) are the a views, a view's rows being
-//!   the union over the modalities of that view's blocks; every next level merges consecutive
-//!   pairs of the previous level's nodes in order (0 + 1, 2 + 3, ...), an odd last node moving up
-//!   alone as a one-child node, until one root is left at level L. The normalised height of a node
-//!   is h_v = level / L. A leaf weighs w(v) = sum_r ||w^r||_2 over the view's rows (the leaf's
-//!   "l1", read as row sparsity shared by the classes, like the l2,1 norm of SRAL). An internal
-//!   node with children C(v) weighs
-//!   w(v) = (1 - h_v) ||W_v||_F + h_v sum_{u in C(v)} ||W_u||_F, with W_v the node's rows.
+//! - Cone norm ||W||_C = sum_v w(v) over the nodes of a cone ([`FompCone`]) over the circle of
+//!   views. The leaves (level 0) are the a views, a view's rows being the union over the
+//!   modalities of that view's blocks. Level l (1 <= l < L, while 2^l < a) has one node of 2^l
+//!   consecutive views starting at every view, wrapping around the circle, whose children are
+//!   its two halves on level l - 1; the root (level L) covers all views and has every node of
+//!   level L - 1 as a child. The normalised height of a node is h_v = level / L. A leaf weighs
+//!   w(v) = sum_r ||w^r||_2 over the view's rows (the leaf's "l1", read as row sparsity shared by
+//!   the classes, like the l2,1 norm of SRAL). An internal node with children C(v) weighs
+//!   w(v) = ((1 - h_v) ||W_v||_F + h_v sum_{u in C(v)} ||W_u||_F) / k_l, with W_v the node's
+//!   rows and k_l the number of nodes of level l (2^l below the root, 1 at the root) that cover
+//!   each view (for the children's terms, the children's cover: 2^l, and 2^(L-1) at the root).
+//!   The division keeps the mass of a level what a tiling of the circle by its nodes would have
+//!   (each view covered once per level), so lambda1 keeps the scale of the paper's cone.
 //!   The paper's text says that low nodes should promote grouping (an l2 norm over the whole
 //!   node) and high nodes sparsity among the grouped views (an l1 sum over the children's norms);
 //!   its typeset formula (as converted) puts the two weights the other way round, which would
 //!   contradict that text, so we follow the text: at the bottom the node's own Frobenius norm
 //!   dominates, at the root (h = 1) only the sum of the children's norms is left.
-//!   When a is not a power of two, a node carried up alone adds its rows' norm once more on
-//!   every level it is carried through ((1 - h) + h = 1 each), so the views at the end of the
-//!   sequence are penalised somewhat more than the others (a = 18: views 16 and 17 on three extra
-//!   levels). That is the construction as specified. In one synthetic check (a = 18, unit
-//!   blocks, default lambdas) place views 16 and 17 got normalised weights of about 0.10, the
-//!   other place views 0.11 to 0.20 and the noise views below 0.01.
+//!   Why a node at every start rather than a tiling by pairs: a panorama's views form a circle
+//!   with no first view, so the penalty must not prefer any of them. With every start, each view
+//!   lies in exactly 2^l nodes of level l and the norm is unchanged by a circular shift of the
+//!   views. A tiling by consecutive pairs (18 -> 9 -> 5 -> 3 -> 2 -> 1) is not: when a is not a
+//!   power of two, the node carried up alone makes the views at the end weigh differently
+//!   (measured on one synthetic problem of 18 equal views: views 16 and 17 at about 0.10 against
+//!   0.11 to 0.20 when the carried node's term repeats, 3.3 times the others when it is dropped), so
+//!   the weights would say more about the view numbering than about the place.
 //!
 //! Every term of both penalties is thus a nonnegative coefficient times the Frobenius norm of a
 //! set of rows. The penalty is represented generically as a list of such weighted row groups
@@ -251,11 +257,11 @@ pub(super) fn check_fomp_params(params: &FompParams) -> Result<(), FompError> {
 // ---------------------------------------------------------------------------------------------
 // Layout, cone and row groups.
 
-/// One node of the cone: a run of consecutive views and, for internal nodes, its children as
-/// indices into the level below.
+/// One node of the cone: a run of consecutive views around the circle and, for internal nodes,
+/// its children as indices into the level below.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct ConeNode {
-    /// The views the node covers.
+    /// The views the node covers, taken modulo a: `16..20` of 18 views is 16, 17, 0, 1.
     pub views: Range<usize>,
     /// Indices of the children in the previous level (empty for a leaf).
     pub children: Vec<usize>,
@@ -269,7 +275,9 @@ pub struct FompCone {
 }
 
 impl FompCone {
-    /// Builds the cone bottom-up by merging consecutive pairs. Fails on zero views.
+    /// Builds the circular cone bottom-up: level l < L has a node of 2^l consecutive views
+    /// starting at every view, whose children are the two halves; the root covers every view and
+    /// has every node of the level below as a child. Fails on zero views.
     pub fn new(views: usize) -> Result<FompCone, FompError> {
         if views == 0 {
             return Err(FompError::NoViews);
@@ -281,16 +289,25 @@ impl FompCone {
             })
             .collect();
         let mut levels = vec![leaves];
-        while let Some(previous) = levels.last().filter(|level| level.len() > 1) {
-            let next = previous
-                .chunks(2)
-                .enumerate()
-                .map(|(k, pair)| ConeNode {
-                    views: pair[0].views.start..pair[pair.len() - 1].views.end,
-                    children: (2 * k..2 * k + pair.len()).collect(),
-                })
-                .collect();
-            levels.push(next);
+        let mut width = 2;
+        while views > 1 {
+            if width >= views {
+                levels.push(vec![ConeNode {
+                    views: 0..views,
+                    children: (0..views).collect(),
+                }]);
+                break;
+            }
+            let half = width / 2;
+            levels.push(
+                (0..views)
+                    .map(|start| ConeNode {
+                        views: start..start + width,
+                        children: vec![start, (start + half) % views],
+                    })
+                    .collect(),
+            );
+            width *= 2;
         }
         Ok(FompCone { levels })
     }
@@ -300,7 +317,7 @@ impl FompCone {
         &self.levels
     }
 
-    /// The number of nodes on every level, leaves first (e.g. 18, 9, 5, 3, 2, 1).
+    /// The number of nodes on every level, leaves first (18 views: 18, 18, 18, 18, 18, 1).
     pub fn level_sizes(&self) -> Vec<usize> {
         self.levels.iter().map(Vec::len).collect()
     }
@@ -419,15 +436,26 @@ impl FompLayout {
         start..start + len
     }
 
-    /// The rows of a run of views: one range per modality.
+    /// The rows of a run of views taken modulo a (a node that wraps past the last view): one
+    /// range per modality and piece of the run, in order.
     pub fn view_rows(&self, views: Range<usize>) -> Vec<Range<usize>> {
-        (0..self.modalities())
-            .map(|j| {
-                let len = self.modality_lens[j];
-                let start = self.modality_rows(j).start;
-                start + views.start * len..start + views.end * len
-            })
-            .collect()
+        let a = self.views;
+        let start = views.start % a.max(1);
+        let count = views.len().min(a);
+        let pieces = if start + count <= a {
+            vec![start..start + count]
+        } else {
+            vec![start..a, 0..start + count - a]
+        };
+        let mut rows = Vec::with_capacity(self.modalities() * pieces.len());
+        for j in 0..self.modalities() {
+            let len = self.modality_lens[j];
+            let base = self.modality_rows(j).start;
+            for piece in &pieces {
+                rows.push(base + piece.start * len..base + piece.end * len);
+            }
+        }
+        rows
     }
 
     /// The modality blocks' lengths views * d_j (the blocks of the shared SRAL problem).
@@ -509,15 +537,28 @@ pub fn fomp_row_groups(layout: &FompLayout) -> Vec<RowGroup> {
         add(std::iter::once(r..r + 1).collect(), 1.0, Penalty::Cone);
     }
     let cone = layout.cone();
+    let views = layout.views() as f64;
     for (level, nodes) in cone.levels().iter().enumerate().skip(1) {
         let h = cone.normalised_height(level);
         let below = &cone.levels()[level - 1];
+        // How many of this level's nodes (and of their children) cover each view: dividing by it
+        // gives every view a total weight of 1 per level, as a tiling of the circle would.
+        let own_cover = nodes.iter().map(|n| n.views.len()).sum::<usize>() as f64 / views;
+        let child_cover = nodes
+            .iter()
+            .flat_map(|n| n.children.iter().map(|&c| below[c].views.len()))
+            .sum::<usize>() as f64
+            / views;
         for node in nodes {
-            add(layout.view_rows(node.views.clone()), 1.0 - h, Penalty::Cone);
+            add(
+                layout.view_rows(node.views.clone()),
+                (1.0 - h) / own_cover,
+                Penalty::Cone,
+            );
             for &child in &node.children {
                 add(
                     layout.view_rows(below[child].views.clone()),
-                    h,
+                    h / child_cover,
                     Penalty::Cone,
                 );
             }

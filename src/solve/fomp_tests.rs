@@ -157,35 +157,72 @@ fn largest_group_norm(case: &Case, w: &[f64]) -> f64 {
 #[test]
 fn cone_levels_and_heights() {
     let cone = FompCone::new(18).unwrap();
-    assert_eq!(cone.level_sizes(), vec![18, 9, 5, 3, 2, 1]);
+    assert_eq!(cone.level_sizes(), vec![18, 18, 18, 18, 18, 1]);
     assert_eq!(cone.height(), 5);
     let heights: Vec<f64> = (0..6).map(|l| cone.normalised_height(l)).collect();
     for (h, expected) in heights.iter().zip([0.0, 0.2, 0.4, 0.6, 0.8, 1.0]) {
         assert!((h - expected).abs() < 1e-15, "{heights:?}");
     }
-    // Level 2 (5 nodes from 9): four pairs and the ninth node carried up alone.
+    // Level 2: four views from every start, wrapping; the children are the two halves.
     let level2 = &cone.levels()[2];
-    assert_eq!(level2[0].children, vec![0, 1]);
     assert_eq!(level2[0].views, 0..4);
-    assert_eq!(level2[4].children, vec![8]);
-    assert_eq!(level2[4].views, 16..18);
-    // Every level covers all the views, in order, without overlap.
-    for level in cone.levels() {
-        let mut next = 0;
-        for node in level {
-            assert_eq!(node.views.start, next);
-            next = node.views.end;
+    assert_eq!(level2[0].children, vec![0, 2]);
+    assert_eq!(level2[16].views, 16..20);
+    assert_eq!(level2[16].children, vec![16, 0]);
+    assert_eq!(cone.levels()[1][16].views, 16..18);
+    assert_eq!(cone.levels()[1][0].views, 0..2);
+    // Below the root every view lies in exactly 2^l nodes of level l: no view is special.
+    for (level, nodes) in cone.levels().iter().enumerate().take(5) {
+        for view in 0..18 {
+            let covering = nodes
+                .iter()
+                .filter(|n| n.views.clone().any(|v| v % 18 == view))
+                .count();
+            assert_eq!(covering, 1 << level, "level {level} view {view}");
         }
-        assert_eq!(next, 18);
     }
-    assert_eq!(cone.levels()[5][0].views, 0..18);
-    // a = 1: the cone is the single leaf.
+    let root = &cone.levels()[5][0];
+    assert_eq!(root.views, 0..18);
+    assert_eq!(root.children, (0..18).collect::<Vec<_>>());
+    // a = 2: two leaves under the root; a = 1: the cone is the single leaf.
+    assert_eq!(FompCone::new(2).unwrap().level_sizes(), vec![2, 1]);
     let leaf = FompCone::new(1).unwrap();
     assert_eq!(leaf.level_sizes(), vec![1]);
     assert_eq!(leaf.height(), 0);
     assert_eq!(leaf.normalised_height(0), 0.0);
     assert!(leaf.levels()[0][0].children.is_empty());
     assert_eq!(FompCone::new(0), Err(FompError::NoViews));
+}
+
+#[test]
+fn the_cone_norm_does_not_change_when_the_views_turn() {
+    let mut rng = StdRng::seed_from_u64(9);
+    for (lens, views) in [(vec![2, 1], 18), (vec![3], 5), (vec![1, 2], 8)] {
+        let layout = FompLayout::new(&lens, views).unwrap();
+        let w = Mat::from_fn(layout.p(), 2, |_, _| rng.random_range(-1.0..1.0));
+        let (cone, _) = cone_and_modality_norms(&lens, views, &w);
+        for turn in 1..views {
+            // Row r of view i moves to view (i + turn) % a.
+            let mut turned = Mat::<f64>::zeros(layout.p(), 2);
+            for (j, &len) in lens.iter().enumerate() {
+                for i in 0..views {
+                    let from = layout.block_rows(j, i);
+                    let to = layout.block_rows(j, (i + turn) % views);
+                    for (a, b) in from.zip(to) {
+                        for c in 0..2 {
+                            turned[(b, c)] = w[(a, c)];
+                        }
+                    }
+                }
+                let _ = len;
+            }
+            let (turned_cone, _) = cone_and_modality_norms(&lens, views, &turned);
+            assert!(
+                relative_gap(turned_cone, cone) < 1e-12,
+                "{lens:?} {views} turn {turn}"
+            );
+        }
+    }
 }
 
 #[test]
@@ -210,10 +247,13 @@ fn cone_and_modality_norms(lens: &[usize], views: usize, w: &Mat<f64>) -> (f64, 
     let offsets: Vec<usize> = (0..lens.len())
         .map(|j| views * lens[..j].iter().sum::<usize>())
         .collect();
+    // Views first..end modulo the view count.
     let rows_of = |first: usize, end: usize| -> Vec<usize> {
         let mut rows = Vec::new();
         for (j, &len) in lens.iter().enumerate() {
-            rows.extend(offsets[j] + first * len..offsets[j] + end * len);
+            for view in (first..end).map(|v| v % views) {
+                rows.extend(offsets[j] + view * len..offsets[j] + (view + 1) * len);
+            }
         }
         rows
     };
@@ -232,17 +272,25 @@ fn cone_and_modality_norms(lens: &[usize], views: usize, w: &Mat<f64>) -> (f64, 
     }
     for (level, nodes) in cone.levels().iter().enumerate().skip(1) {
         let h = level as f64 / cone.height() as f64;
+        // Every view is covered by `own_cover` nodes of the level and `child_cover` children.
+        let below = &cone.levels()[level - 1];
+        let own_cover = nodes.iter().map(|n| n.views.len()).sum::<usize>() as f64 / views as f64;
+        let child_cover = nodes
+            .iter()
+            .flat_map(|n| n.children.iter().map(|&k| below[k].views.len()))
+            .sum::<usize>() as f64
+            / views as f64;
         for node in nodes {
             let own = frobenius(&rows_of(node.views.start, node.views.end));
             let children: f64 = node
                 .children
                 .iter()
                 .map(|&k| {
-                    let child = &cone.levels()[level - 1][k];
+                    let child = &below[k];
                     frobenius(&rows_of(child.views.start, child.views.end))
                 })
                 .sum();
-            cone_norm += (1.0 - h) * own + h * children;
+            cone_norm += (1.0 - h) * own / own_cover + h * children / child_cover;
         }
     }
     let modality_norm = lens
@@ -761,4 +809,24 @@ proptest! {
             );
         }
     }
+}
+
+#[test]
+fn views_at_the_end_of_the_numbering_are_weighted_like_the_others() {
+    // Every view carries the place alike. With a = 18 (not a power of two) a cone tiled by pairs
+    // would treat views 16 and 17 differently; averaged over problems, their weights must match
+    // the other views'.
+    let (mut end, mut rest) = (0.0, 0.0);
+    let all: Vec<usize> = (0..18).collect();
+    for seed in 0..4 {
+        let case = place_and_noise_samples(40 + seed, 18, &all, &[0, 1]);
+        let w = case
+            .solve(&FompParams::default())
+            .normalised_view_weights()
+            .unwrap();
+        end += (w[16] + w[17]) / 2.0;
+        rest += w[..16].iter().sum::<f64>() / 16.0;
+    }
+    let ratio = end / rest;
+    assert!((0.85..1.15).contains(&ratio), "end / rest = {ratio}");
 }
