@@ -1047,6 +1047,8 @@ pub fn write_dataset(
 mod tests {
     use super::*;
 
+    const PINNED_DIGEST: u64 = 0x69e1_4e70_6e3b_caa1;
+
     fn small() -> SynthConfig {
         SynthConfig {
             width: 64,
@@ -1083,6 +1085,37 @@ mod tests {
         };
         let (ba, bb) = (blocks(a), blocks(b));
         ba.iter().zip(&bb).map(|(x, y)| (x - y).abs()).sum::<f64>() / ba.len() as f64
+    }
+
+    /// A digest of the perspective renders (pixels and label maps) across conditions, sizes,
+    /// frames and jitter: the docs show these images, so a refactor must not move one pixel.
+    #[test]
+    fn perspective_renders_are_pinned() {
+        let mut digest = 0xcbf2_9ce4_8422_2325u64;
+        let mut feed = |bytes: &[u8]| {
+            for &b in bytes {
+                digest = (digest ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+            }
+        };
+        let sizes = [(64, 48, 2.0), (160, 120, 3.0), (97, 31, 0.0)];
+        for (width, height, jitter_px) in sizes {
+            let cfg = SynthConfig {
+                width,
+                height,
+                seed: 11,
+                jitter_px,
+            };
+            for cond in standard_conditions() {
+                for place in [0u64, 3, 17] {
+                    let frame = render_annotated(place, &cond, place as u32 % 3, &cfg);
+                    feed(frame.image.as_raw());
+                    feed(frame.labels.as_raw());
+                    feed(format!("{:?}", frame.landmarks).as_bytes());
+                }
+            }
+        }
+        println!("perspective digest {digest:#018x}");
+        assert_eq!(digest, PINNED_DIGEST);
     }
 
     #[test]
