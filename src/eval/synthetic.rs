@@ -23,10 +23,10 @@ pub const PLACE_SPACING: f32 = 2.0;
 /// Route distance the camera moves between consecutive frames of one place.
 pub const FRAME_STEP: f32 = 0.06;
 
-const CELL_WIDTH: f32 = 1.0;
-const CAMERA_HEIGHT: f32 = 0.5;
+pub(super) const CELL_WIDTH: f32 = 1.0;
+pub(super) const CAMERA_HEIGHT: f32 = 0.5;
 const NEAR_DEPTH: f32 = 1.2;
-const FAR_DEPTH: f32 = 5.0;
+pub(super) const FAR_DEPTH: f32 = 5.0;
 /// Half the view width in world units at depth 1.
 const HALF_VIEW: f32 = 1.0;
 const HORIZON_FRACTION: f32 = 0.45;
@@ -170,38 +170,38 @@ fn mix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn hash2(a: u64, b: u64) -> u64 {
+pub(super) fn hash2(a: u64, b: u64) -> u64 {
     mix64(a ^ mix64(b.wrapping_add(0x9e37_79b9_7f4a_7c15)))
 }
 
-fn hash3(a: u64, b: u64, c: u64) -> u64 {
+pub(super) fn hash3(a: u64, b: u64, c: u64) -> u64 {
     hash2(hash2(a, b), c)
 }
 
-fn unit(h: u64) -> f32 {
+pub(super) fn unit(h: u64) -> f32 {
     (h >> 40) as f32 / (1u64 << 24) as f32
 }
 
-fn name_hash(name: &str) -> u64 {
+pub(super) fn name_hash(name: &str) -> u64 {
     name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
         (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
     })
 }
 
-struct Rng(u64);
+pub(super) struct Rng(u64);
 
 impl Rng {
-    fn new(seed: u64) -> Rng {
+    pub(super) fn new(seed: u64) -> Rng {
         Rng(mix64(seed))
     }
-    fn next(&mut self) -> u64 {
+    pub(super) fn next(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
         mix64(self.0)
     }
     fn uniform(&mut self) -> f32 {
         unit(self.next())
     }
-    fn range(&mut self, lo: f32, hi: f32) -> f32 {
+    pub(super) fn range(&mut self, lo: f32, hi: f32) -> f32 {
         lo + (hi - lo) * self.uniform()
     }
     fn below(&mut self, n: u32) -> u32 {
@@ -221,7 +221,7 @@ impl Rng {
 // The world.
 
 #[derive(Clone, Copy, Debug, PartialEq)]
-enum Kind {
+pub(super) enum Kind {
     Building { cols: u32, rows: u32, pitched: bool },
     Deciduous,
     Conifer,
@@ -231,16 +231,16 @@ enum Kind {
 }
 
 #[derive(Clone, Copy, Debug)]
-struct Object {
-    kind: Kind,
+pub(super) struct Object {
+    pub(super) kind: Kind,
     /// Route position of the object's centre.
-    x: f32,
-    z: f32,
-    w: f32,
-    h: f32,
-    id: u64,
-    colour: [f32; 3],
-    accent: [f32; 3],
+    pub(super) x: f32,
+    pub(super) z: f32,
+    pub(super) w: f32,
+    pub(super) h: f32,
+    pub(super) id: u64,
+    pub(super) colour: [f32; 3],
+    pub(super) accent: [f32; 3],
 }
 
 const WALLS: [[f32; 3]; 6] = [
@@ -271,7 +271,7 @@ const CARS: [[f32; 3]; 5] = [
     [0.70, 0.65, 0.20],
 ];
 
-fn cell_objects(seed: u64, cell: i64, out: &mut Vec<Object>) {
+pub(super) fn cell_objects(seed: u64, cell: i64, out: &mut Vec<Object>) {
     let mut rng = Rng::new(hash2(seed, cell as u64));
     let count = 2 + rng.below(2);
     for k in 0..count {
@@ -358,7 +358,12 @@ fn cell_objects(seed: u64, cell: i64, out: &mut Vec<Object>) {
 
 /// Cars parked near the camera: they belong to one (place, condition), so they are the same in
 /// every frame of a scene but differ between conditions, like real transient clutter.
-fn transient_objects(seed: u64, place: u64, condition: &Condition, out: &mut Vec<Object>) {
+pub(super) fn transient_objects(
+    seed: u64,
+    place: u64,
+    condition: &Condition,
+    out: &mut Vec<Object>,
+) {
     let mut rng = Rng::new(hash3(seed ^ 0x5eed_ca75, place, name_hash(&condition.name)));
     let count = rng.below(3);
     let cam = place as f32 * PLACE_SPACING;
@@ -482,9 +487,9 @@ pub struct AnnotatedFrame {
     pub landmarks: Vec<LandmarkBox>,
 }
 
-const SNOW: [f32; 3] = [0.95, 0.96, 0.98];
+pub(super) const SNOW: [f32; 3] = [0.95, 0.96, 0.98];
 
-fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
+pub(super) fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
     [
         a[0] + (b[0] - a[0]) * t,
         a[1] + (b[1] - a[1]) * t,
@@ -492,7 +497,7 @@ fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
     ]
 }
 
-fn scale(c: [f32; 3], k: f32) -> [f32; 3] {
+pub(super) fn scale(c: [f32; 3], k: f32) -> [f32; 3] {
     [c[0] * k, c[1] * k, c[2] * k]
 }
 
@@ -507,7 +512,7 @@ fn span(a: f32, b: f32, limit: usize) -> (usize, usize) {
     }
 }
 
-fn autumn_colour(id: u64) -> [f32; 3] {
+pub(super) fn autumn_colour(id: u64) -> [f32; 3] {
     const PALETTE: [[f32; 3]; 4] = [
         [0.85, 0.55, 0.10],
         [0.80, 0.25, 0.08],
@@ -745,7 +750,7 @@ fn draw_object(canvas: &mut Canvas, cam: &Camera, obj: &Object, cond: &Condition
     }
 }
 
-fn ground_colour(seed: u64, wx: f32, z: f32, cond: &Condition) -> [f32; 3] {
+pub(super) fn ground_colour(seed: u64, wx: f32, z: f32, cond: &Condition) -> [f32; 3] {
     let patch = hash3(
         seed ^ 0x6a0d,
         (wx * 3.0).floor() as i64 as u64,
@@ -863,33 +868,9 @@ pub fn render_annotated(
         place,
         hash2(name_hash(&condition.name), frame as u64),
     );
-    let sigma = condition.noise * 3f32.sqrt();
+    let develop = Develop::new(condition, noise_seed);
     for (i, px) in img.pixels_mut().enumerate() {
-        let mut c = canvas.rgb[i];
-        if !canvas.emissive[i] {
-            c = scale(c, condition.brightness);
-        }
-        c = [
-            c[0] * condition.tint[0],
-            c[1] * condition.tint[1],
-            c[2] * condition.tint[2],
-        ];
-        let luma = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2];
-        c = mix([luma; 3], c, condition.saturation);
-        if condition.fog_density > 0.0 {
-            let transmission = (-condition.fog_density * canvas.depth[i]).exp();
-            c = mix(
-                scale(condition.fog_colour, condition.brightness),
-                c,
-                transmission,
-            );
-        }
-        if sigma > 0.0 {
-            let n = unit(hash2(noise_seed, i as u64)) * 2.0 - 1.0;
-            let d = n * sigma;
-            c = [c[0] + d, c[1] + d, c[2] + d];
-        }
-        px.0 = [to_u8(c[0]), to_u8(c[1]), to_u8(c[2])];
+        px.0 = develop.pixel(canvas.rgb[i], canvas.emissive[i], canvas.depth[i], i);
     }
     let landmarks = visible_landmarks(&canvas);
     let labels = image::GrayImage::from_raw(cfg.width, cfg.height, canvas.class)
@@ -936,6 +917,61 @@ fn visible_landmarks(canvas: &Canvas) -> Vec<LandmarkBox> {
             )
         })
         .collect()
+}
+
+/// The condition's light, colour cast, saturation, fog and sensor noise applied to a rendered
+/// colour: shared by the perspective and the panorama renderers so a condition looks the same in
+/// both.
+pub(super) struct Develop<'a> {
+    condition: &'a Condition,
+    noise_seed: u64,
+    sigma: f32,
+}
+
+impl<'a> Develop<'a> {
+    pub(super) fn new(condition: &'a Condition, noise_seed: u64) -> Develop<'a> {
+        Develop {
+            condition,
+            noise_seed,
+            sigma: condition.noise * 3f32.sqrt(),
+        }
+    }
+
+    /// `fog_distance` is in world units (infinite for the sky); `index` picks the pixel's noise.
+    pub(super) fn pixel(
+        &self,
+        colour: [f32; 3],
+        emissive: bool,
+        fog_distance: f32,
+        index: usize,
+    ) -> [u8; 3] {
+        let condition = self.condition;
+        let mut c = colour;
+        if !emissive {
+            c = scale(c, condition.brightness);
+        }
+        c = [
+            c[0] * condition.tint[0],
+            c[1] * condition.tint[1],
+            c[2] * condition.tint[2],
+        ];
+        let luma = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2];
+        c = mix([luma; 3], c, condition.saturation);
+        if condition.fog_density > 0.0 {
+            let transmission = (-condition.fog_density * fog_distance).exp();
+            c = mix(
+                scale(condition.fog_colour, condition.brightness),
+                c,
+                transmission,
+            );
+        }
+        if self.sigma > 0.0 {
+            let n = unit(hash2(self.noise_seed, index as u64)) * 2.0 - 1.0;
+            let d = n * self.sigma;
+            c = [c[0] + d, c[1] + d, c[2] + d];
+        }
+        [to_u8(c[0]), to_u8(c[1]), to_u8(c[2])]
+    }
 }
 
 fn to_u8(v: f32) -> u8 {
