@@ -1,4 +1,5 @@
-//! Evaluation: the synthetic multi-condition generator ([`synthetic`]), folder datasets
+//! Evaluation: the synthetic multi-condition generator ([`synthetic`]) and its panoramas with
+//! depth ([`synthetic_panorama`]), folder datasets
 //! ([`dataset`]), metrics ([`metrics`]), the SeqSLAM baseline ([`seqslam`]) and the
 //! `placerec eval` protocol ([`protocol`]) with its reports ([`report`]) and plots ([`plots`]).
 
@@ -14,6 +15,7 @@ pub mod seqslam;
 pub mod service_row;
 pub mod study;
 pub mod synthetic;
+pub mod synthetic_panorama;
 pub mod two_stage;
 
 pub use protocol::{
