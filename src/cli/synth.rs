@@ -6,6 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 
 use crate::eval::synthetic::{self, Condition, SynthConfig};
+use crate::eval::synthetic_panorama::{self, Direction, PanoramaConfig};
 
 /// Arguments of `placerec synth`.
 #[derive(Debug, clap::Args)]
@@ -24,15 +25,44 @@ pub struct SynthArgs {
         value_delimiter = ','
     )]
     pub conditions: Vec<String>,
-    /// Frame size WIDTHxHEIGHT.
-    #[arg(long, default_value = "160x120")]
-    pub size: String,
+    /// Frame size WIDTHxHEIGHT (default 160x120, or 512x128 with --panorama).
+    #[arg(long)]
+    pub size: Option<String>,
     /// World seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Maximum viewpoint jitter in pixels per frame and condition.
+    /// Maximum viewpoint jitter in pixels per frame and condition (perspective frames).
     #[arg(long, default_value_t = 3.0)]
     pub jitter: f32,
+    /// Write 360-degree equirectangular panoramas of the same world instead of perspective
+    /// frames, with headings.json per folder and panorama.json at the root.
+    #[arg(long)]
+    pub panorama: bool,
+    /// With --panorama: also write 16-bit depth PNGs (millimetres) in each folder's depth/.
+    #[arg(long, requires = "panorama")]
+    pub depth: bool,
+    /// With --panorama: forward traversals only, or also reverse ones in <condition>-reverse/.
+    #[arg(long, value_enum, requires = "panorama")]
+    pub directions: Option<Directions>,
+    /// With --panorama: maximum yaw jitter in degrees per place, condition and direction.
+    #[arg(long, requires = "panorama", default_value_t = 10.0)]
+    pub yaw_jitter: f32,
+}
+
+/// Which traversals `--panorama` writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Directions {
+    Forward,
+    Both,
+}
+
+impl Directions {
+    fn list(self) -> &'static [Direction] {
+        match self {
+            Directions::Forward => &[Direction::Forward],
+            Directions::Both => &Direction::BOTH,
+        }
+    }
 }
 
 /// Parses "WIDTHxHEIGHT".
@@ -55,7 +85,8 @@ pub fn parse_size(text: &str) -> anyhow::Result<(u32, u32)> {
 }
 
 pub fn run(args: SynthArgs) -> anyhow::Result<()> {
-    let (width, height) = parse_size(&args.size)?;
+    let default_size = if args.panorama { "512x128" } else { "160x120" };
+    let (width, height) = parse_size(args.size.as_deref().unwrap_or(default_size))?;
     let mut conditions: Vec<Condition> = Vec::new();
     for name in &args.conditions {
         let name = name.trim();
@@ -73,6 +104,9 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
     }
     if args.places == 0 {
         bail!("--places must be at least 1");
+    }
+    if args.panorama {
+        return run_panorama(&args, conditions, width, height);
     }
     let cfg = SynthConfig {
         width,
@@ -102,4 +136,78 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+fn run_panorama(
+    args: &SynthArgs,
+    conditions: Vec<Condition>,
+    width: u32,
+    height: u32,
+) -> anyhow::Result<()> {
+    let cfg = PanoramaConfig {
+        width,
+        height,
+        seed: args.seed,
+        max_yaw_jitter_deg: args.yaw_jitter,
+        ..PanoramaConfig::default()
+    };
+    let directions = args.directions.unwrap_or(Directions::Both).list();
+    let total = args.places * conditions.len() as u64 * directions.len() as u64;
+    let bar = indicatif::ProgressBar::new(total).with_message("rendering panoramas");
+    let started = Instant::now();
+    let manifest = synthetic_panorama::write_panorama_dataset(
+        &args.out,
+        args.places,
+        &conditions,
+        &cfg,
+        directions,
+        args.depth,
+        &|| bar.inc(1),
+    )?;
+    bar.finish_and_clear();
+    eprintln!(
+        "wrote {total} panoramas{} ({} places x {} folders, {width}x{height}, vertical FOV {:.1} deg) to {} in {:.2} s",
+        if args.depth { " with depth" } else { "" },
+        args.places,
+        manifest.folders.len(),
+        manifest.vertical_fov_deg,
+        args.out.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Debug, clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        synth: SynthArgs,
+    }
+
+    fn parse(args: &[&str]) -> Result<SynthArgs, clap::Error> {
+        Cli::try_parse_from(["synth", "--out", "x"].iter().chain(args)).map(|cli| cli.synth)
+    }
+
+    #[test]
+    fn panorama_flags_need_panorama_and_default_to_both_directions() {
+        let plain = parse(&[]).unwrap();
+        assert!(!plain.panorama && !plain.depth);
+        assert_eq!(plain.size, None);
+        assert!(parse(&["--depth"]).is_err());
+        assert!(parse(&["--directions", "both"]).is_err());
+        assert!(parse(&["--yaw-jitter", "3"]).is_err());
+        let pano = parse(&["--panorama", "--depth"]).unwrap();
+        assert!(pano.depth);
+        assert_eq!(pano.directions.unwrap_or(Directions::Both).list().len(), 2);
+        let forward = parse(&["--panorama", "--directions", "forward"]).unwrap();
+        assert_eq!(
+            forward.directions.map(Directions::list),
+            Some(&[Direction::Forward][..])
+        );
+    }
 }
