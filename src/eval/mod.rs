@@ -1,7 +1,7 @@
 //! Evaluation: the synthetic multi-condition generator ([`synthetic`]) and its panoramas with
-//! depth ([`synthetic_panorama`]), folder datasets
-//! ([`dataset`]), metrics ([`metrics`]), the SeqSLAM baseline ([`seqslam`]) and the
-//! `placerec eval` protocol ([`protocol`]) with its reports ([`report`]) and plots ([`plots`]).
+//! depth ([`synthetic_panorama`]), folder datasets ([`dataset`]), metrics ([`metrics`]), the
+//! SeqSLAM baseline ([`seqslam`]) and the `placerec eval` protocol ([`protocol`]) with its reports
+//! ([`report`]) and plots ([`plots`]).
 
 pub mod annotations;
 pub mod dataset;

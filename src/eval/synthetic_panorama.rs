@@ -8,7 +8,9 @@
 //! one whose shape covers the height the ray has there. Below the horizon is the road near the
 //! route and the perspective renderer's ground texture beyond it; above is the sky. Conditions
 //! then act through the perspective renderer's own post-processing (light, tint, saturation, fog
-//! by distance, noise), so they never change layout or depth, only the transient parked cars.
+//! by distance, noise). They never change the layout; depth changes only where a transient
+//! parked car stands or where a leafless crown (the bare-foliage conditions) shows what is behind
+//! it, since depth is the distance to what the pixel shows.
 //!
 //! # Conventions
 //!
@@ -778,6 +780,7 @@ pub fn write_panorama_dataset(
         return Err(PanoramaError::Invalid("no directions".into()));
     }
     let mut folders: Vec<PanoramaFolder> = Vec::new();
+    let mut folder_conditions: Vec<&Condition> = Vec::new();
     for &direction in directions {
         for cond in conditions {
             let folder = direction.folder_name(&cond.name);
@@ -791,11 +794,9 @@ pub fn write_panorama_dataset(
                 condition: cond.name.clone(),
                 direction,
             });
+            folder_conditions.push(cond);
         }
     }
-    // The folder order above pairs with the conditions by position; keep the conditions at hand.
-    let folder_conditions: Vec<&Condition> =
-        directions.iter().flat_map(|_| conditions.iter()).collect();
     for folder in &folders {
         let dir = if with_depth {
             out.join(&folder.folder).join(DEPTH_DIR)
