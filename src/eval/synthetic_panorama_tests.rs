@@ -18,39 +18,58 @@ fn render(place: u64, cond: &Condition, direction: Direction, cfg: &PanoramaConf
     render_panorama(place, cond, direction, cfg).unwrap()
 }
 
-/// Mean luma of every column: the azimuth profile a heading estimator can correlate.
-fn column_profile(img: &RgbImage) -> Vec<f64> {
+/// Bands (and colour channels) per column of an azimuth profile.
+const BANDS: usize = 12;
+
+/// The mean colour of every column in four bands above the horizon: the azimuth profile a
+/// heading estimator can correlate. Below the horizon the road looks alike ahead and behind
+/// (180° apart), so the ground rows would only blur the peak.
+fn column_profile(img: &RgbImage) -> Vec<[f64; BANDS]> {
     let (w, h) = img.dimensions();
+    let sky_rows = h / 2;
     (0..w)
         .map(|x| {
-            (0..h)
-                .map(|y| {
-                    let p = img.get_pixel(x, y).0;
-                    0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64
-                })
-                .sum::<f64>()
-                / h as f64
+            let mut bands = [0.0; BANDS];
+            for y in 0..sky_rows {
+                let p = img.get_pixel(x, y).0;
+                let band = (y * 4 / sky_rows) as usize;
+                for c in 0..3 {
+                    bands[band * 3 + c] += p[c] as f64 * 4.0 / sky_rows as f64;
+                }
+            }
+            bands
         })
         .collect()
 }
 
-/// Normalised correlation of `b[x]` with `a[x + shift]` (circular).
-fn correlation_at(a: &[f64], b: &[f64], shift: usize) -> f64 {
+/// Normalised correlation of `b[x]` with `a[x + shift]` (circular), band by band.
+fn correlation_at(a: &[[f64; BANDS]], b: &[[f64; BANDS]], shift: usize) -> f64 {
     let n = a.len();
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (ma, mb) = (mean(a), mean(b));
+    let mean = |v: &[[f64; BANDS]], band: usize| v.iter().map(|c| c[band]).sum::<f64>() / n as f64;
     let (mut num, mut da, mut db) = (0.0, 0.0, 0.0);
-    for x in 0..n {
-        let va = a[(x + shift) % n] - ma;
-        let vb = b[x] - mb;
-        num += va * vb;
-        da += va * va;
-        db += vb * vb;
+    for band in 0..BANDS {
+        let (ma, mb) = (mean(a, band), mean(b, band));
+        for x in 0..n {
+            let va = a[(x + shift) % n][band] - ma;
+            let vb = b[x][band] - mb;
+            num += va * vb;
+            da += va * va;
+            db += vb * vb;
+        }
     }
     num / (da * db).sqrt().max(1e-9)
 }
 
-fn best_shift(a: &[f64], b: &[f64]) -> (usize, f64) {
+/// The best correlation within `slack` columns of `shift`: parallax between the lanes moves
+/// near objects by a column or two, so the exact shift alone undersells a true match.
+fn correlation_near(a: &[[f64; BANDS]], b: &[[f64; BANDS]], shift: usize, slack: usize) -> f64 {
+    let n = a.len();
+    (0..=2 * slack)
+        .map(|k| correlation_at(a, b, (shift + n + k - slack) % n))
+        .fold(f64::NEG_INFINITY, f64::max)
+}
+
+fn best_shift(a: &[[f64; BANDS]], b: &[[f64; BANDS]]) -> (usize, f64) {
     (0..a.len())
         .map(|s| (s, correlation_at(a, b, s)))
         .max_by(|x, y| x.1.total_cmp(&y.1))
@@ -89,7 +108,7 @@ fn reverse_traversal_is_the_same_place_turned_by_its_yaw() {
     let cfg = small();
     let cond = summer();
     let mut off_by = Vec::new();
-    for place in [2u64, 9, 23, 40] {
+    for place in 0u64..30 {
         let forward = render(place, &cond, Direction::Forward, &cfg);
         let reverse = render(place, &cond, Direction::Reverse, &cfg);
         let expected = expected_shift(&forward.pose, &reverse.pose, cfg.width);
@@ -97,13 +116,14 @@ fn reverse_traversal_is_the_same_place_turned_by_its_yaw() {
             column_profile(&forward.image),
             column_profile(&reverse.image),
         );
-        let (found, same) = best_shift(&f, &r);
+        let (found, _) = best_shift(&f, &r);
         off_by.push(circular_distance(found, expected, cfg.width as usize));
         // Another place, aligned the same way, is not a match.
         let elsewhere = render(place + 6, &cond, Direction::Forward, &cfg);
-        let other = correlation_at(&column_profile(&elsewhere.image), &r, expected);
+        let other = correlation_near(&column_profile(&elsewhere.image), &r, expected, 3);
+        let same = correlation_near(&f, &r, expected, 3);
         assert!(
-            correlation_at(&f, &r, expected) > other + 0.2,
+            same > other + 0.2,
             "place {place}: same {same}, other place {other}"
         );
     }
