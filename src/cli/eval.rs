@@ -9,10 +9,12 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 
 use crate::cli::synth::parse_size;
+use crate::eval::fomp_rows::FompOptions;
 use crate::eval::protocol::{run_eval, EvalOptions, SeqSlamOptions, SeqSlamReference};
 use crate::eval::report::{markdown, write_outputs};
 use crate::eval::rerank_rows::RerankOptions;
 use crate::eval::two_stage::{StageOneSpec, TwoStageOptions};
+use crate::features::panorama::ViewModality;
 use crate::features::{DescriptorConfig, DescriptorKind, Prenormalise};
 use crate::recognize::CompactConfig;
 
@@ -115,6 +117,37 @@ pub struct EvalArgs {
     /// Do not centre HALGE's nodes and queries on the map mean.
     #[arg(long)]
     pub halge_no_center: bool,
+    /// FOMP rows (family "fomp") on a panorama dataset (`placerec synth --panorama --depth`):
+    /// learned view and modality weights, rotation search, ablations and phone frames.
+    #[arg(long)]
+    pub fomp: bool,
+    /// FOMP views per 360 degrees.
+    #[arg(long, default_value_t = 18, requires = "fomp")]
+    pub fomp_views: usize,
+    /// FOMP modalities (comma-separated): hog, lbp, gist, colour, depth-hog, depth-lbp,
+    /// depth-gist.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "hog,depth-hog",
+        requires = "fomp"
+    )]
+    pub fomp_modalities: Vec<String>,
+    /// FOMP lambda1 (cone norm).
+    #[arg(long, default_value_t = 0.1, requires = "fomp")]
+    pub fomp_lambda1: f64,
+    /// FOMP lambda2 (modality norm).
+    #[arg(long, default_value_t = 0.05, requires = "fomp")]
+    pub fomp_lambda2: f64,
+    /// Places the FOMP weights are learned from.
+    #[arg(long, default_value_t = 100, requires = "fomp")]
+    pub fomp_fit_places: usize,
+    /// Places FOMP's rotation-invariant first stage passes to the rotation search.
+    #[arg(long, default_value_t = 20, requires = "fomp")]
+    pub fomp_shortlist: usize,
+    /// Horizontal field of view of the FOMP phone-frame queries, degrees.
+    #[arg(long, default_value_t = 60.0, requires = "fomp")]
+    pub phone_fov: f32,
 }
 
 /// 64 pixels wide (HOG's Nordland default) with the frame's aspect ratio, height a multiple of 8.
@@ -215,6 +248,28 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if rerank.shortlist < 1 {
         bail!("--rerank-shortlist must be at least 1");
     }
+    let mut fomp = FompOptions {
+        enabled: args.fomp,
+        fit_places: args.fomp_fit_places,
+        shortlist: args.fomp_shortlist,
+        phone_fov: args.phone_fov,
+        ..FompOptions::default()
+    };
+    fomp.panorama.views = args.fomp_views;
+    fomp.panorama.modalities = args
+        .fomp_modalities
+        .iter()
+        .map(|m| m.parse::<ViewModality>())
+        .collect::<Result<_, _>>()
+        .context("bad --fomp-modalities")?;
+    fomp.params.lambda1 = args.fomp_lambda1;
+    fomp.params.lambda2 = args.fomp_lambda2;
+    if args.fomp {
+        fomp.panorama.validate().context("bad --fomp-*")?;
+        if !(args.phone_fov > 0.0 && args.phone_fov < 180.0) {
+            bail!("--phone-fov must be in (0, 180) degrees");
+        }
+    }
     let opts = EvalOptions {
         dataset: args.dataset.clone(),
         train: args.train.iter().map(|t| t.trim().to_string()).collect(),
@@ -245,6 +300,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             .map(|pair| super::setting_pair("--service-set", pair))
             .collect::<anyhow::Result<_>>()?,
         rerank,
+        fomp,
     };
     let report = run_eval(&opts)?;
     for w in &report.dataset.warnings {

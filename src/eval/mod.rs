@@ -5,6 +5,7 @@
 
 pub mod annotations;
 pub mod dataset;
+pub mod fomp_rows;
 pub mod metrics;
 pub mod plots;
 pub mod protocol;

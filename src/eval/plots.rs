@@ -252,3 +252,50 @@ pub fn write_gamma_plot(report: &EvalReport, path: &Path, title: &str) -> Result
     root.present().map_err(|e| plot_error(path, e))?;
     Ok(())
 }
+
+/// The learned view weights as a heat strip around the circle (the FOMP paper's Fig. 5a): one
+/// cell per view from -180 to 180 degrees of azimuth (0 = the direction of travel), darker for a
+/// larger weight, with the weight printed in the cell.
+pub fn write_view_weight_strip(weights: &[f32], path: &Path, title: &str) -> Result<(), EvalError> {
+    let views = weights.len().max(1);
+    let width = 60 * views as u32 + 80;
+    let root = SVGBackend::new(path, (width.max(400), 180)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_error(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 16))
+        .margin(10)
+        .x_label_area_size(30)
+        .build_cartesian_2d(-180f64..180f64, 0f64..1f64)
+        .map_err(|e| plot_error(path, e))?;
+    chart
+        .configure_mesh()
+        .disable_y_axis()
+        .disable_y_mesh()
+        .x_labels(views.min(19))
+        .x_desc("azimuth of the view (degrees, 0 = direction of travel)")
+        .draw()
+        .map_err(|e| plot_error(path, e))?;
+    let top = weights.iter().copied().fold(0.0f32, f32::max);
+    let step = 360.0 / views as f64;
+    for (i, &w) in weights.iter().enumerate() {
+        let level = if top > 0.0 { (w / top) as f64 } else { 0.0 };
+        let shade = (255.0 * (1.0 - 0.85 * level)) as u8;
+        let x0 = -180.0 + i as f64 * step;
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(x0, 0.0), (x0 + step, 1.0)],
+                RGBColor(shade, shade, 255).filled(),
+            )))
+            .map_err(|e| plot_error(path, e))?;
+        let colour = if level > 0.6 { WHITE } else { BLACK };
+        chart
+            .draw_series(std::iter::once(Text::new(
+                format!("{w:.3}"),
+                (x0 + step * 0.1, 0.55),
+                ("sans-serif", 11).into_font().color(&colour),
+            )))
+            .map_err(|e| plot_error(path, e))?;
+    }
+    root.present().map_err(|e| plot_error(path, e))?;
+    Ok(())
+}

@@ -21,6 +21,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::dataset::{ConditionFolder, DatasetError, FolderDataset};
+use super::fomp_rows::{fomp_rows, fomp_steps, FompInput, FompOptions, FompReport};
 use super::metrics::{evaluate, LatencyStats, Metrics, QueryOutcome, Tolerance};
 use super::rerank_rows::{halge_rows, hierarchical_rows, RerankInput, RerankOptions};
 use super::seqslam::{difference_column, enhance_column, sequence_costs};
@@ -115,6 +116,9 @@ pub struct EvalOptions {
     /// Second-stage (re-ranking) rows.
     #[serde(default)]
     pub rerank: RerankOptions,
+    /// FOMP rows on a panorama dataset.
+    #[serde(default)]
+    pub fomp: FompOptions,
 }
 
 fn default_true() -> bool {
@@ -242,6 +246,9 @@ pub struct EvalReport {
     /// What the `service` row kept and how its confidence did.
     #[serde(default)]
     pub service: Option<ServiceReport>,
+    /// What the FOMP rows learned and their heading errors, when asked for (`--fomp`).
+    #[serde(default)]
+    pub fomp: Option<FompReport>,
     pub notes: Vec<String>,
 }
 
@@ -779,6 +786,23 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         bar.finish_and_clear();
     }
 
+    // 4c. FOMP rows on panoramas.
+    let mut fomp = None;
+    if opts.fomp.enabled {
+        let bar = progress(fomp_steps(places, s + 1, &opts.fomp), "fomp");
+        let (rows, report) = fomp_rows(&FompInput {
+            options: &opts.fomp,
+            folders: &used[..=s],
+            places,
+            stride: opts.stride,
+            tolerance,
+            bar: &bar,
+        })?;
+        bar.finish_and_clear();
+        methods.extend(rows);
+        fomp = Some(report);
+    }
+
     // 5. SeqSLAM against one (or each) training condition.
     let starts: Vec<usize> = (0..places).map(|p| p * opts.stride).collect();
     let query_thumbs = &data[s].thumbs;
@@ -989,6 +1013,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         two_stage,
         study,
         service: Some(service_report),
+        fomp,
         notes,
     })
 }

@@ -19,6 +19,8 @@ pub const RESULTS_MD: &str = "results.md";
 pub const PR_SVG: &str = "pr.svg";
 pub const GAMMA_SVG: &str = "gamma.svg";
 pub const RELIABILITY_SVG: &str = "reliability.svg";
+/// The FOMP view-weight heat strip (with `--fomp`).
+pub const FOMP_VIEWS_SVG: &str = "fomp-views.svg";
 
 fn human_bytes(bytes: usize) -> String {
     let b = bytes as f64;
@@ -172,7 +174,79 @@ pub fn markdown(report: &EvalReport) -> String {
     if let Some(ts) = &report.two_stage {
         two_stage_markdown(&mut md, report, ts);
     }
+    if let Some(fomp) = &report.fomp {
+        fomp_markdown(&mut md, report, fomp);
+    }
     md
+}
+
+/// The FOMP rows with their heading errors, and the learned weights.
+fn fomp_markdown(md: &mut String, report: &EvalReport, fomp: &super::fomp_rows::FompReport) {
+    let _ = writeln!(
+        md,
+        "\n## FOMP (panoramas, {} views of {:.0} degrees, modalities {})\n\n\
+         Weights learned on {} places ({} panoramas, {} features): {} iterations{}, objective {:.4} -> {:.4}, {:.1} s.\n",
+        fomp.views,
+        fomp.view_degrees,
+        fomp.modalities.join(", "),
+        fomp.fit.places,
+        fomp.fit.samples,
+        fomp.fit.features,
+        fomp.fit.iterations,
+        if fomp.fit.converged { "" } else { " (not converged)" },
+        fomp.fit.objective_first,
+        fomp.fit.objective_last,
+        fomp.fit.seconds,
+    );
+    let _ = writeln!(
+        md,
+        "| method | R@1 | R@5 | PR-AUC | R@100%P | heading error median / p95 (deg) | query p50 ms |\n|---|---:|---:|---:|---:|---:|---:|"
+    );
+    for detail in &fomp.rows {
+        let Some(row) = report
+            .methods
+            .iter()
+            .find(|m| m.family == "fomp" && m.name == detail.name)
+        else {
+            continue;
+        };
+        let heading = match (
+            detail.heading_error_median_deg,
+            detail.heading_error_p95_deg,
+        ) {
+            (Some(median), Some(p95)) => {
+                format!("{median:.1} / {p95:.1} (n={})", detail.headings_measured)
+            }
+            _ => "-".into(),
+        };
+        let _ = writeln!(
+            md,
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {:.2} |",
+            row.name,
+            row.metrics.recall_at_1,
+            row.metrics.recall_at_5,
+            row.metrics.pr_auc,
+            row.metrics.recall_at_100_precision,
+            heading,
+            row.latency.p50_us / 1000.0,
+        );
+    }
+    let fmt = |w: &[f32]| {
+        w.iter()
+            .map(|v| format!("{v:.3}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    let _ = writeln!(
+        md,
+        "\nView weights w_A (views from -180 degrees, 0 = direction of travel): {}\n\nModality weights w_M ({}): {}",
+        fmt(&fomp.view_weights),
+        fomp.modalities.join(", "),
+        fmt(&fomp.modality_weights),
+    );
+    for note in &fomp.notes {
+        let _ = writeln!(md, "\n{note}");
+    }
 }
 
 fn signed(delta: f64) -> String {
@@ -410,6 +484,15 @@ pub fn write_outputs(report: &EvalReport, out: &Path) -> Result<Vec<PathBuf>, Ev
             &[(label, service.reliability.clone())],
             &path,
             &format!("reliability - {title}"),
+        )?;
+        written.push(path);
+    }
+    if let Some(fomp) = &report.fomp {
+        let path = out.join(FOMP_VIEWS_SVG);
+        super::plots::write_view_weight_strip(
+            &fomp.view_weights,
+            &path,
+            &format!("FOMP view weights - {title}"),
         )?;
         written.push(path);
     }

@@ -13,6 +13,7 @@ pub mod gist;
 pub mod hog;
 pub mod landmarks;
 pub mod lbp;
+pub mod panorama;
 pub mod pixel_classifier;
 pub mod resize;
 pub mod semantic_edges;

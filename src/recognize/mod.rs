@@ -10,6 +10,7 @@ pub mod alignment;
 pub mod answer;
 pub mod calibration;
 pub mod compact;
+pub mod fomp;
 pub mod hubness;
 pub mod index;
 pub mod kernels;

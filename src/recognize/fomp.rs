@@ -1,0 +1,457 @@
+//! FOMP matching (Eq. 5 of the FOMP paper): the score of a query panorama against a template
+//! panorama is the sum over views i and modalities j of w_A(i) * w_M(j) * s^{j,i}, where s^{j,i}
+//! is the cosine of view i of modality j, maximised over the circular shifts of the query's views
+//! (the rotation R: a place approached from another direction). A phone frame, warped onto the
+//! cylinder as a sector of k views ([`crate::features::panorama::perspective_to_cylinder`]), is
+//! matched against every run of k consecutive template views the same way.
+//!
+//! Both searches compute the view-to-view cosines once per (query, template) and then sum along
+//! the shifts, so a shift costs a views x modalities additions, not a descriptor pass.
+//!
+//! Headings: the column of a panorama at azimuth `heading + 360 (x + 0.5) / W - 180`, so when
+//! query view `i + r` matches template view `i`, the query camera is turned by `-r` views
+//! relative to the template. `heading_deg` is that yaw in (-180, 180], refined below one view by
+//! a parabola through the scores of the best shift and its two neighbours.
+
+use serde::{Deserialize, Serialize};
+
+use super::kernels::dot;
+use crate::features::panorama::ViewDescriptor;
+
+/// Errors of FOMP matching.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FompMatchError {
+    #[error("the query has {query} modalities of lengths {query_lens:?}, the template {template} of {template_lens:?}")]
+    Modalities {
+        query: usize,
+        template: usize,
+        query_lens: Vec<usize>,
+        template_lens: Vec<usize>,
+    },
+    #[error("{what}: expected {expected} views, got {got}")]
+    Views {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("weights must be finite and >= 0 with a positive sum ({0})")]
+    Weights(&'static str),
+}
+
+/// Normalised view and modality weights (each sums to 1).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FompWeights {
+    /// w_A, one per view of the template's frame.
+    pub views: Vec<f32>,
+    /// w_M, one per modality.
+    pub modalities: Vec<f32>,
+}
+
+fn normalised(values: &[f32], what: &'static str) -> Result<Vec<f32>, FompMatchError> {
+    if values.iter().any(|v| !v.is_finite() || *v < 0.0) {
+        return Err(FompMatchError::Weights(what));
+    }
+    let sum: f32 = values.iter().sum();
+    if sum <= 0.0 || !sum.is_finite() {
+        return Err(FompMatchError::Weights(what));
+    }
+    Ok(values.iter().map(|v| v / sum).collect())
+}
+
+impl FompWeights {
+    /// Weights proportional to `views` and `modalities`.
+    pub fn new(views: &[f32], modalities: &[f32]) -> Result<FompWeights, FompMatchError> {
+        Ok(FompWeights {
+            views: normalised(views, "views")?,
+            modalities: normalised(modalities, "modalities")?,
+        })
+    }
+
+    /// Every view and every modality alike (no learning).
+    pub fn uniform(views: usize, modalities: usize) -> FompWeights {
+        FompWeights {
+            views: vec![1.0 / views.max(1) as f32; views],
+            modalities: vec![1.0 / modalities.max(1) as f32; modalities],
+        }
+    }
+
+    /// Only the views `keep` count, alike (a traditional camera looking at part of the circle).
+    pub fn only_views(views: usize, modalities: usize, keep: &[usize]) -> FompWeights {
+        let mut w = vec![0.0; views];
+        for &i in keep {
+            if i < views {
+                w[i] = 1.0;
+            }
+        }
+        let sum: f32 = w.iter().sum();
+        FompWeights {
+            views: w.iter().map(|v| v / sum.max(1.0)).collect(),
+            modalities: vec![1.0 / modalities.max(1) as f32; modalities],
+        }
+    }
+}
+
+/// Which circular shifts of the query to try.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ShiftSearch {
+    /// Every shift (the rotation search).
+    All,
+    /// The query as it is (no rotation search).
+    None,
+}
+
+/// The best shift of a query against one template.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShiftMatch {
+    /// Eq. 5 at the best shift.
+    pub score: f32,
+    /// Query view `i + shift` matched template view `i` (for a sector: sector view `u` matched
+    /// template view `shift + u`).
+    pub shift: usize,
+    /// The query camera's yaw relative to the template, degrees in (-180, 180].
+    pub heading_deg: f32,
+}
+
+fn check(
+    template: &ViewDescriptor,
+    query: &ViewDescriptor,
+    weights: &FompWeights,
+) -> Result<(), FompMatchError> {
+    if template.lens != query.lens {
+        return Err(FompMatchError::Modalities {
+            query: query.lens.len(),
+            template: template.lens.len(),
+            query_lens: query.lens.clone(),
+            template_lens: template.lens.clone(),
+        });
+    }
+    if weights.views.len() != template.views {
+        return Err(FompMatchError::Views {
+            what: "view weights",
+            expected: template.views,
+            got: weights.views.len(),
+        });
+    }
+    if weights.modalities.len() != template.lens.len() {
+        return Err(FompMatchError::Modalities {
+            query: weights.modalities.len(),
+            template: template.lens.len(),
+            query_lens: Vec::new(),
+            template_lens: template.lens.clone(),
+        });
+    }
+    Ok(())
+}
+
+/// `sims[(j * a_t + i) * a_q + k]` = cosine of template view `i` and query view `k` in modality
+/// `j`, pre-multiplied by w_M(j) (the blocks are unit vectors, so a dot product is the cosine).
+fn weighted_similarities(
+    template: &ViewDescriptor,
+    query: &ViewDescriptor,
+    modality_weights: &[f32],
+) -> Vec<f32> {
+    let (a_t, a_q) = (template.views, query.views);
+    let mut sims = Vec::with_capacity(template.lens.len() * a_t * a_q);
+    for (j, &w) in modality_weights.iter().enumerate() {
+        for i in 0..a_t {
+            let t = template.block(j, i);
+            for k in 0..a_q {
+                sims.push(w * dot(t, query.block(j, k)));
+            }
+        }
+    }
+    sims
+}
+
+/// Degrees in (-180, 180].
+fn wrap_degrees(d: f32) -> f32 {
+    let r = d.rem_euclid(360.0);
+    if r > 180.0 {
+        r - 360.0
+    } else {
+        r
+    }
+}
+
+/// The vertex offset in (-0.5, 0.5) of the parabola through three equally spaced scores.
+fn parabolic_offset(left: f32, centre: f32, right: f32) -> f32 {
+    let curvature = left - 2.0 * centre + right;
+    if curvature >= 0.0 || !curvature.is_finite() {
+        return 0.0;
+    }
+    (0.5 * (left - right) / curvature).clamp(-0.5, 0.5)
+}
+
+/// Eq. 5 of a query panorama against a template panorama, at the best circular shift.
+pub fn match_panorama(
+    template: &ViewDescriptor,
+    query: &ViewDescriptor,
+    weights: &FompWeights,
+    search: ShiftSearch,
+) -> Result<ShiftMatch, FompMatchError> {
+    check(template, query, weights)?;
+    let a = template.views;
+    if query.views != a {
+        return Err(FompMatchError::Views {
+            what: "query panorama",
+            expected: a,
+            got: query.views,
+        });
+    }
+    let m = template.lens.len();
+    let sims = weighted_similarities(template, query, &weights.modalities);
+    let score_at = |r: usize| -> f32 {
+        let mut s = 0.0;
+        for j in 0..m {
+            for (i, &wa) in weights.views.iter().enumerate() {
+                s += wa * sims[(j * a + i) * a + (i + r) % a];
+            }
+        }
+        s
+    };
+    let shifts: Vec<usize> = match search {
+        ShiftSearch::All => (0..a).collect(),
+        ShiftSearch::None => vec![0],
+    };
+    let scores: Vec<f32> = shifts.iter().map(|&r| score_at(r)).collect();
+    let (best, &score) = scores
+        .iter()
+        .enumerate()
+        .max_by(|x, y| x.1.total_cmp(y.1).then(y.0.cmp(&x.0)))
+        .ok_or(FompMatchError::Views {
+            what: "template panorama",
+            expected: 1,
+            got: 0,
+        })?;
+    let shift = shifts[best];
+    let view_degrees = 360.0 / a as f32;
+    let offset = match search {
+        ShiftSearch::All if a >= 3 => {
+            parabolic_offset(scores[(best + a - 1) % a], score, scores[(best + 1) % a])
+        }
+        _ => 0.0,
+    };
+    Ok(ShiftMatch {
+        score,
+        shift,
+        heading_deg: wrap_degrees(-(shift as f32 + offset) * view_degrees),
+    })
+}
+
+/// A sector of `query.views` consecutive views (a warped phone frame) against a template
+/// panorama, at the best placement: the weighted mean of Eq. 5's terms over the covered views,
+/// so that a placement over heavily weighted views is not favoured for that alone.
+pub fn match_sector(
+    template: &ViewDescriptor,
+    query: &ViewDescriptor,
+    weights: &FompWeights,
+) -> Result<ShiftMatch, FompMatchError> {
+    check(template, query, weights)?;
+    let a = template.views;
+    let k = query.views;
+    if k == 0 || k > a {
+        return Err(FompMatchError::Views {
+            what: "phone sector (at most the template's views)",
+            expected: a,
+            got: k,
+        });
+    }
+    let m = template.lens.len();
+    let sims = weighted_similarities(template, query, &weights.modalities);
+    let scores: Vec<f32> = (0..a)
+        .map(|r| {
+            let mut s = 0.0;
+            let mut covered = 0.0;
+            for u in 0..k {
+                let i = (r + u) % a;
+                let wa = weights.views[i];
+                covered += wa;
+                for j in 0..m {
+                    s += wa * sims[(j * a + i) * k + u];
+                }
+            }
+            if covered > 0.0 {
+                s / covered
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let (shift, &score) = scores
+        .iter()
+        .enumerate()
+        .max_by(|x, y| x.1.total_cmp(y.1).then(y.0.cmp(&x.0)))
+        .ok_or(FompMatchError::Views {
+            what: "template panorama",
+            expected: 1,
+            got: 0,
+        })?;
+    let offset = if a >= 3 {
+        parabolic_offset(scores[(shift + a - 1) % a], score, scores[(shift + 1) % a])
+    } else {
+        0.0
+    };
+    let view_degrees = 360.0 / a as f32;
+    // The sector's centre lies `k / 2` views after its first view's left edge.
+    let centre = shift as f32 + offset + k as f32 / 2.0;
+    Ok(ShiftMatch {
+        score,
+        shift,
+        heading_deg: wrap_degrees(centre * view_degrees - 180.0),
+    })
+}
+
+/// A rotation-invariant summary for the first stage: per modality the mean of its views
+/// (a circular shift does not change it), unit-normalised and scaled by sqrt(w_M), concatenated.
+/// The cosine of two summaries is the w_M-weighted mean of the per-modality cosines.
+pub fn rotation_invariant(desc: &ViewDescriptor, modality_weights: &[f32]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(desc.lens.iter().sum());
+    for (j, &len) in desc.lens.iter().enumerate() {
+        let mut mean = vec![0.0f32; len];
+        for i in 0..desc.views {
+            for (m, v) in mean.iter_mut().zip(desc.block(j, i)) {
+                *m += v;
+            }
+        }
+        crate::features::l2_normalise(&mut mean);
+        let w = modality_weights
+            .get(j)
+            .copied()
+            .unwrap_or(0.0)
+            .max(0.0)
+            .sqrt();
+        out.extend(mean.into_iter().map(|v| v * w));
+    }
+    out
+}
+
+/// A whole panorama as one vector (every view, every modality, in order), weighted by w_A and
+/// w_M: the cosine of two of these is Eq. 5 without the rotation search, up to normalisation.
+/// This is the "concatenate all views" baseline when the weights are uniform.
+pub fn concatenated(desc: &ViewDescriptor, weights: &FompWeights) -> Vec<f32> {
+    let mut out = Vec::with_capacity(desc.len());
+    for j in 0..desc.lens.len() {
+        let wm = weights.modalities.get(j).copied().unwrap_or(0.0);
+        for i in 0..desc.views {
+            let w = (wm * weights.views.get(i).copied().unwrap_or(0.0))
+                .max(0.0)
+                .sqrt();
+            out.extend(desc.block(j, i).iter().map(|v| v * w));
+        }
+    }
+    crate::features::l2_normalise(&mut out);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A descriptor with `views` views of `modalities` modalities, each a unit vector of length 4
+    /// pointing along a direction drawn from `seed` and the view index.
+    fn descriptor(views: usize, modalities: usize, seed: u64) -> ViewDescriptor {
+        let mut data = Vec::new();
+        for j in 0..modalities {
+            for i in 0..views {
+                let h = (seed * 31 + j as u64 * 7 + i as u64 * 13) as f32;
+                let mut v = [h.sin(), (h * 1.7).cos(), (h * 0.3).sin(), (h * 2.9).cos()];
+                crate::features::l2_normalise(&mut v);
+                data.extend_from_slice(&v);
+            }
+        }
+        ViewDescriptor {
+            views,
+            lens: vec![4; modalities],
+            data,
+        }
+    }
+
+    #[test]
+    fn the_rotation_search_finds_the_turn_and_its_heading() {
+        let t = descriptor(18, 2, 1);
+        let w = FompWeights::uniform(18, 2);
+        for turn in [0usize, 1, 5, 9, 17] {
+            // A camera turned by `turn` views sees template view i + turn in its view i.
+            let q = t.rotated(turn);
+            let m = match_panorama(&t, &q, &w, ShiftSearch::All).unwrap();
+            assert!((m.score - 1.0).abs() < 1e-5, "{turn}: {m:?}");
+            assert_eq!(m.shift, (18 - turn) % 18);
+            let want = wrap_degrees(turn as f32 * 20.0);
+            assert!(
+                (wrap_degrees(m.heading_deg - want)).abs() <= 10.0,
+                "{turn}: {} vs {want}",
+                m.heading_deg
+            );
+            let fixed = match_panorama(&t, &q, &w, ShiftSearch::None).unwrap();
+            if turn != 0 {
+                assert!(fixed.score < 0.9, "{turn}: {fixed:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_zero_weight_view_cannot_change_the_score() {
+        let t = descriptor(6, 1, 2);
+        let mut q = t.clone();
+        // Break view 3 of the query only.
+        for v in &mut q.data[12..16] {
+            *v = -*v;
+        }
+        let w = FompWeights::new(&[1.0, 1.0, 1.0, 0.0, 1.0, 1.0], &[1.0]).unwrap();
+        let m = match_panorama(&t, &q, &w, ShiftSearch::None).unwrap();
+        assert!((m.score - 1.0).abs() < 1e-5, "{m:?}");
+        let uniform = match_panorama(&t, &q, &FompWeights::uniform(6, 1), ShiftSearch::None);
+        assert!(uniform.unwrap().score < 0.9);
+    }
+
+    #[test]
+    fn a_sector_is_placed_where_its_views_are() {
+        let t = descriptor(18, 2, 3);
+        let w = FompWeights::uniform(18, 2);
+        // Template views 7, 8, 9: centred on view 8's centre, 8.5 views from the left edge.
+        let sector = t.rotated(7).select_views(3);
+        let m = match_sector(&t, &sector, &w).unwrap();
+        assert_eq!(m.shift, 7);
+        assert!((m.score - 1.0).abs() < 1e-5);
+        let want = 8.5 * 20.0 - 180.0;
+        assert!((m.heading_deg - want).abs() <= 10.0, "{m:?}");
+    }
+
+    #[test]
+    fn the_first_stage_summary_ignores_rotation() {
+        let t = descriptor(18, 2, 4);
+        let w = [0.7, 0.3];
+        let a = rotation_invariant(&t, &w);
+        let b = rotation_invariant(&t.rotated(11), &w);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-6);
+        }
+        let other = rotation_invariant(&descriptor(18, 2, 99), &w);
+        assert!(dot(&a, &other) < dot(&a, &b));
+    }
+
+    #[test]
+    fn mismatched_inputs_and_bad_weights_are_typed_errors() {
+        let t = descriptor(18, 2, 5);
+        let w = FompWeights::uniform(18, 2);
+        assert!(matches!(
+            match_panorama(&t, &descriptor(18, 1, 5), &w, ShiftSearch::All),
+            Err(FompMatchError::Modalities { .. })
+        ));
+        assert!(matches!(
+            match_panorama(&t, &descriptor(12, 2, 5), &w, ShiftSearch::All),
+            Err(FompMatchError::Views { .. })
+        ));
+        assert!(matches!(
+            match_sector(&t, &descriptor(19, 2, 5), &w),
+            Err(FompMatchError::Views { .. })
+        ));
+        assert!(matches!(
+            match_panorama(&t, &t, &FompWeights::uniform(12, 2), ShiftSearch::All),
+            Err(FompMatchError::Views { .. })
+        ));
+        assert!(FompWeights::new(&[0.0, 0.0], &[1.0]).is_err());
+        assert!(FompWeights::new(&[1.0, f32::NAN], &[1.0]).is_err());
+        assert!(FompWeights::new(&[1.0], &[-1.0, 2.0]).is_err());
+    }
+}
