@@ -133,3 +133,14 @@ for query in fog dusk; do
       --out $OUT/hierarchical-synth-$query-f$f > /dev/null
   done
 done
+
+# FOMP (issue 10): panoramas with depth, both directions of travel; train on two forward
+# traversals, query the same direction (autumn), the opposite one (autumn-reverse) and an unseen
+# lighting condition (dusk). Only the FOMP rows matter here: the LORS rows run on whole panoramas.
+PANO=${PANO:-/tmp/pano300}
+rm -rf "$PANO"
+$B synth --out "$PANO" --places 300 --conditions summer,winter,autumn,dusk --panorama --depth --seed 1
+for q in autumn:fomp-same autumn-reverse:fomp-opposite dusk:fomp-unseen-dusk; do
+  $B eval --dataset "$PANO" --train summer,winter --query "${q%%:*}" --gamma 1.0 \
+    --seqslam-reference none --no-study --fomp --out "$OUT/${q#*:}" > /dev/null
+done
