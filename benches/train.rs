@@ -78,6 +78,8 @@ fn place_with(s: usize, noise: f32, seed: u64) -> (Store, u64) {
                 frame_sizes: Vec::new(),
                 raw_frames: Vec::new(),
                 label_maps: Vec::new(),
+                projection: placerec::store::Projection::Perspective,
+                depth_maps: Vec::new(),
             })
             .expect("scene");
     }

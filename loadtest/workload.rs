@@ -194,6 +194,8 @@ pub fn seed_direct(
                         .collect(),
                     raw_frames,
                     label_maps,
+                    projection: placerec::store::Projection::Perspective,
+                    depth_maps: Vec::new(),
                 })
                 .context("add scene")?;
         }

@@ -620,6 +620,8 @@ async fn job_left_running_by_a_crash_resumes() -> TestResult {
                 frame_sizes: Vec::new(),
                 raw_frames: Vec::new(),
                 label_maps: Vec::new(),
+                projection: placerec::store::Projection::Perspective,
+                depth_maps: Vec::new(),
             })?;
             places.push(record.id);
         }
@@ -1443,6 +1445,136 @@ async fn label_maps_are_checked_against_their_frames_and_stored() -> TestResult 
     assert_eq!(response.status(), StatusCode::CREATED);
     let plain: Value = serde_json::from_str(&response.text().await?)?;
     assert_eq!(plain["label_maps"].as_array().map(Vec::len), Some(0));
+    ts.stop().await?;
+    Ok(())
+}
+
+#[tokio::test]
+async fn panoramas_and_depth_maps_are_checked_and_stored() -> TestResult {
+    use placerec::eval::synthetic_panorama::{render_panorama, Direction, PanoramaConfig};
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    let place = create_place(&ts, &keys.robot, "crossing").await?;
+    let cfg = PanoramaConfig {
+        width: 288,
+        height: 72,
+        ..PanoramaConfig::default()
+    };
+    let panorama = render_panorama(4, &conditions()[0], Direction::Forward, &cfg)?;
+    let frame_png = encode_png(&panorama.image)?;
+    let depth_png = png_of(&image::DynamicImage::ImageLuma16(panorama.depth_mm.clone()))?;
+    let perspective_png = encode_png(&render_frame(4, &conditions()[0], 0, &synth()))?;
+    let panorama_meta = json!({"condition": "summer", "projection": "equirectangular"}).to_string();
+    let upload = |meta: &str,
+                  frame: &[u8],
+                  depth: Vec<Vec<u8>>|
+     -> Result<reqwest::RequestBuilder, AnyError> {
+        let mut form = scene_form(meta, vec![frame.to_vec()])?;
+        for map in depth {
+            form = form.part(
+                "depth",
+                Part::bytes(map).file_name("depth").mime_str("image/png")?,
+            );
+        }
+        Ok(ts
+            .req(
+                Method::POST,
+                &format!("/v1/places/{place}/scenes"),
+                Some(&keys.robot),
+            )
+            .multipart(form))
+    };
+    let small = png_of(&image::DynamicImage::ImageLuma16(image::ImageBuffer::new(
+        144, 72,
+    )))?;
+    let eight_bit = png_of(&image::DynamicImage::ImageLuma8(image::GrayImage::new(
+        288, 72,
+    )))?;
+    for (what, meta, frame, depth, needle) in [
+        (
+            "a 4:3 frame as a panorama",
+            panorama_meta.as_str(),
+            &perspective_png,
+            Vec::new(),
+            "frame 0 (meta.projection): a panorama of 160x120 is impossible",
+        ),
+        (
+            "depth of the wrong size",
+            panorama_meta.as_str(),
+            &frame_png,
+            vec![small],
+            "depth[0] (frame 0): the depth map is 144x72, its frame 288x72",
+        ),
+        (
+            "8-bit depth",
+            panorama_meta.as_str(),
+            &frame_png,
+            vec![eight_bit],
+            "depth[0] (frame 0): must be a 16-bit gray PNG",
+        ),
+        (
+            "two depth maps for one frame",
+            panorama_meta.as_str(),
+            &frame_png,
+            vec![depth_png.clone(), depth_png.clone()],
+            "2 depth maps for 1 frames",
+        ),
+        (
+            "depth that is not a PNG",
+            panorama_meta.as_str(),
+            &frame_png,
+            vec![b"not an image".to_vec()],
+            "depth[0] (frame 0): not a PNG",
+        ),
+        (
+            "an unknown projection",
+            r#"{"condition": "summer", "projection": "fisheye"}"#,
+            &frame_png,
+            Vec::new(),
+            "meta: unknown variant `fisheye`",
+        ),
+    ] {
+        let response = upload(meta, frame, depth)?.send_checked().await?;
+        assert_eq!(
+            response.status(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{what}"
+        );
+        let body: Value = serde_json::from_str(&response.text().await?)?;
+        let detail = body["detail"].as_str().unwrap_or_default();
+        assert!(detail.contains(needle), "{what}: {detail}");
+    }
+    let (status, scenes) = ts
+        .get(&format!("/v1/places/{place}/scenes"), &keys.query)
+        .await?;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(scenes.as_array().map(Vec::len), Some(0), "nothing stored");
+
+    let response = upload(&panorama_meta, &frame_png, vec![depth_png.clone()])?
+        .send_checked()
+        .await?;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let scene: Value = serde_json::from_str(&response.text().await?)?;
+    assert_eq!(scene["projection"], "equirectangular");
+    use sha2::Digest;
+    let hash = hex::encode(sha2::Sha256::digest(&depth_png));
+    assert_eq!(scene["depth_maps"], json!([hash]));
+    let id = scene["id"].as_u64().ok_or("id")?;
+    let (status, stored) = ts
+        .get(&format!("/v1/places/{place}/scenes/{id}"), &keys.query)
+        .await?;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(stored["projection"], "equirectangular");
+    assert_eq!(stored["depth_maps"], json!([hash]));
+    // A perspective scene without depth says so.
+    let response = upload(r#"{"condition": "winter"}"#, &perspective_png, Vec::new())?
+        .send_checked()
+        .await?;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let plain: Value = serde_json::from_str(&response.text().await?)?;
+    assert_eq!(plain["projection"], "perspective");
+    assert_eq!(plain["depth_maps"], json!([]));
     ts.stop().await?;
     Ok(())
 }

@@ -9,8 +9,9 @@ use serde::{Deserialize, Serialize};
 use super::auth::{QueryRole, RobotRole};
 use super::checks::{check_box, check_frame, check_text};
 use super::{ApiError, ApiPath, AppState, Problem};
+use crate::features::panorama::check_panorama_size;
 use crate::features::{decode_image, describe_frame, DecodeLimits, DescriptorConfig, Frame};
-use crate::store::{FrameSize, Landmark, NewScene, SceneRecord};
+use crate::store::{FrameSize, Landmark, NewScene, Projection, SceneRecord};
 
 /// Longest `captured_at` accepted: an RFC 3339 time with nanoseconds and an offset is 35 bytes.
 pub const MAX_CAPTURED_AT_BYTES: usize = 64;
@@ -32,6 +33,12 @@ pub struct SceneMeta {
     #[serde(default)]
     #[schema(max_items = 256)]
     pub landmarks: Vec<LandmarkInput>,
+    /// How every frame of the scene maps pixels to directions: `perspective` (default) or
+    /// `equirectangular` (a 360-degree panorama: the full width is 360 degrees, the height
+    /// `360 * height / width` degrees centred on the horizon, so a frame must be at least twice
+    /// as wide as it is high and 8 pixels high; 2:1 is the full sphere, wider a cylindrical band).
+    #[serde(default)]
+    pub projection: Projection,
 }
 
 /// A landmark box of an upload: `box` as `[x, y, w, h]` in pixels of its frame (left, top, width,
@@ -123,6 +130,12 @@ pub struct SceneUploadForm {
     /// a 422 naming the part, and nothing is stored.
     #[schema(content_media_type = "image/png")]
     labels: Vec<Vec<u8>>,
+    /// Optional depth maps: none, or one part per frame named `depth`, in frame order. Each is a
+    /// 16-bit gray PNG aligned with its frame (same size) whose values are millimetres; 0 means
+    /// no reading. A map of the wrong size or bit depth is a 422 naming the part, and nothing is
+    /// stored.
+    #[schema(content_media_type = "image/png")]
+    depth: Vec<Vec<u8>>,
 }
 
 /// A stored scene.
@@ -140,6 +153,10 @@ pub struct Scene {
     pub blobs: Vec<String>,
     /// sha256 of each frame's label map (empty when the upload had none).
     pub label_maps: Vec<String>,
+    /// How the frames map pixels to directions.
+    pub projection: Projection,
+    /// sha256 of each frame's depth map (empty when the upload had none).
+    pub depth_maps: Vec<String>,
     pub descriptor_len: u32,
     pub created_at_ms: i64,
 }
@@ -156,6 +173,8 @@ impl From<SceneRecord> for Scene {
             frame_sizes: s.frame_sizes,
             blobs: s.blobs,
             label_maps: s.label_maps,
+            projection: s.projection,
+            depth_maps: s.depth_maps,
             descriptor_len: s.descriptor_len,
             created_at_ms: s.created_at_ms,
         }
@@ -338,6 +357,55 @@ fn check_label_maps(
     Ok(())
 }
 
+/// Checks the depth parts against the frames: none or one per frame, each a 16-bit gray PNG at
+/// its frame's size (read from the header before any pixel is decoded).
+fn check_depth_maps(maps: &[bytes::Bytes], sizes: &[FrameSize]) -> Result<(), ApiError> {
+    if maps.is_empty() {
+        return Ok(());
+    }
+    if maps.len() != sizes.len() {
+        return Err(ApiError::InvalidBody(format!(
+            "depth: {} depth maps for {} frames; send one per frame, in frame order, or none",
+            maps.len(),
+            sizes.len()
+        )));
+    }
+    for (i, (bytes, size)) in maps.iter().zip(sizes).enumerate() {
+        let field = format!("depth[{i}] (frame {i})");
+        let decoder = image::codecs::png::PngDecoder::new(std::io::Cursor::new(bytes.as_ref()))
+            .map_err(|e| ApiError::InvalidBody(format!("{field}: not a PNG ({e})")))?;
+        use image::ImageDecoder;
+        let (width, height) = decoder.dimensions();
+        if (width, height) != (size.width, size.height) {
+            return Err(ApiError::InvalidBody(format!(
+                "{field}: the depth map is {width}x{height}, its frame {}x{}",
+                size.width, size.height
+            )));
+        }
+        if decoder.color_type() != image::ColorType::L16 {
+            return Err(ApiError::InvalidBody(format!(
+                "{field}: must be a 16-bit gray PNG of millimetres, not {:?}",
+                decoder.color_type()
+            )));
+        }
+        // The whole image must decode: a truncated file is refused now, not at training.
+        image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+            .map_err(|e| ApiError::InvalidBody(format!("{field}: not a PNG ({e})")))?;
+    }
+    Ok(())
+}
+
+/// Checks that every frame of a panorama scene can be an equirectangular frame.
+fn check_projection(projection: Projection, sizes: &[FrameSize]) -> Result<(), ApiError> {
+    if projection != Projection::Equirectangular {
+        return Ok(());
+    }
+    sizes.iter().enumerate().try_for_each(|(i, size)| {
+        check_panorama_size(size.width, size.height)
+            .map_err(|e| ApiError::InvalidBody(format!("frame {i} (meta.projection): {e}")))
+    })
+}
+
 /// Upload a scene of a place: multipart with a JSON `meta` part and 1..f `frame` parts. Answers 201 once
 /// the scene is durable; the place is then retrained by a debounced job.
 #[utoipa::path(post, path = "/v1/places/{id}/scenes", tag = "scenes", params(("id" = u64, Path)),
@@ -355,6 +423,7 @@ pub async fn upload_scene(
     let mut meta: Option<SceneMeta> = None;
     let mut frames: Vec<bytes::Bytes> = Vec::new();
     let mut label_maps: Vec<bytes::Bytes> = Vec::new();
+    let mut depth_maps: Vec<bytes::Bytes> = Vec::new();
     while let Some(field) = multipart.next_field().await? {
         let name = field.name().unwrap_or("").to_string();
         if name == "meta" {
@@ -389,9 +458,17 @@ pub async fn upload_scene(
                 )));
             }
             label_maps.push(field.bytes().await?);
+        } else if name == "depth" {
+            if depth_maps.len() == limits.frames_per_upload {
+                return Err(ApiError::InvalidBody(format!(
+                    "depth: more depth maps than the {} frames an upload may carry",
+                    limits.frames_per_upload
+                )));
+            }
+            depth_maps.push(field.bytes().await?);
         } else {
             return Err(ApiError::BadRequest(format!(
-                "unexpected multipart part {name:?} (expected meta, frame and labels)"
+                "unexpected multipart part {name:?} (expected meta, frame, labels and depth)"
             )));
         }
     }
@@ -422,6 +499,8 @@ pub async fn upload_scene(
             let landmarks = landmarks_of(&meta)?;
             check_landmarks(&landmarks, &frame_sizes)?;
             check_label_maps(&label_maps, &frame_sizes, classes)?;
+            check_projection(meta.projection, &frame_sizes)?;
+            check_depth_maps(&depth_maps, &frame_sizes)?;
             let raw_frames = if keep_raw {
                 frames.iter().map(|b| b.to_vec()).collect()
             } else {
@@ -436,6 +515,8 @@ pub async fn upload_scene(
                 frame_sizes,
                 raw_frames,
                 label_maps: label_maps.iter().map(|b| b.to_vec()).collect(),
+                projection: meta.projection,
+                depth_maps: depth_maps.iter().map(|b| b.to_vec()).collect(),
             })?;
             engine.note_upload();
             Ok(record)

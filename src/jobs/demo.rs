@@ -122,6 +122,8 @@ pub fn seed(engine: &Engine, places: u64, frames: u32, keep_raw: bool) -> Result
                 frame_sizes: Vec::new(),
                 raw_frames,
                 label_maps,
+                projection: crate::store::Projection::Perspective,
+                depth_maps: Vec::new(),
             })?;
         }
     }

@@ -1463,6 +1463,8 @@ mod tests {
                     frame_sizes: Vec::new(),
                     raw_frames: Vec::new(),
                     label_maps: Vec::new(),
+                    projection: crate::store::Projection::Perspective,
+                    depth_maps: Vec::new(),
                 })?;
             }
             ids.push(id);
@@ -1631,6 +1633,8 @@ mod tests {
                     frame_sizes: Vec::new(),
                     raw_frames: Vec::new(),
                     label_maps: Vec::new(),
+                    projection: crate::store::Projection::Perspective,
+                    depth_maps: Vec::new(),
                 })?;
             }
             ids.push(id);
@@ -2043,6 +2047,8 @@ mod tests {
                 frame_sizes: Vec::new(),
                 raw_frames: Vec::new(),
                 label_maps: Vec::new(),
+                projection: crate::store::Projection::Perspective,
+                depth_maps: Vec::new(),
             })?;
         }
         Ok(place)

@@ -290,14 +290,7 @@ impl FompCone {
             .collect();
         let mut levels = vec![leaves];
         let mut width = 2;
-        while views > 1 {
-            if width >= views {
-                levels.push(vec![ConeNode {
-                    views: 0..views,
-                    children: (0..views).collect(),
-                }]);
-                break;
-            }
+        while width < views {
             let half = width / 2;
             levels.push(
                 (0..views)
@@ -308,6 +301,12 @@ impl FompCone {
                     .collect(),
             );
             width *= 2;
+        }
+        if views > 1 {
+            levels.push(vec![ConeNode {
+                views: 0..views,
+                children: (0..views).collect(),
+            }]);
         }
         Ok(FompCone { levels })
     }
@@ -442,8 +441,8 @@ impl FompLayout {
         let a = self.views;
         let start = views.start % a.max(1);
         let count = views.len().min(a);
-        let pieces = if start + count <= a {
-            vec![start..start + count]
+        let pieces: Vec<Range<usize>> = if start + count <= a {
+            std::iter::once(start..start + count).collect()
         } else {
             vec![start..a, 0..start + count - a]
         };

@@ -7,7 +7,7 @@
 use super::{be_u64, StoreError};
 
 /// The newest schema version this binary understands.
-pub const LATEST_VERSION: u32 = 7;
+pub const LATEST_VERSION: u32 = 8;
 
 /// Key of the schema version in the `meta` tree.
 pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
@@ -56,7 +56,20 @@ pub const MIGRATIONS: &[Migration] = &[
         name: "0007_rerank_models",
         apply: rerank_models,
     },
+    Migration {
+        version: 8,
+        name: "0008_scene_projection_depth",
+        apply: scene_projection_depth,
+    },
 ];
+
+/// 0008: scenes may say how their frames project (`projection`, absent = perspective) and
+/// reference depth maps (`depth_maps`, sha256 per frame, in the `blobs` tree). Older records read
+/// as perspective scenes without depth, so nothing is rewritten; the bump keeps a version-7
+/// binary, which would drop both fields when it rewrites a record, from opening the database.
+fn scene_projection_depth(_db: &sled::Db) -> Result<(), StoreError> {
+    Ok(())
+}
 
 /// 0007: the `rerank` tree holds the second stage's models, and job records may carry the
 /// progress of their re-rank phase (`rerank`). The tree is created empty; job records without

@@ -164,6 +164,11 @@ pub struct NewScene {
     /// One 8-bit PNG label map per frame, kept content-addressed whatever `raw_frames` is (they are
     /// the uploader's knowledge, not derivable from the frames), or none.
     pub label_maps: Vec<Vec<u8>>,
+    /// How the frames map pixels to directions.
+    pub projection: Projection,
+    /// One 16-bit PNG depth map (millimetres) per frame, aligned with it, kept content-addressed
+    /// like the label maps (another sensor's reading, not derivable from the frames), or none.
+    pub depth_maps: Vec<Vec<u8>>,
 }
 
 /// Counts and sizes for the stats endpoint.
@@ -523,8 +528,14 @@ impl Store {
                 "label maps and frames differ in count".into(),
             ));
         }
+        if !scene.depth_maps.is_empty() && scene.depth_maps.len() != scene.descriptors.len() {
+            return Err(StoreError::Invalid(
+                "depth maps and frames differ in count".into(),
+            ));
+        }
         let blob_hashes: Vec<[u8; 32]> = scene.raw_frames.iter().map(|b| sha256(b)).collect();
         let label_hashes: Vec<[u8; 32]> = scene.label_maps.iter().map(|b| sha256(b)).collect();
+        let depth_hashes: Vec<[u8; 32]> = scene.depth_maps.iter().map(|b| sha256(b)).collect();
         let record = SceneRecord {
             id: self.next_id()?,
             place: scene.place,
@@ -535,6 +546,8 @@ impl Store {
             frame_sizes: scene.frame_sizes,
             blobs: blob_hashes.iter().map(hex::encode).collect(),
             label_maps: label_hashes.iter().map(hex::encode).collect(),
+            projection: scene.projection,
+            depth_maps: depth_hashes.iter().map(hex::encode).collect(),
             descriptor_len: u32::try_from(descriptor_len)
                 .map_err(|_| StoreError::Invalid("descriptor too long".into()))?,
             created_at_ms: now_ms(),
@@ -567,8 +580,12 @@ impl Store {
                 for (index, bytes) in (0u32..).zip(&encoded) {
                     frames.insert(&frame_key(record.id, index), bytes.as_slice())?;
                 }
-                let kept = blob_hashes.iter().zip(&scene.raw_frames);
-                for (hash, bytes) in kept.chain(label_hashes.iter().zip(&scene.label_maps)) {
+                let kept = blob_hashes
+                    .iter()
+                    .zip(&scene.raw_frames)
+                    .chain(label_hashes.iter().zip(&scene.label_maps))
+                    .chain(depth_hashes.iter().zip(&scene.depth_maps));
+                for (hash, bytes) in kept {
                     if blobs.get(hash)?.is_none() {
                         blobs.insert(hash, bytes.as_slice())?;
                     }
@@ -1028,6 +1045,8 @@ mod tests {
             frame_sizes: Vec::new(),
             raw_frames: vec![b"raw".to_vec()],
             label_maps: Vec::new(),
+            projection: Projection::Perspective,
+            depth_maps: Vec::new(),
         }
     }
 

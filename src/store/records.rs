@@ -84,6 +84,26 @@ pub struct Landmark {
     pub height: u32,
 }
 
+/// How a scene's frames map pixels to directions (schema 8).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Projection {
+    /// A pinhole camera.
+    #[default]
+    Perspective,
+    /// A 360-degree panorama: 360 degrees across the width, `360 * height / width` degrees down,
+    /// centred on the horizon (so width >= 2 x height; 2:1 is the full sphere, wider is a
+    /// cylindrical band).
+    Equirectangular,
+}
+
+impl Projection {
+    /// True for the default, which stored records leave out.
+    pub fn is_perspective(&self) -> bool {
+        *self == Projection::Perspective
+    }
+}
+
 /// One visit of a place in one condition: a short sequence of frames.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct SceneRecord {
@@ -106,6 +126,13 @@ pub struct SceneRecord {
     /// upload had none (schema 6).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub label_maps: Vec<String>,
+    /// How the frames map pixels to directions (schema 8; absent = perspective).
+    #[serde(default, skip_serializing_if = "Projection::is_perspective")]
+    pub projection: Projection,
+    /// sha256 (hex) of each frame's depth map (16-bit gray PNG, millimetres, 0 = no reading) in
+    /// the `blobs` tree; empty when the upload had none (schema 8).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub depth_maps: Vec<String>,
     pub descriptor_len: u32,
     pub created_at_ms: i64,
 }
