@@ -42,7 +42,7 @@ use crate::features::panorama::{
 };
 use crate::features::{decode_image, DecodeLimits, Frame};
 use crate::recognize::fomp::{
-    concatenated, match_panorama, match_sector, rotation_invariant, FompWeights, ShiftSearch,
+    concatenated, match_panorama, match_sector, FompWeights, PanoramaMap, ShiftSearch,
 };
 use crate::recognize::kernels::dot;
 use crate::solve::{solve_fomp, FompLayout, FompParams};
@@ -512,56 +512,25 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
 
     // Two-stage FOMP with the rotation search, on modalities `keep` with `weights`.
     let two_stage = |keep: &[usize], weights: &FompWeights| -> Result<Vec<Answered>, EvalError> {
-        let summaries: Vec<Vec<Vec<f32>>> = d
-            .templates
-            .iter()
-            .map(|ts| {
-                ts.iter()
-                    .map(|t| rotation_invariant(&t.select_modalities(keep), &weights.modalities))
-                    .collect()
-            })
-            .collect();
-        let templates: Vec<Vec<ViewDescriptor>> = d
-            .templates
-            .iter()
-            .map(|ts| ts.iter().map(|t| t.select_modalities(keep)).collect())
-            .collect();
+        let invalid = |e: crate::recognize::fomp::FompMatchError| EvalError::Invalid(e.to_string());
+        let map = PanoramaMap::new(
+            weights.clone(),
+            d.templates
+                .iter()
+                .map(|ts| ts.iter().map(|t| t.select_modalities(keep)).collect())
+                .collect(),
+        )
+        .map_err(invalid)?;
         let mut answered = Vec::with_capacity(places);
         for (truth, q) in d.queries.iter().enumerate() {
             let q = q.select_modalities(keep);
             let started = Instant::now();
-            let summary = rotation_invariant(&q, &weights.modalities);
-            let first: Vec<(usize, f32)> = summaries
-                .iter()
-                .enumerate()
-                .map(|(p, ts)| {
-                    let best = ts
-                        .iter()
-                        .map(|t| dot(t, &summary))
-                        .fold(f32::NEG_INFINITY, f32::max);
-                    (p, best)
-                })
-                .collect();
-            let shortlist = ranked(first, opts.shortlist.max(1));
-            let mut second = Vec::with_capacity(shortlist.len());
-            let mut headings = BTreeMap::new();
-            for &(p, _) in &shortlist {
-                let mut best = (f32::NEG_INFINITY, 0.0);
-                for t in &templates[p] {
-                    let m = match_panorama(t, &q, weights, ShiftSearch::All)
-                        .map_err(|e| EvalError::Invalid(e.to_string()))?;
-                    if m.score > best.0 {
-                        best = (m.score, m.heading_deg);
-                    }
-                }
-                second.push((p, best.0));
-                headings.insert(p, best.1);
-            }
-            let ranked = ranked(second, 10);
+            let matches = map.rank(&q, opts.shortlist, 10).map_err(invalid)?;
             let micros = started.elapsed().as_secs_f64() * 1e6;
-            let heading = ranked
-                .first()
-                .and_then(|&(p, _)| heading_error(truth, p, headings[&p], d.query_yaw[truth]));
+            let heading = matches.first().and_then(|m| {
+                heading_error(truth, m.place, m.matched.heading_deg, d.query_yaw[truth])
+            });
+            let ranked = matches.iter().map(|m| (m.place, m.matched.score)).collect();
             answered.push(Answered {
                 outcome: QueryOutcome { truth, ranked },
                 micros,

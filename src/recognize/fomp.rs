@@ -343,6 +343,130 @@ pub fn concatenated(desc: &ViewDescriptor, weights: &FompWeights) -> Vec<f32> {
     out
 }
 
+/// A map of panorama places for the two-stage FOMP search: a rotation-invariant summary of every
+/// template ([`rotation_invariant`]) scanned first, then Eq. 5 with the rotation search on the
+/// places it shortlists.
+pub struct PanoramaMap {
+    weights: FompWeights,
+    places: Vec<PanoramaPlace>,
+}
+
+struct PanoramaPlace {
+    templates: Vec<ViewDescriptor>,
+    summaries: Vec<Vec<f32>>,
+}
+
+/// A place of a [`PanoramaMap`] with its best template's match.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlaceMatch {
+    /// Index of the place in the map.
+    pub place: usize,
+    pub matched: ShiftMatch,
+}
+
+impl PanoramaMap {
+    /// `places[k]` holds place k's templates, all with the weights' view and modality counts.
+    pub fn new(
+        weights: FompWeights,
+        places: Vec<Vec<ViewDescriptor>>,
+    ) -> Result<PanoramaMap, FompMatchError> {
+        let places = places
+            .into_iter()
+            .map(|templates| {
+                for t in &templates {
+                    if t.views != weights.views.len() || t.lens.len() != weights.modalities.len() {
+                        return Err(FompMatchError::Views {
+                            what: "template panorama (views of the weights)",
+                            expected: weights.views.len(),
+                            got: t.views,
+                        });
+                    }
+                }
+                let summaries = templates
+                    .iter()
+                    .map(|t| rotation_invariant(t, &weights.modalities))
+                    .collect();
+                Ok(PanoramaPlace {
+                    templates,
+                    summaries,
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(PanoramaMap { weights, places })
+    }
+
+    /// Places in the map.
+    pub fn len(&self) -> usize {
+        self.places.len()
+    }
+
+    /// True when the map has no place.
+    pub fn is_empty(&self) -> bool {
+        self.places.is_empty()
+    }
+
+    /// Bytes of the templates and summaries (f32).
+    pub fn bytes(&self) -> usize {
+        self.places
+            .iter()
+            .map(|p| {
+                p.templates.iter().map(|t| t.len() * 4).sum::<usize>()
+                    + p.summaries.iter().map(|s| s.len() * 4).sum::<usize>()
+            })
+            .sum()
+    }
+
+    /// The `top` best places for `query`: the `shortlist` places whose best template summary is
+    /// nearest the query's, re-ranked by Eq. 5 at each template's best shift.
+    pub fn rank(
+        &self,
+        query: &ViewDescriptor,
+        shortlist: usize,
+        top: usize,
+    ) -> Result<Vec<PlaceMatch>, FompMatchError> {
+        let summary = rotation_invariant(query, &self.weights.modalities);
+        let mut first: Vec<(usize, f32)> = self
+            .places
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let best = p
+                    .summaries
+                    .iter()
+                    .map(|s| dot(s, &summary))
+                    .fold(f32::NEG_INFINITY, f32::max);
+                (k, best)
+            })
+            .collect();
+        let keep = shortlist.max(1).min(first.len());
+        if keep < first.len() {
+            first.select_nth_unstable_by(keep - 1, |a, b| b.1.total_cmp(&a.1));
+            first.truncate(keep);
+        }
+        let mut ranked = Vec::with_capacity(first.len());
+        for (place, _) in first {
+            let mut best: Option<ShiftMatch> = None;
+            for t in &self.places[place].templates {
+                let m = match_panorama(t, query, &self.weights, ShiftSearch::All)?;
+                if best.is_none_or(|b| m.score > b.score) {
+                    best = Some(m);
+                }
+            }
+            if let Some(matched) = best {
+                ranked.push(PlaceMatch { place, matched });
+            }
+        }
+        ranked.sort_by(|a, b| {
+            b.matched
+                .score
+                .total_cmp(&a.matched.score)
+                .then(a.place.cmp(&b.place))
+        });
+        ranked.truncate(top);
+        Ok(ranked)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -428,6 +552,29 @@ mod tests {
         }
         let other = rotation_invariant(&descriptor(18, 2, 99), &w);
         assert!(dot(&a, &other) < dot(&a, &b));
+    }
+
+    #[test]
+    fn the_map_shortlists_by_summary_and_ranks_by_the_rotation_search() {
+        let places: Vec<Vec<ViewDescriptor>> = (0..30)
+            .map(|p| vec![descriptor(18, 2, 100 + p), descriptor(18, 2, 200 + p)])
+            .collect();
+        let map = PanoramaMap::new(FompWeights::uniform(18, 2), places).unwrap();
+        assert_eq!(map.len(), 30);
+        assert_eq!(map.bytes(), 30 * 2 * (18 * 8 + 8) * 4);
+        // Place 17's second template, turned by 5 views.
+        let query = descriptor(18, 2, 217).rotated(5);
+        let ranked = map.rank(&query, 3, 2).unwrap();
+        assert_eq!(ranked.len(), 2);
+        assert_eq!(ranked[0].place, 17);
+        assert!((ranked[0].matched.score - 1.0).abs() < 1e-5);
+        assert!((wrap_degrees(ranked[0].matched.heading_deg - 100.0)).abs() <= 10.0);
+        assert!(ranked[0].matched.score >= ranked[1].matched.score);
+        let wrong = PanoramaMap::new(
+            FompWeights::uniform(12, 2),
+            vec![vec![descriptor(18, 2, 1)]],
+        );
+        assert!(wrong.is_err());
     }
 
     #[test]
