@@ -144,3 +144,6 @@ for q in autumn:fomp-same autumn-reverse:fomp-opposite dusk:fomp-unseen-dusk; do
   $B eval --dataset "$PANO" --train summer,winter --query "${q%%:*}" --gamma 1.0 \
     --seqslam-reference none --no-study --fomp --out "$OUT/${q#*:}" > /dev/null
 done
+$B eval --dataset "$PANO" --train summer,winter --query autumn-reverse --gamma 1.0 \
+  --seqslam-reference none --no-study --fomp --fomp-modalities hog,gist,lbp,depth-hog \
+  --out "$OUT/fomp-opposite-4-modalities" > /dev/null
