@@ -159,6 +159,15 @@ fn load(folder: &ConditionFolder, index: usize, depth: bool) -> Result<Loaded, E
             .parent()
             .map(|p| p.join(DEPTH_DIR).join(name))
             .unwrap_or_default();
+        if !depth_path.is_file() {
+            return Err(EvalError::Invalid(format!(
+                "--fomp: {} has no depth frame {} (a depth modality is selected; \
+                 `placerec synth --panorama --depth` writes them, or pass \
+                 --fomp-modalities with intensity modalities only)",
+                folder.name,
+                depth_path.display()
+            )));
+        }
         Some(read(&depth_path)?)
     } else {
         None
@@ -825,6 +834,54 @@ mod tests {
         rows.iter()
             .find(|r| r.name.starts_with(prefix))
             .unwrap_or_else(|| panic!("no row {prefix}"))
+    }
+
+    #[test]
+    fn a_depth_modality_without_depth_frames_is_a_clear_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let conditions: Vec<_> = ["summer", "winter"]
+            .iter()
+            .map(|n| condition_by_name(n).unwrap())
+            .collect();
+        let cfg = crate::eval::synthetic_panorama::PanoramaConfig {
+            width: 144,
+            height: 36,
+            ..Default::default()
+        };
+        write_panorama_dataset(
+            dir.path(),
+            2,
+            &conditions,
+            &cfg,
+            &[Direction::Forward],
+            false,
+            &|| {},
+        )
+        .unwrap();
+        let ds = FolderDataset::open(dir.path()).unwrap();
+        let folders: Vec<&ConditionFolder> = ["summer", "winter"]
+            .iter()
+            .map(|n| ds.condition(n).unwrap())
+            .collect();
+        let with_depth = FompOptions::default();
+        let bar = ProgressBar::hidden();
+        let input = FompInput {
+            options: &with_depth,
+            folders: &folders,
+            places: 2,
+            stride: 1,
+            tolerance: Tolerance {
+                frames: 0,
+                stride: 1,
+            },
+            bar: &bar,
+        };
+        match fomp_rows(&input) {
+            Err(EvalError::Invalid(message)) => {
+                assert!(message.contains("has no depth frame"), "{message}")
+            }
+            other => panic!("{:?}", other.map(|r| r.1.modalities)),
+        }
     }
 
     #[test]
