@@ -509,8 +509,8 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
         Some(wrap(estimate - want).abs())
     };
     let mut notes = Vec::new();
-    let mut rows = Vec::new();
-    let mut details = Vec::new();
+    // (row, its heading details), in the order they are reported.
+    let mut out = Vec::new();
 
     let (weights, fit) = fit_weights(&d.templates, &all, opts)?;
     let fit_seconds = fit.seconds;
@@ -589,7 +589,7 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
         "rotation-invariant first stage over every template, Eq. 5 with the rotation search on {} places",
         opts.shortlist
     );
-    let (row, detail) = summarise(
+    out.push(summarise(
         "FOMP (learned weights, rotation search)",
         &stage_note,
         two_stage(&all, &weights)?,
@@ -597,12 +597,10 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
         bytes_of(&all),
         fit_seconds,
         true,
-    );
-    rows.push(row);
-    details.push(detail);
+    ));
 
     let uniform = FompWeights::uniform(a, m);
-    let (row, detail) = summarise(
+    out.push(summarise(
         "FOMP uniform weights (rotation search)",
         &stage_note,
         two_stage(&all, &uniform)?,
@@ -610,12 +608,10 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
         bytes_of(&all),
         0.0,
         true,
-    );
-    rows.push(row);
-    details.push(detail);
+    ));
 
     let learned = weights.clone();
-    let (row, detail) = summarise(
+    out.push(summarise(
         "FOMP without rotation search",
         "Eq. 5 at shift 0 against every template (one weighted cosine each)",
         exhaustive(&|t: &ViewDescriptor| concatenated(t, &learned)),
@@ -623,9 +619,7 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
         bytes_of(&all),
         fit_seconds,
         false,
-    );
-    rows.push(row);
-    details.push(detail);
+    ));
 
     let intensity = by_sensor(Sensor::Intensity);
     if !intensity.is_empty() {
@@ -636,7 +630,7 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
             .collect();
         let front_weights = FompWeights::only_views(a, intensity.len(), &front);
         let keep = intensity.clone();
-        let (row, detail) = summarise(
+        out.push(summarise(
             &format!(
                 "front camera ({} views, {:.0} degrees, intensity, no rotation)",
                 front.len(),
@@ -650,12 +644,10 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
             bytes_of(&intensity) * front.len() / a.max(1),
             0.0,
             false,
-        );
-        rows.push(row);
-        details.push(detail);
+        ));
     }
 
-    let (row, detail) = summarise(
+    out.push(summarise(
         "all views concatenated (uniform, no rotation)",
         "one cosine per template",
         exhaustive(&|t: &ViewDescriptor| concatenated(t, &uniform)),
@@ -663,9 +655,7 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
         bytes_of(&all),
         0.0,
         false,
-    );
-    rows.push(row);
-    details.push(detail);
+    ));
 
     for (sensor, label) in [(Sensor::Intensity, "intensity"), (Sensor::Depth, "depth")] {
         let keep = by_sensor(sensor);
@@ -673,7 +663,7 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
             continue;
         }
         let (w, fit) = fit_weights(&d.templates, &keep, opts)?;
-        let (row, detail) = summarise(
+        out.push(summarise(
             &format!("FOMP {label} only (learned, rotation search)"),
             &stage_note,
             two_stage(&keep, &w)?,
@@ -681,9 +671,7 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
             bytes_of(&keep),
             fit.seconds,
             true,
-        );
-        rows.push(row);
-        details.push(detail);
+        ));
     }
 
     // Phone frames against every sector of every template.
@@ -716,7 +704,7 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
         });
         input.bar.inc(1);
     }
-    let (row, detail) = summarise(
+    out.push(summarise(
         &format!(
             "phone frame ({:.0} degrees) against panoramas (learned, sector search)",
             opts.phone_fov
@@ -727,14 +715,13 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
         bytes_of(&all),
         fit_seconds,
         true,
-    );
-    rows.push(row);
-    details.push(detail);
+    ));
 
     if d.query_yaw.iter().all(Option::is_none) {
         notes
             .push("The query folder has no headings.json: heading errors are not measured.".into());
     }
+    let (rows, details): (Vec<MethodResult>, Vec<FompRowDetail>) = out.into_iter().unzip();
     let report = FompReport {
         modalities: cfg.modalities.iter().map(ViewModality::to_string).collect(),
         views: a,

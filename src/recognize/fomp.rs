@@ -182,6 +182,20 @@ fn parabolic_offset(left: f32, centre: f32, right: f32) -> f32 {
     (0.5 * (left - right) / curvature).clamp(-0.5, 0.5)
 }
 
+/// The index and value of the highest score (the first of equals).
+fn best_shift(scores: &[f32]) -> Result<(usize, f32), FompMatchError> {
+    scores
+        .iter()
+        .copied()
+        .enumerate()
+        .max_by(|x, y| x.1.total_cmp(&y.1).then(y.0.cmp(&x.0)))
+        .ok_or(FompMatchError::Views {
+            what: "template panorama",
+            expected: 1,
+            got: 0,
+        })
+}
+
 /// Eq. 5 of a query panorama against a template panorama, at the best circular shift.
 pub fn match_panorama(
     template: &ViewDescriptor,
@@ -214,15 +228,7 @@ pub fn match_panorama(
         ShiftSearch::None => vec![0],
     };
     let scores: Vec<f32> = shifts.iter().map(|&r| score_at(r)).collect();
-    let (best, &score) = scores
-        .iter()
-        .enumerate()
-        .max_by(|x, y| x.1.total_cmp(y.1).then(y.0.cmp(&x.0)))
-        .ok_or(FompMatchError::Views {
-            what: "template panorama",
-            expected: 1,
-            got: 0,
-        })?;
+    let (best, score) = best_shift(&scores)?;
     let shift = shifts[best];
     let view_degrees = 360.0 / a as f32;
     let offset = match search {
@@ -277,15 +283,7 @@ pub fn match_sector(
             }
         })
         .collect();
-    let (shift, &score) = scores
-        .iter()
-        .enumerate()
-        .max_by(|x, y| x.1.total_cmp(y.1).then(y.0.cmp(&x.0)))
-        .ok_or(FompMatchError::Views {
-            what: "template panorama",
-            expected: 1,
-            got: 0,
-        })?;
+    let (shift, score) = best_shift(&scores)?;
     let offset = if a >= 3 {
         parabolic_offset(scores[(shift + a - 1) % a], score, scores[(shift + 1) % a])
     } else {

@@ -88,23 +88,11 @@ pub use super::fomp_reference::solve_fomp_admm;
 /// Errors of the FOMP solvers, of the layout and of the weights.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FompError {
-    /// No training samples (n = 0).
-    #[error("no samples: X must have at least one column")]
-    NoSamples,
-    /// Samples with zero-length features (p = 0).
-    #[error("sample features are empty (p = 0)")]
-    EmptyFeatures,
-    /// c = 0: there is no class to fit.
-    #[error("no classes (classes = 0)")]
-    NoClasses,
-    /// Inconsistent sizes.
-    #[error("mismatched {what} at {index}: expected {expected}, got {got}")]
-    Mismatched {
-        what: &'static str,
-        index: usize,
-        expected: usize,
-        got: usize,
-    },
+    /// Samples, labels, W or parameters that the validation shared with SRAL refuses (no
+    /// samples or classes, mismatched sizes, a label out of range, non-finite values, a bad
+    /// lambda or parameter).
+    #[error(transparent)]
+    Input(SralError),
     /// The layout lists no modality.
     #[error("the layout has no modality")]
     NoModalities,
@@ -120,29 +108,6 @@ pub enum FompError {
     /// The layout must partition the p features: views * sum_j d_j = p.
     #[error("the layout covers {sum} features, but the samples have p = {p}")]
     LayoutSum { sum: usize, p: usize },
-    /// A label is not a valid class index.
-    #[error("label {label} of sample {sample} is not below the class count {classes}")]
-    LabelOutOfRange {
-        sample: usize,
-        label: usize,
-        classes: usize,
-    },
-    /// A NaN or infinite feature value.
-    #[error("non-finite value in sample (column) {column} at feature index {index}")]
-    NonFinite { column: usize, index: usize },
-    /// A NaN or infinite entry of a W passed in.
-    #[error("non-finite value in W at flat index {index}")]
-    NonFiniteWeight { index: usize },
-    /// lambda1 and lambda2 must be finite and >= 0.
-    #[error("invalid {name} = {value}: must be finite and >= 0")]
-    InvalidLambda { name: &'static str, value: f64 },
-    /// Another solver parameter is out of range.
-    #[error("invalid parameter {name} = {value}: {requirement}")]
-    InvalidParam {
-        name: &'static str,
-        value: f64,
-        requirement: &'static str,
-    },
     /// W is zero (the lambdas are large enough), so the normalised weights 0 / 0 are undefined;
     /// the caller should fall back (e.g. to equal weights).
     #[error("W is zero, so there are no normalised view or modality weights")]
@@ -157,45 +122,11 @@ impl From<SralError> for FompError {
     /// to them are FOMP's (views * d_j rows each), so a wrong block sum is a wrong layout.
     fn from(error: SralError) -> FompError {
         match error {
-            SralError::NoSamples => FompError::NoSamples,
-            SralError::EmptyFeatures => FompError::EmptyFeatures,
-            SralError::NoClasses => FompError::NoClasses,
-            SralError::Mismatched {
-                what,
-                index,
-                expected,
-                got,
-            } => FompError::Mismatched {
-                what,
-                index,
-                expected,
-                got,
-            },
             SralError::EmptyModality { index } => FompError::EmptyModality { index },
             SralError::ModalitySum { sum, d } => FompError::LayoutSum { sum, p: d },
-            SralError::LabelOutOfRange {
-                sample,
-                label,
-                classes,
-            } => FompError::LabelOutOfRange {
-                sample,
-                label,
-                classes,
-            },
-            SralError::NonFinite { column, index } => FompError::NonFinite { column, index },
-            SralError::NonFiniteWeight { index } => FompError::NonFiniteWeight { index },
-            SralError::InvalidLambda { name, value } => FompError::InvalidLambda { name, value },
-            SralError::InvalidParam {
-                name,
-                value,
-                requirement,
-            } => FompError::InvalidParam {
-                name,
-                value,
-                requirement,
-            },
             SralError::AllWeightsVanished => FompError::AllWeightsVanished,
             SralError::Numerical(what) => FompError::Numerical(what),
+            other => FompError::Input(other),
         }
     }
 }
@@ -779,14 +710,7 @@ impl FompSolution {
 }
 
 fn normalised(values: Vec<f64>) -> Result<Vec<f64>, FompError> {
-    let total: f64 = values.iter().sum();
-    if !total.is_finite() {
-        return Err(FompError::Numerical("weights"));
-    }
-    if total <= 0.0 {
-        return Err(FompError::AllWeightsVanished);
-    }
-    Ok(values.iter().map(|v| v / total).collect())
+    Ok(super::sral::normalised(values, "weights")?)
 }
 
 /// Solves Eq. 4 by Algorithm 1 (see the module doc). `columns` are the n aligned samples (length
@@ -818,6 +742,21 @@ pub fn fomp_objective(
     lambda1: f64,
     lambda2: f64,
 ) -> Result<f64, FompError> {
+    let (problem, w) = problem_at(columns, layout, labels, classes, w, lambda1, lambda2)?;
+    Ok(problem.objective(w.as_ref(), lambda1, lambda2))
+}
+
+/// The checked problem and W (p x c row-major) for evaluating J or its optimality.
+#[allow(clippy::too_many_arguments)]
+fn problem_at(
+    columns: &[&[f32]],
+    layout: &FompLayout,
+    labels: &[usize],
+    classes: usize,
+    w: &[f64],
+    lambda1: f64,
+    lambda2: f64,
+) -> Result<(FompProblem, Mat<f64>), FompError> {
     check_fomp_params(&FompParams {
         lambda1,
         lambda2,
@@ -825,7 +764,7 @@ pub fn fomp_objective(
     })?;
     let problem = FompProblem::new(columns, layout, labels, classes)?;
     let w = problem.checked_w(w)?;
-    Ok(problem.objective(w.as_ref(), lambda1, lambda2))
+    Ok((problem, w))
 }
 
 /// Relative violation of the optimality conditions at W (p x c row-major), with G = 2 X (X^T W - Y)
@@ -847,13 +786,7 @@ pub fn fomp_optimality_residual(
     lambda2: f64,
     zero_tol: f64,
 ) -> Result<f64, FompError> {
-    check_fomp_params(&FompParams {
-        lambda1,
-        lambda2,
-        ..FompParams::default()
-    })?;
-    let problem = FompProblem::new(columns, layout, labels, classes)?;
-    let w = problem.checked_w(w)?;
+    let (problem, w) = problem_at(columns, layout, labels, classes, w, lambda1, lambda2)?;
     Ok(problem.residual(w.as_ref(), lambda1, lambda2, zero_tol))
 }
 

@@ -645,16 +645,19 @@ fn invalid_inputs_are_typed_errors() {
     let b = [0.5f32, -1.0, 2.0];
     let ok: Vec<&[f32]> = vec![&a, &b];
     let solve = solve_fomp;
-    assert_eq!(solve(&[], &layout, &[], 2, &p), Err(FompError::NoSamples));
+    assert_eq!(
+        solve(&[], &layout, &[], 2, &p),
+        Err(FompError::Input(SralError::NoSamples))
+    );
     let empty: &[f32] = &[];
     assert_eq!(
         solve(&[empty], &layout, &[0], 1, &p),
-        Err(FompError::EmptyFeatures)
+        Err(FompError::Input(SralError::EmptyFeatures))
     );
     let short = [1.0f32, 2.0];
     assert!(matches!(
         solve(&[&a, &short], &layout, &[0, 1], 2, &p),
-        Err(FompError::Mismatched { index: 1, .. })
+        Err(FompError::Input(SralError::Mismatched { index: 1, .. }))
     ));
     // The layout covers 2 * 3 = 6 features, the samples have 3.
     let wide = FompLayout::new(&[1, 2], 2).unwrap();
@@ -674,35 +677,35 @@ fn invalid_inputs_are_typed_errors() {
     );
     assert_eq!(
         solve(&ok, &layout, &[0, 2], 2, &p),
-        Err(FompError::LabelOutOfRange {
+        Err(FompError::Input(SralError::LabelOutOfRange {
             sample: 1,
             label: 2,
             classes: 2
-        })
+        }))
     );
     assert!(matches!(
         solve(&ok, &layout, &[0], 2, &p),
-        Err(FompError::Mismatched { .. })
+        Err(FompError::Input(SralError::Mismatched { .. }))
     ));
     assert_eq!(
         solve(&ok, &layout, &[0, 0], 0, &p),
-        Err(FompError::NoClasses)
+        Err(FompError::Input(SralError::NoClasses))
     );
     let nan = [1.0f32, f32::NAN, 0.0];
     assert_eq!(
         solve(&[&a, &nan], &layout, &[0, 1], 2, &p),
-        Err(FompError::NonFinite {
+        Err(FompError::Input(SralError::NonFinite {
             column: 1,
             index: 1
-        })
+        }))
     );
     let inf = [0.0f32, 0.0, f32::INFINITY];
     assert_eq!(
         solve(&[&inf, &a], &layout, &[0, 1], 2, &p),
-        Err(FompError::NonFinite {
+        Err(FompError::Input(SralError::NonFinite {
             column: 0,
             index: 2
-        })
+        }))
     );
     for value in [-1.0, -1e-300, f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
         for (bad, name) in [
@@ -714,14 +717,14 @@ fn invalid_inputs_are_typed_errors() {
                 solve_fomp_admm(&ok, &layout, &[0, 1], 2, &bad),
             ] {
                 assert!(
-                    matches!(result, Err(FompError::InvalidLambda { name: n, .. }) if n == name),
+                    matches!(result, Err(FompError::Input(SralError::InvalidLambda { name: n, .. })) if n == name),
                     "{name} = {value}: {result:?}"
                 );
             }
         }
         assert!(matches!(
             fomp_objective(&ok, &layout, &[0, 1], 2, &[0.0; 6], value, 0.1),
-            Err(FompError::InvalidLambda { .. })
+            Err(FompError::Input(SralError::InvalidLambda { .. }))
         ));
     }
     for bad in [
@@ -732,18 +735,18 @@ fn invalid_inputs_are_typed_errors() {
     ] {
         assert!(matches!(
             solve(&ok, &layout, &[0, 1], 2, &bad),
-            Err(FompError::InvalidParam { .. })
+            Err(FompError::Input(SralError::InvalidParam { .. }))
         ));
     }
     assert!(matches!(
         fomp_objective(&ok, &layout, &[0, 1], 2, &[0.0; 5], 0.1, 0.1),
-        Err(FompError::Mismatched { .. })
+        Err(FompError::Input(SralError::Mismatched { .. }))
     ));
     let mut w = [0.0; 6];
     w[4] = f64::NAN;
     assert_eq!(
         fomp_optimality_residual(&ok, &layout, &[0, 1], 2, &w, 0.1, 0.1, 0.0),
-        Err(FompError::NonFiniteWeight { index: 4 })
+        Err(FompError::Input(SralError::NonFiniteWeight { index: 4 }))
     );
 }
 

@@ -184,16 +184,21 @@ impl SralSolution {
     /// omega_m = ||W_m||_F / sum_k ||W_k||_F (they sum to 1). Fails with
     /// [`SralError::AllWeightsVanished`] when every block is zero.
     pub fn modality_weights(&self) -> Result<Vec<f64>, SralError> {
-        let norms = self.modality_norms();
-        let total: f64 = norms.iter().sum();
-        if !total.is_finite() {
-            return Err(SralError::Numerical("modality norms"));
-        }
-        if total <= 0.0 {
-            return Err(SralError::AllWeightsVanished);
-        }
-        Ok(norms.iter().map(|v| v / total).collect())
+        normalised(self.modality_norms(), "modality norms")
     }
+}
+
+/// `values` divided by their sum: [`SralError::AllWeightsVanished`] when they are all zero, a
+/// numerical error naming `what` when the sum is not finite.
+pub(super) fn normalised(values: Vec<f64>, what: &'static str) -> Result<Vec<f64>, SralError> {
+    let total: f64 = values.iter().sum();
+    if !total.is_finite() {
+        return Err(SralError::Numerical(what));
+    }
+    if total <= 0.0 {
+        return Err(SralError::AllWeightsVanished);
+    }
+    Ok(values.iter().map(|v| v / total).collect())
 }
 
 /// Solves Eq. 5 by Algorithm 1 (see the module doc). `columns` are the n samples (length d each),
