@@ -1358,6 +1358,49 @@ async fn rerank_modes_are_trained_by_a_job_answer_with_timing_and_survive_a_rest
     ts.stop().await
 }
 
+/// An upload form of one frame plus one `part` (PNG) per map.
+fn scene_form_with(
+    meta: &str,
+    frame: &[u8],
+    part: &'static str,
+    maps: Vec<Vec<u8>>,
+) -> Result<Form, AnyError> {
+    let mut form = scene_form(meta, vec![frame.to_vec()])?;
+    for map in maps {
+        form = form.part(
+            part,
+            Part::bytes(map).file_name(part).mime_str("image/png")?,
+        );
+    }
+    Ok(form)
+}
+
+fn scene_upload(ts: &TestServer, place: u64, key: &str, form: Form) -> reqwest::RequestBuilder {
+    ts.req(
+        Method::POST,
+        &format!("/v1/places/{place}/scenes"),
+        Some(key),
+    )
+    .multipart(form)
+}
+
+/// The response is a 422 whose detail contains `needle`.
+async fn assert_unprocessable(
+    response: Reply,
+    what: &str,
+    needle: &str,
+) -> Result<(), AnyError> {
+    assert_eq!(
+        response.status(),
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "{what}"
+    );
+    let body: Value = serde_json::from_str(&response.text().await?)?;
+    let detail = body["detail"].as_str().unwrap_or_default();
+    assert!(detail.contains(needle), "{what}: {detail}");
+    Ok(())
+}
+
 #[tokio::test]
 async fn label_maps_are_checked_against_their_frames_and_stored() -> TestResult {
     let dir = tempfile::tempdir()?;
@@ -1370,23 +1413,9 @@ async fn label_maps_are_checked_against_their_frames_and_stored() -> TestResult 
     let labels_png = png_of(&image::DynamicImage::ImageLuma8(frame.labels.clone()))?;
     let (width, height) = frame.labels.dimensions();
     let upload = |labels: Vec<Vec<u8>>| -> Result<reqwest::RequestBuilder, AnyError> {
-        let mut form = scene_form(
-            &json!({"condition": "summer"}).to_string(),
-            vec![frame_png.clone()],
-        )?;
-        for map in labels {
-            form = form.part(
-                "labels",
-                Part::bytes(map).file_name("labels").mime_str("image/png")?,
-            );
-        }
-        Ok(ts
-            .req(
-                Method::POST,
-                &format!("/v1/places/{place}/scenes"),
-                Some(&keys.robot),
-            )
-            .multipart(form))
+        let meta = json!({"condition": "summer"}).to_string();
+        let form = scene_form_with(&meta, &frame_png, "labels", labels)?;
+        Ok(scene_upload(&ts, place, &keys.robot, form))
     };
     let small = png_of(&image::DynamicImage::ImageLuma8(image::GrayImage::new(
         width / 2,
@@ -1414,14 +1443,7 @@ async fn label_maps_are_checked_against_their_frames_and_stored() -> TestResult 
         ("not a PNG", vec![b"not an image".to_vec()], "not a PNG"),
     ] {
         let response = upload(labels)?.send_checked().await?;
-        assert_eq!(
-            response.status(),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "{what}"
-        );
-        let body: Value = serde_json::from_str(&response.text().await?)?;
-        let detail = body["detail"].as_str().unwrap_or_default();
-        assert!(detail.contains(needle), "{what}: {detail}");
+        assert_unprocessable(response, what, needle).await?;
     }
     // Nothing of the refused uploads was stored.
     let (status, scenes) = ts
@@ -1470,20 +1492,8 @@ async fn panoramas_and_depth_maps_are_checked_and_stored() -> TestResult {
                   frame: &[u8],
                   depth: Vec<Vec<u8>>|
      -> Result<reqwest::RequestBuilder, AnyError> {
-        let mut form = scene_form(meta, vec![frame.to_vec()])?;
-        for map in depth {
-            form = form.part(
-                "depth",
-                Part::bytes(map).file_name("depth").mime_str("image/png")?,
-            );
-        }
-        Ok(ts
-            .req(
-                Method::POST,
-                &format!("/v1/places/{place}/scenes"),
-                Some(&keys.robot),
-            )
-            .multipart(form))
+        let form = scene_form_with(meta, frame, "depth", depth)?;
+        Ok(scene_upload(&ts, place, &keys.robot, form))
     };
     let small = png_of(&image::DynamicImage::ImageLuma16(image::ImageBuffer::new(
         144, 72,
@@ -1536,14 +1546,7 @@ async fn panoramas_and_depth_maps_are_checked_and_stored() -> TestResult {
         ),
     ] {
         let response = upload(meta, frame, depth)?.send_checked().await?;
-        assert_eq!(
-            response.status(),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "{what}"
-        );
-        let body: Value = serde_json::from_str(&response.text().await?)?;
-        let detail = body["detail"].as_str().unwrap_or_default();
-        assert!(detail.contains(needle), "{what}: {detail}");
+        assert_unprocessable(response, what, needle).await?;
     }
     let (status, scenes) = ts
         .get(&format!("/v1/places/{place}/scenes"), &keys.query)
