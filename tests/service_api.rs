@@ -1385,11 +1385,7 @@ fn scene_upload(ts: &TestServer, place: u64, key: &str, form: Form) -> reqwest::
 }
 
 /// The response is a 422 whose detail contains `needle`.
-async fn assert_unprocessable(
-    response: Reply,
-    what: &str,
-    needle: &str,
-) -> Result<(), AnyError> {
+async fn assert_unprocessable(response: Reply, what: &str, needle: &str) -> Result<(), AnyError> {
     assert_eq!(
         response.status(),
         StatusCode::UNPROCESSABLE_ENTITY,
