@@ -147,3 +147,6 @@ done
 $B eval --dataset "$PANO" --train summer,winter --query autumn-reverse --gamma 1.0 \
   --seqslam-reference none --no-study --fomp --fomp-modalities hog,gist,lbp,depth-hog \
   --out "$OUT/fomp-opposite-4-modalities" > /dev/null
+$B eval --dataset "$PANO" --train summer,winter --query autumn-reverse --gamma 1.0 \
+  --seqslam-reference none --no-study --fomp --fomp-targets conditions \
+  --out "$OUT/fomp-opposite-condition-targets" > /dev/null

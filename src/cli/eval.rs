@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 
 use crate::cli::synth::parse_size;
-use crate::eval::fomp_rows::FompOptions;
+use crate::eval::fomp_rows::{FitTargets, FompOptions};
 use crate::eval::protocol::{run_eval, EvalOptions, SeqSlamOptions, SeqSlamReference};
 use crate::eval::report::{markdown, write_outputs};
 use crate::eval::rerank_rows::RerankOptions;
@@ -142,6 +142,10 @@ pub struct EvalArgs {
     /// Places the FOMP weights are learned from.
     #[arg(long, default_value_t = 100, requires = "fomp")]
     pub fomp_fit_places: usize,
+    /// Classes of the FOMP fit's indicator: "places" (one per place) or "conditions" (one per
+    /// training condition, the paper's scenarios).
+    #[arg(long, default_value = "places", requires = "fomp")]
+    pub fomp_targets: String,
     /// Places FOMP's rotation-invariant first stage passes to the rotation search.
     #[arg(long, default_value_t = 20, requires = "fomp")]
     pub fomp_shortlist: usize,
@@ -262,6 +266,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         .map(|m| m.parse::<ViewModality>())
         .collect::<Result<_, _>>()
         .context("bad --fomp-modalities")?;
+    fomp.targets = match args.fomp_targets.trim() {
+        "places" => FitTargets::Places,
+        "conditions" => FitTargets::Conditions,
+        other => bail!("unknown --fomp-targets {other:?}; known: places, conditions"),
+    };
     fomp.params.lambda1 = args.fomp_lambda1;
     fomp.params.lambda2 = args.fomp_lambda2;
     if args.fomp {

@@ -47,6 +47,17 @@ use crate::recognize::fomp::{
 use crate::recognize::kernels::dot;
 use crate::solve::{solve_fomp, FompLayout, FompParams};
 
+/// What the weight fit's indicator Y names.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum FitTargets {
+    /// One class per place: views and modalities that tell places apart (the default).
+    #[default]
+    Places,
+    /// One class per training condition (the paper's "scenario" indicator, as in SRAL).
+    Conditions,
+}
+
 /// Settings of the FOMP rows.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -61,6 +72,8 @@ pub struct FompOptions {
     pub params: FompParams,
     /// Places whose training panoramas the weights are learned from.
     pub fit_places: usize,
+    /// The classes of the fit's indicator Y.
+    pub targets: FitTargets,
     /// Places the rotation-invariant first stage passes to Eq. 5.
     pub shortlist: usize,
     /// Horizontal field of view of the phone queries, degrees.
@@ -80,6 +93,7 @@ impl Default for FompOptions {
                 ..FompParams::default()
             },
             fit_places: 100,
+            targets: FitTargets::Places,
             shortlist: 20,
             phone_fov: 60.0,
             phone_size: (320, 240),
@@ -105,6 +119,9 @@ pub struct FompReport {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct FompFit {
     pub places: usize,
+    /// What Y named: "places" or "conditions".
+    #[serde(default)]
+    pub targets: FitTargets,
     pub samples: usize,
     pub features: usize,
     pub iterations: usize,
@@ -369,11 +386,19 @@ fn fit_weights(
     let mut columns: Vec<Vec<f32>> = Vec::new();
     let mut labels = Vec::new();
     for (class, &place) in chosen.iter().enumerate() {
-        for t in &templates[place] {
+        // templates[place][c] is training condition c.
+        for (condition, t) in templates[place].iter().enumerate() {
             columns.push(t.select_modalities(keep).data);
-            labels.push(class);
+            labels.push(match options.targets {
+                FitTargets::Places => class,
+                FitTargets::Conditions => condition,
+            });
         }
     }
+    let classes = match options.targets {
+        FitTargets::Places => chosen.len(),
+        FitTargets::Conditions => templates.iter().map(Vec::len).max().unwrap_or(0),
+    };
     let first = templates
         .first()
         .and_then(|t| t.first())
@@ -382,7 +407,7 @@ fn fit_weights(
     let layout = FompLayout::new(&first.lens, first.views)
         .map_err(|e| EvalError::Invalid(format!("FOMP layout: {e}")))?;
     let refs: Vec<&[f32]> = columns.iter().map(|c| c.as_slice()).collect();
-    let solution = solve_fomp(&refs, &layout, &labels, chosen.len(), &options.params)
+    let solution = solve_fomp(&refs, &layout, &labels, classes, &options.params)
         .map_err(|e| EvalError::Invalid(format!("FOMP solve: {e}")))?;
     let to_f32 = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
     let weights = FompWeights::new(
@@ -392,6 +417,7 @@ fn fit_weights(
     .map_err(|e| EvalError::Invalid(format!("FOMP weights: {e}")))?;
     let fit = FompFit {
         places: chosen.len(),
+        targets: options.targets,
         samples: columns.len(),
         features: first.len(),
         iterations: solution.iterations,

@@ -185,13 +185,17 @@ fn fomp_markdown(md: &mut String, report: &EvalReport, fomp: &super::fomp_rows::
     let _ = writeln!(
         md,
         "\n## FOMP (panoramas, {} views of {:.0} degrees, modalities {})\n\n\
-         Weights learned on {} places ({} panoramas, {} features): {} iterations{}, objective {:.4} -> {:.4}, {:.1} s.\n",
+         Weights learned on {} places ({} panoramas, {} features, one class per {}): {} iterations{}, objective {:.4} -> {:.4}, {:.1} s.\n",
         fomp.views,
         fomp.view_degrees,
         fomp.modalities.join(", "),
         fomp.fit.places,
         fomp.fit.samples,
         fomp.fit.features,
+        match fomp.fit.targets {
+            super::fomp_rows::FitTargets::Places => "place",
+            super::fomp_rows::FitTargets::Conditions => "training condition",
+        },
         fomp.fit.iterations,
         if fomp.fit.converged { "" } else { " (not converged)" },
         fomp.fit.objective_first,
