@@ -10,6 +10,8 @@
 //!   (18 views x 2 modalities x 792 values; random unit blocks, since the cost does not depend on
 //!   the values): the rotation-invariant first stage over all 10,000 summaries, then Eq. 5 at all
 //!   18 shifts on the 20 shortlisted places. The map's bytes per place are printed once.
+//! - `rank_10000_places_int8_shortlist_20`: the same with the view blocks kept as int8 codes
+//!   (`BlockPrecision::Int8`), the query quantised once.
 
 use std::hint::black_box;
 
@@ -18,7 +20,7 @@ use placerec::eval::synthetic::standard_conditions;
 use placerec::eval::synthetic_panorama::{render_panorama, Direction, PanoramaConfig as Synth};
 use placerec::features::panorama::{describe_panorama, PanoramaConfig, ViewDescriptor};
 use placerec::features::{l2_normalise, Frame};
-use placerec::recognize::fomp::{FompWeights, PanoramaMap};
+use placerec::recognize::fomp::{BlockPrecision, FompWeights, PanoramaMap};
 
 const PLACES: usize = 10_000;
 const VIEWS: usize = 18;
@@ -71,6 +73,21 @@ fn bench(c: &mut Criterion) {
     );
     let query = random_descriptor(4242).rotated(7);
     c.bench_function("rank_10000_places_shortlist_20", |b| {
+        b.iter(|| black_box(map.rank(&query, 20, 10).expect("ranks")))
+    });
+    drop(map);
+
+    let places: Vec<Vec<ViewDescriptor>> = (0..PLACES as u64)
+        .map(|p| vec![random_descriptor(p)])
+        .collect();
+    let map =
+        PanoramaMap::with_precision(FompWeights::uniform(VIEWS, 2), places, BlockPrecision::Int8)
+            .expect("a consistent map");
+    eprintln!(
+        "int8 panorama map: {PLACES} places, {} bytes per place",
+        map.bytes() / PLACES
+    );
+    c.bench_function("rank_10000_places_int8_shortlist_20", |b| {
         b.iter(|| black_box(map.rank(&query, 20, 10).expect("ranks")))
     });
 }

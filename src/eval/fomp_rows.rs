@@ -42,7 +42,8 @@ use crate::features::panorama::{
 };
 use crate::features::{decode_image, DecodeLimits, Frame};
 use crate::recognize::fomp::{
-    concatenated, match_panorama, match_sector, FompWeights, PanoramaMap, ShiftSearch,
+    concatenated, match_panorama, match_sector, BlockPrecision, FompWeights, PanoramaMap,
+    ShiftSearch,
 };
 use crate::recognize::kernels::dot;
 use crate::solve::{solve_fomp, FompLayout, FompParams};
@@ -546,14 +547,19 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
     };
 
     // Two-stage FOMP with the rotation search, on modalities `keep` with `weights`.
-    let two_stage = |keep: &[usize], weights: &FompWeights| -> Result<Vec<Answered>, EvalError> {
+    // Returns the answers and the map's bytes.
+    let two_stage = |keep: &[usize],
+                     weights: &FompWeights,
+                     precision: BlockPrecision|
+     -> Result<(Vec<Answered>, usize), EvalError> {
         let invalid = |e: crate::recognize::fomp::FompMatchError| EvalError::Invalid(e.to_string());
-        let map = PanoramaMap::new(
+        let map = PanoramaMap::with_precision(
             weights.clone(),
             d.templates
                 .iter()
                 .map(|ts| ts.iter().map(|t| t.select_modalities(keep)).collect())
                 .collect(),
+            precision,
         )
         .map_err(invalid)?;
         let mut answered = Vec::with_capacity(places);
@@ -573,7 +579,7 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
             });
             input.bar.inc(1);
         }
-        Ok(answered)
+        Ok((answered, map.bytes()))
     };
 
     // Exhaustive single-vector rows (no rotation): the cosine of `embed`ded panoramas.
@@ -615,23 +621,36 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
         "rotation-invariant first stage over every template, Eq. 5 with the rotation search on {} places",
         opts.shortlist
     );
+    let learned = two_stage(&all, &weights, BlockPrecision::F32)?;
     out.push(summarise(
         "FOMP (learned weights, rotation search)",
         &stage_note,
-        two_stage(&all, &weights)?,
+        learned.0,
         &ctx,
-        bytes_of(&all),
+        learned.1,
+        fit_seconds,
+        true,
+    ));
+
+    let quantised = two_stage(&all, &weights, BlockPrecision::Int8)?;
+    out.push(summarise(
+        "FOMP int8 view blocks (learned, rotation search)",
+        &stage_note,
+        quantised.0,
+        &ctx,
+        quantised.1,
         fit_seconds,
         true,
     ));
 
     let uniform = FompWeights::uniform(a, m);
+    let uniform_answers = two_stage(&all, &uniform, BlockPrecision::F32)?;
     out.push(summarise(
         "FOMP uniform weights (rotation search)",
         &stage_note,
-        two_stage(&all, &uniform)?,
+        uniform_answers.0,
         &ctx,
-        bytes_of(&all),
+        uniform_answers.1,
         0.0,
         true,
     ));
@@ -689,12 +708,13 @@ pub fn fomp_rows(input: &FompInput) -> Result<(Vec<MethodResult>, FompReport), E
             continue;
         }
         let (w, fit) = fit_weights(&d.templates, &keep, opts)?;
+        let (answers, bytes) = two_stage(&keep, &w, BlockPrecision::F32)?;
         out.push(summarise(
             &format!("FOMP {label} only (learned, rotation search)"),
             &stage_note,
-            two_stage(&keep, &w)?,
+            answers,
             &ctx,
-            bytes_of(&keep),
+            bytes,
             fit.seconds,
             true,
         ));
@@ -775,7 +795,7 @@ pub fn fomp_steps(places: usize, conditions: usize, options: &FompOptions) -> us
             n > 0 && n < options.panorama.modalities.len()
         })
         .count();
-    places * (conditions + 6 + sensors)
+    places * (conditions + 7 + sensors)
 }
 
 #[cfg(test)]
@@ -905,6 +925,19 @@ mod tests {
         let fomp = row(&rows, "FOMP (learned");
         let front = row(&rows, "front camera");
         let fixed = row(&rows, "FOMP without rotation");
+        let int8 = row(&rows, "FOMP int8");
+        assert!(
+            (int8.metrics.recall_at_1 - fomp.metrics.recall_at_1).abs() <= 1.0 / PLACES as f64,
+            "int8 {} vs f32 {}",
+            int8.metrics.recall_at_1,
+            fomp.metrics.recall_at_1
+        );
+        assert!(
+            int8.bytes * 3 < fomp.bytes,
+            "{} vs {}",
+            int8.bytes,
+            fomp.bytes
+        );
         assert!(
             fomp.metrics.recall_at_1 >= 0.75,
             "FOMP R@1 {}",

@@ -683,7 +683,7 @@ fn mean_row(data: &[f32], dim: usize, rows: usize) -> Vec<f32> {
 }
 
 /// Symmetric int8 quantisation with a per-vector scale; returns the scale (`v ~ scale * codes`).
-fn quantise_into(v: &[f32], codes: &mut [i8]) -> f32 {
+pub(crate) fn quantise_into(v: &[f32], codes: &mut [i8]) -> f32 {
     let max_abs = v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
     if max_abs == 0.0 {
         codes.fill(0);

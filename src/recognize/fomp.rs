@@ -15,7 +15,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::kernels::dot;
+use super::compact::quantise_into;
+use super::kernels::{dot, dot_i8_symmetric};
 use crate::features::panorama::ViewDescriptor;
 
 /// Errors of FOMP matching.
@@ -212,8 +213,19 @@ pub fn match_panorama(
             got: query.views,
         });
     }
-    let m = template.lens.len();
     let sims = weighted_similarities(template, query, &weights.modalities);
+    shift_match(&sims, weights, search)
+}
+
+/// Eq. 5 at the best circular shift, from the w_M-weighted view-to-view cosines `sims` of a
+/// template and a query with the same view count (layout of [`weighted_similarities`]).
+fn shift_match(
+    sims: &[f32],
+    weights: &FompWeights,
+    search: ShiftSearch,
+) -> Result<ShiftMatch, FompMatchError> {
+    let a = weights.views.len();
+    let m = weights.modalities.len();
     let score_at = |r: usize| -> f32 {
         let mut s = 0.0;
         for j in 0..m {
@@ -341,6 +353,84 @@ pub fn concatenated(desc: &ViewDescriptor, weights: &FompWeights) -> Vec<f32> {
     out
 }
 
+/// How a [`PanoramaMap`] keeps its templates' view blocks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum BlockPrecision {
+    /// Exact f32 values.
+    #[default]
+    F32,
+    /// Symmetric int8 codes with one f32 scale per (modality, view) block: a quarter of the
+    /// bytes; cosines by exact integer dot products.
+    Int8,
+}
+
+/// A [`ViewDescriptor`] as int8 codes with a scale per block (`value ~ scale * code`).
+struct Int8Views {
+    views: usize,
+    lens: Vec<usize>,
+    codes: Vec<i8>,
+    /// One per (modality, view), modality-major.
+    scales: Vec<f32>,
+}
+
+impl Int8Views {
+    fn new(desc: &ViewDescriptor) -> Int8Views {
+        let mut codes = vec![0i8; desc.data.len()];
+        let mut scales = Vec::with_capacity(desc.lens.len() * desc.views);
+        for j in 0..desc.lens.len() {
+            for i in 0..desc.views {
+                let start = desc.modality_offset(j) + i * desc.lens[j];
+                let end = start + desc.lens[j];
+                scales.push(quantise_into(desc.block(j, i), &mut codes[start..end]));
+            }
+        }
+        Int8Views {
+            views: desc.views,
+            lens: desc.lens.clone(),
+            codes,
+            scales,
+        }
+    }
+
+    fn block(&self, j: usize, i: usize) -> (&[i8], f32) {
+        let start = self.lens[..j].iter().sum::<usize>() * self.views + i * self.lens[j];
+        (
+            &self.codes[start..start + self.lens[j]],
+            self.scales[j * self.views + i],
+        )
+    }
+
+    fn bytes(&self) -> usize {
+        self.codes.len() + self.scales.len() * 4
+    }
+}
+
+/// [`weighted_similarities`] of int8 views.
+fn weighted_similarities_int8(
+    template: &Int8Views,
+    query: &Int8Views,
+    modality_weights: &[f32],
+) -> Vec<f32> {
+    let (a_t, a_q) = (template.views, query.views);
+    let mut sims = Vec::with_capacity(template.lens.len() * a_t * a_q);
+    for (j, &w) in modality_weights.iter().enumerate() {
+        for i in 0..a_t {
+            let (t, st) = template.block(j, i);
+            for k in 0..a_q {
+                let (q, sq) = query.block(j, k);
+                sims.push(w * st * sq * dot_i8_symmetric(t, q) as f32);
+            }
+        }
+    }
+    sims
+}
+
+enum Templates {
+    F32(Vec<ViewDescriptor>),
+    Int8(Vec<Int8Views>),
+}
+
 /// A map of panorama places for the two-stage FOMP search: a rotation-invariant summary of every
 /// template ([`rotation_invariant`]) scanned first, then Eq. 5 with the rotation search on the
 /// places it shortlists.
@@ -350,7 +440,7 @@ pub struct PanoramaMap {
 }
 
 struct PanoramaPlace {
-    templates: Vec<ViewDescriptor>,
+    templates: Templates,
     summaries: Vec<Vec<f32>>,
 }
 
@@ -363,10 +453,21 @@ pub struct PlaceMatch {
 }
 
 impl PanoramaMap {
-    /// `places[k]` holds place k's templates, all with the weights' view and modality counts.
+    /// `places[k]` holds place k's templates, all with the weights' view and modality counts,
+    /// kept exactly.
     pub fn new(
         weights: FompWeights,
         places: Vec<Vec<ViewDescriptor>>,
+    ) -> Result<PanoramaMap, FompMatchError> {
+        PanoramaMap::with_precision(weights, places, BlockPrecision::F32)
+    }
+
+    /// [`PanoramaMap::new`] keeping the view blocks at `precision` (the first-stage summaries
+    /// stay f32).
+    pub fn with_precision(
+        weights: FompWeights,
+        places: Vec<Vec<ViewDescriptor>>,
+        precision: BlockPrecision,
     ) -> Result<PanoramaMap, FompMatchError> {
         let places = places
             .into_iter()
@@ -384,6 +485,12 @@ impl PanoramaMap {
                     .iter()
                     .map(|t| rotation_invariant(t, &weights.modalities))
                     .collect();
+                let templates = match precision {
+                    BlockPrecision::F32 => Templates::F32(templates),
+                    BlockPrecision::Int8 => {
+                        Templates::Int8(templates.iter().map(Int8Views::new).collect())
+                    }
+                };
                 Ok(PanoramaPlace {
                     templates,
                     summaries,
@@ -403,13 +510,16 @@ impl PanoramaMap {
         self.places.is_empty()
     }
 
-    /// Bytes of the templates and summaries (f32).
+    /// Bytes of the templates' view blocks and summaries.
     pub fn bytes(&self) -> usize {
         self.places
             .iter()
             .map(|p| {
-                p.templates.iter().map(|t| t.len() * 4).sum::<usize>()
-                    + p.summaries.iter().map(|s| s.len() * 4).sum::<usize>()
+                let templates = match &p.templates {
+                    Templates::F32(ts) => ts.iter().map(|t| t.len() * 4).sum::<usize>(),
+                    Templates::Int8(ts) => ts.iter().map(Int8Views::bytes).sum(),
+                };
+                templates + p.summaries.iter().map(|s| s.len() * 4).sum::<usize>()
             })
             .sum()
     }
@@ -441,14 +551,40 @@ impl PanoramaMap {
             first.select_nth_unstable_by(keep - 1, |a, b| b.1.total_cmp(&a.1));
             first.truncate(keep);
         }
+        let quantised = self
+            .places
+            .iter()
+            .any(|p| matches!(p.templates, Templates::Int8(_)))
+            .then(|| Int8Views::new(query));
         let mut ranked = Vec::with_capacity(first.len());
         for (place, _) in first {
             let mut best: Option<ShiftMatch> = None;
-            for t in &self.places[place].templates {
-                let m = match_panorama(t, query, &self.weights, ShiftSearch::All)?;
+            let mut consider = |m: ShiftMatch| {
                 if best.is_none_or(|b| m.score > b.score) {
                     best = Some(m);
                 }
+            };
+            match (&self.places[place].templates, &quantised) {
+                (Templates::Int8(ts), Some(q)) => {
+                    for t in ts {
+                        if (t.views, &t.lens) != (q.views, &q.lens) {
+                            return Err(FompMatchError::Modalities {
+                                query: q.lens.len(),
+                                template: t.lens.len(),
+                                query_lens: q.lens.clone(),
+                                template_lens: t.lens.clone(),
+                            });
+                        }
+                        let sims = weighted_similarities_int8(t, q, &self.weights.modalities);
+                        consider(shift_match(&sims, &self.weights, ShiftSearch::All)?);
+                    }
+                }
+                (Templates::F32(ts), _) => {
+                    for t in ts {
+                        consider(match_panorama(t, query, &self.weights, ShiftSearch::All)?);
+                    }
+                }
+                (Templates::Int8(_), None) => {}
             }
             if let Some(matched) = best {
                 ranked.push(PlaceMatch { place, matched });
@@ -568,6 +704,18 @@ mod tests {
         assert!((ranked[0].matched.score - 1.0).abs() < 1e-5);
         assert!((wrap_degrees(ranked[0].matched.heading_deg - 100.0)).abs() <= 10.0);
         assert!(ranked[0].matched.score >= ranked[1].matched.score);
+        // Int8 blocks: the same answer at about a quarter of the template bytes.
+        let places: Vec<Vec<ViewDescriptor>> = (0..30)
+            .map(|p| vec![descriptor(18, 2, 100 + p), descriptor(18, 2, 200 + p)])
+            .collect();
+        let int8 =
+            PanoramaMap::with_precision(FompWeights::uniform(18, 2), places, BlockPrecision::Int8)
+                .unwrap();
+        let coarse = int8.rank(&query, 3, 2).unwrap();
+        assert_eq!(coarse[0].place, 17);
+        assert_eq!(coarse[0].matched.shift, ranked[0].matched.shift);
+        assert!((coarse[0].matched.score - ranked[0].matched.score).abs() < 0.02);
+        assert_eq!(int8.bytes(), 30 * 2 * (18 * 2 * (4 + 4) + 8 * 4));
         let wrong = PanoramaMap::new(
             FompWeights::uniform(12, 2),
             vec![vec![descriptor(18, 2, 1)]],
