@@ -156,7 +156,6 @@ pub struct FompInput<'a> {
 struct Loaded {
     image: Frame,
     depth: Option<Frame>,
-    yaw: Option<f32>,
 }
 
 fn load(folder: &ConditionFolder, index: usize, depth: bool) -> Result<Loaded, EvalError> {
@@ -190,11 +189,7 @@ fn load(folder: &ConditionFolder, index: usize, depth: bool) -> Result<Loaded, E
     } else {
         None
     };
-    Ok(Loaded {
-        image,
-        depth,
-        yaw: None,
-    })
+    Ok(Loaded { image, depth })
 }
 
 fn yaws(folder: &ConditionFolder) -> BTreeMap<String, f32> {
@@ -276,8 +271,7 @@ fn describe_all(input: &FompInput) -> Result<Described, EvalError> {
             let index = place * input.stride;
             (0..=s)
                 .map(|c| {
-                    let mut loaded = load(input.folders[c], index, with_depth)?;
-                    loaded.yaw = yaw_of(c, index);
+                    let loaded = load(input.folders[c], index, with_depth)?;
                     let full = describe_panorama(&loaded.image, loaded.depth.as_ref(), cfg)
                         .map_err(invalid)?;
                     let item = if c < s {

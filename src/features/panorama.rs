@@ -503,15 +503,35 @@ pub struct CylinderSector {
     pub band_degrees: f32,
 }
 
-fn bilinear(frame: &Frame, x: f32, y: f32, out: &mut [f32]) {
+/// How a bilinear sample treats columns beyond the frame's edges.
+#[derive(Clone, Copy)]
+enum Columns {
+    /// Repeat the edge column (a pinhole frame).
+    Clamp,
+    /// Continue from the other side (a panorama's columns are a circle).
+    Wrap,
+}
+
+fn bilinear(frame: &Frame, x: f32, y: f32, columns: Columns, out: &mut [f32]) {
     let c = frame.channels as usize;
     let w = frame.width as usize;
     let h = frame.height as usize;
-    let x = x.clamp(0.0, (w - 1) as f32);
+    let (x0, x1, fx) = match columns {
+        Columns::Clamp => {
+            let x = x.clamp(0.0, (w - 1) as f32);
+            let x0 = x.floor() as usize;
+            (x0, (x0 + 1).min(w - 1), x - x0 as f32)
+        }
+        Columns::Wrap => {
+            let xf = x.floor();
+            let x0 = (xf as i64).rem_euclid(w as i64) as usize;
+            (x0, (x0 + 1) % w, x - xf)
+        }
+    };
     let y = y.clamp(0.0, (h - 1) as f32);
-    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let y0 = y.floor() as usize;
+    let y1 = (y0 + 1).min(h - 1);
+    let fy = y - y0 as f32;
     for (k, o) in out.iter_mut().enumerate().take(c) {
         let at = |xx: usize, yy: usize| frame.data[(yy * w + xx) * c + k];
         let top = at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx;
@@ -581,7 +601,7 @@ pub fn perspective_to_cylinder(
             let x = cx + focal * azimuth.tan() - 0.5;
             let y = cy - focal * elevation.tan() / azimuth.cos() - 0.5;
             let at = (v * columns + u) as usize;
-            bilinear(image, x, y, &mut data[at * c..at * c + c]);
+            bilinear(image, x, y, Columns::Clamp, &mut data[at * c..at * c + c]);
             if let (Some(d), Some(out)) = (depth, depth_data.as_mut()) {
                 out[at] = nearest(d, x, y);
             }
@@ -648,7 +668,7 @@ pub fn perspective_from_panorama(
             let u = (azimuth / std::f32::consts::TAU + 0.5).rem_euclid(1.0) * pano_w - 0.5;
             let v = (0.5 - elevation / vfov) * pano_h - 0.5;
             let at = (y * width + x) as usize;
-            bilinear_wrapping(panorama, u, v, &mut data[at * c..at * c + c]);
+            bilinear(panorama, u, v, Columns::Wrap, &mut data[at * c..at * c + c]);
         }
     }
     Ok(Frame {
@@ -657,26 +677,6 @@ pub fn perspective_from_panorama(
         channels: panorama.channels,
         data,
     })
-}
-
-/// Bilinear sample that wraps around horizontally (a panorama's columns are a circle).
-fn bilinear_wrapping(frame: &Frame, x: f32, y: f32, out: &mut [f32]) {
-    let c = frame.channels as usize;
-    let w = frame.width as usize;
-    let h = frame.height as usize;
-    let y = y.clamp(0.0, (h - 1) as f32);
-    let xf = x.floor();
-    let x0 = (xf as i64).rem_euclid(w as i64) as usize;
-    let x1 = (x0 + 1) % w;
-    let (fx, y0) = (x - xf, y.floor() as usize);
-    let y1 = (y0 + 1).min(h - 1);
-    let fy = y - y0 as f32;
-    for (k, o) in out.iter_mut().enumerate().take(c) {
-        let at = |xx: usize, yy: usize| frame.data[(yy * w + xx) * c + k];
-        let top = at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx;
-        let bottom = at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx;
-        *o = top * (1.0 - fy) + bottom * fy;
-    }
 }
 
 #[cfg(test)]

@@ -151,13 +151,24 @@ fn weighted_similarities(
     query: &ViewDescriptor,
     modality_weights: &[f32],
 ) -> Vec<f32> {
-    let (a_t, a_q) = (template.views, query.views);
-    let mut sims = Vec::with_capacity(template.lens.len() * a_t * a_q);
+    similarities_by(template.views, query.views, modality_weights, |j, i, k| {
+        dot(template.block(j, i), query.block(j, k))
+    })
+}
+
+/// The layout of [`weighted_similarities`] from any cosine of (modality, template view, query
+/// view).
+fn similarities_by(
+    template_views: usize,
+    query_views: usize,
+    modality_weights: &[f32],
+    cosine: impl Fn(usize, usize, usize) -> f32,
+) -> Vec<f32> {
+    let mut sims = Vec::with_capacity(modality_weights.len() * template_views * query_views);
     for (j, &w) in modality_weights.iter().enumerate() {
-        for i in 0..a_t {
-            let t = template.block(j, i);
-            for k in 0..a_q {
-                sims.push(w * dot(t, query.block(j, k)));
+        for i in 0..template_views {
+            for k in 0..query_views {
+                sims.push(w * cosine(j, i, k));
             }
         }
     }
@@ -412,18 +423,10 @@ fn weighted_similarities_int8(
     query: &Int8Views,
     modality_weights: &[f32],
 ) -> Vec<f32> {
-    let (a_t, a_q) = (template.views, query.views);
-    let mut sims = Vec::with_capacity(template.lens.len() * a_t * a_q);
-    for (j, &w) in modality_weights.iter().enumerate() {
-        for i in 0..a_t {
-            let (t, st) = template.block(j, i);
-            for k in 0..a_q {
-                let (q, sq) = query.block(j, k);
-                sims.push(w * st * sq * dot_i8_symmetric(t, q) as f32);
-            }
-        }
-    }
-    sims
+    similarities_by(template.views, query.views, modality_weights, |j, i, k| {
+        let ((t, st), (q, sq)) = (template.block(j, i), query.block(j, k));
+        st * sq * dot_i8_symmetric(t, q) as f32
+    })
 }
 
 enum Templates {
