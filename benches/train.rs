@@ -80,6 +80,7 @@ fn place_with(s: usize, noise: f32, seed: u64) -> (Store, u64) {
                 label_maps: Vec::new(),
                 projection: placerec::store::Projection::Perspective,
                 depth_maps: Vec::new(),
+                panorama_views: None,
             })
             .expect("scene");
     }

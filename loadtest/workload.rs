@@ -196,6 +196,7 @@ pub fn seed_direct(
                     label_maps,
                     projection: placerec::store::Projection::Perspective,
                     depth_maps: Vec::new(),
+                    panorama_views: None,
                 })
                 .context("add scene")?;
         }

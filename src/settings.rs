@@ -644,6 +644,7 @@ impl Settings {
                     decode: self.decode_limits(),
                     ..RerankTraining::default()
                 },
+                panorama: crate::features::panorama::PanoramaConfig::default(),
             },
             RuntimeSettings {
                 gamma: self.lors.gamma,

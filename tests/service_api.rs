@@ -622,6 +622,7 @@ async fn job_left_running_by_a_crash_resumes() -> TestResult {
                 label_maps: Vec::new(),
                 projection: placerec::store::Projection::Perspective,
                 depth_maps: Vec::new(),
+                panorama_views: None,
             })?;
             places.push(record.id);
         }
@@ -1463,6 +1464,291 @@ async fn label_maps_are_checked_against_their_frames_and_stored() -> TestResult 
     assert_eq!(response.status(), StatusCode::CREATED);
     let plain: Value = serde_json::from_str(&response.text().await?)?;
     assert_eq!(plain["label_maps"].as_array().map(Vec::len), Some(0));
+    ts.stop().await?;
+    Ok(())
+}
+
+/// `POST /v1/query?{params}` with a PNG body.
+async fn query_png(
+    ts: &TestServer,
+    key: &str,
+    params: &str,
+    bytes: Vec<u8>,
+) -> Result<(StatusCode, Value), AnyError> {
+    let response = ts
+        .req(Method::POST, &format!("/v1/query?{params}"), Some(key))
+        .header("content-type", "image/png")
+        .body(bytes)
+        .send_checked()
+        .await?;
+    let status = response.status();
+    Ok((
+        status,
+        serde_json::from_str(&response.text().await?).unwrap_or(Value::Null),
+    ))
+}
+
+fn wrapped(d: f32) -> f32 {
+    let r = d.rem_euclid(360.0);
+    if r > 180.0 {
+        r - 360.0
+    } else {
+        r
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn panorama_places_answer_turned_panoramas_and_phone_frames_with_a_heading() -> TestResult {
+    use placerec::eval::synthetic_panorama::{render_panorama, Direction, PanoramaConfig};
+    use placerec::features::panorama::perspective_from_panorama;
+    use placerec::features::Frame;
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    let cfg = PanoramaConfig::default();
+    let conditions = conditions();
+    let by_name = |name: &str| conditions.iter().find(|c| c.name == name).cloned();
+    let (summer, winter, autumn) = (
+        by_name("summer").ok_or("summer")?,
+        by_name("winter").ok_or("winter")?,
+        by_name("autumn").ok_or("autumn")?,
+    );
+    // Before any panorama place: a panorama query is unknown, and says why.
+    let first = render_panorama(0, &autumn, Direction::Reverse, &cfg)?;
+    let (status, answer) = query_png(
+        &ts,
+        &keys.query,
+        "projection=equirectangular",
+        encode_png(&first.image)?,
+    )
+    .await?;
+    assert_eq!(status, StatusCode::OK, "{answer}");
+    assert_eq!(answer["reason"], "no_panorama_places", "{answer}");
+
+    let to_png = |f: &Frame| -> Result<Vec<u8>, AnyError> {
+        let img = image::RgbImage::from_fn(f.width, f.height, |x, y| {
+            image::Rgb(std::array::from_fn(|c| {
+                (f.sample(x, y, c as u8) * 255.0).round().clamp(0.0, 255.0) as u8
+            }))
+        });
+        encode_png(&img).map_err(Into::into)
+    };
+    let places = 8u64;
+    let mut ids = Vec::new();
+    // Scene id -> yaw of its panorama.
+    let mut yaw_of_scene = std::collections::HashMap::new();
+    for p in 0..places {
+        let place = create_place(&ts, &keys.robot, &format!("crossing {p}")).await?;
+        ids.push(place);
+        for condition in [&summer, &winter] {
+            let panorama = render_panorama(p, condition, Direction::Forward, &cfg)?;
+            let depth = png_of(&image::DynamicImage::ImageLuma16(panorama.depth_mm.clone()))?;
+            let meta = json!({"condition": condition.name, "projection": "equirectangular"});
+            let form = scene_form_with(
+                &meta.to_string(),
+                &encode_png(&panorama.image)?,
+                "depth",
+                vec![depth],
+            )?;
+            let response = scene_upload(&ts, place, &keys.robot, form)
+                .send_checked()
+                .await?;
+            assert_eq!(response.status(), StatusCode::CREATED);
+            let scene: Value = serde_json::from_str(&response.text().await?)?;
+            let id = scene["id"].as_u64().ok_or("scene id")?;
+            yaw_of_scene.insert(id, panorama.pose.yaw_deg);
+            // The same robot's forward camera: a 60-degree frame of the panorama's centre.
+            let frame = placerec::features::decode_image(
+                &encode_png(&panorama.image)?,
+                &Default::default(),
+            )?;
+            let forward = perspective_from_panorama(&frame, 0.0, 60.0, 320, 240)?;
+            let meta = json!({"condition": format!("{} camera", condition.name)});
+            let form = scene_form(&meta.to_string(), vec![to_png(&forward)?])?;
+            let response = scene_upload(&ts, place, &keys.robot, form)
+                .send_checked()
+                .await?;
+            assert_eq!(response.status(), StatusCode::CREATED);
+        }
+    }
+    ts.wait_trained(&keys.admin).await?;
+    let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
+    let panorama = &stats["panorama"];
+    assert_eq!(panorama["places"], places, "{panorama}");
+    assert!(panorama["templates"].as_u64().ok_or("templates")? >= places);
+    assert!(panorama["bytes_per_place"].as_u64().ok_or("bytes")? > 0);
+    let in_use = &panorama["fomp"]["in_use"];
+    assert_eq!(in_use["source"], "learned", "{in_use}");
+    let sum = |v: &Value| -> f64 {
+        v.as_array()
+            .map_or(0.0, |a| a.iter().filter_map(Value::as_f64).sum())
+    };
+    assert_eq!(in_use["view_weights"].as_array().map(Vec::len), Some(18));
+    assert!(
+        (sum(&in_use["view_weights"]) - 1.0).abs() < 1e-3,
+        "{in_use}"
+    );
+    assert!(
+        (sum(&in_use["modality_weights"]) - 1.0).abs() < 1e-3,
+        "{in_use}"
+    );
+    assert_eq!(in_use["modalities"], json!(["hog", "depth-hog"]));
+
+    // Driven the other way in another season, without depth: found, with the heading against
+    // the template it names.
+    let (mut found, mut ranked_first, mut wrong) = (0, 0, 0);
+    let mut heading_errors = Vec::new();
+    let mut phones = Vec::new();
+    for (p, &place) in ids.iter().enumerate() {
+        let query = render_panorama(p as u64, &autumn, Direction::Reverse, &cfg)?;
+        let png = encode_png(&query.image)?;
+        let (status, answer) = query_png(
+            &ts,
+            &keys.query,
+            "projection=equirectangular&top_k=3",
+            png.clone(),
+        )
+        .await?;
+        assert_eq!(status, StatusCode::OK, "{answer}");
+        assert_eq!(answer["timing"]["scan"], "panorama", "{answer}");
+        if answer["closest"]["id"] == place {
+            ranked_first += 1;
+        }
+        if answer["status"] == "match" && answer["place"]["id"] != place {
+            wrong += 1;
+        }
+        if answer["place"]["id"] == place {
+            found += 1;
+            let scene = answer["place"]["template"]["scene"]
+                .as_u64()
+                .ok_or("scene")?;
+            assert_eq!(answer["place"]["heading_template"], scene);
+            assert_eq!(answer["place"]["heading_resolution_deg"], 20.0);
+            let heading = answer["place"]["heading_deg"].as_f64().ok_or("heading")? as f32;
+            let want = wrapped(query.pose.yaw_deg - yaw_of_scene[&scene]);
+            heading_errors.push(wrapped(heading - want).abs());
+        }
+        // A 60-degree phone frame where the robot's summer panorama was taken, looking where
+        // its forward camera looked (the template index finds the place from that camera's
+        // frame; the heading comes from placing the frame on the place's panorama).
+        let summer_panorama = render_panorama(p as u64, &summer, Direction::Forward, &cfg)?;
+        let frame = placerec::features::decode_image(
+            &encode_png(&summer_panorama.image)?,
+            &Default::default(),
+        )?;
+        let phone = perspective_from_panorama(&frame, 0.0, 60.0, 320, 240)?;
+        phones.push((place, summer_panorama.pose.yaw_deg, phone));
+    }
+    assert!(ranked_first >= 7, "{ranked_first} of {places} ranked first");
+    assert!(found >= 5, "{found} of {places} turned panoramas accepted");
+    assert_eq!(wrong, 0, "no wrong place is accepted");
+    heading_errors.sort_by(f32::total_cmp);
+    let median = heading_errors[heading_errors.len() / 2];
+    assert!(median <= 20.0, "heading errors {heading_errors:?}");
+
+    // A phone frame is answered by the template index; a match on a panorama place carries the
+    // heading of the frame's centre, found by placing it on the matched panorama.
+    let mut phone_errors = Vec::new();
+    for (place, yaw, phone) in &phones {
+        let (status, answer) = query_png(&ts, &keys.query, "fov_deg=60", to_png(phone)?).await?;
+        assert_eq!(status, StatusCode::OK, "{answer}");
+        assert_ne!(answer["timing"]["scan"], "panorama");
+        if answer["place"]["id"] == *place {
+            let scene = answer["place"]["heading_template"]
+                .as_u64()
+                .ok_or("heading scene")?;
+            assert_eq!(answer["place"]["heading_resolution_deg"], 20.0);
+            let heading = answer["place"]["heading_deg"].as_f64().ok_or("heading")? as f32;
+            phone_errors.push(wrapped(heading - wrapped(yaw - yaw_of_scene[&scene])).abs());
+        }
+    }
+    assert!(
+        phone_errors.len() >= 6,
+        "phone frames matched: {phone_errors:?}"
+    );
+    // Without depth a 60-degree slice of a road looks much the same forwards and backwards, so
+    // the placement is checked up to that turn (docs/eval "FOMP in the service").
+    let up_to_a_turn: Vec<f32> = phone_errors.iter().map(|e| e.min(180.0 - e)).collect();
+    assert!(
+        up_to_a_turn.iter().all(|e| *e <= 20.0),
+        "phone heading errors {phone_errors:?}"
+    );
+
+    // Bad query fields are 422s naming the field.
+    let png = encode_png(&first.image)?;
+    for (params, needle) in [
+        ("fov_deg=0", "fov_deg: 0 is outside (0, 360]"),
+        ("fov_deg=400", "fov_deg: 400 is outside (0, 360]"),
+        (
+            "projection=equirectangular&fov_deg=90",
+            "fov_deg: applies to perspective frames",
+        ),
+    ] {
+        let response = ts
+            .req(
+                Method::POST,
+                &format!("/v1/query?{params}"),
+                Some(&keys.query),
+            )
+            .header("content-type", "image/png")
+            .body(png.clone())
+            .send_checked()
+            .await?;
+        assert_unprocessable(response, params, needle).await?;
+    }
+    let four_by_three = encode_png(&render_frame(1, &summer, 0, &synth()))?;
+    let response = ts
+        .req(
+            Method::POST,
+            "/v1/query?projection=equirectangular",
+            Some(&keys.query),
+        )
+        .header("content-type", "image/png")
+        .body(four_by_three)
+        .send_checked()
+        .await?;
+    assert_unprocessable(response, "a 4:3 panorama query", "frame 0 (projection)").await?;
+
+    // Pinning and resetting the weights.
+    let (status, body) = put_settings(
+        &ts,
+        &keys.admin,
+        json!({"fomp": {"mode": "pinned", "views": vec![1.0; 12], "modalities": [1.0, 0.0]}}),
+    )
+    .await?;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+    assert!(
+        body["detail"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("fomp: views"),
+        "{body}"
+    );
+    let mut pinned_views = vec![0.0; 18];
+    pinned_views[3] = 1.0;
+    let (status, body) = put_settings(
+        &ts,
+        &keys.admin,
+        json!({"fomp": {"mode": "pinned", "views": pinned_views, "modalities": [1.0, 0.0]}}),
+    )
+    .await?;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    assert_eq!(body["fomp"]["in_use"]["source"], "pinned", "{body}");
+    assert_eq!(body["fomp"]["in_use"]["view_weights"][3], 1.0, "{body}");
+    let (status, body) =
+        put_settings(&ts, &keys.admin, json!({"fomp": {"mode": "learned"}})).await?;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    assert_eq!(
+        body["fomp"]["in_use"], *in_use,
+        "reset to the learned weights"
+    );
+
+    // After a restart the panorama index and its weights are back.
+    ts.stop().await?;
+    let (ts, _) = TestServer::start(test_settings(dir.path())).await?;
+    let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
+    assert_eq!(stats["panorama"]["places"], places);
+    assert_eq!(stats["panorama"]["fomp"]["in_use"], *in_use);
     ts.stop().await?;
     Ok(())
 }

@@ -9,6 +9,7 @@ use super::auth::AdminRole;
 use super::places::PageParams;
 use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
 use crate::jobs::fusion::{FusionInUse, FusionSettings};
+use crate::jobs::panorama::{FompInUse, FompSettings};
 use crate::jobs::rerank::mode_byte;
 use crate::jobs::{Engine, JobCounts, RuntimeSettings};
 use crate::recognize::rerank::RerankMode;
@@ -115,6 +116,37 @@ pub struct SettingsUpdate {
     /// `weights`, one per `descriptor.kinds` modality, >= 0, summing to 1). Replaces the whole
     /// fusion setting; checked before anything is changed.
     pub fusion: Option<FusionSettings>,
+    /// FOMP's view and modality weights for the panorama index: `mode` learned (default; FOMP at
+    /// every retrain), uniform, or pinned (these `views` and `modalities`, >= 0, normalised).
+    /// Pinning takes effect at once; `{"mode": "learned"}` resets to what the last retrain
+    /// learned. Checked before anything is changed (422 naming `fomp`).
+    pub fomp: Option<FompSettings>,
+}
+
+/// FOMP's weights: what is set and what the panorama index ranks with.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct FompView {
+    pub settings: FompSettings,
+    pub in_use: FompInUse,
+}
+
+impl FompView {
+    fn of(engine: &Engine) -> Self {
+        let (settings, in_use) = engine.fomp();
+        FompView { settings, in_use }
+    }
+}
+
+/// The panorama index (FOMP) and what it costs.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct PanoramaStats {
+    /// Places with a panorama template.
+    pub places: usize,
+    pub templates: usize,
+    /// View blocks (int8, one scale per block) and first-stage summaries (f32).
+    pub bytes: usize,
+    pub bytes_per_place: usize,
+    pub fomp: FompView,
 }
 
 /// The modality fusion: what is set and what the map is fused with.
@@ -137,6 +169,7 @@ pub struct SettingsView {
     #[serde(flatten)]
     pub runtime: RuntimeSettings,
     pub fusion: FusionView,
+    pub fomp: FompView,
 }
 
 /// The runtime settings after a change.
@@ -144,6 +177,7 @@ pub struct SettingsView {
 pub struct SettingsChanged {
     pub settings: RuntimeSettings,
     pub fusion: FusionView,
+    pub fomp: FompView,
     /// Places whose kept templates changed (a gamma change re-selects from stored W; no solve).
     pub reselected_places: usize,
     /// A lambda change takes effect at the next training, and a re-ranked place whose templates a
@@ -178,6 +212,8 @@ pub struct Stats {
     pub calibration: Vec<CalibrationStats>,
     /// The second stage's memory, one entry per `rerank` mode.
     pub rerank: Vec<RerankStats>,
+    /// The panorama index and its learned view (w_A) and modality (w_M) weights.
+    pub panorama: PanoramaStats,
 }
 
 /// What one re-rank mode's models cost.
@@ -284,6 +320,7 @@ pub async fn get_settings(
     Json(SettingsView {
         runtime: engine.runtime(),
         fusion: FusionView::of(engine),
+        fomp: FompView::of(engine),
     })
 }
 
@@ -304,6 +341,10 @@ pub async fn put_settings(
                     .check(engine.descriptor())
                     .map_err(|e| ApiError::InvalidBody(format!("fusion.weights: {e}")))?;
             }
+            if let Some(fomp) = &body.fomp {
+                fomp.check(engine.panorama_config())
+                    .map_err(|e| ApiError::InvalidBody(format!("fomp: {e}")))?;
+            }
             let old = engine.runtime();
             let new = RuntimeSettings {
                 gamma: body.gamma.unwrap_or(old.gamma),
@@ -319,9 +360,13 @@ pub async fn put_settings(
             if let Some(fusion) = body.fusion {
                 engine.set_fusion(fusion)?;
             }
+            if let Some(fomp) = body.fomp {
+                engine.set_fomp(fomp)?;
+            }
             Ok(SettingsChanged {
                 settings: new,
                 fusion: FusionView::of(engine),
+                fomp: FompView::of(engine),
                 reselected_places: change.reselected,
                 retrain_needed: new.lambda != old.lambda
                     || (new.rerank != RerankMode::None && change.reselected > 0),
@@ -468,7 +513,18 @@ pub async fn stats(
                     measured: measured.into(),
                 });
             }
+            let panorama = engine.panorama_snapshot();
+            let (places, templates, bytes) = panorama
+                .as_ref()
+                .map_or((0, 0, 0), |p| (p.len(), p.templates(), p.bytes()));
             Ok(Stats {
+                panorama: PanoramaStats {
+                    places,
+                    templates,
+                    bytes,
+                    bytes_per_place: bytes / places.max(1),
+                    fomp: FompView::of(engine),
+                },
                 rerank,
                 hub_k: index.hub_k(),
                 calibration,

@@ -11,9 +11,12 @@ use serde::{Deserialize, Serialize};
 
 use super::auth::QueryRole;
 use super::places::Annotation;
-use super::scenes::{check_image_type, describe_keeping};
+use super::scenes::{check_image_type, decode_frame, describe_keeping};
 use super::{ApiError, ApiQuery, AppState, Problem};
+use crate::features::panorama::check_panorama_size;
+use crate::jobs::panorama::distance_ratio_decision;
 use crate::recognize::{answer_burst, reads_query_frame, Decision, PlaceScore, UnknownReason};
+use crate::store::Projection;
 
 /// Query parameters.
 #[derive(Deserialize, Debug, utoipa::IntoParams)]
@@ -24,7 +27,19 @@ pub struct QueryParams {
     /// `matching.default_top_k` if absent.
     #[param(minimum = 1, maximum = 50)]
     pub top_k: Option<usize>,
+    /// How the query frame maps pixels to directions: `perspective` (default; ranked by the
+    /// template index) or `equirectangular` (one 360-degree frame, at least twice as wide as
+    /// high; ranked by the panorama index with FOMP's rotation search).
+    pub projection: Option<Projection>,
+    /// Horizontal field of view of a perspective frame in degrees, in (0, 360] (default 60):
+    /// used to place the frame on a matched panorama place for `heading_deg`. Below 180 the
+    /// frame is taken as a pinhole image, from 180 on as a strip already on the cylinder.
+    #[param(minimum = 0, maximum = 360)]
+    pub fov_deg: Option<f32>,
 }
+
+/// Default horizontal field of view of a perspective query frame, degrees.
+pub const DEFAULT_FOV_DEG: f32 = 60.0;
 
 /// The multipart form of a burst query (for the OpenAPI document).
 #[derive(utoipa::ToSchema)]
@@ -62,6 +77,18 @@ pub struct MatchedPlace {
     /// `calibrated` or `heuristic`.
     pub confidence_kind: String,
     pub template: MatchedTemplate,
+    /// The query camera's yaw relative to `heading_template`, degrees in (-180, 180], positive
+    /// towards increasing panorama columns; present when the place has a panorama template (for
+    /// a perspective query also its raw frame must be kept).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heading_deg: Option<f32>,
+    /// The step of the heading search (one view, 20 degrees by default); the best shift is
+    /// refined between steps by a parabola through its neighbours.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heading_resolution_deg: Option<f32>,
+    /// The panorama scene the heading is measured against.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heading_template: Option<u64>,
 }
 
 /// An alternative place.
@@ -79,7 +106,8 @@ pub struct Timing {
     pub match_ms: f64,
     pub total_ms: f64,
     /// `exact` (every template, f32), `two_stage` (compact scan, exact re-ranking of a shortlist;
-    /// large indexes) or `none` (empty index or featureless query).
+    /// large indexes), `panorama` (an equirectangular query: rotation-invariant first stage,
+    /// then the rotation search on its shortlist) or `none` (empty index or featureless query).
     pub scan: String,
     /// The second stage that re-scored the shortlist: `none`, `halge` or `hierarchical`. `none`
     /// also while the `rerank` setting's models are not trained yet.
@@ -96,8 +124,9 @@ pub struct QueryAnswer {
     /// `match` or `unknown`.
     pub status: String,
     /// Why the answer is unknown: `below_confidence` (calibrated acceptance), `below_threshold`
-    /// (also for a featureless image, which has no descriptor to compare), `below_margin` or
-    /// `empty_index`.
+    /// (also for a featureless image, which has no descriptor to compare), `below_margin`,
+    /// `empty_index`, or `no_panorama_places` (an equirectangular query to a map without
+    /// panorama templates).
     pub reason: Option<String>,
     /// The recognised place (absent when unknown).
     pub place: Option<MatchedPlace>,
@@ -109,6 +138,129 @@ pub struct QueryAnswer {
     pub alternatives: Vec<Alternative>,
     pub frames: usize,
     pub timing: Timing,
+}
+
+/// Answers an equirectangular query from the panorama index (see `jobs::panorama`): decided by
+/// the threshold and the distance ratio (`fomp.distance_ratio`) on the FOMP scores, with a
+/// heuristic confidence (the map's calibration is fitted on the template index's scores, not
+/// these).
+fn answer_panorama(
+    engine: &crate::jobs::Engine,
+    frames: &[bytes::Bytes],
+    top_k: usize,
+    limits: &crate::features::DecodeLimits,
+) -> Result<QueryAnswer, ApiError> {
+    let decode_started = Instant::now();
+    let [bytes] = frames else {
+        return Err(ApiError::InvalidBody(format!(
+            "frame: an equirectangular query is one frame, {} were sent",
+            frames.len()
+        )));
+    };
+    let frame = decode_frame(0, bytes, limits)?;
+    check_panorama_size(frame.width, frame.height)
+        .map_err(|e| ApiError::InvalidBody(format!("frame 0 (projection): {e}")))?;
+    let mut answer = QueryAnswer {
+        status: "unknown".into(),
+        reason: None,
+        place: None,
+        annotations: Vec::new(),
+        closest: None,
+        alternatives: Vec::new(),
+        frames: 1,
+        timing: Timing {
+            scan: "panorama".into(),
+            rerank: "none".into(),
+            ..Timing::default()
+        },
+    };
+    let Some(index) = engine.panorama_snapshot() else {
+        answer.reason = Some("no_panorama_places".into());
+        answer.timing.scan = "none".into();
+        answer.timing.decode_ms = ms(decode_started);
+        return Ok(answer);
+    };
+    let views = crate::jobs::panorama::describe_frame(&frame, None, index.config())
+        .map_err(|e| ApiError::InvalidBody(format!("frame 0 (projection): {e}")))?;
+    answer.timing.decode_ms = ms(decode_started);
+    let match_started = Instant::now();
+    // At least two places, so the margin has a runner-up to read.
+    let ranked = index
+        .rank(&views, false, top_k.max(2))
+        .map_err(|e| ApiError::InvalidBody(format!("query: {e}")))?;
+    answer.timing.match_ms = ms(match_started);
+    let store = engine.store();
+    let name_of = |place: u64| -> Result<String, ApiError> {
+        Ok(store.get_place(place)?.map(|p| p.name).unwrap_or_default())
+    };
+    let threshold = engine.runtime().threshold;
+    let ratio = engine.fomp().0.distance_ratio;
+    let best = ranked.first().copied();
+    let runner_up = ranked.get(1).map(|m| m.score);
+    answer.closest = best
+        .map(|b| -> Result<Alternative, ApiError> {
+            Ok(Alternative {
+                id: b.place,
+                name: name_of(b.place)?,
+                score: b.score,
+            })
+        })
+        .transpose()?;
+    answer.alternatives = ranked
+        .iter()
+        .skip(1)
+        .take(top_k.saturating_sub(1))
+        .map(|m| -> Result<Alternative, ApiError> {
+            Ok(Alternative {
+                id: m.place,
+                name: name_of(m.place)?,
+                score: m.score,
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let decided = best.map(|b| distance_ratio_decision(b.score, runner_up, threshold, ratio));
+    match (decided, best) {
+        (Some((Decision::Accepted, confidence)), Some(best)) => {
+            let condition = store
+                .get_scene(best.place, best.scene)?
+                .map(|s| s.condition);
+            answer.status = "match".into();
+            answer.place = Some(MatchedPlace {
+                id: best.place,
+                name: name_of(best.place)?,
+                score: best.score,
+                cosine: best.score,
+                confidence,
+                confidence_kind: "heuristic".into(),
+                template: MatchedTemplate {
+                    scene: best.scene,
+                    condition,
+                },
+                heading_deg: Some(best.heading_deg),
+                heading_resolution_deg: Some(index.config().view_degrees()),
+                heading_template: Some(best.scene),
+            });
+            answer.annotations = store
+                .annotations_of(best.place)?
+                .into_iter()
+                .map(Annotation::from)
+                .collect();
+        }
+        (Some((Decision::Unknown { reason }, _)), _) => {
+            answer.reason = Some(reason_name(reason).into())
+        }
+        _ => answer.reason = Some("empty_index".into()),
+    }
+    Ok(answer)
+}
+
+fn reason_name(reason: UnknownReason) -> &'static str {
+    match reason {
+        UnknownReason::BelowThreshold => "below_threshold",
+        UnknownReason::BelowMargin => "below_margin",
+        UnknownReason::EmptyIndex => "empty_index",
+        UnknownReason::BelowConfidence => "below_confidence",
+    }
 }
 
 fn ms(since: Instant) -> f64 {
@@ -195,6 +347,19 @@ pub async fn query(
             matching.max_top_k
         )));
     }
+    let projection = params.projection.unwrap_or_default();
+    let fov_deg = match (projection, params.fov_deg) {
+        (_, Some(f)) if !(f > 0.0 && f <= 360.0) => {
+            return Err(ApiError::InvalidBody(format!(
+                "fov_deg: {f} is outside (0, 360]"
+            )))
+        }
+        (Projection::Equirectangular, Some(_)) => return Err(ApiError::InvalidBody(
+            "fov_deg: applies to perspective frames; an equirectangular frame spans 360 degrees"
+                .into(),
+        )),
+        (_, f) => f.unwrap_or(DEFAULT_FOV_DEG),
+    };
     let _admitted = state
         .inner
         .query_admission
@@ -212,12 +377,18 @@ pub async fn query(
     let limits = state.settings().decode_limits();
     let mut answer = state
         .blocking(move |engine| {
+            if projection == Projection::Equirectangular {
+                return answer_panorama(engine, &frames, top_k, &limits);
+            }
             let decode_started = Instant::now();
             let index = engine.snapshot();
             let runtime = engine.runtime();
             let policy = runtime.answer_policy();
-            // The hierarchical stage reads the burst's middle frame itself.
-            let keep = reads_query_frame(&index, &policy).then_some(frames.len() / 2);
+            let panoramas = engine.panorama_snapshot();
+            // The hierarchical stage reads the burst's middle frame itself, and so does the
+            // heading against a panorama place.
+            let keep = (reads_query_frame(&index, &policy) || panoramas.is_some())
+                .then_some(frames.len() / 2);
             let (descriptors, kept_frame) =
                 describe_keeping(&frames, &limits, engine.descriptor(), keep)?;
             let decode_ms = ms(decode_started);
@@ -291,7 +462,28 @@ pub async fn query(
                             scene: best.template,
                             condition,
                         },
+                        heading_deg: None,
+                        heading_resolution_deg: None,
+                        heading_template: None,
                     });
+                    if let (Some(panoramas), Some(frame), Some(place)) =
+                        (&panoramas, &kept_frame, answer.place.as_mut())
+                    {
+                        let heading = crate::jobs::panorama::sector_heading(
+                            store,
+                            panoramas,
+                            best.place,
+                            best.template,
+                            frame,
+                            fov_deg,
+                            &limits,
+                        )?;
+                        if let Some((scene, degrees)) = heading {
+                            place.heading_deg = Some(degrees);
+                            place.heading_resolution_deg = Some(panoramas.config().view_degrees());
+                            place.heading_template = Some(scene);
+                        }
+                    }
                     answer.annotations = store
                         .annotations_of(best.place)?
                         .into_iter()
@@ -299,15 +491,7 @@ pub async fn query(
                         .collect();
                 }
                 (Decision::Unknown { reason }, _) => {
-                    answer.reason = Some(
-                        match reason {
-                            UnknownReason::BelowThreshold => "below_threshold",
-                            UnknownReason::BelowMargin => "below_margin",
-                            UnknownReason::EmptyIndex => "empty_index",
-                            UnknownReason::BelowConfidence => "below_confidence",
-                        }
-                        .into(),
-                    );
+                    answer.reason = Some(reason_name(reason).into());
                 }
                 (Decision::Accepted, None) => answer.reason = Some("empty_index".into()),
             }

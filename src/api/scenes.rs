@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::auth::{QueryRole, RobotRole};
 use super::checks::{check_box, check_frame, check_text};
 use super::{ApiError, ApiPath, AppState, Problem};
-use crate::features::panorama::check_panorama_size;
+use crate::features::panorama::{check_panorama_size, PanoramaConfig};
 use crate::features::{decode_image, describe_frame, DecodeLimits, DescriptorConfig, Frame};
 use crate::store::{FrameSize, Landmark, NewScene, Projection, SceneRecord};
 
@@ -229,7 +229,11 @@ pub fn describe_keeping(
     Ok((descriptors, kept))
 }
 
-fn decode_frame(i: usize, bytes: &[u8], limits: &DecodeLimits) -> Result<Frame, ApiError> {
+pub(super) fn decode_frame(
+    i: usize,
+    bytes: &[u8],
+    limits: &DecodeLimits,
+) -> Result<Frame, ApiError> {
     decode_image(bytes, limits).map_err(|e| match ApiError::from(e) {
         ApiError::InvalidImage(m) => ApiError::InvalidImage(format!("frame {i}: {m}")),
         other => other,
@@ -395,6 +399,31 @@ fn check_depth_maps(maps: &[bytes::Bytes], sizes: &[FrameSize]) -> Result<(), Ap
     Ok(())
 }
 
+/// The view-by-view descriptor of a panorama scene's middle frame and its depth map (zero depth
+/// blocks without one), encoded for the store.
+fn describe_panorama_upload(
+    frames: &[bytes::Bytes],
+    depth_maps: &[bytes::Bytes],
+    limits: &DecodeLimits,
+    cfg: &PanoramaConfig,
+) -> Result<Vec<u8>, ApiError> {
+    let at = frames.len() / 2;
+    let bytes = frames
+        .get(at)
+        .ok_or_else(|| ApiError::InvalidBody("at least one frame part is needed".into()))?;
+    let frame = decode_frame(at, bytes, limits)?;
+    let depth = depth_maps
+        .get(at)
+        .map(|bytes| {
+            decode_image(bytes, limits)
+                .map_err(|e| ApiError::InvalidBody(format!("depth[{at}] (frame {at}): {e}")))
+        })
+        .transpose()?;
+    let views = crate::jobs::panorama::describe_frame(&frame, depth.as_ref(), cfg)
+        .map_err(|e| ApiError::InvalidBody(format!("frame {at} (meta.projection): {e}")))?;
+    Ok(views.to_bytes())
+}
+
 /// Checks that every frame of a panorama scene can be an equirectangular frame.
 fn check_projection(projection: Projection, sizes: &[FrameSize]) -> Result<(), ApiError> {
     if projection != Projection::Equirectangular {
@@ -501,6 +530,15 @@ pub async fn upload_scene(
             check_label_maps(&label_maps, &frame_sizes, classes)?;
             check_projection(meta.projection, &frame_sizes)?;
             check_depth_maps(&depth_maps, &frame_sizes)?;
+            let panorama_views = match meta.projection {
+                Projection::Perspective => None,
+                Projection::Equirectangular => Some(describe_panorama_upload(
+                    &frames,
+                    &depth_maps,
+                    &decode_limits,
+                    engine.panorama_config(),
+                )?),
+            };
             let raw_frames = if keep_raw {
                 frames.iter().map(|b| b.to_vec()).collect()
             } else {
@@ -517,6 +555,7 @@ pub async fn upload_scene(
                 label_maps: label_maps.iter().map(|b| b.to_vec()).collect(),
                 projection: meta.projection,
                 depth_maps: depth_maps.iter().map(|b| b.to_vec()).collect(),
+                panorama_views,
             })?;
             engine.note_upload();
             Ok(record)

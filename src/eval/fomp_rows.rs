@@ -42,11 +42,11 @@ use crate::features::panorama::{
 };
 use crate::features::{decode_image, DecodeLimits, Frame};
 use crate::recognize::fomp::{
-    concatenated, match_panorama, match_sector, BlockPrecision, FompWeights, PanoramaMap,
-    ShiftSearch,
+    concatenated, learn_weights, match_panorama, match_sector, BlockPrecision, FompWeights,
+    PanoramaMap, ShiftSearch,
 };
 use crate::recognize::kernels::dot;
-use crate::solve::{solve_fomp, FompLayout, FompParams};
+use crate::solve::FompParams;
 
 /// What the weight fit's indicator Y names.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -378,12 +378,12 @@ fn fit_weights(
     let places = templates.len();
     let take = options.fit_places.clamp(1, places.max(1));
     let chosen: Vec<usize> = (0..take).map(|k| k * places / take).collect();
-    let mut columns: Vec<Vec<f32>> = Vec::new();
+    let mut columns: Vec<ViewDescriptor> = Vec::new();
     let mut labels = Vec::new();
     for (class, &place) in chosen.iter().enumerate() {
         // templates[place][c] is training condition c.
         for (condition, t) in templates[place].iter().enumerate() {
-            columns.push(t.select_modalities(keep).data);
+            columns.push(t.select_modalities(keep));
             labels.push(match options.targets {
                 FitTargets::Places => class,
                 FitTargets::Conditions => condition,
@@ -394,34 +394,21 @@ fn fit_weights(
         FitTargets::Places => chosen.len(),
         FitTargets::Conditions => templates.iter().map(Vec::len).max().unwrap_or(0),
     };
-    let first = templates
-        .first()
-        .and_then(|t| t.first())
-        .ok_or_else(|| EvalError::Invalid("FOMP needs at least one template".into()))?
-        .select_modalities(keep);
-    let layout = FompLayout::new(&first.lens, first.views)
-        .map_err(|e| EvalError::Invalid(format!("FOMP layout: {e}")))?;
-    let refs: Vec<&[f32]> = columns.iter().map(|c| c.as_slice()).collect();
-    let solution = solve_fomp(&refs, &layout, &labels, classes, &options.params)
-        .map_err(|e| EvalError::Invalid(format!("FOMP solve: {e}")))?;
-    let to_f32 = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
-    let weights = FompWeights::new(
-        &to_f32(solution.view_weights()),
-        &to_f32(solution.modality_weights()),
-    )
-    .map_err(|e| EvalError::Invalid(format!("FOMP weights: {e}")))?;
+    let refs: Vec<&ViewDescriptor> = columns.iter().collect();
+    let learned = learn_weights(&refs, &labels, classes, &options.params)
+        .map_err(|e| EvalError::Invalid(e.to_string()))?;
     let fit = FompFit {
         places: chosen.len(),
         targets: options.targets,
-        samples: columns.len(),
-        features: first.len(),
-        iterations: solution.iterations,
-        converged: solution.converged,
-        objective_first: solution.objective.first().copied().unwrap_or(f64::NAN),
-        objective_last: solution.final_objective(),
+        samples: learned.samples,
+        features: columns.first().map_or(0, ViewDescriptor::len),
+        iterations: learned.iterations,
+        converged: learned.converged,
+        objective_first: learned.objective_first,
+        objective_last: learned.objective_last,
         seconds: started.elapsed().as_secs_f64(),
     };
-    Ok((weights, fit))
+    Ok((learned.weights, fit))
 }
 
 /// One query's outcome, its wall time and (for a correct top-1 answer) its heading error.

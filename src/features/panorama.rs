@@ -132,6 +132,8 @@ pub enum PanoramaError {
     Empty,
     #[error("invalid view descriptor config: {0}")]
     Descriptor(String),
+    #[error("encoded view descriptor is malformed: {0}")]
+    Encoding(&'static str),
 }
 
 /// How panoramas are cut and described.
@@ -298,6 +300,55 @@ impl ViewDescriptor {
             lens: self.lens.clone(),
             data,
         }
+    }
+
+    /// The stored form: `u32 views, u32 modalities, u32 length per modality`, then the values as
+    /// f32, all little-endian.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(8 + 4 * self.lens.len() + 4 * self.data.len());
+        let mut word = |v: usize| out.extend_from_slice(&(v as u32).to_le_bytes());
+        word(self.views);
+        word(self.lens.len());
+        for &len in &self.lens {
+            word(len);
+        }
+        for v in &self.data {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out
+    }
+
+    /// Inverse of [`ViewDescriptor::to_bytes`].
+    pub fn from_bytes(bytes: &[u8]) -> Result<ViewDescriptor, PanoramaError> {
+        let mut words = bytes.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]);
+        if bytes.len() % 4 != 0 {
+            return Err(PanoramaError::Encoding(
+                "not a whole number of 4-byte words",
+            ));
+        }
+        let mut next = || words.next().map(|w| u32::from_le_bytes(w) as usize);
+        let views = next().ok_or(PanoramaError::Encoding("no view count"))?;
+        let modalities = next().ok_or(PanoramaError::Encoding("no modality count"))?;
+        if modalities > 64 || views == 0 {
+            return Err(PanoramaError::Encoding(
+                "implausible view or modality count",
+            ));
+        }
+        let lens: Vec<usize> = (0..modalities)
+            .map(|_| next().ok_or(PanoramaError::Encoding("truncated modality lengths")))
+            .collect::<Result<_, _>>()?;
+        let header = 4 * (2 + modalities);
+        let want = lens.iter().sum::<usize>().checked_mul(views);
+        if want.and_then(|n| n.checked_mul(4)) != Some(bytes.len() - header) {
+            return Err(PanoramaError::Encoding(
+                "value count does not match the header",
+            ));
+        }
+        let data = bytes[header..]
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        Ok(ViewDescriptor { views, lens, data })
     }
 
     /// The same descriptor keeping only modalities `keep` (indices into `lens`).
@@ -618,6 +669,44 @@ pub fn perspective_to_cylinder(
         depth: depth_data.map(|d| to_frame(1, d)),
         views,
         band_degrees: 2.0 * band.to_degrees(),
+    })
+}
+
+/// A frame that already lies on the cylinder (a stitched strip of `fov_degrees` >= 180, where a
+/// pinhole model no longer holds): its columns are taken as equal steps of azimuth, and the
+/// sector keeps the whole views it covers (at least one).
+pub fn cylindrical_sector(
+    image: &Frame,
+    fov_degrees: f32,
+    views_per_turn: usize,
+) -> Result<CylinderSector, PanoramaError> {
+    if !(fov_degrees > 0.0 && fov_degrees <= 360.0) {
+        return Err(PanoramaError::FieldOfView(fov_degrees));
+    }
+    if image.width == 0 || image.height == 0 || !image.is_consistent() {
+        return Err(PanoramaError::Empty);
+    }
+    if views_per_turn == 0 {
+        return Err(PanoramaError::NoViews);
+    }
+    let view_degrees = 360.0 / views_per_turn as f32;
+    let views = ((fov_degrees / view_degrees).floor() as usize).clamp(1, views_per_turn);
+    // Keep the columns of the whole views, centred.
+    let keep = ((image.width as f32 * views as f32 * view_degrees / fov_degrees).round() as u32)
+        .clamp(1, image.width);
+    let x0 = (image.width - keep) / 2;
+    let image = crop(image, x0, x0 + keep, 0, image.height);
+    if image.width < 2 * views as u32 {
+        return Err(PanoramaError::TooManyViews {
+            views,
+            width: image.width,
+        });
+    }
+    Ok(CylinderSector {
+        band_degrees: fov_degrees * image.height as f32 / keep as f32,
+        image,
+        depth: None,
+        views,
     })
 }
 

@@ -31,6 +31,7 @@ pub mod demo;
 pub mod fusion;
 pub mod index;
 pub mod modality;
+pub mod panorama;
 pub mod plan;
 pub mod rerank;
 pub mod train;
@@ -41,6 +42,7 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
+use crate::features::panorama::PanoramaConfig;
 use crate::features::{DescriptorConfig, FrameTransform, Prenormalise};
 use crate::recognize::rerank::{
     RerankMode, RerankModels, DEFAULT_RERANK_SHORTLIST, MAX_RERANK_SHORTLIST,
@@ -52,6 +54,7 @@ use crate::recognize::{
 use crate::store::migrate::PRENORMALISE_KEY;
 use crate::store::{now_ms, JobKind, JobRecord, JobState, RerankProgress, Store, StoreError};
 use fusion::{FusionInUse, FusionMode, FusionSettings, LearnedWeights};
+use panorama::{FompInUse, FompMode, FompSettings, PanoramaIndex, StoredLearnedFomp};
 
 pub use index::{
     build_calibrated, CompactPolicy, IndexSlot, PlaceTemplates, Template, TemplateCache,
@@ -224,6 +227,8 @@ pub struct EngineConfig {
     pub scenes: ScenePolicy,
     /// How the second stage's models are trained.
     pub rerank: RerankTraining,
+    /// How panorama scenes and queries are cut into views and described (FOMP).
+    pub panorama: PanoramaConfig,
 }
 
 /// Job counts by state.
@@ -272,8 +277,20 @@ pub struct Engine {
     /// Held while templates are fused into the cache, while the whole cache is fused anew and
     /// while an index is built from it, so no index mixes two fusions.
     cache_writer: Mutex<()>,
+    /// The panorama index (FOMP), rebuilt after every job; `None` without panorama places.
+    panorama: RwLock<Option<Arc<PanoramaIndex>>>,
+    /// FOMP weight setting, the weights last learned and why the last learning failed.
+    fomp: RwLock<FompState>,
     pool: rayon::ThreadPool,
     threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
+}
+
+/// The FOMP part of the engine's state.
+#[derive(Clone, Debug, Default)]
+struct FompState {
+    settings: FompSettings,
+    learned: Option<StoredLearnedFomp>,
+    learn_error: Option<String>,
 }
 
 /// The fusion part of the engine's state.
@@ -462,7 +479,21 @@ impl Engine {
             .in_use(&config.descriptor, fusion.learned.as_ref())
             .1
             .map(Arc::new);
+        let fomp = FompState {
+            settings: store
+                .meta_json(panorama::FOMP_SETTINGS_KEY)?
+                .unwrap_or_default(),
+            learned: store
+                .meta_json(panorama::LEARNED_FOMP_KEY)
+                .unwrap_or_else(|e| {
+                    tracing::warn!(error = %e, "stored FOMP weights unreadable; learning them anew");
+                    None
+                }),
+            learn_error: None,
+        };
         let engine = Engine {
+            panorama: RwLock::new(None),
+            fomp: RwLock::new(fomp),
             rerank: RwLock::new(None),
             fusion: RwLock::new(fusion),
             transform: RwLock::new(transform),
@@ -522,10 +553,118 @@ impl Engine {
         self.load_rerank()?;
         // A map trained before calibration existed (or whose calibration was lost) calibrates
         // now rather than answering with the fallback until its next job.
+        self.refresh_panorama(false)?;
         if self.calibration_snapshot().is_none() && self.cache.template_count() > 0 {
             return self.rebuild_and_calibrate();
         }
         self.rebuild(Build::Measured)
+    }
+
+    /// Rebuilds and publishes the panorama index from the trained places; with `learn` (after a
+    /// job) and mode `learned`, FOMP learns the weights anew first (stored before they are used).
+    fn refresh_panorama(&self, learn: bool) -> Result<(), EngineError> {
+        let started = Instant::now();
+        let models = self.store.models()?;
+        let cfg = &self.config.panorama;
+        let limits = self.config.rerank.decode;
+        let state = read_lock(&self.fomp).clone();
+        let learn = learn && state.settings.mode == FompMode::Learned;
+        let mut outcome: Option<Result<StoredLearnedFomp, String>> = None;
+        let built = self.pool.install(|| {
+            panorama::build(&self.store, &models, cfg, &limits, |aligned| {
+                let mut learned = state.learned.clone();
+                let mut error = state.learn_error.clone();
+                if learn {
+                    match panorama::fit(aligned) {
+                        Ok((fitted, places)) => {
+                            let stored = StoredLearnedFomp {
+                                learned: fitted,
+                                places,
+                                trained_at_ms: now_ms(),
+                            };
+                            learned = Some(stored.clone());
+                            error = None;
+                            outcome = Some(Ok(stored));
+                        }
+                        Err(e) => {
+                            error = Some(format!("learning failed: {e}"));
+                            outcome = Some(Err(e.to_string()));
+                        }
+                    }
+                }
+                panorama::weights_in_use(cfg, &state.settings, learned.as_ref(), error.as_deref())
+            })
+        })?;
+        match outcome {
+            Some(Ok(stored)) => {
+                tracing::info!(
+                    views = ?stored.learned.weights.views,
+                    modalities = ?stored.learned.weights.modalities,
+                    places = stored.places,
+                    "FOMP weights learned"
+                );
+                self.store
+                    .put_meta_json(panorama::LEARNED_FOMP_KEY, &stored)?;
+                let mut fomp = write_lock(&self.fomp);
+                fomp.learned = Some(stored);
+                fomp.learn_error = None;
+            }
+            Some(Err(e)) => {
+                tracing::warn!(error = %e, "FOMP weights not learned");
+                write_lock(&self.fomp).learn_error = Some(format!("learning failed: {e}"));
+            }
+            None => {}
+        }
+        if let Some(index) = &built {
+            tracing::info!(
+                places = index.len(),
+                templates = index.templates(),
+                bytes = index.bytes(),
+                ms = started.elapsed().as_millis(),
+                "panorama index built"
+            );
+        }
+        *write_lock(&self.panorama) = built.map(Arc::new);
+        Ok(())
+    }
+
+    /// The published panorama index.
+    pub fn panorama_snapshot(&self) -> Option<Arc<PanoramaIndex>> {
+        read_lock(&self.panorama).clone()
+    }
+
+    /// How panoramas are cut into views and described.
+    pub fn panorama_config(&self) -> &PanoramaConfig {
+        &self.config.panorama
+    }
+
+    /// The FOMP weight setting and the weights the panorama index ranks with.
+    pub fn fomp(&self) -> (FompSettings, FompInUse) {
+        let state = read_lock(&self.fomp).clone();
+        let in_use = match self.panorama_snapshot() {
+            Some(index) => index.in_use().clone(),
+            None => {
+                panorama::weights_in_use(
+                    &self.config.panorama,
+                    &state.settings,
+                    state.learned.as_ref(),
+                    state.learn_error.as_deref(),
+                )
+                .1
+            }
+        };
+        (state.settings, in_use)
+    }
+
+    /// Replaces the FOMP weight setting (persisted) after checking it, and republishes the
+    /// panorama index with the weights it gives (pin, or reset to `learned`/`uniform`).
+    pub fn set_fomp(&self, new: FompSettings) -> Result<(), EngineError> {
+        new.check(&self.config.panorama)
+            .map_err(|e| EngineError::Invalid(format!("fomp: {e}")))?;
+        self.store
+            .put_meta_json(panorama::FOMP_SETTINGS_KEY, &new)?;
+        write_lock(&self.fomp).settings = new;
+        self.refresh_panorama(false)
     }
 
     /// Builds the index from the cache inside the training pool (hub levels reused from the last
@@ -957,6 +1096,9 @@ impl Engine {
         }
         self.store.update_model_selections(&models)?;
         self.rebuild_and_calibrate()?;
+        if change.reselected > 0 && self.panorama_snapshot().is_some() {
+            self.refresh_panorama(false)?;
+        }
         Ok(change)
     }
 
@@ -964,6 +1106,12 @@ impl Engine {
     pub fn forget_place(&self, place: u64) -> Result<(), EngineError> {
         self.cache.remove(place);
         self.rebuild_index()?;
+        if self
+            .panorama_snapshot()
+            .is_some_and(|p| p.place(place).is_some())
+        {
+            self.refresh_panorama(false)?;
+        }
         Ok(())
     }
 
@@ -1248,6 +1396,7 @@ impl Engine {
         let trained_at = Instant::now();
         self.learn_fusion()?;
         self.rebuild_and_calibrate()?;
+        self.refresh_panorama(true)?;
         let mode = self.runtime().rerank;
         if mode != RerankMode::None && !cancelled && !self.rerank_phase(id, mode, &job.places)? {
             if self.is_shutting_down() {
@@ -1349,6 +1498,7 @@ mod tests {
             calibration: LeaveOneOutConfig::default(),
             scenes,
             rerank: RerankTraining::default(),
+            panorama: crate::features::panorama::PanoramaConfig::default(),
         };
         let runtime = RuntimeSettings {
             gamma: 0.9,
@@ -1419,6 +1569,7 @@ mod tests {
             calibration: LeaveOneOutConfig::default(),
             scenes: ScenePolicy::default(),
             rerank: RerankTraining::default(),
+            panorama: crate::features::panorama::PanoramaConfig::default(),
         };
         let runtime = RuntimeSettings {
             gamma: 1.0,
@@ -1465,6 +1616,7 @@ mod tests {
                     label_maps: Vec::new(),
                     projection: crate::store::Projection::Perspective,
                     depth_maps: Vec::new(),
+                    panorama_views: None,
                 })?;
             }
             ids.push(id);
@@ -1635,6 +1787,7 @@ mod tests {
                     label_maps: Vec::new(),
                     projection: crate::store::Projection::Perspective,
                     depth_maps: Vec::new(),
+                    panorama_views: None,
                 })?;
             }
             ids.push(id);
@@ -2049,6 +2202,7 @@ mod tests {
                 label_maps: Vec::new(),
                 projection: crate::store::Projection::Perspective,
                 depth_maps: Vec::new(),
+                panorama_views: None,
             })?;
         }
         Ok(place)

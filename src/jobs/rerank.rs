@@ -123,7 +123,7 @@ fn middle_frame(scene: &SceneRecord, frames_per_template: usize) -> (usize, usiz
     (slot, slot % (scene.frames.max(1) as usize))
 }
 
-fn decode_blob(
+pub(super) fn decode_blob(
     store: &Store,
     hash_hex: &str,
     limits: &DecodeLimits,

@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use super::compact::quantise_into;
 use super::kernels::{dot, dot_i8_symmetric};
 use crate::features::panorama::ViewDescriptor;
+use crate::solve::{solve_fomp, FompError, FompLayout, FompParams};
 
 /// Errors of FOMP matching.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -90,6 +91,58 @@ impl FompWeights {
             modalities: vec![1.0 / modalities.max(1) as f32; modalities],
         }
     }
+}
+
+/// Why weights could not be learned.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FompLearnError {
+    #[error("no training panoramas")]
+    Empty,
+    #[error("FOMP solve: {0}")]
+    Solve(#[from] FompError),
+    #[error("FOMP weights: {0}")]
+    Weights(#[from] FompMatchError),
+}
+
+/// Weights learned by [`learn_weights`], with the solve's facts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LearnedFomp {
+    pub weights: FompWeights,
+    pub samples: usize,
+    pub classes: usize,
+    pub iterations: usize,
+    pub converged: bool,
+    pub objective_first: f64,
+    pub objective_last: f64,
+}
+
+/// Learns w_A and w_M by FOMP (Eq. 4) from aligned training panoramas `samples`, sample k of
+/// class `labels[k] < classes`: w_A(i) sums the view's block norms over modalities, w_M(j) is the
+/// modality's norm, both normalised to sum to one.
+pub fn learn_weights(
+    samples: &[&ViewDescriptor],
+    labels: &[usize],
+    classes: usize,
+    params: &FompParams,
+) -> Result<LearnedFomp, FompLearnError> {
+    let first = samples.first().ok_or(FompLearnError::Empty)?;
+    let layout = FompLayout::new(&first.lens, first.views)?;
+    let columns: Vec<&[f32]> = samples.iter().map(|t| t.data.as_slice()).collect();
+    let solution = solve_fomp(&columns, &layout, labels, classes, params)?;
+    let to_f32 = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+    let weights = FompWeights::new(
+        &to_f32(solution.view_weights()),
+        &to_f32(solution.modality_weights()),
+    )?;
+    Ok(LearnedFomp {
+        weights,
+        samples: samples.len(),
+        classes,
+        iterations: solution.iterations,
+        converged: solution.converged,
+        objective_first: solution.objective.first().copied().unwrap_or(f64::NAN),
+        objective_last: solution.final_objective(),
+    })
 }
 
 /// Which circular shifts of the query to try.
@@ -176,7 +229,7 @@ fn similarities_by(
 }
 
 /// Degrees in (-180, 180].
-fn wrap_degrees(d: f32) -> f32 {
+pub fn wrap_degrees(d: f32) -> f32 {
     let r = d.rem_euclid(360.0);
     if r > 180.0 {
         r - 360.0
@@ -452,6 +505,8 @@ struct PanoramaPlace {
 pub struct PlaceMatch {
     /// Index of the place in the map.
     pub place: usize,
+    /// Index of its best template among the place's templates.
+    pub template: usize,
     pub matched: ShiftMatch,
 }
 
@@ -484,9 +539,11 @@ impl PanoramaMap {
                         });
                     }
                 }
+                // Unweighted, so a query may bring its own modality weights.
+                let ones = vec![1.0; weights.modalities.len()];
                 let summaries = templates
                     .iter()
-                    .map(|t| rotation_invariant(t, &weights.modalities))
+                    .map(|t| rotation_invariant(t, &ones))
                     .collect();
                 let templates = match precision {
                     BlockPrecision::F32 => Templates::F32(templates),
@@ -527,6 +584,11 @@ impl PanoramaMap {
             .sum()
     }
 
+    /// The view and modality weights the map ranks with.
+    pub fn weights(&self) -> &FompWeights {
+        &self.weights
+    }
+
     /// The `top` best places for `query`: the `shortlist` places whose best template summary is
     /// nearest the query's, re-ranked by Eq. 5 at each template's best shift.
     pub fn rank(
@@ -535,7 +597,24 @@ impl PanoramaMap {
         shortlist: usize,
         top: usize,
     ) -> Result<Vec<PlaceMatch>, FompMatchError> {
-        let summary = rotation_invariant(query, &self.weights.modalities);
+        self.rank_with_modalities(query, &self.weights.modalities.clone(), shortlist, top)
+    }
+
+    /// [`PanoramaMap::rank`] with the map's view weights and `modalities` as w_M (normalised
+    /// here): a query that lacks a sensor ranks on the modalities it has.
+    pub fn rank_with_modalities(
+        &self,
+        query: &ViewDescriptor,
+        modalities: &[f32],
+        shortlist: usize,
+        top: usize,
+    ) -> Result<Vec<PlaceMatch>, FompMatchError> {
+        let weights = FompWeights::new(&self.weights.views, modalities)?;
+        // The template summaries are unweighted unit blocks: scaling the query's block j by w_j
+        // (rotation_invariant scales by the square root of what it is given) makes each dot
+        // product the w_M-weighted mean of the per-modality cosines.
+        let squared: Vec<f32> = weights.modalities.iter().map(|w| w * w).collect();
+        let summary = rotation_invariant(query, &squared);
         let mut first: Vec<(usize, f32)> = self
             .places
             .iter()
@@ -561,15 +640,15 @@ impl PanoramaMap {
             .then(|| Int8Views::new(query));
         let mut ranked = Vec::with_capacity(first.len());
         for (place, _) in first {
-            let mut best: Option<ShiftMatch> = None;
-            let mut consider = |m: ShiftMatch| {
-                if best.is_none_or(|b| m.score > b.score) {
-                    best = Some(m);
+            let mut best: Option<(usize, ShiftMatch)> = None;
+            let mut consider = |template: usize, m: ShiftMatch| {
+                if best.is_none_or(|(_, b)| m.score > b.score) {
+                    best = Some((template, m));
                 }
             };
             match (&self.places[place].templates, &quantised) {
                 (Templates::Int8(ts), Some(q)) => {
-                    for t in ts {
+                    for (k, t) in ts.iter().enumerate() {
                         if (t.views, &t.lens) != (q.views, &q.lens) {
                             return Err(FompMatchError::Modalities {
                                 query: q.lens.len(),
@@ -578,19 +657,23 @@ impl PanoramaMap {
                                 template_lens: t.lens.clone(),
                             });
                         }
-                        let sims = weighted_similarities_int8(t, q, &self.weights.modalities);
-                        consider(shift_match(&sims, &self.weights, ShiftSearch::All)?);
+                        let sims = weighted_similarities_int8(t, q, &weights.modalities);
+                        consider(k, shift_match(&sims, &weights, ShiftSearch::All)?);
                     }
                 }
                 (Templates::F32(ts), _) => {
-                    for t in ts {
-                        consider(match_panorama(t, query, &self.weights, ShiftSearch::All)?);
+                    for (k, t) in ts.iter().enumerate() {
+                        consider(k, match_panorama(t, query, &weights, ShiftSearch::All)?);
                     }
                 }
                 (Templates::Int8(_), None) => {}
             }
-            if let Some(matched) = best {
-                ranked.push(PlaceMatch { place, matched });
+            if let Some((template, matched)) = best {
+                ranked.push(PlaceMatch {
+                    place,
+                    template,
+                    matched,
+                });
             }
         }
         ranked.sort_by(|a, b| {

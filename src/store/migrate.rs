@@ -7,7 +7,7 @@
 use super::{be_u64, StoreError};
 
 /// The newest schema version this binary understands.
-pub const LATEST_VERSION: u32 = 8;
+pub const LATEST_VERSION: u32 = 9;
 
 /// Key of the schema version in the `meta` tree.
 pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
@@ -61,7 +61,22 @@ pub const MIGRATIONS: &[Migration] = &[
         name: "0008_scene_projection_depth",
         apply: scene_projection_depth,
     },
+    Migration {
+        version: 9,
+        name: "0009_panorama_views",
+        apply: panorama_views,
+    },
 ];
+
+/// 0009: the `panoramas` tree holds the view-by-view descriptor of every panorama scene uploaded
+/// from now on. The tree is created empty; panorama scenes stored at version 8 have none and are
+/// described from their kept raw frame when the engine loads (see `jobs::panorama`). The bump
+/// keeps a version-8 binary, which would leave a new scene's views behind when it deletes the
+/// place, from opening the database.
+fn panorama_views(db: &sled::Db) -> Result<(), StoreError> {
+    db.open_tree("panoramas")?;
+    Ok(())
+}
 
 /// 0008: scenes may say how their frames project (`projection`, absent = perspective) and
 /// reference depth maps (`depth_maps`, sha256 per frame, in the `blobs` tree). Older records read

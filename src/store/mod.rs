@@ -169,6 +169,9 @@ pub struct NewScene {
     /// One 16-bit PNG depth map (millimetres) per frame, aligned with it, kept content-addressed
     /// like the label maps (another sensor's reading, not derivable from the frames), or none.
     pub depth_maps: Vec<Vec<u8>>,
+    /// A panorama scene's view-by-view descriptor of its middle frame, encoded by the caller
+    /// (`features::panorama::ViewDescriptor::to_bytes`); stored in the same transaction.
+    pub panorama_views: Option<Vec<u8>>,
 }
 
 /// Counts and sizes for the stats endpoint.
@@ -203,6 +206,8 @@ pub struct Store {
     meta: sled::Tree,
     /// Second-stage models: key place (be u64) + mode byte, value the model's bytes.
     rerank: sled::Tree,
+    /// View-by-view descriptors of panorama scenes: key (place, scene), value the encoded views.
+    panoramas: sled::Tree,
     /// Every key record by hash, as last read from the `keys` tree (see [`Store::cached_keys`]).
     key_cache: RwLock<Arc<KeyList>>,
     /// Serialises writes that first scan a prefix and then delete it (sled transactions cannot scan), and
@@ -249,6 +254,7 @@ impl Store {
             keys: db.open_tree("keys")?,
             meta: db.open_tree("meta")?,
             rerank: db.open_tree("rerank")?,
+            panoramas: db.open_tree("panoramas")?,
             key_cache: RwLock::new(Arc::new(Vec::new())),
             structure_lock: Mutex::new(()),
             db,
@@ -404,6 +410,9 @@ impl Store {
         // id never reuses.
         for key in self.rerank.scan_prefix(place_key).keys() {
             self.rerank.remove(key?)?;
+        }
+        for key in self.panoramas.scan_prefix(place_key).keys() {
+            self.panoramas.remove(key?)?;
         }
         self.flush()?;
         Ok(true)
@@ -568,8 +577,9 @@ impl Store {
             &self.frames,
             &self.blobs,
             &self.dirty,
+            &self.panoramas,
         )
-            .transaction(|(places, scenes, frames, blobs, dirty)| {
+            .transaction(|(places, scenes, frames, blobs, dirty, panoramas)| {
                 if places.get(place_key)?.is_none() {
                     return Err(abort(StoreError::NotFound {
                         what: "place",
@@ -589,6 +599,9 @@ impl Store {
                     if blobs.get(hash)?.is_none() {
                         blobs.insert(hash, bytes.as_slice())?;
                     }
+                }
+                if let Some(views) = &scene.panorama_views {
+                    panoramas.insert(&scene_key, views.as_slice())?;
                 }
                 dirty.insert(&place_key, &be_u64(generation))?;
                 Ok(())
@@ -631,6 +644,26 @@ impl Store {
                 decode_descriptor(&bytes)
             })
             .collect()
+    }
+
+    /// The encoded view-by-view descriptor of a panorama scene, if one was stored.
+    pub fn panorama_views(&self, place: u64, scene: u64) -> Result<Option<Vec<u8>>, StoreError> {
+        Ok(self
+            .panoramas
+            .get(pair_key(place, scene))?
+            .map(|v| v.to_vec()))
+    }
+
+    /// Stores the view-by-view descriptor of a panorama scene stored without one (a version-8
+    /// upload, described later from its kept raw frame).
+    pub fn put_panorama_views(
+        &self,
+        place: u64,
+        scene: u64,
+        views: &[u8],
+    ) -> Result<(), StoreError> {
+        self.panoramas.insert(pair_key(place, scene), views)?;
+        self.flush()
     }
 
     /// A raw frame by its sha256.
@@ -1047,6 +1080,7 @@ mod tests {
             label_maps: Vec::new(),
             projection: Projection::Perspective,
             depth_maps: Vec::new(),
+            panorama_views: None,
         }
     }
 
