@@ -1639,6 +1639,57 @@ async fn panorama_places_answer_turned_panoramas_and_phone_frames_with_a_heading
         let phone = perspective_from_panorama(&frame, 0.0, 60.0, 320, 240)?;
         phones.push((place, summer_panorama.pose.yaw_deg, phone));
     }
+    // The same queries from an RGB-D robot: with their depth maps they rank on depth too.
+    let depth_query = |panorama: &placerec::eval::synthetic_panorama::Panorama,
+                       depth: Vec<u8>|
+     -> Result<reqwest::RequestBuilder, AnyError> {
+        let form = Form::new()
+            .part(
+                "frame",
+                image_part(encode_png(&panorama.image)?, "image/png")?,
+            )
+            .part(
+                "depth",
+                Part::bytes(depth)
+                    .file_name("depth")
+                    .mime_str("image/png")?,
+            );
+        Ok(ts
+            .req(
+                Method::POST,
+                "/v1/query?projection=equirectangular",
+                Some(&keys.query),
+            )
+            .multipart(form))
+    };
+    let (mut found_with_depth, mut wrong_with_depth) = (0, 0);
+    for (p, &place) in ids.iter().enumerate() {
+        let query = render_panorama(p as u64, &autumn, Direction::Reverse, &cfg)?;
+        let depth = png_of(&image::DynamicImage::ImageLuma16(query.depth_mm.clone()))?;
+        let response = depth_query(&query, depth)?.send_checked().await?;
+        assert_eq!(response.status(), StatusCode::OK);
+        let answer: Value = serde_json::from_str(&response.text().await?)?;
+        match (answer["status"].as_str(), answer["place"]["id"] == place) {
+            (Some("match"), true) => found_with_depth += 1,
+            (Some("match"), false) => wrong_with_depth += 1,
+            _ => {}
+        }
+    }
+    assert!(
+        found_with_depth >= found && found_with_depth >= 7,
+        "with depth {found_with_depth}, without {found}"
+    );
+    assert_eq!(wrong_with_depth, 0);
+    let eight_bit = png_of(&image::DynamicImage::ImageLuma8(image::GrayImage::new(
+        cfg.width, cfg.height,
+    )))?;
+    let response = depth_query(&first, eight_bit)?.send_checked().await?;
+    assert_unprocessable(
+        response,
+        "8-bit query depth",
+        "depth: must be a 16-bit gray PNG",
+    )
+    .await?;
     assert!(ranked_first >= 7, "{ranked_first} of {places} ranked first");
     assert!(found >= 5, "{found} of {places} turned panoramas accepted");
     assert_eq!(wrong, 0, "no wrong place is accepted");

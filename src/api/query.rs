@@ -29,7 +29,8 @@ pub struct QueryParams {
     pub top_k: Option<usize>,
     /// How the query frame maps pixels to directions: `perspective` (default; ranked by the
     /// template index) or `equirectangular` (one 360-degree frame, at least twice as wide as
-    /// high; ranked by the panorama index with FOMP's rotation search).
+    /// high, and in a multipart query optionally its `depth` part; ranked by the panorama index
+    /// with FOMP's rotation search).
     pub projection: Option<Projection>,
     /// Horizontal field of view of a perspective frame in degrees, in (0, 360] (default 60):
     /// used to place the frame on a matched panorama place for `heading_deg`. Below 180 the
@@ -48,6 +49,10 @@ pub struct QueryForm {
     /// 1..f parts named `frame`, in sequence order.
     #[schema(content_media_type = "image/jpeg")]
     frame: Vec<Vec<u8>>,
+    /// With `projection=equirectangular`: an optional depth map of the frame (16-bit gray PNG,
+    /// millimetres, 0 = no reading); the query then ranks with every modality, depth included.
+    #[schema(content_media_type = "image/png")]
+    depth: Option<Vec<u8>>,
 }
 
 /// The template that matched best.
@@ -147,6 +152,7 @@ pub struct QueryAnswer {
 fn answer_panorama(
     engine: &crate::jobs::Engine,
     frames: &[bytes::Bytes],
+    depth: Option<&[u8]>,
     top_k: usize,
     limits: &crate::features::DecodeLimits,
 ) -> Result<QueryAnswer, ApiError> {
@@ -180,13 +186,16 @@ fn answer_panorama(
         answer.timing.decode_ms = ms(decode_started);
         return Ok(answer);
     };
-    let views = crate::jobs::panorama::describe_frame(&frame, None, index.config())
+    let depth = depth
+        .map(|bytes| check_query_depth(bytes, &frame, limits))
+        .transpose()?;
+    let views = crate::jobs::panorama::describe_frame(&frame, depth.as_ref(), index.config())
         .map_err(|e| ApiError::InvalidBody(format!("frame 0 (projection): {e}")))?;
     answer.timing.decode_ms = ms(decode_started);
     let match_started = Instant::now();
     // At least two places, so the margin has a runner-up to read.
     let ranked = index
-        .rank(&views, false, top_k.max(2))
+        .rank(&views, depth.is_some(), top_k.max(2))
         .map_err(|e| ApiError::InvalidBody(format!("query: {e}")))?;
     answer.timing.match_ms = ms(match_started);
     let store = engine.store();
@@ -254,6 +263,32 @@ fn answer_panorama(
     Ok(answer)
 }
 
+/// Decodes a panorama query's depth part: a 16-bit gray PNG at the frame's size.
+fn check_query_depth(
+    bytes: &[u8],
+    frame: &crate::features::Frame,
+    limits: &crate::features::DecodeLimits,
+) -> Result<crate::features::Frame, ApiError> {
+    let decoder = image::codecs::png::PngDecoder::new(std::io::Cursor::new(bytes))
+        .map_err(|e| ApiError::InvalidBody(format!("depth: not a PNG ({e})")))?;
+    use image::ImageDecoder;
+    let (width, height) = decoder.dimensions();
+    if (width, height) != (frame.width, frame.height) {
+        return Err(ApiError::InvalidBody(format!(
+            "depth: the depth map is {width}x{height}, the frame {}x{}",
+            frame.width, frame.height
+        )));
+    }
+    if decoder.color_type() != image::ColorType::L16 {
+        return Err(ApiError::InvalidBody(format!(
+            "depth: must be a 16-bit gray PNG of millimetres, not {:?}",
+            decoder.color_type()
+        )));
+    }
+    crate::features::decode_image(bytes, limits)
+        .map_err(|e| ApiError::InvalidBody(format!("depth: {e}")))
+}
+
 fn reason_name(reason: UnknownReason) -> &'static str {
     match reason {
         UnknownReason::BelowThreshold => "below_threshold",
@@ -267,7 +302,13 @@ fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1000.0
 }
 
-async fn read_frames(state: &AppState, request: Request) -> Result<Vec<bytes::Bytes>, ApiError> {
+/// A query's frames and, for a panorama, its depth map.
+struct QueryParts {
+    frames: Vec<bytes::Bytes>,
+    depth: Option<bytes::Bytes>,
+}
+
+async fn read_frames(state: &AppState, request: Request) -> Result<QueryParts, ApiError> {
     let max_frames = state.settings().limits.frames_per_query;
     let content_type = request
         .headers()
@@ -284,16 +325,29 @@ async fn read_frames(state: &AppState, request: Request) -> Result<Vec<bytes::By
     match content_type.as_str() {
         "image/jpeg" | "image/png" => {
             let body = bytes::Bytes::from_request(request, state).await?;
-            Ok(vec![body])
+            Ok(QueryParts {
+                frames: vec![body],
+                depth: None,
+            })
         }
         "multipart/form-data" => {
             let mut multipart = Multipart::from_request(request, state).await?;
             let mut frames = Vec::new();
+            let mut depth = None;
             while let Some(field) = multipart.next_field().await? {
                 let name = field.name().unwrap_or("").to_string();
+                if name == "depth" {
+                    if depth.is_some() {
+                        return Err(ApiError::InvalidBody(
+                            "depth: one depth map per query (the panorama's)".into(),
+                        ));
+                    }
+                    depth = Some(field.bytes().await?);
+                    continue;
+                }
                 if !name.starts_with("frame") {
                     return Err(ApiError::BadRequest(format!(
-                        "unexpected multipart part {name:?} (expected frame)"
+                        "unexpected multipart part {name:?} (expected frame or depth)"
                     )));
                 }
                 check_image_type(field.content_type())?;
@@ -308,7 +362,7 @@ async fn read_frames(state: &AppState, request: Request) -> Result<Vec<bytes::By
             if frames.is_empty() {
                 return Err(ApiError::InvalidBody("no frame part".into()));
             }
-            Ok(frames)
+            Ok(QueryParts { frames, depth })
         }
         "" => Err(ApiError::UnsupportedMediaType(
             "send image/jpeg, image/png or multipart/form-data".into(),
@@ -366,7 +420,12 @@ pub async fn query(
         .clone()
         .try_acquire_owned()
         .map_err(|_| ApiError::Overloaded)?;
-    let frames = read_frames(&state, request).await?;
+    let QueryParts { frames, depth } = read_frames(&state, request).await?;
+    if depth.is_some() && projection != Projection::Equirectangular {
+        return Err(ApiError::InvalidBody(
+            "depth: a depth part goes with projection=equirectangular".into(),
+        ));
+    }
     let _computing = state
         .inner
         .query_compute
@@ -378,7 +437,7 @@ pub async fn query(
     let mut answer = state
         .blocking(move |engine| {
             if projection == Projection::Equirectangular {
-                return answer_panorama(engine, &frames, top_k, &limits);
+                return answer_panorama(engine, &frames, depth.as_deref(), top_k, &limits);
             }
             let decode_started = Instant::now();
             let index = engine.snapshot();
