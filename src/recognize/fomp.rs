@@ -493,11 +493,16 @@ enum Templates {
 pub struct PanoramaMap {
     weights: FompWeights,
     places: Vec<PanoramaPlace>,
+    /// Every template's first-stage summary, one contiguous row each (the first stage streams
+    /// them all at every query, so they are kept together rather than beside each template).
+    summaries: Vec<f32>,
+    /// The place of each summary row.
+    summary_place: Vec<u32>,
+    summary_len: usize,
 }
 
 struct PanoramaPlace {
     templates: Templates,
-    summaries: Vec<Vec<f32>>,
 }
 
 /// A place of a [`PanoramaMap`] with its best template's match.
@@ -527,9 +532,14 @@ impl PanoramaMap {
         places: Vec<Vec<ViewDescriptor>>,
         precision: BlockPrecision,
     ) -> Result<PanoramaMap, FompMatchError> {
+        let ones = vec![1.0; weights.modalities.len()];
+        let mut summaries = Vec::new();
+        let mut summary_place = Vec::new();
+        let mut summary_len = 0;
         let places = places
             .into_iter()
-            .map(|templates| {
+            .enumerate()
+            .map(|(k, templates)| {
                 for t in &templates {
                     if t.views != weights.views.len() || t.lens.len() != weights.modalities.len() {
                         return Err(FompMatchError::Views {
@@ -540,24 +550,28 @@ impl PanoramaMap {
                     }
                 }
                 // Unweighted, so a query may bring its own modality weights.
-                let ones = vec![1.0; weights.modalities.len()];
-                let summaries = templates
-                    .iter()
-                    .map(|t| rotation_invariant(t, &ones))
-                    .collect();
+                for t in &templates {
+                    let row = rotation_invariant(t, &ones);
+                    summary_len = row.len();
+                    summaries.extend_from_slice(&row);
+                    summary_place.push(k as u32);
+                }
                 let templates = match precision {
                     BlockPrecision::F32 => Templates::F32(templates),
                     BlockPrecision::Int8 => {
                         Templates::Int8(templates.iter().map(Int8Views::new).collect())
                     }
                 };
-                Ok(PanoramaPlace {
-                    templates,
-                    summaries,
-                })
+                Ok(PanoramaPlace { templates })
             })
             .collect::<Result<_, _>>()?;
-        Ok(PanoramaMap { weights, places })
+        Ok(PanoramaMap {
+            weights,
+            places,
+            summaries,
+            summary_place,
+            summary_len,
+        })
     }
 
     /// Places in the map.
@@ -572,16 +586,15 @@ impl PanoramaMap {
 
     /// Bytes of the templates' view blocks and summaries.
     pub fn bytes(&self) -> usize {
-        self.places
+        let templates: usize = self
+            .places
             .iter()
-            .map(|p| {
-                let templates = match &p.templates {
-                    Templates::F32(ts) => ts.iter().map(|t| t.len() * 4).sum::<usize>(),
-                    Templates::Int8(ts) => ts.iter().map(Int8Views::bytes).sum(),
-                };
-                templates + p.summaries.iter().map(|s| s.len() * 4).sum::<usize>()
+            .map(|p| match &p.templates {
+                Templates::F32(ts) => ts.iter().map(|t| t.len() * 4).sum::<usize>(),
+                Templates::Int8(ts) => ts.iter().map(Int8Views::bytes).sum(),
             })
-            .sum()
+            .sum();
+        templates + self.summaries.len() * 4
     }
 
     /// The view and modality weights the map ranks with.
@@ -615,19 +628,18 @@ impl PanoramaMap {
         // product the w_M-weighted mean of the per-modality cosines.
         let squared: Vec<f32> = weights.modalities.iter().map(|w| w * w).collect();
         let summary = rotation_invariant(query, &squared);
-        let mut first: Vec<(usize, f32)> = self
-            .places
-            .iter()
-            .enumerate()
-            .map(|(k, p)| {
-                let best = p
-                    .summaries
-                    .iter()
-                    .map(|s| dot(s, &summary))
-                    .fold(f32::NEG_INFINITY, f32::max);
-                (k, best)
-            })
-            .collect();
+        let mut best = vec![f32::NEG_INFINITY; self.places.len()];
+        if self.summary_len > 0 {
+            for (row, &place) in self
+                .summaries
+                .chunks_exact(self.summary_len)
+                .zip(&self.summary_place)
+            {
+                let b = &mut best[place as usize];
+                *b = b.max(dot(row, &summary));
+            }
+        }
+        let mut first: Vec<(usize, f32)> = best.into_iter().enumerate().collect();
         let keep = shortlist.max(1).min(first.len());
         if keep < first.len() {
             first.select_nth_unstable_by(keep - 1, |a, b| b.1.total_cmp(&a.1));
