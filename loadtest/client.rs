@@ -17,6 +17,8 @@ use crate::workload::QueryImage;
 pub struct Api {
     base: String,
     http: reqwest::Client,
+    /// Path and query string the query workers post to.
+    query_path: String,
 }
 
 /// Refuses anything but a loopback address: the load generator must never hit another host.
@@ -38,7 +40,14 @@ impl Api {
         Ok(Api {
             base: format!("http://{addr}"),
             http,
+            query_path: "/v1/query".into(),
         })
+    }
+
+    /// The same client posting its queries to `path` (e.g. with `?projection=equirectangular`).
+    pub fn with_query_path(mut self, path: &str) -> Api {
+        self.query_path = path.to_string();
+        self
     }
 
     fn url(&self, path: &str) -> String {
@@ -195,16 +204,29 @@ impl Api {
     }
 
     /// One single-frame JPEG query; `expected` is the store id of the place the image shows.
-    pub async fn query(&self, key: &str, jpeg: bytes::Bytes, expected: u64) -> Sample {
+    pub async fn query(&self, key: &str, image: &QueryImage, expected: u64) -> Sample {
         let started = Instant::now();
-        let sent = self
-            .http
-            .post(self.url("/v1/query"))
-            .bearer_auth(key)
-            .header(reqwest::header::CONTENT_TYPE, "image/jpeg")
-            .body(jpeg)
-            .send()
-            .await;
+        let request = self.http.post(self.url(&self.query_path)).bearer_auth(key);
+        let request = match &image.depth {
+            None => request
+                .header(reqwest::header::CONTENT_TYPE, "image/jpeg")
+                .body(image.jpeg.clone()),
+            Some(depth) => {
+                let parts = Part::stream(image.jpeg.clone())
+                    .file_name("frame.jpg")
+                    .mime_str("image/jpeg")
+                    .map(|frame| {
+                        Form::new()
+                            .part("frame", frame)
+                            .part("depth", Part::stream(depth.clone()).file_name("depth.png"))
+                    });
+                match parts {
+                    Ok(form) => request.multipart(form),
+                    Err(_) => request.body(image.jpeg.clone()),
+                }
+            }
+        };
+        let sent = request.send().await;
         let (status, body) = match sent {
             Ok(response) => {
                 let status = response.status().as_u16();
@@ -304,7 +326,7 @@ pub async fn run_queries(
                     .get(image.synth_place as usize)
                     .copied()
                     .unwrap_or(u64::MAX);
-                samples.push(api.query(&key, image.jpeg.clone(), expected).await);
+                samples.push(api.query(&key, image, expected).await);
             }
             samples
         }));

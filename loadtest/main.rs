@@ -88,6 +88,16 @@ struct Args {
     /// Skip the mixed phase (queries during uploads and a retrain of all places).
     #[arg(long)]
     no_mixed: bool,
+    /// The panorama workload (issue 10): seed one 512x128 equirectangular scene with depth per
+    /// place and train condition (library seeding, forward), query with JPEG panoramas of the
+    /// query conditions driven the other way, without depth, at `?projection=equirectangular`.
+    /// Use with `--frames-per-scene 1 --no-mixed`.
+    #[arg(long)]
+    panorama: bool,
+    /// With `--panorama`: every query also sends its depth map (a multipart `depth` part), as an
+    /// RGB-D robot does.
+    #[arg(long)]
+    panorama_depth: bool,
     /// Pause between robot uploads during the mixed phase, in ms (one uploader).
     #[arg(long, default_value_t = 250)]
     upload_interval_ms: u64,
@@ -156,6 +166,8 @@ struct Report {
     index_bytes: u64,
     /// `GET /v1/admin/stats` `rerank` after the first training: each mode's places and bytes.
     rerank_stats: Value,
+    /// `GET /v1/admin/stats` `panorama` after the first training (places, bytes per place, w_A, w_M).
+    panorama_stats: Value,
     load_average_start: [f64; 3],
     phases: Vec<PhaseReport>,
     mixed: Option<MixedReport>,
@@ -194,9 +206,22 @@ struct Target {
 /// (name, target, measured, met) before conversion.
 struct Check<'a>(&'a str, String, String, bool);
 
-fn targets(report: &Report) -> Vec<Target> {
+fn targets(report: &Report, panorama: bool) -> Vec<Target> {
     let mut out = Vec::new();
-    if let Some(idle) = report.phases.iter().find(|p| p.name == "idle") {
+    if let (true, Some(idle)) = (panorama, report.phases.iter().find(|p| p.name == "idle")) {
+        out.push(Check(
+            "p50 latency (idle, panorama)",
+            "<= 30 ms".into(),
+            format!("{:.1} ms", idle.latency_ms.p50),
+            idle.latency_ms.p50 <= 30.0,
+        ));
+        out.push(Check(
+            "errors (idle, panorama)",
+            "0".into(),
+            idle.errors.to_string(),
+            idle.errors == 0,
+        ));
+    } else if let Some(idle) = report.phases.iter().find(|p| p.name == "idle") {
         out.push(Check(
             "p50 latency (idle)",
             "<= 15 ms".into(),
@@ -250,6 +275,12 @@ fn main() -> anyhow::Result<()> {
     if args.places == 0 || args.requests == 0 || args.duration <= 0.0 || args.query_images == 0 {
         bail!("--places, --requests, --duration and --query-images must be positive");
     }
+    if args.panorama_depth && !args.panorama {
+        bail!("--panorama-depth goes with --panorama");
+    }
+    if args.panorama && (args.seed_http || args.addr.is_some() || !args.no_mixed) {
+        bail!("--panorama seeds through the library of an in-process server: use it with --no-mixed and without --addr or --seed-http");
+    }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -289,17 +320,29 @@ async fn run(args: Args) -> anyhow::Result<()> {
             jitter_px: args.query_jitter_px,
         };
         let (places, held_out) = (args.places, held_out.clone());
-        tokio::task::spawn_blocking(move || workload::query_images(places, &held_out, &shape, 7))
-            .await??
+        let (panorama, count, depth) = (args.panorama, args.query_images, args.panorama_depth);
+        tokio::task::spawn_blocking(move || {
+            if panorama {
+                workload::panorama_queries(places, &held_out, count, depth, 7)
+            } else {
+                workload::query_images(places, &held_out, &shape, 7)
+            }
+        })
+        .await??
     };
     report.prepare_queries_s = started.elapsed().as_secs_f64();
     report.query_jpeg_bytes_mean =
         images.iter().map(|i| i.jpeg.len() as f64).sum::<f64>() / images.len() as f64;
+    let (query_w, query_h) = if args.panorama {
+        (512, 128)
+    } else {
+        args.query_size
+    };
     eprintln!(
         "prepared {} query JPEGs {}x{} (mean {:.0} bytes) in {:.1} s",
         images.len(),
-        args.query_size.0,
-        args.query_size.1,
+        query_w,
+        query_h,
         report.query_jpeg_bytes_mean,
         report.prepare_queries_s
     );
@@ -340,7 +383,14 @@ async fn run(args: Args) -> anyhow::Result<()> {
         report.seeding
     );
 
-    let api = target.api.clone();
+    let api = if args.panorama {
+        target
+            .api
+            .clone()
+            .with_query_path("/v1/query?projection=equirectangular")
+    } else {
+        target.api.clone()
+    };
     let t = Instant::now();
     let job = api.retrain_all(&target.admin).await?;
     let train_timeout = Duration::from_secs_f64(args.train_timeout);
@@ -363,6 +413,18 @@ async fn run(args: Args) -> anyhow::Result<()> {
     report.templates_total = stats["templates_total"].as_u64().unwrap_or(0);
     report.index_bytes = stats["index_bytes"].as_u64().unwrap_or(0);
     report.rerank_stats = stats["rerank"].clone();
+    report.panorama_stats = stats["panorama"].clone();
+    if args.panorama {
+        let p = &stats["panorama"];
+        eprintln!(
+            "panorama index: {} places, {} templates, {} bytes per place; w_M {} ({})",
+            p["places"],
+            p["templates"],
+            p["bytes_per_place"],
+            p["fomp"]["in_use"]["modality_weights"],
+            p["fomp"]["in_use"]["source"]
+        );
+    }
     if let Some(modes) = stats["rerank"].as_array() {
         for m in modes
             .iter()
@@ -425,8 +487,15 @@ async fn run(args: Args) -> anyhow::Result<()> {
         let mixed = mixed_phase(&args, &target, &train, &images, &place_ids, &mut report).await?;
         report.mixed = Some(mixed);
     }
-    report.targets = targets(&report);
-    println!("targets (issue 3, item 14):");
+    report.targets = targets(&report, args.panorama);
+    println!(
+        "targets ({}):",
+        if args.panorama {
+            "issue 10, item 8"
+        } else {
+            "issue 3, item 14"
+        }
+    );
     for t in &report.targets {
         println!(
             "  {:<32} target {:<18} measured {:<18} {}",
@@ -486,8 +555,13 @@ async fn start_in_process(args: &Args) -> anyhow::Result<Service> {
         let (places, frames, size) = (args.places, args.frames_per_scene as u32, args.seed_size);
         let train = workload::conditions(&args.train_conditions)?;
         let keep = args.keep_frames;
+        let panorama = args.panorama;
         place_ids = tokio::task::spawn_blocking(move || {
-            workload::seed_direct(&seeded, places, &train, frames, size, keep)
+            if panorama {
+                workload::seed_panoramas(&seeded, places, &train)
+            } else {
+                workload::seed_direct(&seeded, places, &train, frames, size, keep)
+            }
         })
         .await??;
         seed_s = t.elapsed().as_secs_f64();

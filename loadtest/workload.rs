@@ -7,6 +7,7 @@ use anyhow::{anyhow, Context};
 use placerec::eval::synthetic::{
     render_annotated, render_frame, standard_conditions, Condition, SynthConfig,
 };
+use placerec::eval::synthetic_panorama::{render_panorama, Direction, PanoramaConfig};
 use placerec::features::{describe_frame, Frame};
 use placerec::jobs::demo::encode_jpeg;
 use placerec::jobs::Engine;
@@ -17,6 +18,8 @@ use rayon::prelude::*;
 pub struct QueryImage {
     pub synth_place: u64,
     pub jpeg: bytes::Bytes,
+    /// The frame's depth map (16-bit PNG), sent as a multipart `depth` part.
+    pub depth: Option<bytes::Bytes>,
 }
 
 /// Looks up standard conditions by name.
@@ -97,6 +100,7 @@ pub fn query_images(
             Ok(QueryImage {
                 synth_place: place,
                 jpeg: bytes::Bytes::from(jpeg),
+                depth: None,
             })
         })
         .collect()
@@ -204,6 +208,111 @@ pub fn seed_direct(
         if n % 1000 == 0 {
             eprintln!(
                 "  seeded {n}/{places} places ({:.0} s)",
+                started.elapsed().as_secs_f64()
+            );
+        }
+        anyhow::Ok(())
+    })?;
+    Ok(ids)
+}
+
+/// `count` JPEG panorama queries (512 x 128, 360 degrees) of random places under the `query`
+/// conditions, driven the other way than the seeded panoramas; with `depth` each carries its
+/// depth map (an RGB-D robot), else none (a plain 360 camera).
+pub fn panorama_queries(
+    places: u64,
+    query: &[Condition],
+    count: usize,
+    depth: bool,
+    seed: u64,
+) -> anyhow::Result<Vec<QueryImage>> {
+    let cfg = PanoramaConfig::default();
+    let mut rng = Rng::new(seed);
+    let picks: Vec<(u64, usize)> = (0..count)
+        .map(|_| (rng.below(places), rng.below(query.len() as u64) as usize))
+        .collect();
+    picks
+        .par_iter()
+        .map(|&(place, condition)| {
+            let panorama = render_panorama(place, &query[condition], Direction::Reverse, &cfg)
+                .map_err(|e| anyhow!("render: {e}"))?;
+            let jpeg = encode_jpeg(&panorama.image).map_err(|e| anyhow!("encode: {e}"))?;
+            let depth = if depth {
+                let mut png = std::io::Cursor::new(Vec::new());
+                panorama
+                    .depth_mm
+                    .write_to(&mut png, image::ImageFormat::Png)
+                    .context("depth PNG")?;
+                Some(bytes::Bytes::from(png.into_inner()))
+            } else {
+                None
+            };
+            Ok(QueryImage {
+                synth_place: place,
+                jpeg: bytes::Bytes::from(jpeg),
+                depth,
+            })
+        })
+        .collect()
+}
+
+/// Seeds `places` panorama places, one single-frame equirectangular scene per condition, driven
+/// forward, each described as an upload describes it: the frame for the template index and, view
+/// by view with its depth, for the panorama index (no raw frames or depth PNGs are kept).
+pub fn seed_panoramas(
+    engine: &Engine,
+    places: u64,
+    conditions: &[Condition],
+) -> anyhow::Result<Vec<u64>> {
+    let started = Instant::now();
+    let store = engine.store();
+    let cfg = PanoramaConfig::default();
+    let mut ids = Vec::with_capacity(places as usize);
+    for p in 0..places {
+        let record = store
+            .create_place(
+                &format!("Panorama place {}", p + 1),
+                &["loadtest".to_string()],
+            )
+            .context("create place")?;
+        ids.push(record.id);
+    }
+    let done = std::sync::atomic::AtomicU64::new(0);
+    ids.par_iter().enumerate().try_for_each(|(p, &id)| {
+        for condition in conditions {
+            let panorama = render_panorama(p as u64, condition, Direction::Forward, &cfg)
+                .map_err(|e| anyhow!("render: {e}"))?;
+            let frame = Frame::from_rgb8(&panorama.image);
+            let depth = Frame::from_gray16(&panorama.depth_mm);
+            let views = placerec::jobs::panorama::describe_frame(
+                &frame,
+                Some(&depth),
+                engine.panorama_config(),
+            )
+            .map_err(|e| anyhow!("describe: {e}"))?;
+            store
+                .add_scene(NewScene {
+                    place: id,
+                    condition: condition.name.clone(),
+                    captured_at: None,
+                    landmarks: Vec::new(),
+                    descriptors: vec![describe_frame(&frame, engine.descriptor())],
+                    frame_sizes: vec![FrameSize {
+                        width: frame.width,
+                        height: frame.height,
+                    }],
+                    raw_frames: Vec::new(),
+                    label_maps: Vec::new(),
+                    projection: placerec::store::Projection::Equirectangular,
+                    depth_maps: Vec::new(),
+                    panorama_views: Some(views.to_bytes()),
+                })
+                .context("add scene")?;
+        }
+        let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if n % 1000 == 0 {
+            eprintln!(
+                "  seeded {n}/{places} panorama places ({:.0} s)",
                 started.elapsed().as_secs_f64()
             );
         }

@@ -1396,7 +1396,14 @@ impl Engine {
         let trained_at = Instant::now();
         self.learn_fusion()?;
         self.rebuild_and_calibrate()?;
-        self.refresh_panorama(true)?;
+        // A FOMP solve costs about 25 s of two cores at 100 places: a job learns the weights when
+        // it covers every place (as HALGE measures its map mean) or none were learned yet, and a
+        // partial (e.g. one upload's dirty) job keeps the stored ones.
+        let learn_fomp = read_lock(&self.fomp).learned.is_none() || {
+            let in_job: HashSet<u64> = job.places.iter().copied().collect();
+            self.store.place_ids()?.iter().all(|p| in_job.contains(p))
+        };
+        self.refresh_panorama(learn_fomp)?;
         let mode = self.runtime().rerank;
         if mode != RerankMode::None && !cancelled && !self.rerank_phase(id, mode, &job.places)? {
             if self.is_shutting_down() {

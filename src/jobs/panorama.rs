@@ -8,10 +8,11 @@
 //!   of a place is turned onto the place's first one by its best circular shift under uniform
 //!   weights (the paper's R), so one view-weight vector speaks for all of them; the shift is kept
 //!   so a heading is reported against the template that matched.
-//! - **Weights.** `learned` (default): after every job, FOMP (Eq. 4) on the aligned templates of
-//!   up to [`FIT_PLACES`] places spread over the map, one class per place (measured better than
-//!   the paper's per-condition indicator, docs/eval "FOMP"); `uniform`; or `pinned` by an admin.
-//!   Uniform until a map has two panorama places to learn from.
+//! - **Weights.** `learned` (default): after a job that covers every place (or while none were
+//!   learned), FOMP (Eq. 4) on the aligned templates of up to [`FIT_PLACES`] places spread over
+//!   the map, one class per place (measured better than the paper's per-condition indicator,
+//!   docs/eval "FOMP"); `uniform`; or `pinned` by an admin. Uniform until a map has two panorama
+//!   places to learn from. Every job rebuilds the index with the weights in use.
 //! - **Queries without depth.** A phone or a plain 360-degree camera sends no depth map: such a
 //!   query ranks with w_M restricted to the intensity modalities (renormalised; uniform among
 //!   them if the learned weights gave them nothing), since a zero depth block would score zero
