@@ -208,32 +208,27 @@ struct Check<'a>(&'a str, String, String, bool);
 
 fn targets(report: &Report, panorama: bool) -> Vec<Target> {
     let mut out = Vec::new();
-    if let (true, Some(idle)) = (panorama, report.phases.iter().find(|p| p.name == "idle")) {
+    if let Some(idle) = report.phases.iter().find(|p| p.name == "idle") {
+        // Issue 10 asks 30 ms of a panorama query, issue 3 15 ms of a 640x480 frame.
+        let (p50_name, p50_ms) = if panorama {
+            ("p50 latency (idle, panorama)", 30.0)
+        } else {
+            ("p50 latency (idle)", 15.0)
+        };
         out.push(Check(
-            "p50 latency (idle, panorama)",
-            "<= 30 ms".into(),
+            p50_name,
+            format!("<= {p50_ms} ms"),
             format!("{:.1} ms", idle.latency_ms.p50),
-            idle.latency_ms.p50 <= 30.0,
+            idle.latency_ms.p50 <= p50_ms,
         ));
-        out.push(Check(
-            "errors (idle, panorama)",
-            "0".into(),
-            idle.errors.to_string(),
-            idle.errors == 0,
-        ));
-    } else if let Some(idle) = report.phases.iter().find(|p| p.name == "idle") {
-        out.push(Check(
-            "p50 latency (idle)",
-            "<= 15 ms".into(),
-            format!("{:.1} ms", idle.latency_ms.p50),
-            idle.latency_ms.p50 <= 15.0,
-        ));
-        out.push(Check(
-            "throughput (idle)",
-            ">= 150 queries/s".into(),
-            format!("{:.1} queries/s", idle.queries_per_s),
-            idle.queries_per_s >= 150.0,
-        ));
+        if !panorama {
+            out.push(Check(
+                "throughput (idle)",
+                ">= 150 queries/s".into(),
+                format!("{:.1} queries/s", idle.queries_per_s),
+                idle.queries_per_s >= 150.0,
+            ));
+        }
         out.push(Check(
             "errors (idle)",
             "0".into(),

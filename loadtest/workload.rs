@@ -204,13 +204,7 @@ pub fn seed_direct(
                 })
                 .context("add scene")?;
         }
-        let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        if n % 1000 == 0 {
-            eprintln!(
-                "  seeded {n}/{places} places ({:.0} s)",
-                started.elapsed().as_secs_f64()
-            );
-        }
+        progress(&done, places, started, "places");
         anyhow::Ok(())
     })?;
     Ok(ids)
@@ -309,14 +303,19 @@ pub fn seed_panoramas(
                 })
                 .context("add scene")?;
         }
-        let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        if n % 1000 == 0 {
-            eprintln!(
-                "  seeded {n}/{places} panorama places ({:.0} s)",
-                started.elapsed().as_secs_f64()
-            );
-        }
+        progress(&done, places, started, "panorama places");
         anyhow::Ok(())
     })?;
     Ok(ids)
+}
+
+/// Counts one seeded place and prints every thousandth.
+fn progress(done: &std::sync::atomic::AtomicU64, places: u64, started: Instant, what: &str) {
+    let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+    if n % 1000 == 0 {
+        eprintln!(
+            "  seeded {n}/{places} {what} ({:.0} s)",
+            started.elapsed().as_secs_f64()
+        );
+    }
 }

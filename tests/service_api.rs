@@ -259,9 +259,20 @@ async fn query_jpeg(
     key: &str,
     bytes: Vec<u8>,
 ) -> Result<(StatusCode, Value), AnyError> {
+    query_body(ts, key, "top_k=3", "image/jpeg", bytes).await
+}
+
+/// `POST /v1/query?{params}` with a raw image body of type `mime`.
+async fn query_body(
+    ts: &TestServer,
+    key: &str,
+    params: &str,
+    mime: &str,
+    bytes: Vec<u8>,
+) -> Result<(StatusCode, Value), AnyError> {
     let response = ts
-        .req(Method::POST, "/v1/query?top_k=3", Some(key))
-        .header("content-type", "image/jpeg")
+        .req(Method::POST, &format!("/v1/query?{params}"), Some(key))
+        .header("content-type", mime)
         .body(bytes)
         .send_checked()
         .await?;
@@ -1475,17 +1486,7 @@ async fn query_png(
     params: &str,
     bytes: Vec<u8>,
 ) -> Result<(StatusCode, Value), AnyError> {
-    let response = ts
-        .req(Method::POST, &format!("/v1/query?{params}"), Some(key))
-        .header("content-type", "image/png")
-        .body(bytes)
-        .send_checked()
-        .await?;
-    let status = response.status();
-    Ok((
-        status,
-        serde_json::from_str(&response.text().await?).unwrap_or(Value::Null),
-    ))
+    query_body(ts, key, params, "image/png", bytes).await
 }
 
 fn wrapped(d: f32) -> f32 {

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::auth::QueryRole;
 use super::places::Annotation;
-use super::scenes::{check_image_type, decode_frame, describe_keeping};
+use super::scenes::{check_depth_header, check_image_type, decode_frame, describe_keeping};
 use super::{ApiError, ApiQuery, AppState, Problem};
 use crate::features::panorama::check_panorama_size;
 use crate::jobs::panorama::distance_ratio_decision;
@@ -230,30 +230,18 @@ fn answer_panorama(
     let decided = best.map(|b| distance_ratio_decision(b.score, runner_up, threshold, ratio));
     match (decided, best) {
         (Some((Decision::Accepted, confidence)), Some(best)) => {
-            let condition = store
-                .get_scene(best.place, best.scene)?
-                .map(|s| s.condition);
-            answer.status = "match".into();
-            answer.place = Some(MatchedPlace {
-                id: best.place,
-                name: name_of(best.place)?,
-                score: best.score,
-                cosine: best.score,
+            let mut place = accept(
+                &mut answer,
+                store,
+                (best.place, best.scene),
+                (best.score, best.score),
                 confidence,
-                confidence_kind: "heuristic".into(),
-                template: MatchedTemplate {
-                    scene: best.scene,
-                    condition,
-                },
-                heading_deg: Some(best.heading_deg),
-                heading_resolution_deg: Some(index.config().view_degrees()),
-                heading_template: Some(best.scene),
-            });
-            answer.annotations = store
-                .annotations_of(best.place)?
-                .into_iter()
-                .map(Annotation::from)
-                .collect();
+                "heuristic",
+            )?;
+            place.heading_deg = Some(best.heading_deg);
+            place.heading_resolution_deg = Some(index.config().view_degrees());
+            place.heading_template = Some(best.scene);
+            answer.place = Some(place);
         }
         (Some((Decision::Unknown { reason }, _)), _) => {
             answer.reason = Some(reason_name(reason).into())
@@ -263,28 +251,44 @@ fn answer_panorama(
     Ok(answer)
 }
 
+/// Marks `answer` a match on `place`'s template `(place, scene)` with its annotations, and
+/// returns the matched place (no heading yet) for the caller to complete.
+fn accept(
+    answer: &mut QueryAnswer,
+    store: &crate::store::Store,
+    (place, scene): (u64, u64),
+    (score, cosine): (f32, f32),
+    confidence: f32,
+    kind: &str,
+) -> Result<MatchedPlace, ApiError> {
+    let condition = store.get_scene(place, scene)?.map(|s| s.condition);
+    answer.status = "match".into();
+    answer.annotations = store
+        .annotations_of(place)?
+        .into_iter()
+        .map(Annotation::from)
+        .collect();
+    Ok(MatchedPlace {
+        id: place,
+        name: store.get_place(place)?.map(|p| p.name).unwrap_or_default(),
+        score,
+        cosine,
+        confidence,
+        confidence_kind: kind.into(),
+        template: MatchedTemplate { scene, condition },
+        heading_deg: None,
+        heading_resolution_deg: None,
+        heading_template: None,
+    })
+}
+
 /// Decodes a panorama query's depth part: a 16-bit gray PNG at the frame's size.
 fn check_query_depth(
     bytes: &[u8],
     frame: &crate::features::Frame,
     limits: &crate::features::DecodeLimits,
 ) -> Result<crate::features::Frame, ApiError> {
-    let decoder = image::codecs::png::PngDecoder::new(std::io::Cursor::new(bytes))
-        .map_err(|e| ApiError::InvalidBody(format!("depth: not a PNG ({e})")))?;
-    use image::ImageDecoder;
-    let (width, height) = decoder.dimensions();
-    if (width, height) != (frame.width, frame.height) {
-        return Err(ApiError::InvalidBody(format!(
-            "depth: the depth map is {width}x{height}, the frame {}x{}",
-            frame.width, frame.height
-        )));
-    }
-    if decoder.color_type() != image::ColorType::L16 {
-        return Err(ApiError::InvalidBody(format!(
-            "depth: must be a 16-bit gray PNG of millimetres, not {:?}",
-            decoder.color_type()
-        )));
-    }
+    check_depth_header(bytes, "depth", frame.width, frame.height)?;
     crate::features::decode_image(bytes, limits)
         .map_err(|e| ApiError::InvalidBody(format!("depth: {e}")))
 }
@@ -501,30 +505,20 @@ pub async fn query(
             };
             match (answered.decision, best) {
                 (Decision::Accepted, Some(best)) => {
-                    let condition = store
-                        .get_scene(best.place, best.template)?
-                        .map(|s| s.condition);
-                    answer.status = "match".into();
-                    answer.place = Some(MatchedPlace {
-                        id: best.place,
-                        name: name_of(best.place)?,
-                        score: best.score,
-                        cosine: best.cosine,
-                        confidence: answered.confidence,
-                        confidence_kind: if answered.calibrated {
-                            "calibrated"
-                        } else {
-                            "heuristic"
-                        }
-                        .into(),
-                        template: MatchedTemplate {
-                            scene: best.template,
-                            condition,
-                        },
-                        heading_deg: None,
-                        heading_resolution_deg: None,
-                        heading_template: None,
-                    });
+                    let kind = if answered.calibrated {
+                        "calibrated"
+                    } else {
+                        "heuristic"
+                    };
+                    let place = accept(
+                        &mut answer,
+                        store,
+                        (best.place, best.template),
+                        (best.score, best.cosine),
+                        answered.confidence,
+                        kind,
+                    )?;
+                    answer.place = Some(place);
                     if let (Some(panoramas), Some(frame), Some(place)) =
                         (&panoramas, &kept_frame, answer.place.as_mut())
                     {
@@ -543,11 +537,6 @@ pub async fn query(
                             place.heading_template = Some(scene);
                         }
                     }
-                    answer.annotations = store
-                        .annotations_of(best.place)?
-                        .into_iter()
-                        .map(Annotation::from)
-                        .collect();
                 }
                 (Decision::Unknown { reason }, _) => {
                     answer.reason = Some(reason_name(reason).into());

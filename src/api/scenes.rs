@@ -361,6 +361,32 @@ fn check_label_maps(
     Ok(())
 }
 
+/// Checks that a depth part is a 16-bit gray PNG of `width x height` (from its header, before
+/// any pixel is decoded); `field` names the part in the error.
+pub(super) fn check_depth_header(
+    bytes: &[u8],
+    field: &str,
+    width: u32,
+    height: u32,
+) -> Result<(), ApiError> {
+    use image::ImageDecoder;
+    let decoder = image::codecs::png::PngDecoder::new(std::io::Cursor::new(bytes))
+        .map_err(|e| ApiError::InvalidBody(format!("{field}: not a PNG ({e})")))?;
+    let (w, h) = decoder.dimensions();
+    if (w, h) != (width, height) {
+        return Err(ApiError::InvalidBody(format!(
+            "{field}: the depth map is {w}x{h}, its frame {width}x{height}"
+        )));
+    }
+    if decoder.color_type() != image::ColorType::L16 {
+        return Err(ApiError::InvalidBody(format!(
+            "{field}: must be a 16-bit gray PNG of millimetres, not {:?}",
+            decoder.color_type()
+        )));
+    }
+    Ok(())
+}
+
 /// Checks the depth parts against the frames: none or one per frame, each a 16-bit gray PNG at
 /// its frame's size (read from the header before any pixel is decoded).
 fn check_depth_maps(maps: &[bytes::Bytes], sizes: &[FrameSize]) -> Result<(), ApiError> {
@@ -376,22 +402,7 @@ fn check_depth_maps(maps: &[bytes::Bytes], sizes: &[FrameSize]) -> Result<(), Ap
     }
     for (i, (bytes, size)) in maps.iter().zip(sizes).enumerate() {
         let field = format!("depth[{i}] (frame {i})");
-        let decoder = image::codecs::png::PngDecoder::new(std::io::Cursor::new(bytes.as_ref()))
-            .map_err(|e| ApiError::InvalidBody(format!("{field}: not a PNG ({e})")))?;
-        use image::ImageDecoder;
-        let (width, height) = decoder.dimensions();
-        if (width, height) != (size.width, size.height) {
-            return Err(ApiError::InvalidBody(format!(
-                "{field}: the depth map is {width}x{height}, its frame {}x{}",
-                size.width, size.height
-            )));
-        }
-        if decoder.color_type() != image::ColorType::L16 {
-            return Err(ApiError::InvalidBody(format!(
-                "{field}: must be a 16-bit gray PNG of millimetres, not {:?}",
-                decoder.color_type()
-            )));
-        }
+        check_depth_header(bytes, &field, size.width, size.height)?;
         // The whole image must decode: a truncated file is refused now, not at training.
         image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
             .map_err(|e| ApiError::InvalidBody(format!("{field}: not a PNG ({e})")))?;
