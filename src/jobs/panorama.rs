@@ -31,7 +31,7 @@ use crate::features::panorama::{
 use crate::features::{DecodeLimits, Frame};
 use crate::recognize::fomp::{
     learn_weights, match_panorama, match_sector, wrap_degrees, BlockPrecision, FompLearnError,
-    FompMatchError, FompWeights, LearnedFomp, PanoramaMap, ShiftSearch,
+    FompMatchError, FompWeights, LearnedFomp, PanoramaMap, PanoramaMapBuilder, ShiftSearch,
 };
 use crate::recognize::{Decision, UnknownReason};
 use crate::solve::FompParams;
@@ -652,7 +652,9 @@ pub fn sector_heading(
     Ok(Some((scene_id, matched.heading_deg)))
 }
 
-/// Builds the panorama index of the trained places `models` (`None` when none has a panorama).
+/// Builds the panorama index of the trained places `models` (`None` when none has a panorama),
+/// place by place: only the places that may enter the weight fit (up to [`FIT_PLACES`], evenly
+/// spread over `models`) stay at f32 until `weights` has seen them.
 pub fn build(
     store: &Store,
     models: &[ModelRecord],
@@ -660,35 +662,40 @@ pub fn build(
     limits: &DecodeLimits,
     weights: impl FnOnce(&[Vec<ViewDescriptor>]) -> (FompWeights, FompInUse),
 ) -> Result<Option<PanoramaIndex>, EngineError> {
+    let invalid = |e: FompMatchError| EngineError::Invalid(format!("panorama index: {e}"));
+    let mut builder =
+        PanoramaMapBuilder::new(cfg.views, cfg.modalities.len(), BlockPrecision::Int8);
     let mut bookkeeping = Vec::new();
-    let mut aligned = Vec::new();
-    for model in models {
+    let mut fit_sample = Vec::new();
+    let stride = models.len().div_ceil(FIT_PLACES).max(1);
+    for (k, model) in models.iter().enumerate() {
         let found = place_panoramas(store, model, cfg, limits)?;
         if found.is_empty() {
             continue;
         }
         let (scenes, views): (Vec<u64>, Vec<ViewDescriptor>) = found.into_iter().unzip();
-        let (turned, shifts) =
-            align(views).map_err(|e| EngineError::Invalid(format!("panorama views: {e}")))?;
+        let (turned, shifts) = align(views).map_err(invalid)?;
         bookkeeping.push(IndexedPanoramas {
             place: model.place,
             scenes,
             shifts,
         });
-        aligned.push(turned);
+        if k % stride == 0 {
+            fit_sample.push(turned.clone());
+        }
+        builder.push(turned).map_err(invalid)?;
     }
-    if aligned.is_empty() {
+    if bookkeeping.is_empty() {
         return Ok(None);
     }
-    let (w, in_use) = weights(&aligned);
-    let index = PanoramaIndex::new(
-        cfg.clone(),
-        w,
+    let (w, in_use) = weights(&fit_sample);
+    drop(fit_sample);
+    Ok(Some(PanoramaIndex {
+        map: builder.finish(w).map_err(invalid)?,
+        places: bookkeeping,
+        config: cfg.clone(),
         in_use,
-        bookkeeping.into_iter().zip(aligned).collect(),
-    )
-    .map_err(|e| EngineError::Invalid(format!("panorama index: {e}")))?;
-    Ok(Some(index))
+    }))
 }
 
 #[cfg(test)]

@@ -515,6 +515,79 @@ pub struct PlaceMatch {
     pub matched: ShiftMatch,
 }
 
+/// Builds a [`PanoramaMap`] place by place, so a large map never holds every template at f32
+/// at once (each place's blocks are converted as it is pushed).
+pub struct PanoramaMapBuilder {
+    views: usize,
+    modalities: usize,
+    precision: BlockPrecision,
+    places: Vec<PanoramaPlace>,
+    summaries: Vec<f32>,
+    summary_place: Vec<u32>,
+    summary_len: usize,
+}
+
+impl PanoramaMapBuilder {
+    /// An empty map of templates with `views` views and `modalities` modalities.
+    pub fn new(views: usize, modalities: usize, precision: BlockPrecision) -> Self {
+        PanoramaMapBuilder {
+            views,
+            modalities,
+            precision,
+            places: Vec::new(),
+            summaries: Vec::new(),
+            summary_place: Vec::new(),
+            summary_len: 0,
+        }
+    }
+
+    /// Appends the next place's templates.
+    pub fn push(&mut self, templates: Vec<ViewDescriptor>) -> Result<(), FompMatchError> {
+        for t in &templates {
+            if t.views != self.views || t.lens.len() != self.modalities {
+                return Err(FompMatchError::Views {
+                    what: "template panorama (views of the weights)",
+                    expected: self.views,
+                    got: t.views,
+                });
+            }
+        }
+        // Unweighted, so a query may bring its own modality weights.
+        let ones = vec![1.0; self.modalities];
+        let k = self.places.len() as u32;
+        for t in &templates {
+            let row = rotation_invariant(t, &ones);
+            self.summary_len = row.len();
+            self.summaries.extend_from_slice(&row);
+            self.summary_place.push(k);
+        }
+        let templates = match self.precision {
+            BlockPrecision::F32 => Templates::F32(templates),
+            BlockPrecision::Int8 => Templates::Int8(templates.iter().map(Int8Views::new).collect()),
+        };
+        self.places.push(PanoramaPlace { templates });
+        Ok(())
+    }
+
+    /// The map, ranking with `weights` (of the builder's view and modality counts).
+    pub fn finish(self, weights: FompWeights) -> Result<PanoramaMap, FompMatchError> {
+        if weights.views.len() != self.views || weights.modalities.len() != self.modalities {
+            return Err(FompMatchError::Views {
+                what: "weights (views of the templates)",
+                expected: self.views,
+                got: weights.views.len(),
+            });
+        }
+        Ok(PanoramaMap {
+            weights,
+            places: self.places,
+            summaries: self.summaries,
+            summary_place: self.summary_place,
+            summary_len: self.summary_len,
+        })
+    }
+}
+
 impl PanoramaMap {
     /// `places[k]` holds place k's templates, all with the weights' view and modality counts,
     /// kept exactly.
@@ -532,46 +605,12 @@ impl PanoramaMap {
         places: Vec<Vec<ViewDescriptor>>,
         precision: BlockPrecision,
     ) -> Result<PanoramaMap, FompMatchError> {
-        let ones = vec![1.0; weights.modalities.len()];
-        let mut summaries = Vec::new();
-        let mut summary_place = Vec::new();
-        let mut summary_len = 0;
-        let places = places
-            .into_iter()
-            .enumerate()
-            .map(|(k, templates)| {
-                for t in &templates {
-                    if t.views != weights.views.len() || t.lens.len() != weights.modalities.len() {
-                        return Err(FompMatchError::Views {
-                            what: "template panorama (views of the weights)",
-                            expected: weights.views.len(),
-                            got: t.views,
-                        });
-                    }
-                }
-                // Unweighted, so a query may bring its own modality weights.
-                for t in &templates {
-                    let row = rotation_invariant(t, &ones);
-                    summary_len = row.len();
-                    summaries.extend_from_slice(&row);
-                    summary_place.push(k as u32);
-                }
-                let templates = match precision {
-                    BlockPrecision::F32 => Templates::F32(templates),
-                    BlockPrecision::Int8 => {
-                        Templates::Int8(templates.iter().map(Int8Views::new).collect())
-                    }
-                };
-                Ok(PanoramaPlace { templates })
-            })
-            .collect::<Result<_, _>>()?;
-        Ok(PanoramaMap {
-            weights,
-            places,
-            summaries,
-            summary_place,
-            summary_len,
-        })
+        let mut builder =
+            PanoramaMapBuilder::new(weights.views.len(), weights.modalities.len(), precision);
+        for templates in places {
+            builder.push(templates)?;
+        }
+        builder.finish(weights)
     }
 
     /// Places in the map.
@@ -841,6 +880,10 @@ mod tests {
             match_panorama(&t, &t, &FompWeights::uniform(12, 2), ShiftSearch::All),
             Err(FompMatchError::Views { .. })
         ));
+        let mut builder = PanoramaMapBuilder::new(18, 2, BlockPrecision::Int8);
+        assert!(builder.push(vec![descriptor(12, 2, 5)]).is_err());
+        builder.push(vec![t.clone()]).unwrap();
+        assert!(builder.finish(FompWeights::uniform(12, 2)).is_err());
         assert!(FompWeights::new(&[0.0, 0.0], &[1.0]).is_err());
         assert!(FompWeights::new(&[1.0, f32::NAN], &[1.0]).is_err());
         assert!(FompWeights::new(&[1.0], &[-1.0, 2.0]).is_err());
