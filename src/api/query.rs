@@ -203,7 +203,7 @@ fn answer_panorama(
         Ok(store.get_place(place)?.map(|p| p.name).unwrap_or_default())
     };
     let threshold = engine.runtime().threshold;
-    let ratio = engine.fomp().0.distance_ratio;
+    let ratio = engine.fomp_settings().distance_ratio;
     let best = ranked.first().copied();
     let runner_up = ranked.get(1).map(|m| m.score);
     answer.closest = best

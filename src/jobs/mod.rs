@@ -638,6 +638,11 @@ impl Engine {
         &self.config.panorama
     }
 
+    /// The FOMP weight setting.
+    pub fn fomp_settings(&self) -> FompSettings {
+        read_lock(&self.fomp).settings.clone()
+    }
+
     /// The FOMP weight setting and the weights the panorama index ranks with.
     pub fn fomp(&self) -> (FompSettings, FompInUse) {
         let state = read_lock(&self.fomp).clone();

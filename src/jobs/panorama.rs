@@ -620,20 +620,13 @@ pub fn sector_heading(
         describe_panorama_band(&panorama, None, sector.band_degrees, &cfg).map_err(invalid)?;
     let query = describe_sector(&sector, &cfg).map_err(invalid)?;
     let in_use = index.map.weights();
-    let intensity: Vec<f32> = index
-        .config
-        .modalities
-        .iter()
-        .zip(&in_use.modalities)
-        .filter(|(m, _)| m.sensor == Sensor::Intensity)
-        .map(|(_, &w)| w)
+    // The depth-less w_M of a panorama query, kept for the intensity modalities `cfg` describes.
+    let modalities: Vec<f32> = query_modalities(&index.config, &in_use.modalities, false)
+        .into_iter()
+        .zip(&index.config.modalities)
+        .filter(|(_, m)| m.sensor == Sensor::Intensity)
+        .map(|(w, _)| w)
         .collect();
-    let modalities = query_modalities(&cfg, &intensity, true);
-    let modalities = if modalities.iter().sum::<f32>() > 1e-6 {
-        modalities
-    } else {
-        vec![1.0; cfg.modalities.len()]
-    };
     // The view weights speak for the place's aligned templates; this raw frame is aligned by
     // turning it `shift` views (aligned view i is raw view i + shift).
     let a = in_use.views.len();
