@@ -2015,14 +2015,33 @@ const ROUTES: &[(&str, &str, Need)] = &[
         "/v1/places/{id}/annotations/{annotation}",
         Need::Robot,
     ),
+    (
+        "patch",
+        "/v1/places/{id}/annotations/{annotation}",
+        Need::Robot,
+    ),
     ("get", "/v1/places/{id}/scenes", Need::Query),
     ("post", "/v1/places/{id}/scenes", Need::Robot),
     ("get", "/v1/places/{id}/scenes/{scene}", Need::Query),
+    (
+        "get",
+        "/v1/places/{id}/scenes/{scene}/frames/{frame}",
+        Need::Query,
+    ),
+    (
+        "get",
+        "/v1/places/{id}/scenes/{scene}/frames/{frame}/thumbnail",
+        Need::Query,
+    ),
+    ("get", "/v1/whoami", Need::Query),
     ("post", "/v1/query", Need::Query),
     ("post", "/v1/admin/retrain", Need::Admin),
     ("get", "/v1/admin/settings", Need::Admin),
     ("put", "/v1/admin/settings", Need::Admin),
+    ("get", "/v1/admin/gamma-preview", Need::Admin),
+    ("get", "/v1/admin/calibration", Need::Admin),
     ("get", "/v1/admin/jobs", Need::Admin),
+    ("get", "/v1/admin/jobs/events", Need::Admin),
     ("get", "/v1/admin/jobs/{id}", Need::Admin),
     ("post", "/v1/admin/jobs/{id}/cancel", Need::Admin),
     ("get", "/v1/admin/stats", Need::Admin),
@@ -2101,6 +2120,13 @@ async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
                     format!("/v1/places/{victim}/annotations/{annotation}")
                 }
                 "/v1/places/{id}/scenes/{scene}" => format!("/v1/places/{place}/scenes/{scene}"),
+                "/v1/places/{id}/scenes/{scene}/frames/{frame}" => {
+                    format!("/v1/places/{place}/scenes/{scene}/frames/0")
+                }
+                "/v1/places/{id}/scenes/{scene}/frames/{frame}/thumbnail" => {
+                    format!("/v1/places/{place}/scenes/{scene}/frames/0/thumbnail")
+                }
+                "/v1/admin/gamma-preview" => "/v1/admin/gamma-preview?gamma=0.5".to_string(),
                 "/v1/admin/jobs/{id}" | "/v1/admin/jobs/{id}/cancel" => {
                     path.replace("{id}", &job.to_string())
                 }
@@ -2111,6 +2137,9 @@ async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
             let mut request = ts.req(http_method, &concrete, key);
             request = match (method, path) {
                 ("post", "/v1/places") => request.json(&json!({"name": "new"})),
+                ("patch", "/v1/places/{id}/annotations/{annotation}") => {
+                    request.json(&json!({"text": "edited"}))
+                }
                 ("patch", _) => request.json(&json!({"labels": ["x"]})),
                 ("post", "/v1/places/{id}/annotations") => request.json(&json!({"text": "note"})),
                 ("post", "/v1/places/{id}/scenes") => request.multipart(scene_form(
@@ -2125,7 +2154,12 @@ async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
                 ("post", "/v1/admin/keys") => request.json(&json!({"role": "robot", "label": "m"})),
                 _ => request,
             };
-            let status = request.send_checked().await?.status();
+            // The event stream never ends: only its status is read.
+            let status = if path == "/v1/admin/jobs/events" {
+                request.send().await?.status()
+            } else {
+                request.send_checked().await?.status()
+            };
             let expected = match (need, role) {
                 (Need::Public, _) => "2xx",
                 (_, None) => "401",
@@ -2190,5 +2224,304 @@ async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
     }
     // Every response above went through the schema check.
     assert!(conformance::checked() >= ROUTES.len() * 6);
+    ts.stop().await
+}
+
+/// Reads server-sent `job` events until one satisfies `done` (or the deadline passes).
+async fn read_job_events(
+    response: reqwest::Response,
+    done: impl Fn(&Value) -> bool,
+) -> Result<Vec<Value>, AnyError> {
+    let mut response = response;
+    let mut buffer = String::new();
+    let mut events = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while Instant::now() < deadline {
+        let Some(chunk) = tokio::time::timeout(Duration::from_secs(20), response.chunk()).await??
+        else {
+            break;
+        };
+        buffer.push_str(std::str::from_utf8(&chunk)?);
+        while let Some(end) = buffer.find("\n\n") {
+            let block: String = buffer.drain(..end + 2).collect();
+            let mut name = "";
+            let mut data = String::new();
+            for line in block.lines() {
+                if let Some(v) = line.strip_prefix("event:") {
+                    name = v.trim();
+                } else if let Some(v) = line.strip_prefix("data:") {
+                    data.push_str(v.trim_start());
+                }
+            }
+            if name == "job" {
+                let job: Value = serde_json::from_str(&data)?;
+                let finished = done(&job);
+                events.push(job);
+                if finished {
+                    return Ok(events);
+                }
+            }
+        }
+    }
+    Err(format!("no finishing job event within the deadline; saw {events:?}").into())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn console_routes_serve_frames_search_edit_preview_and_stream_jobs() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+
+    // The page and its assets are public, embedded and locked to the server's own origin.
+    let page = ts.req(Method::GET, "/", None).send().await?;
+    assert_eq!(page.status(), StatusCode::OK);
+    let csp = page
+        .headers()
+        .get("content-security-policy")
+        .ok_or("csp")?
+        .to_str()?
+        .to_string();
+    assert!(csp.contains("script-src 'self'"), "{csp}");
+    let etag = page.headers().get("etag").ok_or("etag")?.clone();
+    assert!(page.text().await?.contains("/console/console.js"));
+    let again = ts
+        .req(Method::GET, "/", None)
+        .header("if-none-match", etag)
+        .send()
+        .await?;
+    assert_eq!(again.status(), StatusCode::NOT_MODIFIED);
+    for asset in ["console.js", "console.css"] {
+        let response = ts
+            .req(Method::GET, &format!("/console/{asset}"), None)
+            .send()
+            .await?;
+        assert_eq!(response.status(), StatusCode::OK, "{asset}");
+        assert!(!response.bytes().await?.is_empty(), "{asset}");
+    }
+    let missing = ts
+        .req(Method::GET, "/console/../Cargo.toml", None)
+        .send()
+        .await?;
+    assert_eq!(missing.status(), StatusCode::NOT_FOUND);
+
+    // whoami names each key's role.
+    for (key, role) in [
+        (&keys.query, "query"),
+        (&keys.robot, "robot"),
+        (&keys.admin, "admin"),
+    ] {
+        let (status, me) = ts.get("/v1/whoami", key).await?;
+        assert_eq!(status, StatusCode::OK);
+        assert_eq!(me["role"], role);
+    }
+
+    // Search: by name or label, ignoring case, paginated like the full list.
+    let ids = seed(&ts, &keys, 3, &["summer", "winter"]).await?;
+    for name in ["Pump room", "pump hall", "Gate"] {
+        create_place(&ts, &keys.robot, name).await?;
+    }
+    let (_, first) = ts.get("/v1/places?q=PUMP&limit=1", &keys.query).await?;
+    assert_eq!(first["items"].as_array().ok_or("items")?.len(), 1);
+    assert_eq!(first["items"][0]["name"], "Pump room");
+    let cursor = first["next_cursor"].as_str().ok_or("cursor")?;
+    let (_, second) = ts
+        .get(
+            &format!("/v1/places?q=pump&limit=1&cursor={cursor}"),
+            &keys.query,
+        )
+        .await?;
+    assert_eq!(second["items"][0]["name"], "pump hall");
+    assert!(second["next_cursor"].is_null(), "{second}");
+    let (_, by_label) = ts.get("/v1/places?q=t&limit=100", &keys.query).await?;
+    assert_eq!(by_label["items"].as_array().ok_or("items")?.len(), 6);
+    let long = "x".repeat(300);
+    let (status, _) = ts.get(&format!("/v1/places?q={long}"), &keys.query).await?;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+
+    // Frames come back byte for byte with a strong ETag, thumbnails small, 304 on a match.
+    let place = ids[0];
+    let (_, scenes) = ts
+        .get(&format!("/v1/places/{place}/scenes"), &keys.query)
+        .await?;
+    let scene = scenes[0]["id"].as_u64().ok_or("scene")?;
+    let summer = conditions().into_iter().next().ok_or("summer")?;
+    let uploaded = png_frame(0, &summer, 1)?;
+    let frame_path = format!("/v1/places/{place}/scenes/{scene}/frames/1");
+    let frame = ts
+        .req(Method::GET, &frame_path, Some(&keys.query))
+        .send_checked()
+        .await?;
+    assert_eq!(frame.status(), StatusCode::OK);
+    assert_eq!(frame.headers()["content-type"], "image/png");
+    let frame_etag = frame.headers()["etag"].clone();
+    assert_eq!(frame.bytes(), uploaded.as_slice());
+    let cached = ts
+        .req(Method::GET, &frame_path, Some(&keys.query))
+        .header("if-none-match", frame_etag)
+        .send_checked()
+        .await?;
+    assert_eq!(cached.status(), StatusCode::NOT_MODIFIED);
+    let thumb = ts
+        .req(
+            Method::GET,
+            &format!("{frame_path}/thumbnail"),
+            Some(&keys.query),
+        )
+        .send_checked()
+        .await?;
+    assert_eq!(thumb.headers()["content-type"], "image/jpeg");
+    let thumb = image::load_from_memory(thumb.bytes())?;
+    assert_eq!(thumb.width().max(thumb.height()), 160);
+    let (status, kind) = problem_type(
+        ts.req(
+            Method::GET,
+            &format!("/v1/places/{place}/scenes/{scene}/frames/2"),
+            Some(&keys.query),
+        )
+        .send_checked()
+        .await?,
+    )
+    .await?;
+    assert_eq!(
+        (status, kind.as_str()),
+        (StatusCode::NOT_FOUND, "not-found")
+    );
+
+    // Annotations are edited in place; "region": null removes the region, a bad one is refused.
+    let (_, list) = ts
+        .get(&format!("/v1/places/{place}/annotations"), &keys.query)
+        .await?;
+    let annotation = list[0]["id"].as_u64().ok_or("annotation")?;
+    let path = format!("/v1/places/{place}/annotations/{annotation}");
+    let region = json!({"scene": scene, "frame": 0, "x": 10, "y": 12, "width": 30, "height": 20});
+    let (status, edited) = ts
+        .json(
+            Method::PATCH,
+            &path,
+            &keys.robot,
+            json!({"text": "valve 0 fixed", "region": region}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::OK, "{edited}");
+    assert_eq!(edited["text"], "valve 0 fixed");
+    assert_eq!(edited["payload"], json!({"valve": 0}));
+    assert_eq!(edited["region"]["x"], 10);
+    let (_, place_view) = ts.get(&format!("/v1/places/{place}"), &keys.query).await?;
+    assert_eq!(place_view["annotations"][0]["region"]["width"], 30);
+    let (status, cleared) = ts
+        .json(Method::PATCH, &path, &keys.robot, json!({"region": null}))
+        .await?;
+    assert_eq!(status, StatusCode::OK);
+    assert!(cleared["region"].is_null());
+    assert_eq!(cleared["text"], "valve 0 fixed");
+    let outside = json!({"region": {"scene": scene, "x": 0, "y": 0, "width": 5000, "height": 5}});
+    let (status, _) = ts.json(Method::PATCH, &path, &keys.robot, outside).await?;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    let (status, _) = ts
+        .json(Method::PATCH, &path, &keys.query, json!({"text": "no"}))
+        .await?;
+    assert_eq!(status, StatusCode::FORBIDDEN);
+    let (status, _) = ts
+        .json(
+            Method::PATCH,
+            &format!("/v1/places/{place}/annotations/999999"),
+            &keys.robot,
+            json!({"text": "no"}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+
+    // Live job events: a retrain is seen from queued to succeeded on one open stream.
+    ts.wait_trained(&keys.admin).await?;
+    let stream = ts
+        .req(Method::GET, "/v1/admin/jobs/events", Some(&keys.admin))
+        .send()
+        .await?;
+    assert_eq!(stream.status(), StatusCode::OK);
+    assert!(stream.headers()["content-type"]
+        .to_str()?
+        .starts_with("text/event-stream"));
+    let (status, job) = ts
+        .json(Method::POST, "/v1/admin/retrain", &keys.admin, json!({}))
+        .await?;
+    assert_eq!(status, StatusCode::ACCEPTED, "{job}");
+    let job_id = job["id"].clone();
+    let events =
+        read_job_events(stream, |j| j["id"] == job_id && j["state"] == "succeeded").await?;
+    let last = events.last().ok_or("events")?;
+    assert_eq!(last["progress"]["done"], last["progress"]["total"]);
+
+    // The gamma preview predicts what saving that gamma keeps, and changes nothing itself.
+    let (status, preview) = ts
+        .get("/v1/admin/gamma-preview?gamma=0.3", &keys.admin)
+        .await?;
+    assert_eq!(status, StatusCode::OK, "{preview}");
+    assert_eq!(preview["places"], 3);
+    let curve = preview["curve"].as_array().ok_or("curve")?;
+    assert_eq!(curve.len(), 20);
+    let kept: Vec<u64> = curve
+        .iter()
+        .map(|p| p["templates_kept"].as_u64().unwrap_or(0))
+        .collect();
+    assert!(kept.windows(2).all(|w| w[0] <= w[1]), "{kept:?}");
+    let (_, settings) = ts.get("/v1/admin/settings", &keys.admin).await?;
+    assert_eq!(preview["gamma_now"], settings["gamma"]);
+    let predicted = preview["templates_kept"].as_u64().ok_or("kept")?;
+    // The preview is only worth testing where the gamma changes something.
+    assert!(predicted < preview["templates_kept_now"].as_u64().ok_or("now")?);
+    put_settings(&ts, &keys.admin, json!({"gamma": 0.3})).await?;
+    let mut kept_after = 0;
+    for id in &ids {
+        let (_, p) = ts.get(&format!("/v1/places/{id}"), &keys.query).await?;
+        kept_after += p["model"]["templates_kept"].as_u64().ok_or("model")?;
+    }
+    assert_eq!(kept_after, predicted);
+    for bad in ["0", "1.5", "nan", "x"] {
+        let (status, _) = ts
+            .get(&format!("/v1/admin/gamma-preview?gamma={bad}"), &keys.admin)
+            .await?;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "gamma={bad}");
+    }
+
+    // The map's self-evaluation: recall never falls as the confidence bar drops.
+    let (status, calibration) = ts.get("/v1/admin/calibration", &keys.admin).await?;
+    assert_eq!(status, StatusCode::OK);
+    for curve in calibration["curves"].as_array().ok_or("curves")? {
+        let recall: Vec<f64> = curve["points"]
+            .as_array()
+            .ok_or("points")?
+            .iter()
+            .map(|p| p["recall"].as_f64().unwrap_or(-1.0))
+            .collect();
+        assert!(recall.windows(2).all(|w| w[0] <= w[1]), "{recall:?}");
+        assert!(recall.iter().all(|r| (0.0..=1.0).contains(r)));
+    }
+    ts.stop().await?;
+
+    // A server that keeps no raw frames says so, by a problem type a client can tell apart.
+    let dir = tempfile::tempdir()?;
+    let mut settings = test_settings(dir.path());
+    settings.keep_raw_frames = false;
+    let (ts, keys) = TestServer::start(settings).await?;
+    let keys = keys.ok_or("keys")?;
+    let ids = seed(&ts, &keys, 1, &["summer"]).await?;
+    let (_, scenes) = ts
+        .get(&format!("/v1/places/{}/scenes", ids[0]), &keys.query)
+        .await?;
+    let scene = scenes[0]["id"].as_u64().ok_or("scene")?;
+    let (status, kind) = problem_type(
+        ts.req(
+            Method::GET,
+            &format!("/v1/places/{}/scenes/{scene}/frames/0/thumbnail", ids[0]),
+            Some(&keys.query),
+        )
+        .send_checked()
+        .await?,
+    )
+    .await?;
+    assert_eq!(
+        (status, kind.as_str()),
+        (StatusCode::NOT_FOUND, "frame-not-kept")
+    );
     ts.stop().await
 }

@@ -377,6 +377,177 @@ pub async fn put_settings(
     Ok(Json(changed))
 }
 
+/// The gamma asked about in a preview.
+#[derive(Deserialize, Debug, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+pub struct GammaPreviewParams {
+    /// In (0, 1].
+    #[param(exclusive_minimum = 0.0, maximum = 1.0)]
+    pub gamma: f64,
+}
+
+/// What a gamma would keep, before it is saved.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct GammaPreviewView {
+    pub gamma: f64,
+    /// The gamma in use.
+    pub gamma_now: f64,
+    /// Trained places, and the scenes their models were solved over.
+    pub places: usize,
+    pub scenes: usize,
+    /// Templates the map would keep at `gamma`, and keeps now.
+    pub templates_kept: usize,
+    pub templates_kept_now: usize,
+    /// Templates kept at gamma 0.05, 0.10, ..., 1.00 (and at `gamma`), by gamma.
+    pub curve: Vec<GammaPoint>,
+}
+
+/// One point of the gamma curve.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct GammaPoint {
+    pub gamma: f64,
+    pub templates_kept: usize,
+}
+
+/// Steps of the gamma curve: 0.05 to 1.00.
+const GAMMA_CURVE_STEPS: u32 = 20;
+
+/// How many templates a gamma would keep, without changing anything (a dry run of `PUT
+/// /v1/admin/settings {"gamma": ...}`: gamma re-selects from the stored rho, with no solve).
+#[utoipa::path(get, path = "/v1/admin/gamma-preview", tag = "admin", params(GammaPreviewParams),
+    security(("bearer" = [])),
+    responses((status = 200, body = GammaPreviewView), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn gamma_preview(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+    ApiQuery(params): ApiQuery<GammaPreviewParams>,
+) -> Result<Json<GammaPreviewView>, ApiError> {
+    let gamma = params.gamma;
+    if !(gamma.is_finite() && gamma > 0.0 && gamma <= 1.0) {
+        return Err(ApiError::BadRequest(format!(
+            "gamma must be in (0, 1], got {gamma}"
+        )));
+    }
+    let view = state
+        .blocking(move |engine| {
+            let mut gammas: Vec<f64> = (1..=GAMMA_CURVE_STEPS)
+                .map(|k| f64::from(k) / f64::from(GAMMA_CURVE_STEPS))
+                .collect();
+            if !gammas.iter().any(|g| (g - gamma).abs() < 1e-12) {
+                gammas.push(gamma);
+                gammas.sort_by(f64::total_cmp);
+            }
+            let preview = engine.gamma_preview(&gammas)?;
+            let curve: Vec<GammaPoint> = gammas
+                .iter()
+                .zip(&preview.kept)
+                .map(|(&gamma, &templates_kept)| GammaPoint {
+                    gamma,
+                    templates_kept,
+                })
+                .collect();
+            let templates_kept = curve
+                .iter()
+                .find(|p| (p.gamma - gamma).abs() < 1e-12)
+                .map_or(0, |p| p.templates_kept);
+            Ok(GammaPreviewView {
+                gamma,
+                gamma_now: engine.runtime().gamma,
+                places: preview.places,
+                scenes: preview.scenes,
+                templates_kept,
+                templates_kept_now: preview.kept_now,
+                curve,
+            })
+        })
+        .await?;
+    Ok(Json(view))
+}
+
+/// The map's self-evaluation: the precision-recall curve of its leave-one-out queries.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct CalibrationCurves {
+    /// One curve per query length the map was calibrated for; empty before the first training
+    /// or when every length fell back (too few samples).
+    pub curves: Vec<CalibrationCurve>,
+}
+
+/// The PR curve of one calibration.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct CalibrationCurve {
+    /// Query frames of the samples.
+    pub frames: usize,
+    pub samples: usize,
+    pub correct: usize,
+    /// Accepting answers of at least `min_confidence`: precision among those accepted and
+    /// recall over all samples; by `min_confidence` descending, at most 200 points.
+    pub points: Vec<CurvePoint>,
+}
+
+/// One operating point.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct CurvePoint {
+    pub min_confidence: f32,
+    pub precision: f64,
+    pub recall: f64,
+}
+
+/// Most points of a curve sent.
+const MAX_CURVE_POINTS: usize = 200;
+
+/// The precision-recall curves of the map's calibration (its leave-one-out self-evaluation at
+/// the last training or gamma change).
+#[utoipa::path(get, path = "/v1/admin/calibration", tag = "admin",
+    security(("bearer" = [])),
+    responses((status = 200, body = CalibrationCurves), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn calibration_curves(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+) -> Json<CalibrationCurves> {
+    let curves = state
+        .engine()
+        .calibration_snapshot()
+        .map(|map| {
+            map.by_frames
+                .iter()
+                .filter_map(|f| {
+                    let calibration = f.calibration.as_ref()?;
+                    let samples = calibration.samples();
+                    let curve = calibration.operating_curve();
+                    let step = curve.len().div_ceil(MAX_CURVE_POINTS).max(1);
+                    let last = curve.len().saturating_sub(1);
+                    let points = curve
+                        .iter()
+                        .enumerate()
+                        .filter(|(i, _)| i % step == 0 || *i == last)
+                        .map(|(_, p)| CurvePoint {
+                            min_confidence: p.min_confidence,
+                            precision: ratio(p.correct, p.accepted),
+                            recall: ratio(p.correct, samples),
+                        })
+                        .collect();
+                    Some(CalibrationCurve {
+                        frames: f.frames,
+                        samples,
+                        correct: calibration.correct(),
+                        points,
+                    })
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    Json(CalibrationCurves { curves })
+}
+
+fn ratio(part: usize, whole: usize) -> f64 {
+    if whole == 0 {
+        0.0
+    } else {
+        part as f64 / whole as f64
+    }
+}
+
 /// List jobs, newest first.
 #[utoipa::path(get, path = "/v1/admin/jobs", tag = "admin", params(PageParams),
     security(("bearer" = [])),

@@ -102,6 +102,24 @@ role_extractor!(
 );
 role_extractor!(AdminRole, Role::Admin, "A caller with the admin role.");
 
+/// Who a key is: what a client (the console) needs to offer only what the key's role may do.
+#[derive(serde::Serialize, Debug, utoipa::ToSchema)]
+pub struct WhoAmI {
+    pub key_id: u64,
+    pub role: Role,
+}
+
+/// The presented key's id and role (any role; 401 for an unknown or revoked key).
+#[utoipa::path(get, path = "/v1/whoami", tag = "auth",
+    security(("bearer" = [])),
+    responses((status = 200, body = WhoAmI), (status = "4XX", body = super::Problem, content_type = "application/problem+json")))]
+pub async fn whoami(QueryRole(caller): QueryRole) -> axum::Json<WhoAmI> {
+    axum::Json(WhoAmI {
+        key_id: caller.key_id,
+        role: caller.role,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::bearer_token;

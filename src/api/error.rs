@@ -43,6 +43,9 @@ pub enum ApiError {
     NotFound { what: &'static str, id: u64 },
     #[error("no route {0}")]
     NoRoute(String),
+    /// The scene exists but its raw frames were not stored (`keep_raw_frames = false`).
+    #[error("scene {scene} keeps no raw frames (the server ran with keep_raw_frames = false when it was uploaded)")]
+    FrameNotKept { scene: u64 },
     #[error("method not allowed on this route")]
     MethodNotAllowed,
     #[error("the request took longer than the configured limit")]
@@ -82,6 +85,7 @@ impl ApiError {
             Self::Forbidden { .. } => (S::FORBIDDEN, "forbidden", "Forbidden"),
             Self::NotFound { .. } => (S::NOT_FOUND, "not-found", "Not found"),
             Self::NoRoute(_) => (S::NOT_FOUND, "no-route", "No such route"),
+            Self::FrameNotKept { .. } => (S::NOT_FOUND, "frame-not-kept", "Raw frame not kept"),
             Self::MethodNotAllowed => (
                 S::METHOD_NOT_ALLOWED,
                 "method-not-allowed",

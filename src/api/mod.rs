@@ -2,14 +2,18 @@
 //! OpenAPI 3.1 document. The API talks to [`crate::jobs::Engine`] and the store's methods only; it knows
 //! nothing of sled keys.
 //!
-//! Route roles: `GET /healthz`, `/readyz`, `/metrics` and `/openapi.json` are public; reading places and
+//! Route roles: `GET /healthz`, `/readyz`, `/metrics`, `/openapi.json` and the console's page and assets
+//! (`/`, `/console/*`; the page signs in with a key and calls the routes below) are public; reading places and
 //! querying need `query`; writing places, annotations and scenes need `robot`; `/v1/admin/*` needs `admin`.
 
 pub mod admin;
 pub mod auth;
 pub mod checks;
 pub mod conn;
+pub mod console;
 pub mod error;
+pub mod frames;
+pub mod job_events;
 pub mod ops;
 pub mod places;
 pub mod query;
@@ -244,15 +248,27 @@ pub fn routes(state: AppState) -> Router {
         )
         .route(
             "/v1/places/{id}/annotations/{annotation}",
-            axum::routing::delete(places::delete_annotation),
+            axum::routing::delete(places::delete_annotation).patch(places::update_annotation),
         )
         .route("/v1/places/{id}/scenes/{scene}", get(scenes::get_scene))
+        .route(
+            "/v1/places/{id}/scenes/{scene}/frames/{frame}",
+            get(frames::get_frame),
+        )
+        .route(
+            "/v1/places/{id}/scenes/{scene}/frames/{frame}/thumbnail",
+            get(frames::get_thumbnail),
+        )
+        .route("/v1/whoami", get(auth::whoami))
         .route("/v1/admin/retrain", post(admin::retrain))
         .route(
             "/v1/admin/settings",
             get(admin::get_settings).put(admin::put_settings),
         )
+        .route("/v1/admin/gamma-preview", get(admin::gamma_preview))
+        .route("/v1/admin/calibration", get(admin::calibration_curves))
         .route("/v1/admin/jobs", get(admin::list_jobs))
+        .route("/v1/admin/jobs/events", get(job_events::job_events))
         .route("/v1/admin/jobs/{id}", get(admin::get_job))
         .route("/v1/admin/jobs/{id}/cancel", post(admin::cancel_job))
         .route("/v1/admin/stats", get(admin::stats))
@@ -268,6 +284,8 @@ pub fn routes(state: AppState) -> Router {
         .route("/readyz", get(ops::readyz))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi_json))
+        .route("/", get(console::index))
+        .route("/console/{file}", get(console::asset))
         .layer(DefaultBodyLimit::max(json_limit))
         .layer(axum::middleware::from_fn_with_state(
             json_limit,

@@ -9,7 +9,7 @@ use super::auth::{QueryRole, RobotRole};
 use super::checks::{check_box, check_frame, check_text};
 use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
 use crate::jobs::Engine;
-use crate::store::{AnnotationRecord, PlaceRecord, Region};
+use crate::store::{AnnotationChange, AnnotationRecord, PlaceRecord, Region};
 
 /// An annotation as returned.
 #[derive(Serialize, Debug, Clone, utoipa::ToSchema)]
@@ -155,7 +155,14 @@ fn check_labels(labels: &[String], max: usize) -> Result<(), ApiError> {
 
 fn check_annotation(a: &NewAnnotation, max: usize) -> Result<(), ApiError> {
     check_text("annotation text", &a.text, max, false)?;
-    let payload_len = serde_json::to_vec(&a.payload).map_or(usize::MAX, |v| v.len());
+    check_payload(&a.payload, max)
+}
+
+fn check_payload(
+    payload: &serde_json::Map<String, serde_json::Value>,
+    max: usize,
+) -> Result<(), ApiError> {
+    let payload_len = serde_json::to_vec(payload).map_or(usize::MAX, |v| v.len());
     if payload_len > max.saturating_mul(16) {
         return Err(ApiError::InvalidBody(format!(
             "annotation payload is longer than {} bytes",
@@ -294,20 +301,58 @@ pub async fn create_place(
     Ok((StatusCode::CREATED, Json(place)))
 }
 
-/// List places, oldest first.
-#[utoipa::path(get, path = "/v1/places", tag = "places", params(PageParams),
+/// Paging and search parameters of the place list.
+#[derive(Deserialize, Debug, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+pub struct PlaceListParams {
+    /// Page size: 1 to `limits.max_page` (default 1000); 100 if absent.
+    #[param(minimum = 1, maximum = 1000)]
+    pub limit: Option<usize>,
+    /// `next_cursor` of the previous page (a decimal id).
+    #[param(pattern = "^[0-9]{1,20}$")]
+    pub cursor: Option<String>,
+    /// Only places whose name or one of whose labels contains this text, ignoring case (an
+    /// empty `q` lists every place). Pages and cursors work as without it.
+    #[param(max_length = 256)]
+    pub q: Option<String>,
+}
+
+/// Longest search text of the place list.
+const MAX_SEARCH_CHARS: usize = 256;
+
+/// Whether a place matches a search text, already lower-cased.
+fn place_matches(record: &PlaceRecord, needle: &str) -> bool {
+    needle.is_empty()
+        || record.name.to_lowercase().contains(needle)
+        || record
+            .labels
+            .iter()
+            .any(|l| l.to_lowercase().contains(needle))
+}
+
+/// List places, oldest first, optionally only those matching a search.
+#[utoipa::path(get, path = "/v1/places", tag = "places", params(PlaceListParams),
     security(("bearer" = [])),
     responses((status = 200, body = PlacePage), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
 pub async fn list_places(
     _caller: QueryRole,
     state: axum::extract::State<AppState>,
-    ApiQuery(params): ApiQuery<PageParams>,
+    ApiQuery(params): ApiQuery<PlaceListParams>,
 ) -> Result<Json<PlacePage>, ApiError> {
     let limit = page_limit(params.limit, &state)?;
     let after = parse_cursor(params.cursor.as_deref())?;
+    let needle = params.q.unwrap_or_default().trim().to_lowercase();
+    if needle.chars().count() > MAX_SEARCH_CHARS {
+        return Err(ApiError::BadRequest(format!(
+            "q: at most {MAX_SEARCH_CHARS} characters"
+        )));
+    }
     let page = state
         .blocking(move |engine| {
-            let (records, next) = engine.store().list_places(after, limit)?;
+            let (records, next) = engine
+                .store()
+                .list_places_where(after, limit, |record| place_matches(record, &needle))?;
             let items = records
                 .into_iter()
                 .map(|r| place_view(engine, r))
@@ -444,6 +489,74 @@ pub async fn add_annotation(
         })
         .await?;
     Ok((StatusCode::CREATED, Json(Annotation::from(annotation))))
+}
+
+/// An edit of an annotation: the fields present replace the stored ones; `"region": null`
+/// removes the region.
+#[derive(Deserialize, Debug, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AnnotationUpdate {
+    #[schema(min_length = 1, max_length = 4096)]
+    pub text: Option<String>,
+    #[schema(value_type = Option<Object>)]
+    pub payload: Option<serde_json::Map<String, serde_json::Value>>,
+    /// A new region, or `null` to remove it; absent keeps the stored one.
+    #[serde(default, deserialize_with = "present_or_null")]
+    #[schema(value_type = Option<Region>)]
+    pub region: Option<Option<Region>>,
+}
+
+/// Tells an absent field (`None`, by `#[serde(default)]`) from an explicit `null` (`Some(None)`).
+fn present_or_null<'de, D, T>(deserializer: D) -> Result<Option<Option<T>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    Option::<T>::deserialize(deserializer).map(Some)
+}
+
+/// Edit an annotation's text, payload or region.
+#[utoipa::path(patch, path = "/v1/places/{id}/annotations/{annotation}", tag = "places",
+    params(("id" = u64, Path), ("annotation" = u64, Path)), request_body = AnnotationUpdate,
+    security(("bearer" = [])),
+    responses((status = 200, body = Annotation), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn update_annotation(
+    _caller: RobotRole,
+    state: axum::extract::State<AppState>,
+    ApiPath((id, annotation)): ApiPath<(u64, u64)>,
+    ApiJson(body): ApiJson<AnnotationUpdate>,
+) -> Result<Json<Annotation>, ApiError> {
+    let max = state.settings().limits.max_text_bytes;
+    if let Some(text) = &body.text {
+        check_text("annotation text", text, max, false)?;
+    }
+    if let Some(payload) = &body.payload {
+        check_payload(payload, max)?;
+    }
+    let frames_per_scene = state.settings().frames_per_scene;
+    let updated = state
+        .blocking(move |engine| {
+            if engine.store().get_place(id)?.is_none() {
+                return Err(ApiError::NotFound { what: "place", id });
+            }
+            if let Some(Some(region)) = &body.region {
+                check_region(engine, id, "region", region, frames_per_scene)?;
+            }
+            let change = AnnotationChange {
+                text: body.text,
+                payload: body.payload.map(serde_json::Value::Object),
+                region: body.region,
+            };
+            engine
+                .store()
+                .update_annotation(id, annotation, change)?
+                .ok_or(ApiError::NotFound {
+                    what: "annotation",
+                    id: annotation,
+                })
+        })
+        .await?;
+    Ok(Json(Annotation::from(updated)))
 }
 
 /// Remove an annotation.

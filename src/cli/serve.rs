@@ -230,6 +230,7 @@ async fn serve(args: ServeArgs, settings: Settings) -> anyhow::Result<()> {
         let addr = server.addr();
         println!();
         println!("placerec demo is up on http://{addr}");
+        println!("console: open http://{addr}/ in a browser and sign in with the admin key");
         println!("admin key (shown once): {key}");
         println!(
             "query (Demo place {} under the held-out condition {}):",

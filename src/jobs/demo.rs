@@ -10,7 +10,7 @@ use crate::eval::synthetic::{
     render_annotated, render_frame, standard_conditions, Condition, SynthConfig,
 };
 use crate::features::{decode_image, describe_frame, DecodeLimits};
-use crate::store::{NewScene, StoreError};
+use crate::store::{FrameSize, NewScene, StoreError};
 
 /// Conditions the demo trains on; the remaining standard condition (`autumn`) is held out for queries.
 /// (Fog held out is harder for the default HOG descriptor: with 8 places its single-frame query was
@@ -96,6 +96,7 @@ pub fn seed(engine: &Engine, places: u64, frames: u32, keep_raw: bool) -> Result
             let mut descriptors = Vec::new();
             let mut raw_frames = Vec::new();
             let mut label_maps = Vec::new();
+            let mut frame_sizes = Vec::new();
             for frame in 0..frames {
                 let annotated = render_annotated(synth_place, condition, frame, &cfg);
                 let png = encode_png(&annotated.image)?;
@@ -109,6 +110,10 @@ pub fn seed(engine: &Engine, places: u64, frames: u32, keep_raw: bool) -> Result
                 let decoded =
                     decode_image(&png, &limits).map_err(|e| DemoError::Image(e.to_string()))?;
                 descriptors.push(describe_frame(&decoded, engine.descriptor()));
+                frame_sizes.push(FrameSize {
+                    width: decoded.width,
+                    height: decoded.height,
+                });
                 if keep_raw {
                     raw_frames.push(png);
                 }
@@ -119,7 +124,7 @@ pub fn seed(engine: &Engine, places: u64, frames: u32, keep_raw: bool) -> Result
                 captured_at: None,
                 landmarks: Vec::new(),
                 descriptors,
-                frame_sizes: Vec::new(),
+                frame_sizes,
                 raw_frames,
                 label_maps,
                 projection: crate::store::Projection::Perspective,

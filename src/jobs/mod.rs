@@ -71,6 +71,18 @@ const RUNTIME_KEY: &str = "runtime_settings";
 const FUSION_KEY: &str = "fusion_settings";
 const LEARNED_FUSION_KEY: &str = "fusion_learned";
 
+/// Templates the trained places would keep at some gammas ([`Engine::gamma_preview`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct GammaPreview {
+    /// Places with a model, and the scenes their models were solved over.
+    pub places: usize,
+    pub scenes: usize,
+    /// Templates kept at the current gamma.
+    pub kept_now: usize,
+    /// Templates kept at each gamma asked for, in order.
+    pub kept: Vec<usize>,
+}
+
 /// Key of the map's calibration in the store's meta tree.
 const CALIBRATION_KEY: &str = "map_calibration";
 
@@ -1105,6 +1117,25 @@ impl Engine {
             self.refresh_panorama(false)?;
         }
         Ok(change)
+    }
+
+    /// What re-selecting every trained place at each of `gammas` would keep, changing nothing:
+    /// a gamma change re-selects from the stored rho without a solve, so this costs one read of
+    /// the models and a sort per model and gamma.
+    pub fn gamma_preview(&self, gammas: &[f64]) -> Result<GammaPreview, EngineError> {
+        let models = self.store.models()?;
+        let mut kept = vec![0usize; gammas.len()];
+        for model in &models {
+            for (count, &gamma) in kept.iter_mut().zip(gammas) {
+                *count += train::reselect(model, gamma)?.len();
+            }
+        }
+        Ok(GammaPreview {
+            places: models.len(),
+            scenes: models.iter().map(|m| m.scene_ids.len()).sum(),
+            kept_now: models.iter().map(|m| m.kept.len()).sum(),
+            kept,
+        })
     }
 
     /// Drops a deleted place from the index at once.

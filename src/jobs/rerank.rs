@@ -128,27 +128,17 @@ pub(super) fn decode_blob(
     hash_hex: &str,
     limits: &DecodeLimits,
 ) -> Result<Option<Frame>, StoreError> {
-    let Some(hash) = hex_hash(hash_hex) else {
-        return Ok(None);
-    };
     Ok(store
-        .blob(&hash)?
+        .blob_hex(hash_hex)?
         .and_then(|bytes| decode_image(&bytes, limits).ok()))
 }
 
 fn decode_label_map(store: &Store, hash_hex: &str) -> Result<Option<GrayImage>, StoreError> {
-    let Some(hash) = hex_hash(hash_hex) else {
-        return Ok(None);
-    };
-    Ok(store.blob(&hash)?.and_then(|bytes| {
+    Ok(store.blob_hex(hash_hex)?.and_then(|bytes| {
         image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
             .ok()
             .map(|img| img.to_luma8())
     }))
-}
-
-fn hex_hash(hex_str: &str) -> Option<[u8; 32]> {
-    hex::decode(hex_str).ok()?.try_into().ok()
 }
 
 /// A template's scene and its middle frame (decoded), if the store keeps the frame.

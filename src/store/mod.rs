@@ -316,16 +316,31 @@ impl Store {
         after: Option<u64>,
         limit: usize,
     ) -> Result<(Vec<PlaceRecord>, Option<u64>), StoreError> {
+        self.list_places_where(after, limit, |_| true)
+    }
+
+    /// [`Store::list_places`] of the places `keep` accepts (a search): the page is filled from
+    /// the places after `after` in id order, so the cursor works as for the full list.
+    pub fn list_places_where(
+        &self,
+        after: Option<u64>,
+        limit: usize,
+        keep: impl Fn(&PlaceRecord) -> bool,
+    ) -> Result<(Vec<PlaceRecord>, Option<u64>), StoreError> {
         let start = after.map_or(0, |a| a.saturating_add(1));
         let mut out = Vec::new();
         let mut more = false;
         for entry in self.places.range(be_u64(start)..) {
             let (_, value) = entry?;
+            let record = from_json::<PlaceRecord>(&value)?;
+            if !keep(&record) {
+                continue;
+            }
             if out.len() == limit {
                 more = true;
                 break;
             }
-            out.push(from_json::<PlaceRecord>(&value)?);
+            out.push(record);
         }
         let next = if more { out.last().map(|p| p.id) } else { None };
         Ok((out, next))
@@ -502,6 +517,37 @@ impl Store {
             .collect()
     }
 
+    /// Changes an annotation's text, payload and/or region (`Some(None)` removes the region);
+    /// `None` if the place has no such annotation.
+    pub fn update_annotation(
+        &self,
+        place: u64,
+        id: u64,
+        change: AnnotationChange,
+    ) -> Result<Option<AnnotationRecord>, StoreError> {
+        let key = pair_key(place, id);
+        let result = self.annotations.transaction(|annotations| {
+            let Some(value) = annotations.get(key)? else {
+                return Ok(None);
+            };
+            let mut record: AnnotationRecord = from_json(&value).map_err(abort)?;
+            if let Some(text) = &change.text {
+                record.text.clone_from(text);
+            }
+            if let Some(payload) = &change.payload {
+                record.payload = payload.clone();
+            }
+            if let Some(region) = &change.region {
+                record.region.clone_from(region);
+            }
+            annotations.insert(key.as_slice(), to_json(&record).map_err(abort)?)?;
+            Ok(Some(record))
+        });
+        let record = tx_result(result)?;
+        self.flush()?;
+        Ok(record)
+    }
+
     /// Removes one annotation; `false` if it did not exist.
     pub fn delete_annotation(&self, place: u64, id: u64) -> Result<bool, StoreError> {
         let removed = self.annotations.remove(pair_key(place, id))?.is_some();
@@ -669,6 +715,18 @@ impl Store {
     /// A raw frame by its sha256.
     pub fn blob(&self, hash: &[u8; 32]) -> Result<Option<Vec<u8>>, StoreError> {
         Ok(self.blobs.get(hash)?.map(|v| v.to_vec()))
+    }
+
+    /// A raw frame by its sha256 in hex, as a scene record names it (`None` also for a malformed
+    /// name).
+    pub fn blob_hex(&self, hash_hex: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        let Some(hash) = hex::decode(hash_hex)
+            .ok()
+            .and_then(|h| <[u8; 32]>::try_from(h).ok())
+        else {
+            return Ok(None);
+        };
+        self.blob(&hash)
     }
 
     // ---- models and dirty marks ---------------------------------------------------------------

@@ -37,6 +37,15 @@ pub struct Region {
     pub height: u32,
 }
 
+/// An edit of an annotation: each field that is `Some` replaces the stored one (`region:
+/// Some(None)` removes the region).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct AnnotationChange {
+    pub text: Option<String>,
+    pub payload: Option<serde_json::Value>,
+    pub region: Option<Option<Region>>,
+}
+
 /// Information attached to a place, returned with every match of it.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct AnnotationRecord {

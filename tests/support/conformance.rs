@@ -72,6 +72,10 @@ impl Reply {
         Ok(String::from_utf8(self.body.to_vec())?)
     }
 
+    pub fn bytes(&self) -> &[u8] {
+        &self.body
+    }
+
     pub async fn json<T: serde::de::DeserializeOwned>(self) -> Result<T, AnyError> {
         Ok(serde_json::from_slice(&self.body)?)
     }
@@ -212,6 +216,10 @@ impl Conformance {
         let Some(schema) = listed.get("schema") else {
             return Ok(());
         };
+        // Images (and other non-JSON media) are checked by their content type alone.
+        if !media.ends_with("json") {
+            return Ok(());
+        }
         let value: Value =
             serde_json::from_slice(body).map_err(|e| format!("{key}: body is not JSON: {e}"))?;
         let validator = self.validator(&format!("{key} {media}"), schema)?;
