@@ -741,6 +741,7 @@ async fn drive(client: &Client, site: &Site, big_place: u64) -> TestResult {
     }
     wait_for(client, "svg#pr-curve").await?;
     wait_for(client, "svg#gamma-curve").await?;
+    wait_for(client, "svg#gamma-recall-curve .recall-point").await?;
     screenshot(client, "settings").await?;
     assert_controls_labelled(client, "settings").await?;
     assert_no_console_errors(client, "settings", &[]).await?;

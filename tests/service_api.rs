@@ -2040,6 +2040,7 @@ const ROUTES: &[(&str, &str, Need)] = &[
     ("put", "/v1/admin/settings", Need::Admin),
     ("get", "/v1/admin/gamma-preview", Need::Admin),
     ("get", "/v1/admin/calibration", Need::Admin),
+    ("get", "/v1/admin/gamma-evaluation", Need::Admin),
     ("get", "/v1/admin/jobs", Need::Admin),
     ("get", "/v1/admin/jobs/events", Need::Admin),
     ("get", "/v1/admin/jobs/{id}", Need::Admin),
@@ -2496,6 +2497,33 @@ async fn console_routes_serve_frames_search_edit_preview_and_stream_jobs() -> Te
         assert!(recall.windows(2).all(|w| w[0] <= w[1]), "{recall:?}");
         assert!(recall.iter().all(|r| (0.0..=1.0).contains(r)));
     }
+
+    // The self-evaluation at smaller gammas: the same queries at every gamma, up to the one in
+    // use, where it is the calibration's own single-frame leave-one-out accuracy.
+    put_settings(&ts, &keys.admin, json!({"gamma": 0.9})).await?;
+    let (status, evaluation) = ts.get("/v1/admin/gamma-evaluation", &keys.admin).await?;
+    assert_eq!(status, StatusCode::OK, "{evaluation}");
+    let points = evaluation["points"].as_array().ok_or("points")?;
+    let last = points.last().ok_or("no points")?;
+    assert_eq!(last["gamma"], 0.9);
+    assert!(points.iter().all(|p| p["samples"] == last["samples"]));
+    let kept: Vec<u64> = points
+        .iter()
+        .map(|p| p["templates_kept"].as_u64().unwrap_or(0))
+        .collect();
+    assert!(kept.windows(2).all(|w| w[0] <= w[1]), "{kept:?}");
+    let (_, calibration) = ts.get("/v1/admin/calibration", &keys.admin).await?;
+    let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
+    let single = stats["calibration"]
+        .as_array()
+        .ok_or("calibration stats")?
+        .iter()
+        .find(|c| c["frames"] == 1)
+        .ok_or("single-frame calibration")?;
+    // A map this small is scanned exactly, as the self-evaluation scans.
+    assert_eq!(single["two_stage"], false);
+    assert_eq!(last["samples"], single["samples"], "{calibration}");
+    assert_eq!(last["correct"], single["correct"]);
     ts.stop().await?;
 
     // A server that keeps no raw frames says so, by a problem type a client can tell apart.

@@ -465,6 +465,71 @@ pub async fn gamma_preview(
     Ok(Json(view))
 }
 
+/// The map's leave-one-out recall at smaller gammas.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct GammaEvaluation {
+    /// The gamma in use: the curve stops there (larger gammas' extra templates are not in the
+    /// live index).
+    pub gamma_now: f64,
+    /// Query frames of each leave-one-out query.
+    pub frames: usize,
+    /// By gamma ascending; empty before the first training.
+    pub points: Vec<GammaRecallPoint>,
+}
+
+/// Leave-one-out R@1 at one gamma.
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct GammaRecallPoint {
+    pub gamma: f64,
+    pub templates_kept: usize,
+    pub samples: usize,
+    pub correct: usize,
+    pub recall_at_1: f64,
+}
+
+/// Steps of the self-evaluation's gamma curve: 0.1, 0.2, ... up to the gamma in use.
+const GAMMA_EVALUATION_STEPS: u32 = 10;
+
+/// What a smaller gamma would cost in recognition, measured on the map itself: each sampled
+/// template is queried (one frame, its condition held out, as the calibration does) against only
+/// the templates each gamma keeps. Exact scans of up to `max_samples` queries per gamma: cheap on
+/// small maps, seconds of both cores at 10,000 places.
+#[utoipa::path(get, path = "/v1/admin/gamma-evaluation", tag = "admin",
+    security(("bearer" = [])),
+    responses((status = 200, body = GammaEvaluation), (status = "4XX", body = Problem, content_type = "application/problem+json")))]
+pub async fn gamma_evaluation(
+    _caller: AdminRole,
+    state: axum::extract::State<AppState>,
+) -> Result<Json<GammaEvaluation>, ApiError> {
+    let view = state
+        .blocking(|engine| {
+            let gamma_now = engine.runtime().gamma;
+            let mut gammas: Vec<f64> = (1..=GAMMA_EVALUATION_STEPS)
+                .map(|k| f64::from(k) / f64::from(GAMMA_EVALUATION_STEPS))
+                .filter(|&g| g < gamma_now - 1e-9)
+                .collect();
+            gammas.push(gamma_now);
+            let points = engine
+                .gamma_self_evaluation(&gammas)?
+                .into_iter()
+                .map(|p| GammaRecallPoint {
+                    gamma: p.gamma,
+                    templates_kept: p.templates_kept,
+                    samples: p.samples,
+                    correct: p.correct,
+                    recall_at_1: ratio(p.correct, p.samples),
+                })
+                .collect();
+            Ok(GammaEvaluation {
+                gamma_now,
+                frames: 1,
+                points,
+            })
+        })
+        .await?;
+    Ok(Json(view))
+}
+
 /// The map's self-evaluation: the precision-recall curve of its leave-one-out queries.
 #[derive(Serialize, Debug, utoipa::ToSchema)]
 pub struct CalibrationCurves {

@@ -267,6 +267,7 @@ pub fn routes(state: AppState) -> Router {
         )
         .route("/v1/admin/gamma-preview", get(admin::gamma_preview))
         .route("/v1/admin/calibration", get(admin::calibration_curves))
+        .route("/v1/admin/gamma-evaluation", get(admin::gamma_evaluation))
         .route("/v1/admin/jobs", get(admin::list_jobs))
         .route("/v1/admin/jobs/events", get(job_events::job_events))
         .route("/v1/admin/jobs/{id}", get(admin::get_job))

@@ -36,7 +36,7 @@ pub mod plan;
 pub mod rerank;
 pub mod train;
 
-use std::collections::{HashSet, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, RwLock};
 use std::time::{Duration, Instant};
 
@@ -52,7 +52,9 @@ use crate::recognize::{
     TemplateIndex, DEFAULT_TARGET_PRECISION,
 };
 use crate::store::migrate::PRENORMALISE_KEY;
-use crate::store::{now_ms, JobKind, JobRecord, JobState, RerankProgress, Store, StoreError};
+use crate::store::{
+    now_ms, JobKind, JobRecord, JobState, ModelRecord, RerankProgress, Store, StoreError,
+};
 use fusion::{FusionInUse, FusionMode, FusionSettings, LearnedWeights};
 use panorama::{FompInUse, FompMode, FompSettings, PanoramaIndex, StoredLearnedFomp};
 
@@ -81,6 +83,17 @@ pub struct GammaPreview {
     pub kept_now: usize,
     /// Templates kept at each gamma asked for, in order.
     pub kept: Vec<usize>,
+}
+
+/// Leave-one-out recall at one gamma ([`Engine::gamma_self_evaluation`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GammaRecall {
+    pub gamma: f64,
+    /// Templates of the live index that gamma keeps.
+    pub templates_kept: usize,
+    /// Queries asked, and those answered with their own place.
+    pub samples: usize,
+    pub correct: usize,
 }
 
 /// Key of the map's calibration in the store's meta tree.
@@ -1136,6 +1149,62 @@ impl Engine {
             kept_now: models.iter().map(|m| m.kept.len()).sum(),
             kept,
         })
+    }
+
+    /// The map's self-evaluation at smaller gammas: the leave-one-out single-frame queries of the
+    /// calibration (each template held out with its condition), answered by only the templates
+    /// each gamma would keep. Gammas above the current one are left out: their extra templates
+    /// are not in the live index. Exact scan; at most `calibration.max_samples` queries per gamma.
+    pub fn gamma_self_evaluation(&self, gammas: &[f64]) -> Result<Vec<GammaRecall>, EngineError> {
+        let index = self.snapshot();
+        let current = self.runtime().gamma;
+        let gammas: Vec<f64> = gammas.iter().copied().filter(|&g| g <= current).collect();
+        if index.is_empty() || gammas.is_empty() {
+            return Ok(Vec::new());
+        }
+        let models: HashMap<u64, ModelRecord> = self
+            .store
+            .models()?
+            .into_iter()
+            .map(|m| (m.place, m))
+            .collect();
+        let mut answers = Vec::with_capacity(gammas.len());
+        let mut kept_counts = Vec::with_capacity(gammas.len());
+        for &gamma in &gammas {
+            let mut answering = Vec::with_capacity(index.len());
+            for &place in index.place_ids() {
+                let templates = index.templates_of(place).unwrap_or_default();
+                let kept: HashSet<u64> = match models.get(&place) {
+                    Some(model) => train::reselect(model, gamma)?
+                        .into_iter()
+                        .filter_map(|i| model.scene_ids.get(i).copied())
+                        .collect(),
+                    // A place the index holds without a stored model keeps what it has.
+                    None => templates.iter().copied().collect(),
+                };
+                answering.extend(templates.iter().map(|t| kept.contains(t)));
+            }
+            kept_counts.push(answering.iter().filter(|&&a| a).count());
+            answers.push(answering);
+        }
+        let recall = crate::recognize::leave_one_out::leave_one_out_recall_of_subsets(
+            &index,
+            self.frame_len,
+            1,
+            &answers,
+            &self.config.calibration,
+        )?;
+        Ok(gammas
+            .into_iter()
+            .zip(kept_counts)
+            .zip(recall)
+            .map(|((gamma, templates_kept), recall)| GammaRecall {
+                gamma,
+                templates_kept,
+                samples: recall.samples,
+                correct: recall.correct,
+            })
+            .collect())
     }
 
     /// Drops a deleted place from the index at once.

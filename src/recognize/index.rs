@@ -40,6 +40,8 @@ pub enum IndexError {
     FrameLen { dim: usize, frame_len: usize },
     #[error("{got} query frames given; between 1 and {max} allowed")]
     FrameCount { got: usize, max: usize },
+    #[error("a row subset has {got} entries; the index has {rows} rows")]
+    SubsetLen { rows: usize, got: usize },
     #[error("invalid compact configuration: {0}")]
     InvalidCompact(String),
     #[error("no compact index was built (see TemplateIndex::with_compact)")]
@@ -728,10 +730,21 @@ impl TemplateIndex {
             )?;
             return Ok(self.rank(&exact, Some(&shortlist), top));
         }
+        self.score_places_frames_excluding(frames, frame_len, self.held_out_with(exclude), top)
+    }
+
+    /// The `top` best places for a burst of frames by the exact scan, with every row for which
+    /// `excluded` is true left out (a place left with no row does not rank), sorted descending.
+    pub fn score_places_frames_excluding(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+        excluded: impl Fn(usize) -> bool + Sync,
+        top: usize,
+    ) -> Result<Vec<PlaceScore>, IndexError> {
         let burst = self.burst(frames, frame_len)?;
-        let held_out = self.held_out_with(exclude);
         let bests = self.best_per_place(ScanMode::Auto, self.dim * 4, |row| {
-            if held_out(row) {
+            if excluded(row) {
                 f32::NEG_INFINITY
             } else {
                 best_alignment(self.row_unchecked(row), &burst, frame_len)

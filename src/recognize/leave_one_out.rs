@@ -49,6 +49,108 @@ pub fn candidate_rows(index: &TemplateIndex) -> Vec<usize> {
         .collect()
 }
 
+/// The first frame and the number of frames of a row that a query of `query_frames` takes (its
+/// middle ones).
+fn query_frame_span(
+    index: &TemplateIndex,
+    frame_len: usize,
+    query_frames: usize,
+) -> (usize, usize) {
+    let frames_per_row = index.dim() / frame_len;
+    let k = query_frames.clamp(1, frames_per_row);
+    ((frames_per_row - k) / 2, k)
+}
+
+/// The candidate rows, or a seeded sample of `cfg.max_samples` of them, ascending.
+fn sampled_rows(index: &TemplateIndex, cfg: &LeaveOneOutConfig) -> Vec<usize> {
+    let mut rows = candidate_rows(index);
+    if rows.len() > cfg.max_samples {
+        let mut rng = SplitMix64::new(cfg.seed);
+        for i in 0..cfg.max_samples {
+            let j = i + rng.below(rows.len() - i);
+            rows.swap(i, j);
+        }
+        rows.truncate(cfg.max_samples);
+        rows.sort_unstable();
+    }
+    rows
+}
+
+/// Leave-one-out queries answered by a subset of the rows, for a curve over subsets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SubsetRecall {
+    /// Queries asked (the same sampled rows for every subset), and those whose best place was
+    /// their own.
+    pub samples: usize,
+    pub correct: usize,
+}
+
+/// The queries of [`leave_one_out_samples`] (exact scan), each answered once per subset: only
+/// the rows `answers[s][row]` is true for may answer, besides the query's own row and condition
+/// being held out. A subset that drops all of a query's place's other rows makes that query a
+/// miss, so a curve over nested subsets (smaller gammas' templates) shows what pruning costs.
+/// The query rows themselves come from the full index, so every subset meets the same queries.
+pub fn leave_one_out_recall_of_subsets(
+    index: &TemplateIndex,
+    frame_len: usize,
+    query_frames: usize,
+    answers: &[Vec<bool>],
+    cfg: &LeaveOneOutConfig,
+) -> Result<Vec<SubsetRecall>, IndexError> {
+    if frame_len == 0 || index.dim() % frame_len != 0 {
+        return Err(IndexError::FrameLen {
+            dim: index.dim(),
+            frame_len,
+        });
+    }
+    if let Some(bad) = answers.iter().find(|a| a.len() != index.len()) {
+        return Err(IndexError::SubsetLen {
+            rows: index.len(),
+            got: bad.len(),
+        });
+    }
+    let (first, k) = query_frame_span(index, frame_len, query_frames);
+    let place_of = index.place_of_rows();
+    let outcomes: Vec<Option<Vec<bool>>> = sampled_rows(index, cfg)
+        .par_iter()
+        .map(|&row| {
+            let Some(values) = index.row(row) else {
+                return Ok(None);
+            };
+            let frames: Vec<&[f32]> = (first..first + k)
+                .map(|f| &values[f * frame_len..(f + 1) * frame_len])
+                .collect();
+            if frames.iter().any(|f| f.iter().all(|&v| v == 0.0)) {
+                return Ok(None);
+            }
+            let held_out = index.held_out_with(row);
+            let own = index.place_ids()[place_of[row]];
+            answers
+                .iter()
+                .map(|answering| {
+                    let ranked = index.score_places_frames_excluding(
+                        &frames,
+                        frame_len,
+                        |r| held_out(r) || !answering[r],
+                        1,
+                    )?;
+                    Ok(ranked
+                        .first()
+                        .is_some_and(|best| best.score.is_finite() && best.place == own))
+                })
+                .collect::<Result<Vec<bool>, IndexError>>()
+                .map(Some)
+        })
+        .collect::<Result<_, IndexError>>()?;
+    let asked: Vec<Vec<bool>> = outcomes.into_iter().flatten().collect();
+    Ok((0..answers.len())
+        .map(|s| SubsetRecall {
+            samples: asked.len(),
+            correct: asked.iter().filter(|o| o[s]).count(),
+        })
+        .collect())
+}
+
 /// Samples for queries of `query_frames` frames of `frame_len` (the middle `query_frames` of each
 /// left-out template), scored as the service scores such a query (`two_stage` when it would use
 /// the compact form). Rows whose middle frames carry no descriptor are skipped.
@@ -65,19 +167,8 @@ pub fn leave_one_out_samples(
             frame_len,
         });
     }
-    let frames_per_row = index.dim() / frame_len;
-    let k = query_frames.clamp(1, frames_per_row);
-    let first = (frames_per_row - k) / 2;
-    let mut rows = candidate_rows(index);
-    if rows.len() > cfg.max_samples {
-        let mut rng = SplitMix64::new(cfg.seed);
-        for i in 0..cfg.max_samples {
-            let j = i + rng.below(rows.len() - i);
-            rows.swap(i, j);
-        }
-        rows.truncate(cfg.max_samples);
-        rows.sort_unstable();
-    }
+    let (first, k) = query_frame_span(index, frame_len, query_frames);
+    let rows = sampled_rows(index, cfg);
     let place_of = index.place_of_rows();
     let samples: Vec<Option<CalibrationSample>> = rows
         .par_iter()
@@ -259,5 +350,54 @@ mod tests {
             leave_one_out_samples(&index, dim, 1, false, &cfg).unwrap()
         );
         assert!(leave_one_out_samples(&index, 2, 1, false, &cfg).is_err());
+    }
+
+    #[test]
+    fn subsets_answer_the_same_queries_as_the_samples() {
+        // Three places with a template per condition; condition 1 of place 3 looks like place 1.
+        let dim = 4;
+        let mut b = IndexBuilder::new(dim);
+        let rows = [
+            (1, 10, 0, [1.0, 0.1, 0.0, 0.0]),
+            (1, 11, 1, [0.9, 0.3, 0.0, 0.1]),
+            (1, 12, 2, [1.0, 0.0, 0.1, 0.0]),
+            (2, 20, 0, [0.0, 1.0, 0.0, 0.1]),
+            (2, 21, 1, [0.1, 0.9, 0.1, 0.0]),
+            (2, 22, 2, [0.0, 1.0, 0.1, 0.1]),
+            (3, 30, 0, [0.0, 0.0, 1.0, 0.2]),
+            (3, 31, 1, [0.8, 0.2, 0.3, 0.0]),
+            (3, 32, 2, [0.1, 0.0, 1.0, 0.1]),
+        ];
+        for (place, template, _, v) in rows {
+            b.add(TemplateMeta { place, template }, &v).unwrap();
+        }
+        let conditions: std::collections::HashMap<(u64, u64), u32> =
+            rows.iter().map(|&(p, t, c, _)| ((p, t), c)).collect();
+        let index = b
+            .build()
+            .with_conditions(|p, t| conditions.get(&(p, t)).copied());
+        let cfg = LeaveOneOutConfig::default();
+        let samples = leave_one_out_samples(&index, dim, 1, false, &cfg).unwrap();
+        let all = vec![true; index.len()];
+        let none = vec![false; index.len()];
+        // Only the first template of each place answers.
+        let firsts: Vec<bool> = (0..index.len()).map(|r| r % 3 == 0).collect();
+        let recall =
+            leave_one_out_recall_of_subsets(&index, dim, 1, &[all, none, firsts.clone()], &cfg)
+                .unwrap();
+        assert_eq!(recall[0].samples, samples.len());
+        assert_eq!(
+            recall[0].correct,
+            samples.iter().filter(|s| s.correct).count()
+        );
+        assert_eq!(recall[1].correct, 0);
+        // With one template per place, a query from that template's own condition has no answer
+        // left in its place, so at most the queries of the other two conditions can be right.
+        assert!(recall[2].correct <= recall[2].samples * 2 / 3);
+        let short = vec![true; index.len() - 1];
+        assert!(matches!(
+            leave_one_out_recall_of_subsets(&index, dim, 1, &[short], &cfg),
+            Err(IndexError::SubsetLen { .. })
+        ));
     }
 }

@@ -1459,15 +1459,22 @@ async function renderSettings(view) {
   const preview = h('p', { id: 'gamma-preview', class: 'preview-text', 'aria-live': 'polite' }, 'Loading the gamma preview…');
   const gammaSlot = h('div', { class: 'chart-slot' });
   const prSlot = h('div', { class: 'chart-slot' });
+  const recallSlot = h('div', { class: 'chart-slot' }, loading('Evaluating the map at smaller gammas…'));
   page.replaceChildren(page.firstChild,
     h('div', { class: 'grid-2 settings-grid' },
       card('Runtime settings', form),
       h('div', { class: 'stack' },
         card('Gamma preview', preview, gammaSlot),
+        card('What a smaller gamma costs in recognition', recallSlot),
         card('Precision and recall of the calibration', prSlot))));
 
   const drawPr = (curves) => prSlot.replaceChildren(prChart(curves, Number(controls.target_precision?.read() ?? saved.target_precision)));
   drawPr(calibration?.curves || []);
+  // The self-evaluation scans the map once per gamma, so it is asked for once per visit and save.
+  const drawRecall = () => api('/v1/admin/gamma-evaluation', { signal: routeSignal() })
+    .then((data) => recallSlot.replaceChildren(gammaRecallChart(data)))
+    .catch((err) => { if (!isAbort(err)) { recallSlot.replaceChildren(); reportError(err); } });
+  drawRecall();
 
   let seq = 0;
   const updatePreview = async () => {
@@ -1506,6 +1513,7 @@ async function renderSettings(view) {
         const fresh = await api('/v1/admin/calibration', { signal: routeSignal() });
         if (calibration) calibration.curves = fresh.curves;
         drawPr(fresh.curves);
+        drawRecall();
         if (controls.gamma) await updatePreview();
       })
       .catch(reportError)
@@ -1571,6 +1579,29 @@ function gammaChart(data) {
   return h('div', { class: 'chart-wrap' }, c.svg,
     legend([['swatch-curve', 'templates kept'], ['swatch-preview', 'slider'], ['swatch-now', 'in use']]),
     h('p', { class: 'caption' }, `Over ${plural(data.places, 'trained place')} and ${plural(data.scenes, 'solved scene')}.`));
+}
+
+// Leave-one-out R@1 against gamma, up to the gamma in use (the map's own self-evaluation).
+function gammaRecallChart(data) {
+  const points = [...data.points].sort((a, b) => a.gamma - b.gamma);
+  if (!points.length || !points[0].samples) {
+    return h('p', { id: 'gamma-recall-curve', class: 'chart-empty' }, 'The map has no templates to evaluate yet (train it first)');
+  }
+  const c = chart({
+    id: 'gamma-recall-curve', cls: 'gamma-recall-chart', label: 'Leave-one-out recall at 1 as a function of gamma', height: 220,
+    x: { domain: [0, 1], ticks: [0, 0.2, 0.4, 0.6, 0.8, 1], format: (t) => t.toFixed(1), label: 'gamma' },
+    y: { domain: [0, 1], ticks: [0, 0.25, 0.5, 0.75, 1], format: (t) => t.toFixed(2), label: 'R@1' },
+  });
+  c.svg.append(s('polyline', { class: 'curve', points: points.map((p) => `${c.sx(p.gamma)},${c.sy(p.recall_at_1)}`).join(' ') }));
+  for (const p of points) {
+    c.svg.append(s('circle', { class: 'recall-point', cx: c.sx(p.gamma), cy: c.sy(p.recall_at_1), r: 3.5 },
+      s('title', { text: `gamma ${p.gamma.toFixed(2)}: R@1 ${num(p.recall_at_1, 3)} (${p.correct} of ${p.samples}) with ${plural(p.templates_kept, 'template')}` })));
+  }
+  const last = points[points.length - 1];
+  return h('div', { class: 'chart-wrap' }, c.svg,
+    h('p', { class: 'caption' }, `Each of ${plural(last.samples, 'template')} is queried as one frame with its condition held out, `
+      + `answered only by the templates each gamma keeps; at ${last.gamma.toFixed(2)} (in use) R@1 is ${num(last.recall_at_1, 3)}. `
+      + 'Larger gammas are not shown: their extra templates are not in the live index.'));
 }
 
 // Precision against recall of each calibration (one line per query length).
