@@ -127,68 +127,59 @@ async fn open_browser(driver: &Driver, chromium: &Path) -> Result<Client, AnyErr
     Ok(client)
 }
 
+/// A chromedriver extension command: `POST /session/{id}/{path}` with a JSON body. fantoccini
+/// covers the W3C commands; the browser log (`se/log`) and DevTools (`goog/cdp/execute`) are
+/// chromedriver's own.
+#[derive(Debug)]
+struct DriverPost {
+    path: &'static str,
+    body: Value,
+}
+
+impl WebDriverCompatibleCommand for DriverPost {
+    fn endpoint(
+        &self,
+        base_url: &url::Url,
+        session_id: Option<&str>,
+    ) -> Result<url::Url, url::ParseError> {
+        base_url.join(&format!(
+            "session/{}/{}",
+            session_id.unwrap_or_default(),
+            self.path
+        ))
+    }
+
+    fn method_and_body(&self, _request_url: &url::Url) -> (http::Method, Option<String>) {
+        (http::Method::POST, Some(self.body.to_string()))
+    }
+}
+
 /// chromedriver's browser log (what the page printed to its console), drained by each read.
-#[derive(Debug)]
-struct BrowserLog;
-
-impl WebDriverCompatibleCommand for BrowserLog {
-    fn endpoint(
-        &self,
-        base_url: &url::Url,
-        session_id: Option<&str>,
-    ) -> Result<url::Url, url::ParseError> {
-        base_url.join(&format!(
-            "session/{}/se/log",
-            session_id.unwrap_or_default()
-        ))
-    }
-
-    fn method_and_body(&self, _request_url: &url::Url) -> (http::Method, Option<String>) {
-        (
-            http::Method::POST,
-            Some(r#"{"type":"browser"}"#.to_string()),
-        )
+fn browser_log() -> DriverPost {
+    DriverPost {
+        path: "se/log",
+        body: json!({"type": "browser"}),
     }
 }
 
-/// A Chrome DevTools command through chromedriver's `goog/cdp/execute`.
-#[derive(Debug)]
-struct DevTools {
-    cmd: &'static str,
-    params: Value,
-}
-
-impl WebDriverCompatibleCommand for DevTools {
-    fn endpoint(
-        &self,
-        base_url: &url::Url,
-        session_id: Option<&str>,
-    ) -> Result<url::Url, url::ParseError> {
-        base_url.join(&format!(
-            "session/{}/goog/cdp/execute",
-            session_id.unwrap_or_default()
-        ))
-    }
-
-    fn method_and_body(&self, _request_url: &url::Url) -> (http::Method, Option<String>) {
-        let body = json!({"cmd": self.cmd, "params": self.params});
-        (http::Method::POST, Some(body.to_string()))
+/// A Chrome DevTools command.
+fn dev_tools(cmd: &str, params: Value) -> DriverPost {
+    DriverPost {
+        path: "goog/cdp/execute",
+        body: json!({"cmd": cmd, "params": params}),
     }
 }
 
 /// Makes the browser fail every request whose URL matches one of `patterns` (none: unblock).
 async fn block_urls(client: &Client, patterns: &[&str]) -> TestResult {
     client
-        .issue_cmd(DevTools {
-            cmd: "Network.enable",
-            params: json!({}),
-        })
+        .issue_cmd(dev_tools("Network.enable", json!({})))
         .await?;
     client
-        .issue_cmd(DevTools {
-            cmd: "Network.setBlockedURLs",
-            params: json!({ "urls": patterns }),
-        })
+        .issue_cmd(dev_tools(
+            "Network.setBlockedURLs",
+            json!({ "urls": patterns }),
+        ))
         .await?;
     Ok(())
 }
@@ -196,7 +187,7 @@ async fn block_urls(client: &Client, patterns: &[&str]) -> TestResult {
 /// Fails on any SEVERE entry of the browser log since the last check, except the network errors
 /// a step provoked on purpose (`expected`: substrings of such entries).
 async fn assert_no_console_errors(client: &Client, step: &str, expected: &[&str]) -> TestResult {
-    let log = client.issue_cmd(BrowserLog).await?;
+    let log = client.issue_cmd(browser_log()).await?;
     let entries = log.as_array().cloned().unwrap_or_default();
     let errors: Vec<String> = entries
         .iter()

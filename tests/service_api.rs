@@ -2373,20 +2373,8 @@ async fn console_routes_serve_frames_search_edit_preview_and_stream_jobs() -> Te
     assert_eq!(thumb.headers()["content-type"], "image/jpeg");
     let thumb = image::load_from_memory(thumb.bytes())?;
     assert_eq!(thumb.width().max(thumb.height()), 160);
-    let (status, kind) = problem_type(
-        ts.req(
-            Method::GET,
-            &format!("/v1/places/{place}/scenes/{scene}/frames/2"),
-            Some(&keys.query),
-        )
-        .send_checked()
-        .await?,
-    )
-    .await?;
-    assert_eq!(
-        (status, kind.as_str()),
-        (StatusCode::NOT_FOUND, "not-found")
-    );
+    let missing = format!("/v1/places/{place}/scenes/{scene}/frames/2");
+    assert_get_problem(&ts, &missing, &keys.query, "not-found").await?;
 
     // Annotations are edited in place; "region": null removes the region, a bad one is refused.
     let (_, list) = ts
@@ -2537,19 +2525,19 @@ async fn console_routes_serve_frames_search_edit_preview_and_stream_jobs() -> Te
         .get(&format!("/v1/places/{}/scenes", ids[0]), &keys.query)
         .await?;
     let scene = scenes[0]["id"].as_u64().ok_or("scene")?;
-    let (status, kind) = problem_type(
-        ts.req(
-            Method::GET,
-            &format!("/v1/places/{}/scenes/{scene}/frames/0/thumbnail", ids[0]),
-            Some(&keys.query),
-        )
-        .send_checked()
-        .await?,
-    )
-    .await?;
-    assert_eq!(
-        (status, kind.as_str()),
-        (StatusCode::NOT_FOUND, "frame-not-kept")
-    );
+    let thumbnail = format!("/v1/places/{}/scenes/{scene}/frames/0/thumbnail", ids[0]);
+    assert_get_problem(&ts, &thumbnail, &keys.query, "frame-not-kept").await?;
     ts.stop().await
+}
+
+/// `GET path` answers 404 with the problem type `kind`.
+async fn assert_get_problem(ts: &TestServer, path: &str, key: &str, kind: &str) -> TestResult {
+    let response = ts.req(Method::GET, path, Some(key)).send_checked().await?;
+    let (status, got) = problem_type(response).await?;
+    assert_eq!(
+        (status, got.as_str()),
+        (StatusCode::NOT_FOUND, kind),
+        "{path}"
+    );
+    Ok(())
 }

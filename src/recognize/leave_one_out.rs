@@ -61,6 +61,22 @@ fn query_frame_span(
     ((frames_per_row - k) / 2, k)
 }
 
+/// Frames `first..first + k` of a row as a query burst; `None` when the row is missing or one of
+/// those frames carries no descriptor (all zero).
+fn query_frames_of(
+    index: &TemplateIndex,
+    row: usize,
+    first: usize,
+    k: usize,
+    frame_len: usize,
+) -> Option<Vec<&[f32]>> {
+    let values = index.row(row)?;
+    let frames: Vec<&[f32]> = (first..first + k)
+        .map(|f| &values[f * frame_len..(f + 1) * frame_len])
+        .collect();
+    (!frames.iter().any(|f| f.iter().all(|&v| v == 0.0))).then_some(frames)
+}
+
 /// The candidate rows, or a seeded sample of `cfg.max_samples` of them, ascending.
 fn sampled_rows(index: &TemplateIndex, cfg: &LeaveOneOutConfig) -> Vec<usize> {
     let mut rows = candidate_rows(index);
@@ -114,15 +130,9 @@ pub fn leave_one_out_recall_of_subsets(
     let outcomes: Vec<Option<Vec<bool>>> = sampled_rows(index, cfg)
         .par_iter()
         .map(|&row| {
-            let Some(values) = index.row(row) else {
+            let Some(frames) = query_frames_of(index, row, first, k, frame_len) else {
                 return Ok(None);
             };
-            let frames: Vec<&[f32]> = (first..first + k)
-                .map(|f| &values[f * frame_len..(f + 1) * frame_len])
-                .collect();
-            if frames.iter().any(|f| f.iter().all(|&v| v == 0.0)) {
-                return Ok(None);
-            }
             let held_out = index.held_out_with(row);
             let own = index.place_ids()[place_of[row]];
             answers
@@ -173,15 +183,9 @@ pub fn leave_one_out_samples(
     let samples: Vec<Option<CalibrationSample>> = rows
         .par_iter()
         .map(|&row| {
-            let Some(values) = index.row(row) else {
+            let Some(frames) = query_frames_of(index, row, first, k, frame_len) else {
                 return Ok(None);
             };
-            let frames: Vec<&[f32]> = (first..first + k)
-                .map(|f| &values[f * frame_len..(f + 1) * frame_len])
-                .collect();
-            if frames.iter().any(|f| f.iter().all(|&v| v == 0.0)) {
-                return Ok(None);
-            }
             let ranked = index.score_places_frames_without(
                 &frames,
                 frame_len,
