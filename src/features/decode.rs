@@ -138,6 +138,82 @@ fn decode_unguarded(bytes: &[u8], limits: &DecodeLimits) -> Result<Frame, Decode
     Ok(Frame::from_dynamic(&image))
 }
 
+/// Decodes JPEG or PNG bytes into a gray (1-channel) frame: what every modality but colour
+/// starts from. A JPEG's luma plane is decoded alone (no chroma upsampling, no colour
+/// conversion); a PNG, or a JPEG the luma path refuses, goes
+/// through [`decode_image`] and BT.601 conversion. The limits and error kinds are
+/// [`decode_image`]'s.
+pub fn decode_gray(bytes: &[u8], limits: &DecodeLimits) -> Result<Frame, DecodeError> {
+    if bytes.is_empty() {
+        return Err(DecodeError::Empty);
+    }
+    if !bytes.starts_with(&[0xFF, 0xD8]) {
+        return decode_image(bytes, limits).map(|f| f.to_gray());
+    }
+    match catch_unwind(AssertUnwindSafe(|| decode_jpeg_luma(bytes, limits))) {
+        Ok(Ok(frame)) => Ok(frame),
+        // Oversized is final; anything else the full decoder may still read (and, if not, says
+        // why in its own words).
+        Ok(Err(e @ DecodeError::TooLarge { .. })) => Err(e),
+        Ok(Err(_)) | Err(_) => decode_image(bytes, limits).map(|f| f.to_gray()),
+    }
+}
+
+fn decode_jpeg_luma(bytes: &[u8], limits: &DecodeLimits) -> Result<Frame, DecodeError> {
+    use zune_jpeg::zune_core::bytestream::ZCursor;
+    use zune_jpeg::zune_core::colorspace::ColorSpace;
+    use zune_jpeg::zune_core::options::DecoderOptions;
+
+    let options = DecoderOptions::default()
+        .set_strict_mode(false)
+        .set_max_width(limits.max_width as usize)
+        .set_max_height(limits.max_height as usize)
+        .jpeg_set_out_colorspace(ColorSpace::Luma);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    decoder
+        .decode_headers()
+        .map_err(|e| match claimed_dimensions(bytes) {
+            Some((width, height)) if width > limits.max_width || height > limits.max_height => {
+                DecodeError::TooLarge { width, height }
+            }
+            _ => DecodeError::Corrupt(e.to_string()),
+        })?;
+    let (width, height) = decoder
+        .dimensions()
+        .ok_or_else(|| DecodeError::Corrupt("no frame header".into()))?;
+    let (width, height) = (
+        u32::try_from(width).map_err(|_| DecodeError::Corrupt("width".into()))?,
+        u32::try_from(height).map_err(|_| DecodeError::Corrupt("height".into()))?,
+    );
+    if width == 0 || height == 0 {
+        return Err(DecodeError::ZeroSize);
+    }
+    let pixels = u64::from(width) * u64::from(height);
+    let needed = pixels * (1 + std::mem::size_of::<f32>() as u64);
+    if width > limits.max_width
+        || height > limits.max_height
+        || pixels > limits.max_pixels
+        || needed > limits.max_alloc_bytes
+    {
+        return Err(DecodeError::TooLarge { width, height });
+    }
+    let luma = decoder
+        .decode()
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    if luma.len() != pixels as usize {
+        return Err(DecodeError::Corrupt(format!(
+            "luma plane of {} samples for {width}x{height}",
+            luma.len()
+        )));
+    }
+    Ok(Frame {
+        width,
+        height,
+        channels: 1,
+        data: luma.iter().map(|&v| f32::from(v) / 255.0).collect(),
+    })
+}
+
 fn map_image_error(err: ImageError) -> DecodeError {
     match err {
         ImageError::Unsupported(e) => DecodeError::UnsupportedFormat(e.to_string()),
@@ -446,5 +522,89 @@ mod tests {
     fn zero_width_png_header_is_an_error() {
         let bytes = png_bomb_header(0, 10);
         assert!(decode_image(&bytes, &DecodeLimits::default()).is_err());
+    }
+
+    /// A textured colour scene: edges in every direction and colour that luma alone must match.
+    fn textured_rgb(width: u32, height: u32) -> image::RgbImage {
+        image::RgbImage::from_fn(width, height, |x, y| {
+            let stripes = if (x / 9 + y / 13) % 2 == 0 { 60 } else { 0 };
+            let ring = (((x as f32 - 200.0).hypot(y as f32 - 150.0) / 7.0).sin() * 40.0) as i32;
+            let v = |base: i32| (base + stripes + ring).clamp(0, 255) as u8;
+            Rgb([v(90 + (x % 50) as i32), v(120), v(60 + (y % 70) as i32)])
+        })
+    }
+
+    #[test]
+    fn the_luma_path_matches_the_full_decode_to_gray() {
+        let limits = DecodeLimits::default();
+        // A smooth gradient has almost no gradient for HOG to see, so its descriptor is all
+        // rounding: only its pixels are compared.
+        for (image, quality, textured) in [
+            (textured_rgb(640, 480), 90, true),
+            (textured_rgb(333, 251), 70, true),
+            (gradient_rgb(161, 97), 75, false),
+        ] {
+            let jpeg = encode_jpeg_rgb(&image, quality);
+            let luma = decode_gray(&jpeg, &limits).unwrap();
+            let full = decode_image(&jpeg, &limits).unwrap().to_gray();
+            assert_eq!(
+                (luma.width, luma.height, luma.channels),
+                (full.width, full.height, 1)
+            );
+            let diffs: Vec<f32> = luma
+                .data
+                .iter()
+                .zip(&full.data)
+                .map(|(a, b)| (a - b).abs() * 255.0)
+                .collect();
+            let mean = diffs.iter().sum::<f32>() / diffs.len() as f32;
+            let max = diffs.iter().copied().fold(0.0, f32::max);
+            // Y is what RGB-to-gray rebuilds, up to rounding and clamping in the colour path.
+            assert!(
+                mean < 0.75 && max <= 6.0,
+                "mean {mean}, max {max} grey levels"
+            );
+            if !textured {
+                continue;
+            }
+            let cfg = crate::features::DescriptorConfig::default();
+            let (a, b) = (
+                crate::features::describe_frame(&luma, &cfg),
+                crate::features::describe_frame(&full, &cfg),
+            );
+            let cosine: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+            assert!(cosine > 0.999, "descriptor cosine {cosine}");
+        }
+    }
+
+    #[test]
+    fn the_luma_path_refuses_what_the_full_decoder_refuses() {
+        let limits = DecodeLimits::default();
+        let jpeg = encode_jpeg_rgb(&textured_rgb(640, 480), 90);
+        // Truncated data: the same answer as the full decoder (it reads what it can or says why).
+        let cut = &jpeg[..jpeg.len() / 2];
+        assert_eq!(
+            decode_gray(cut, &limits).map(|f| (f.width, f.height)),
+            decode_image(cut, &limits).map(|f| (f.width, f.height))
+        );
+        let small = DecodeLimits {
+            max_width: 320,
+            ..DecodeLimits::default()
+        };
+        assert_eq!(
+            decode_gray(&jpeg, &small).unwrap_err(),
+            DecodeError::TooLarge {
+                width: 640,
+                height: 480
+            }
+        );
+        assert_eq!(decode_gray(&[], &limits).unwrap_err(), DecodeError::Empty);
+        assert!(decode_gray(&[0xFF, 0xD8, 0xFF], &limits).is_err());
+        // A PNG is decoded in full and converted.
+        let png = encode_png(&DynamicImage::ImageRgb8(gradient_rgb(64, 48)));
+        assert_eq!(
+            decode_gray(&png, &limits).unwrap(),
+            decode_image(&png, &limits).unwrap().to_gray()
+        );
     }
 }
