@@ -602,6 +602,11 @@ fn algorithm1(
 /// is below this.
 const NEWTON_GRADIENT_TOL: f64 = 1e-13;
 
+/// A Newton step that lowers phi by at most this fraction of it changed nothing f64 can tell
+/// (a few epsilon), and this many of them in a row end the iteration.
+const STALLED_DECREASE: f64 = 4.0 * f64::EPSILON;
+const STALLED_STEPS: usize = 3;
+
 struct Point {
     eta: Vec<f64>,
     v: Mat<f64>,
@@ -726,6 +731,7 @@ fn fast(
     let mut history = vec![objective_at(&point, lambda)];
     let mut iterations = 0;
     let mut damping = MIN_DAMPING;
+    let mut stalled_steps = 0;
     while iterations < params.max_iter {
         if stop() {
             return Err(LorsError::Cancelled);
@@ -797,8 +803,16 @@ fn fast(
         }
         // No decrease possible any more: phi is at rounding level of its minimum.
         let Some(next) = next else { break };
+        // When G is large against lambda, 1 - ||v_k||^2 cancels to rounding noise above the
+        // gradient tolerance, and steps keep being accepted that change phi only at rounding
+        // level: a few of those in a row mean the minimum is reached as closely as f64 allows.
+        let stalled = point.phi - next.phi <= STALLED_DECREASE * point.phi.abs();
+        stalled_steps = if stalled { stalled_steps + 1 } else { 0 };
         point = next;
         history.push(objective_at(&point, lambda));
+        if stalled_steps >= STALLED_STEPS {
+            break;
+        }
     }
     let point = merge_parallel_scenes(&gm, point, c);
     let w = w_of(&point);

@@ -451,3 +451,30 @@ fn rank_deficient_cases_found_by_proptest_match_fista() {
         );
     }
 }
+
+#[test]
+fn fast_stops_when_g_dwarfs_lambda() {
+    // Unnormalised features (column norms near 64) with lambda 1: 1 - ||v_k||^2 cancels to
+    // rounding noise above the gradient tolerance. Newton used to run to max_iter there, each
+    // step changing phi only at rounding level (4096 x 5 took 2000 iterations, 20 ms).
+    let mut rng = StdRng::seed_from_u64(7);
+    let (d, s) = (4096, 5);
+    // |N(0, 1)| by Box-Muller.
+    let mut half_normal = || {
+        let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
+        ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()).abs() as f32
+    };
+    let columns: Vec<Vec<f32>> = (0..s)
+        .map(|_| (0..d).map(|_| half_normal()).collect())
+        .collect();
+    let fast = solve_lors(&refs(&columns), &params(1.0, LorsMethod::Fast)).unwrap();
+    let alg1 = solve_lors(&refs(&columns), &params(1.0, LorsMethod::Algorithm1)).unwrap();
+    assert!(fast.converged);
+    assert!(fast.iterations < 50, "{} iterations", fast.iterations);
+    assert!(
+        relative_gap(fast.final_objective(), alg1.final_objective()) < 1e-12,
+        "fast {} against algorithm 1 {}",
+        fast.final_objective(),
+        alg1.final_objective()
+    );
+}
