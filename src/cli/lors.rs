@@ -49,6 +49,10 @@ pub struct LorsArgs {
 
 /// Runs `placerec lors`.
 pub fn run(args: LorsArgs) -> Result<()> {
+    // LORS factors s x s matrices (s scenes, tens to hundreds): too small for threads to pay.
+    // faer's high-level solvers otherwise ask for the global rayon pool, and starting it took
+    // most of a cold call's solve_ms (0.3 of 0.38 ms at 4096 x 5).
+    faer::set_global_parallelism(faer::Par::Seq);
     let defaults = LorsParams::default();
     let params = LorsParams {
         lambda: args.lambda,
