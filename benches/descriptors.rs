@@ -16,8 +16,8 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use image::codecs::jpeg::JpegEncoder;
 use image::{ImageEncoder, RgbImage};
 use placerec::features::{
-    self, decode_gray, decode_image, describe_frame, DecodeLimits, DescriptorConfig,
-    DescriptorKind, Frame, HogConfig,
+    self, decode_image, describe_frame, DecodeLimits, DescriptorConfig, DescriptorKind, Frame,
+    HogConfig,
 };
 
 fn procedural_rgb(width: u32, height: u32) -> RgbImage {
@@ -188,17 +188,6 @@ fn bench_cpu_time(c: &mut Criterion<ThreadCpuTime>) {
     let limits = DecodeLimits::default();
     c.bench_function("cpu_decode_jpeg_640x480_to_frame", |b| {
         b.iter(|| decode_image(black_box(&jpeg), &limits).expect("decode"))
-    });
-    // What a gray-only query pays: the luma plane alone, straight to the gray working frame.
-    c.bench_function("cpu_decode_jpeg_640x480_to_gray", |b| {
-        b.iter(|| decode_gray(black_box(&jpeg), &limits).expect("decode"))
-    });
-    c.bench_function("cpu_decode_jpeg_640x480_to_frame_then_gray", |b| {
-        b.iter(|| {
-            decode_image(black_box(&jpeg), &limits)
-                .expect("decode")
-                .to_gray()
-        })
     });
     let gray = Frame::from_rgb8(&img).to_gray();
     let native = HogConfig {

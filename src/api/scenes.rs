@@ -10,9 +10,7 @@ use super::auth::{QueryRole, RobotRole};
 use super::checks::{check_box, check_frame, check_text};
 use super::{ApiError, ApiPath, AppState, Problem};
 use crate::features::panorama::{check_panorama_size, PanoramaConfig};
-use crate::features::{
-    decode_gray, decode_image, describe_frame, DecodeLimits, DescriptorConfig, Frame,
-};
+use crate::features::{decode_image, describe_frame, DecodeLimits, DescriptorConfig, Frame};
 use crate::store::{FrameSize, Landmark, NewScene, Projection, SceneRecord};
 
 /// Longest `captured_at` accepted: an RFC 3339 time with nanoseconds and an offset is 35 bytes.
@@ -220,8 +218,7 @@ pub fn describe_keeping(
         .iter()
         .enumerate()
         .map(|(i, bytes)| {
-            // A frame a second stage reads keeps its colour.
-            let frame = decode_frame_for(i, bytes, limits, cfg.needs_colour() || keep == Some(i))?;
+            let frame = decode_frame(i, bytes, limits)?;
             let descriptor = describe_frame(&frame, cfg);
             if keep == Some(i) {
                 kept = Some(frame);
@@ -237,23 +234,7 @@ pub(super) fn decode_frame(
     bytes: &[u8],
     limits: &DecodeLimits,
 ) -> Result<Frame, ApiError> {
-    decode_frame_for(i, bytes, limits, true)
-}
-
-/// Decodes frame `i` in colour, or only its gray (a JPEG's luma plane, the cheaper decode)
-/// when nothing downstream reads colour.
-fn decode_frame_for(
-    i: usize,
-    bytes: &[u8],
-    limits: &DecodeLimits,
-    colour: bool,
-) -> Result<Frame, ApiError> {
-    let decoded = if colour {
-        decode_image(bytes, limits)
-    } else {
-        decode_gray(bytes, limits)
-    };
-    decoded.map_err(|e| match ApiError::from(e) {
+    decode_image(bytes, limits).map_err(|e| match ApiError::from(e) {
         ApiError::InvalidImage(m) => ApiError::InvalidImage(format!("frame {i}: {m}")),
         other => other,
     })
@@ -269,7 +250,7 @@ pub fn describe_sized(
         .iter()
         .enumerate()
         .map(|(i, bytes)| {
-            let frame = decode_frame_for(i, bytes, limits, cfg.needs_colour())?;
+            let frame = decode_frame(i, bytes, limits)?;
             let size = FrameSize {
                 width: frame.width,
                 height: frame.height,

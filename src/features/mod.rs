@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 
 pub use colour::{colour, ColourConfig};
 pub use contrast::{clahe, ClaheConfig, Prenormalise};
-pub use decode::{decode_gray, decode_image, DecodeError, DecodeLimits};
+pub use decode::{decode_image, DecodeError, DecodeLimits};
 pub use frame::Frame;
 pub use fusion::{FrameTransform, FusionError};
 pub use gist::{gist, GistConfig};
@@ -309,14 +309,6 @@ impl DescriptorConfig {
 ///
 /// Length `cfg.frame_len()` (for fixed working sizes). If every modality is zero (a blank frame) the result
 /// is the zero vector.
-impl DescriptorConfig {
-    /// Whether a frame's colour reaches the descriptor (only the colour modality reads it; the
-    /// others start from gray), so that gray-only configurations may decode luma alone.
-    pub fn needs_colour(&self) -> bool {
-        self.kinds.contains(&DescriptorKind::Colour)
-    }
-}
-
 pub fn describe_frame(frame: &Frame, cfg: &DescriptorConfig) -> Vec<f32> {
     let mut out: Vec<f32> = describe_modalities(frame, cfg)
         .into_iter()
