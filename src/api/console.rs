@@ -7,12 +7,11 @@
 
 use std::sync::OnceLock;
 
-use axum::http::header::{
-    CACHE_CONTROL, CONTENT_SECURITY_POLICY, CONTENT_TYPE, ETAG, IF_NONE_MATCH,
-};
+use axum::http::header::{CACHE_CONTROL, CONTENT_SECURITY_POLICY, CONTENT_TYPE, ETAG};
 use axum::http::{HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 
+use super::frames::if_none_match;
 use super::{ApiError, ApiPath};
 
 /// The page's own origin only: no inline script or style, no CDN; images also from the
@@ -77,11 +76,7 @@ fn serve(name: &str, headers: &HeaderMap) -> Result<Response, ApiError> {
             HeaderValue::from_static("nosniff"),
         ),
     ];
-    let matched = headers
-        .get(IF_NONE_MATCH)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.split(',').any(|t| t.trim() == etag));
-    if matched {
+    if if_none_match(headers, etag) {
         return Ok((StatusCode::NOT_MODIFIED, common).into_response());
     }
     Ok((

@@ -133,8 +133,9 @@ fn frame_hash(engine: &Engine, place: u64, scene: u64, frame: u32) -> Result<Str
         .ok_or(ApiError::FrameNotKept { scene })
 }
 
-/// Whether `If-None-Match` lists `etag` (or is `*`); weak validators compare by their tag.
-fn if_none_match(headers: &HeaderMap, etag: &str) -> bool {
+/// Whether `If-None-Match` lists `etag` (or is `*`); weak validators compare by their tag. Also
+/// the console's assets' revalidation.
+pub(super) fn if_none_match(headers: &HeaderMap, etag: &str) -> bool {
     headers
         .get_all(IF_NONE_MATCH)
         .iter()
