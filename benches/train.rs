@@ -125,7 +125,7 @@ fn summary() {
         for s in SIZES.iter().copied().chain([500]) {
             let (store, place) = place_with(s, noise, 7);
             let t = Instant::now();
-            let Trained::Model(model, _) = train(&store, place, &params(strict_policy()), &pool)
+            let Trained::Model(model, _, _) = train(&store, place, &params(strict_policy()), &pool)
             else {
                 panic!("no model");
             };
@@ -133,7 +133,7 @@ fn summary() {
             let without = if s <= 500 {
                 let t = Instant::now();
                 match train(&store, place, &params(unbounded), &pool) {
-                    Trained::Model(m, _) => {
+                    Trained::Model(m, _, _) => {
                         format!("{:>5} {:>6}", m.iterations, t.elapsed().as_millis())
                     }
                     Trained::Nothing => "-".into(),

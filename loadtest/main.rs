@@ -264,6 +264,14 @@ fn targets(report: &Report, panorama: bool) -> Vec<Target> {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    // The in-process server's own log (e.g. `RUST_LOG=placerec::jobs=debug` for the training
+    // profile), on stderr so the summary on stdout stays readable.
+    if std::env::var_os("RUST_LOG").is_some() {
+        tracing_subscriber::fmt()
+            .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+            .with_writer(std::io::stderr)
+            .init();
+    }
     if let Some(addr) = args.addr {
         check_loopback(addr)?;
     }

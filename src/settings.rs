@@ -237,8 +237,14 @@ pub struct LimitSettings {
 pub struct JobSettings {
     /// Wait this long after the last upload before retraining dirty places.
     pub debounce_ms: u64,
-    /// Threads of the training pool (kept small so queries are never starved).
+    /// Threads of the training pool while queries arrive (kept small so they are never starved).
     pub train_threads: usize,
+    /// Threads training may use once no query has arrived for `query_quiet_ms` (0: one per core).
+    /// Never fewer than `train_threads`; training narrows back within one batch of places when a
+    /// query arrives.
+    pub train_threads_idle: usize,
+    /// How long after the last query the service counts as idle for `train_threads_idle`.
+    pub query_quiet_ms: u64,
 }
 
 /// Default of `index.compact_coarse_dim`. The library leaves the coarse stage off; the service
@@ -372,6 +378,8 @@ impl Default for JobSettings {
         JobSettings {
             debounce_ms: 2000,
             train_threads: 1,
+            train_threads_idle: 0,
+            query_quiet_ms: 1000,
         }
     }
 }
@@ -628,6 +636,8 @@ impl Settings {
                 max_iter: self.lors.max_iter,
                 debounce: Duration::from_millis(self.jobs.debounce_ms),
                 train_threads: self.jobs.train_threads,
+                train_threads_idle: self.jobs.train_threads_idle,
+                query_quiet: Duration::from_millis(self.jobs.query_quiet_ms),
                 hub: HubConfig {
                     k: self.matching.hub_k,
                     reference_places: self.matching.hub_reference_places,

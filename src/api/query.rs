@@ -440,6 +440,8 @@ pub async fn query(
     let limits = state.settings().decode_limits();
     let mut answer = state
         .blocking(move |engine| {
+            // Training narrows to its bounded pool while queries arrive.
+            engine.note_query();
             if projection == Projection::Equirectangular {
                 return answer_panorama(engine, &frames, depth.as_deref(), top_k, &limits);
             }

@@ -305,7 +305,9 @@ impl TemplateCache {
     pub fn build_with_levels(&self, measure: bool) -> Result<TemplateIndex, IndexError> {
         let policy = self.compact_policy();
         let hub = self.hub_config();
+        let started = std::time::Instant::now();
         let (index, projected) = self.build_exact(true)?;
+        let exact_ms = started.elapsed().as_millis();
         let index = if !policy.applies_to(index.len()) {
             index
         } else {
@@ -325,6 +327,7 @@ impl TemplateCache {
                 }
             }
         };
+        let compact_ms = started.elapsed().as_millis() - exact_ms;
         if !hub.enabled() {
             return Ok(index);
         }
@@ -345,6 +348,13 @@ impl TemplateCache {
                 .collect()
         };
         drop(stored);
+        tracing::debug!(
+            exact_ms,
+            compact_ms,
+            hub_ms = started.elapsed().as_millis() - exact_ms - compact_ms,
+            measured = measure,
+            "index build steps"
+        );
         index.with_hub_levels(&levels, hub.k)
     }
 
@@ -404,6 +414,7 @@ pub fn build_calibrated(
     loo: &LeaveOneOutConfig,
 ) -> Result<(TemplateIndex, Arc<MapCalibration>), IndexError> {
     let index = cache.build()?;
+    let started = std::time::Instant::now();
     let calibration = Arc::new(MapCalibration::fit(
         &index,
         frame_len,
@@ -411,6 +422,7 @@ pub fn build_calibrated(
         loo,
         &CalibrationParams::default(),
     )?);
+    tracing::debug!(ms = started.elapsed().as_millis(), "calibration fitted");
     Ok((
         index.with_calibration(Some(Arc::clone(&calibration))),
         calibration,

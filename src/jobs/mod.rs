@@ -3,8 +3,10 @@
 //! [`Engine`] owns the store handle, the published [`TemplateIndex`](crate::recognize::TemplateIndex)
 //! snapshot, the runtime settings (gamma, lambda, threshold, margin) and two threads:
 //! - the **worker** runs queued jobs one at a time, oldest first; the LORS solves and every index build run
-//!   inside a dedicated rayon pool of `train_threads` threads, so training never takes more than that many
-//!   cores from queries;
+//!   inside a dedicated rayon pool of `train_threads` threads while queries arrive, so training never takes
+//!   more than that many cores from them. Once no query has been noted ([`Engine::note_query`]) for
+//!   `query_quiet`, it switches to a pool of `train_threads_idle` threads (every core by default) and trains
+//!   that many places at once; the choice is made again for every small batch of places and every build;
 //! - the **debouncer** turns uploads into a `dirty` job once no upload has arrived for `debounce`.
 //!
 //! Jobs are persisted in the store. A job found `running` at start (the process died while it ran) is put
@@ -36,7 +38,9 @@ pub mod plan;
 pub mod rerank;
 pub mod train;
 
+use rayon::prelude::*;
 use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, RwLock};
 use std::time::{Duration, Instant};
 
@@ -118,6 +122,11 @@ pub const PROGRESS_FLUSH_SLOW_FACTOR: u32 = 10;
 
 /// What a flush is assumed to cost before the first one is measured (an fsync on a slow disk).
 const FLUSH_COST_GUESS: Duration = Duration::from_millis(10);
+
+/// Places per thread in one batch of the wide training pool: enough that the pool's hand-off is
+/// small against the work (a place takes about 1 ms at 4 scenes), few enough that a query arriving
+/// waits for at most a few places per thread before training narrows.
+const PLACES_PER_TRAINING_THREAD: usize = 4;
 
 /// Errors of the engine.
 #[derive(Debug, thiserror::Error)]
@@ -243,7 +252,12 @@ pub struct EngineConfig {
     pub frames_per_scene: usize,
     pub max_iter: usize,
     pub debounce: Duration,
+    /// Threads of the training pool while queries arrive.
     pub train_threads: usize,
+    /// Threads training uses once no query has been noted ([`Engine::note_query`]) for
+    /// `query_quiet` (0: one per core; at most `train_threads` means no wider pool).
+    pub train_threads_idle: usize,
+    pub query_quiet: Duration,
     /// Hub correction of every published index.
     pub hub: HubConfig,
     /// Leave-one-out sampling of the calibration fitted after each job.
@@ -307,6 +321,11 @@ pub struct Engine {
     /// FOMP weight setting, the weights last learned and why the last learning failed.
     fomp: RwLock<FompState>,
     pool: rayon::ThreadPool,
+    /// The wider pool training uses while no query arrives (`None` when it would be no wider).
+    idle_pool: Option<rayon::ThreadPool>,
+    /// When the last query was noted, in ms after `started` (0: none yet).
+    last_query_ms: AtomicU64,
+    started: Instant,
     threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
 
@@ -385,6 +404,40 @@ impl ProgressFlush {
         self.pending = 0;
         self.since = Instant::now();
         Ok(())
+    }
+}
+
+/// Why a place of a batch ended the job's place loop.
+enum Halt {
+    Store(StoreError),
+    /// The stop check fired (cancel or shutdown): the place wrote nothing.
+    Stopped,
+}
+
+/// Where a job's time went. Place costs are summed over the places (with a wide pool they
+/// overlap, so the sums may exceed the wall time of the place loop).
+#[derive(Default)]
+struct JobProfile {
+    places: usize,
+    read: Duration,
+    solve: Duration,
+    write: Duration,
+    /// Counting finished places in the job's progress (and the store flushes that brings).
+    counting: Duration,
+    /// Putting the kept templates into the template cache.
+    caching: Duration,
+    /// Index builds published during the place loop.
+    publishing: Duration,
+    /// The most threads a batch of places ran on.
+    widest: usize,
+}
+
+impl JobProfile {
+    fn add(&mut self, cost: &train::PlaceCost) {
+        self.places += 1;
+        self.read += cost.read;
+        self.solve += cost.solve;
+        self.write += cost.write;
     }
 }
 
@@ -483,6 +536,21 @@ impl Engine {
             .thread_name(|i| format!("placerec-train-{i}"))
             .build()
             .map_err(|e| EngineError::Pool(e.to_string()))?;
+        let idle_threads = match config.train_threads_idle {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        };
+        let idle_pool = if idle_threads > config.train_threads.max(1) {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(idle_threads)
+                    .thread_name(|i| format!("placerec-train-idle-{i}"))
+                    .build()
+                    .map_err(|e| EngineError::Pool(e.to_string()))?,
+            )
+        } else {
+            None
+        };
         // Derived data: one that no longer reads (an older format) is refitted, not fatal.
         let calibration = match store.meta_json::<MapCalibration>(CALIBRATION_KEY) {
             Ok(calibration) => calibration.map(Arc::new),
@@ -535,6 +603,9 @@ impl Engine {
             last_build: Mutex::new(Duration::ZERO),
             calibration: RwLock::new(calibration),
             pool,
+            idle_pool,
+            last_query_ms: AtomicU64::new(0),
+            started: Instant::now(),
             threads: Mutex::new(Vec::new()),
             config,
         };
@@ -595,7 +666,7 @@ impl Engine {
         let state = read_lock(&self.fomp).clone();
         let learn = learn && state.settings.mode == FompMode::Learned;
         let mut outcome: Option<Result<StoredLearnedFomp, String>> = None;
-        let built = self.pool.install(|| {
+        let built = self.training_pool().0.install(|| {
             panorama::build(&self.store, &models, cfg, &limits, |aligned| {
                 let mut learned = state.learned.clone();
                 let mut error = state.learn_error.clone();
@@ -718,7 +789,8 @@ impl Engine {
         let _writer = lock(&self.cache_writer);
         let transform = self.transform_snapshot();
         let index = self
-            .pool
+            .training_pool()
+            .0
             .install(|| -> Result<TemplateIndex, EngineError> {
                 if !calibrate {
                     return Ok(self
@@ -832,7 +904,8 @@ impl Engine {
         let stop = || self.is_shutting_down() || lock(&self.cancel).contains(&id);
         let started = Instant::now();
         let without = self
-            .pool
+            .training_pool()
+            .0
             .install(|| rerank::fit_and_store(&ctx, mode, places, full, &all, &progress, &stop))?;
         let finished = !stop();
         tracing::info!(
@@ -912,7 +985,7 @@ impl Engine {
             return Ok(false);
         }
         let places: Vec<u64> = self.store.models()?.iter().map(|m| m.place).collect();
-        let learned = self.pool.install(|| {
+        let learned = self.training_pool().0.install(|| {
             fusion::learn_map_weights(
                 &self.store,
                 &places,
@@ -1022,6 +1095,38 @@ impl Engine {
     /// The store.
     pub fn store(&self) -> &Arc<Store> {
         &self.store
+    }
+
+    /// Notes that a query is being answered: training keeps to `train_threads` until no query has
+    /// been noted for `query_quiet`.
+    pub fn note_query(&self) {
+        let ms = u64::try_from(self.started.elapsed().as_millis()).unwrap_or(u64::MAX);
+        self.last_query_ms.store(ms.max(1), Ordering::Relaxed);
+    }
+
+    /// How many threads training would use now (`train_threads_idle` while no query arrives,
+    /// else `train_threads`).
+    pub fn training_threads(&self) -> usize {
+        self.training_pool().0.current_num_threads()
+    }
+
+    /// The pool training uses now and how many places it trains at once: the wide pool, one place
+    /// per thread, while no query has been noted for `query_quiet`; else the bounded pool, one
+    /// place at a time. Chosen again for every batch of places and every index build.
+    fn training_pool(&self) -> (&rayon::ThreadPool, usize) {
+        match &self.idle_pool {
+            Some(wide) if self.queries_quiet() => (wide, wide.current_num_threads()),
+            _ => (&self.pool, 1),
+        }
+    }
+
+    fn queries_quiet(&self) -> bool {
+        let last = self.last_query_ms.load(Ordering::Relaxed);
+        let since = self
+            .started
+            .elapsed()
+            .saturating_sub(Duration::from_millis(last));
+        last == 0 || since >= self.config.query_quiet
     }
 
     /// The current index snapshot.
@@ -1460,7 +1565,9 @@ impl Engine {
             }
             self.is_shutting_down() || lock(&self.cancel).contains(&id)
         };
-        for place in todo {
+        let mut profile = JobProfile::default();
+        let mut next = 0;
+        while next < todo.len() {
             if cancelled || lock(&self.cancel).remove(&id) {
                 cancelled = true;
                 break;
@@ -1469,38 +1576,101 @@ impl Engine {
                 return self.requeue_at_shutdown(id);
             }
             let params = self.train_params(job.lambda);
-            let place_started = Instant::now();
-            match train::train_place(&self.store, place, &params, &self.pool, Some(id), &stop) {
-                Ok(train::Trained::Model(_, templates)) => self.set_templates(place, templates),
-                Ok(train::Trained::Nothing) => self.cache.remove(place),
-                Err(TrainError::Store(e)) => return Err(e.into()),
-                // Abandoned mid-place: nothing of it was written, so it is neither done nor failed.
-                Err(TrainError::Cancelled) => {
-                    if let Some(e) = lock(&flush_failed).take() {
-                        return Err(e.into());
+            let (pool, width) = self.training_pool();
+            // One place at a time on the bounded pool: cancels and the width are checked per place.
+            let size = if width == 1 {
+                1
+            } else {
+                width * PLACES_PER_TRAINING_THREAD
+            };
+            let batch = &todo[next..(next + size).min(todo.len())];
+            next += batch.len();
+            profile.widest = profile.widest.max(width);
+            // A place is counted (and flushed when due) on the thread that trained it, the moment
+            // it is written, so a long place does not hold the progress of the others of its batch.
+            let train = |place: u64| -> (u64, Duration, Result<Option<train::Trained>, Halt>) {
+                let place_started = Instant::now();
+                let trained =
+                    match train::train_place(&self.store, place, &params, pool, Some(id), &stop) {
+                        Ok(trained) => Some(trained),
+                        Err(TrainError::Store(e)) => {
+                            return (place, Duration::ZERO, Err(Halt::Store(e)))
+                        }
+                        Err(TrainError::Cancelled) => {
+                            return (place, Duration::ZERO, Err(Halt::Stopped))
+                        }
+                        Err(e) => {
+                            tracing::warn!(job = id, place, error = %e, "place failed to train");
+                            let recorded =
+                                self.store.record_job_place(id, place, Some(&e.to_string()));
+                            if let Err(e) = recorded {
+                                return (place, Duration::ZERO, Err(Halt::Store(e)));
+                            }
+                            None
+                        }
+                    };
+                let counting = Instant::now();
+                let counted = lock(&progress).place_written(&self.store, place_started.elapsed());
+                let counting = counting.elapsed();
+                (
+                    place,
+                    counting,
+                    counted.map(|()| trained).map_err(Halt::Store),
+                )
+            };
+            let results: Vec<_> = if width == 1 {
+                batch.iter().map(|&place| train(place)).collect()
+            } else {
+                pool.install(|| batch.par_iter().map(|&place| train(place)).collect())
+            };
+            // Every place of the batch that was written is cached before a store error or a stop
+            // is acted on, so the cache never lags the stored models.
+            let mut store_error = None;
+            let mut stopped = false;
+            for (place, counting, trained) in results {
+                profile.counting += counting;
+                match trained {
+                    Ok(Some(train::Trained::Model(_, templates, cost))) => {
+                        profile.add(&cost);
+                        let caching = Instant::now();
+                        self.set_templates(place, templates);
+                        profile.caching += caching.elapsed();
                     }
-                    if self.is_shutting_down() {
-                        return self.requeue_at_shutdown(id);
+                    Ok(Some(train::Trained::Nothing)) => self.cache.remove(place),
+                    Ok(None) => {}
+                    // Abandoned mid-place: nothing of it was written, so it is neither done nor failed.
+                    Err(Halt::Stopped) => stopped = true,
+                    Err(Halt::Store(e)) => {
+                        store_error.get_or_insert(e);
                     }
-                    cancelled = true;
-                    break;
-                }
-                Err(e) => {
-                    tracing::warn!(job = id, place, error = %e, "place failed to train");
-                    self.store
-                        .record_job_place(id, place, Some(&e.to_string()))?;
                 }
             }
-            lock(&progress).place_written(&self.store, place_started.elapsed())?;
+            if let Some(e) = store_error {
+                return Err(e.into());
+            }
+            if stopped {
+                if let Some(e) = lock(&flush_failed).take() {
+                    return Err(e.into());
+                }
+                if self.is_shutting_down() {
+                    return self.requeue_at_shutdown(id);
+                }
+                cancelled = true;
+                break;
+            }
             if last_publish.elapsed() >= self.publish_interval() {
+                let building = Instant::now();
                 self.rebuild_index()?;
+                profile.publishing += building.elapsed();
                 publishes += 1;
                 last_publish = Instant::now();
             }
         }
         let trained_at = Instant::now();
         self.learn_fusion()?;
+        let fused_at = Instant::now();
         self.rebuild_and_calibrate()?;
+        let built_at = Instant::now();
         // A FOMP solve costs about 25 s of two cores at 100 places: a job learns the weights when
         // it covers every place (as HALGE measures its map mean) or none were learned yet, and a
         // partial (e.g. one upload's dirty) job keeps the stored ones.
@@ -1509,6 +1679,7 @@ impl Engine {
             self.store.place_ids()?.iter().all(|p| in_job.contains(p))
         };
         self.refresh_panorama(learn_fomp)?;
+        let panorama_at = Instant::now();
         let mode = self.runtime().rerank;
         if mode != RerankMode::None && !cancelled && !self.rerank_phase(id, mode, &job.places)? {
             if self.is_shutting_down() {
@@ -1534,11 +1705,23 @@ impl Engine {
         job.finished_at_ms = Some(now_ms());
         // Folds the progress rows into the record, removes them and flushes the last places' models.
         self.store.compact_job(&job)?;
-        tracing::debug!(
+        tracing::info!(
             job = id,
+            places = profile.places,
             places_ms = trained_at.duration_since(started).as_millis(),
-            total_ms = started.elapsed().as_millis(),
+            read_ms = profile.read.as_millis(),
+            solve_ms = profile.solve.as_millis(),
+            write_ms = profile.write.as_millis(),
+            counting_ms = profile.counting.as_millis(),
+            caching_ms = profile.caching.as_millis(),
+            publishing_ms = profile.publishing.as_millis(),
             publishes_during = publishes,
+            widest = profile.widest,
+            fusion_ms = fused_at.duration_since(trained_at).as_millis(),
+            final_build_ms = built_at.duration_since(fused_at).as_millis(),
+            panorama_ms = panorama_at.duration_since(built_at).as_millis(),
+            rerank_ms = panorama_at.elapsed().as_millis(),
+            total_ms = started.elapsed().as_millis(),
             "job timing"
         );
         metrics::counter!("placerec_jobs_finished_total", "state" => outcome.as_str()).increment(1);
@@ -1600,18 +1783,27 @@ mod tests {
         debounce_ms: u64,
         scenes: ScenePolicy,
     ) -> Result<Arc<Engine>, EngineError> {
-        let config = EngineConfig {
+        engine_from(store, test_config(debounce_ms, scenes))
+    }
+
+    fn test_config(debounce_ms: u64, scenes: ScenePolicy) -> EngineConfig {
+        EngineConfig {
             descriptor: DescriptorConfig::default(),
             frames_per_scene: 1,
             max_iter: 500,
             debounce: Duration::from_millis(debounce_ms),
             train_threads: 1,
+            train_threads_idle: 1,
+            query_quiet: Duration::from_secs(1),
             hub: HubConfig::default(),
             calibration: LeaveOneOutConfig::default(),
             scenes,
             rerank: RerankTraining::default(),
             panorama: crate::features::panorama::PanoramaConfig::default(),
-        };
+        }
+    }
+
+    fn engine_from(store: Arc<Store>, config: EngineConfig) -> Result<Arc<Engine>, EngineError> {
         let runtime = RuntimeSettings {
             gamma: 0.9,
             lambda: 1.0,
@@ -1677,6 +1869,8 @@ mod tests {
             max_iter: 500,
             debounce: Duration::from_secs(60),
             train_threads: 1,
+            train_threads_idle: 1,
+            query_quiet: Duration::from_secs(1),
             hub: HubConfig::default(),
             calibration: LeaveOneOutConfig::default(),
             scenes: ScenePolicy::default(),
@@ -1905,6 +2099,53 @@ mod tests {
             ids.push(id);
         }
         Ok(ids)
+    }
+
+    #[test]
+    fn a_quiet_service_trains_on_every_core_and_learns_the_same_models() -> Result<(), EngineError>
+    {
+        let bounded = engine_on(Arc::new(Store::temporary()?), 60_000)?;
+        let mut config = test_config(60_000, ScenePolicy::default());
+        config.train_threads_idle = 2;
+        config.query_quiet = Duration::from_millis(200);
+        let wide = engine_from(Arc::new(Store::temporary()?), config)?;
+        assert_eq!(bounded.training_threads(), 1, "no wider pool asked for");
+        assert_eq!(wide.training_threads(), 2, "no query yet: the wide pool");
+        wide.note_query();
+        assert_eq!(wide.training_threads(), 1, "a query narrows training");
+        std::thread::sleep(Duration::from_millis(300));
+        assert_eq!(wide.training_threads(), 2, "quiet again: wide");
+        // 37 places: batches of 8 on the wide pool, the last one short.
+        let ids = seed_places(&bounded, 37, 3)?;
+        assert_eq!(seed_places(&wide, 37, 3)?, ids);
+        for engine in [&bounded, &wide] {
+            let job = engine.enqueue_retrain(None, None)?;
+            engine.start()?;
+            assert!(engine.wait_idle(Duration::from_secs(60))?);
+            let job = engine
+                .store()
+                .get_job(job.id)?
+                .ok_or(EngineError::Invalid("job".into()))?;
+            assert_eq!(job.state, JobState::Succeeded);
+            assert_eq!(job.done_places.len(), ids.len());
+        }
+        for &place in &ids {
+            let model = |e: &Engine| {
+                e.store()
+                    .get_model(place)?
+                    .map(|m| (m.scene_ids, m.rho, m.kept))
+                    .ok_or(EngineError::Invalid(format!("no model of {place}")))
+            };
+            assert_eq!(model(&bounded)?, model(&wide)?, "place {place}");
+            assert_eq!(
+                bounded.snapshot().templates_of(place),
+                wide.snapshot().templates_of(place)
+            );
+        }
+        assert_eq!(bounded.snapshot().len(), wide.snapshot().len());
+        bounded.shutdown();
+        wide.shutdown();
+        Ok(())
     }
 
     #[test]

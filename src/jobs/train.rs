@@ -47,10 +47,22 @@ pub struct TrainParams {
     pub scenes: ScenePolicy,
 }
 
+/// Where one place's training time went (the job's profile sums them).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PlaceCost {
+    /// Reading the place's records and its scenes' descriptors and forming their features (the
+    /// scene plan included).
+    pub read: std::time::Duration,
+    /// The Gram and the LORS solve.
+    pub solve: std::time::Duration,
+    /// Writing the model (one store transaction).
+    pub write: std::time::Duration,
+}
+
 /// Outcome of training one place.
 pub enum Trained {
     /// Model stored; these are the kept templates.
-    Model(Box<ModelRecord>, PlaceTemplates),
+    Model(Box<ModelRecord>, PlaceTemplates, PlaceCost),
     /// The place has no usable scene (or was deleted): it has no templates.
     Nothing,
 }
@@ -197,6 +209,7 @@ pub fn train_place(
     job: Option<u64>,
     stop: StopCheck<'_>,
 ) -> Result<Trained, TrainError> {
+    let started = std::time::Instant::now();
     // Read the generation before the scenes: an upload after this point keeps the place dirty.
     let generation = store.dirty_generation(place)?;
     if store.get_place(place)?.is_none() {
@@ -215,7 +228,6 @@ pub fn train_place(
         }
         return Ok(Trained::Nothing);
     }
-    let started = std::time::Instant::now();
     let keys: Vec<SceneKey<'_>> = scenes
         .iter()
         .map(|s| SceneKey {
@@ -233,7 +245,9 @@ pub fn train_place(
         let descriptors = store.scene_descriptors(&scenes[i])?;
         scene_feature(&descriptors, params.frames_per_scene)
     })?;
+    let read = started.elapsed();
     let learned = learn_planned(&plan, params, pool, stop)?;
+    let solve = started.elapsed().saturating_sub(read);
     let train_ms = u64::try_from(started.elapsed().as_millis()).unwrap_or(u64::MAX);
     let id = |i: usize| scenes[i].id;
     // `solved` is ascending, so a kept scene's row is found by binary search.
@@ -277,12 +291,18 @@ pub fn train_place(
             .collect(),
         over_cap: learned.over_cap.iter().map(|&i| id(i)).collect(),
     };
+    let writing = std::time::Instant::now();
     let stored = match job {
         Some(job) => store.put_model_in_job(job, &model, generation),
         None => store.put_model(&model, generation),
     };
+    let cost = PlaceCost {
+        read,
+        solve,
+        write: writing.elapsed(),
+    };
     match stored {
-        Ok(()) => Ok(Trained::Model(Box::new(model), templates)),
+        Ok(()) => Ok(Trained::Model(Box::new(model), templates, cost)),
         // Deleted while training: nothing to publish.
         Err(StoreError::NotFound { .. }) => {
             record_nothing(store, job, place)?;
