@@ -150,3 +150,20 @@ $B eval --dataset "$PANO" --train summer,winter --query autumn-reverse --gamma 1
 $B eval --dataset "$PANO" --train summer,winter --query autumn-reverse --gamma 1.0 \
   --seqslam-reference none --no-study --fomp --fomp-targets conditions \
   --out "$OUT/fomp-opposite-condition-targets" > /dev/null
+
+# Exact rows in int8 (issue 12): every template method scored on its rows as int8 storage reads
+# them back (each frame on its own scale), against the same run in f32.
+for r in f32 int8; do
+  $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 1 --lambda 1 --gamma 0.5,1.0 \
+    --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --no-study \
+    --two-stage 512:int8,512:int8:128@358 --shortlist 50 --exact-rows $r \
+    --out $OUT/exact-rows/nordland-f1-$r > /dev/null
+  $B eval --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog --seq-len 1 --lambda 1 \
+    --gamma $G --descriptors hog --tolerance 1 --stride 1 --no-study \
+    --two-stage 512:int8 --shortlist 5,50 --exact-rows $r --out $OUT/exact-rows/synth-fog-f1-$r > /dev/null
+  $B eval --dataset "$SYNTH" --train summer,autumn,dusk,fog --query winter --seq-len 3 --lambda 1 \
+    --gamma $G --descriptors hog --tolerance 1 --stride 1 --no-study \
+    --two-stage 512:int8 --shortlist 5,50 --two-stage-single-frame --exact-rows $r \
+    --out $OUT/exact-rows/synth-winter-f3-$r > /dev/null
+done
+(cd $OUT/exact-rows && python3 compare.py nordland-f1 synth-fog-f1 synth-winter-f3 > compare.md)

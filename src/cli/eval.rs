@@ -17,6 +17,7 @@ use crate::eval::two_stage::{StageOneSpec, TwoStageOptions};
 use crate::features::panorama::ViewModality;
 use crate::features::{DescriptorConfig, DescriptorKind, Prenormalise};
 use crate::recognize::CompactConfig;
+use crate::recognize::RowPrecision;
 
 /// Arguments of `placerec eval`.
 #[derive(Debug, clap::Args)]
@@ -88,6 +89,11 @@ pub struct EvalArgs {
     /// query window against the f-frame templates, compact form per frame), exact and two-stage.
     #[arg(long, requires = "two_stage")]
     pub two_stage_single_frame: bool,
+    /// Precision of the template methods' index rows: "f32" or "int8" (each frame quantised on
+    /// its own scale and read back, as int8 storage would keep it), to measure the recall cost of
+    /// leaner rows. The `service` row and the study keep f32.
+    #[arg(long, default_value = "f32")]
+    pub exact_rows: RowPrecision,
     /// Pre-normalisation of the gray frame before the run's descriptors: "clahe" or "none"
     /// [default: the service's, `descriptor.prenormalise`]. The `service` row always uses the
     /// service's default.
@@ -310,6 +316,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             .collect::<anyhow::Result<_>>()?,
         rerank,
         fomp,
+        exact_rows: args.exact_rows,
     };
     let report = run_eval(&opts)?;
     for w in &report.dataset.warnings {

@@ -32,7 +32,10 @@ use super::two_stage::{
 };
 use crate::features::{self, DecodeLimits, DescriptorConfig, FeatureError, Frame, FrameTransform};
 use crate::jobs::modality::{learn_modality_weights, DEFAULT_SRAL_SAMPLES};
-use crate::recognize::{IndexBuilder, IndexError, PlaceScore, TemplateIndex, TemplateMeta};
+use crate::recognize::index::stored_form;
+use crate::recognize::{
+    IndexBuilder, IndexError, PlaceScore, RowPrecision, TemplateIndex, TemplateMeta,
+};
 use crate::settings::Settings;
 use crate::solve::SralParams;
 use crate::solve::{solve_lors, LorsError, LorsParams};
@@ -119,6 +122,11 @@ pub struct EvalOptions {
     /// FOMP rows on a panorama dataset.
     #[serde(default)]
     pub fomp: FompOptions,
+    /// Precision of the template methods' index rows: `int8` scores every template method (and
+    /// its two-stage and re-rank rows) on its rows as int8 storage would give them back, to
+    /// measure what the leaner rows cost in recall. The `service` row and the study keep f32.
+    #[serde(default)]
+    pub exact_rows: RowPrecision,
 }
 
 fn default_true() -> bool {
@@ -386,20 +394,26 @@ pub(super) fn load_one(
         .ok_or_else(|| EvalError::Invalid(format!("frame {index} of {} did not load", folder.name)))
 }
 
+/// The index of `templates` (place, condition) with rows in `rows` precision (frames of
+/// `frame_len` values each, quantised on their own).
 fn build_index(
     dim: usize,
     templates: impl Iterator<Item = (usize, usize)>,
     scenes: &[Vec<Vec<f32>>],
+    rows: RowPrecision,
+    frame_len: usize,
 ) -> Result<TemplateIndex, EvalError> {
     let mut builder = IndexBuilder::new(dim);
     for (place, condition) in templates {
-        builder.add(
-            TemplateMeta {
-                place: place as u64,
-                template: condition as u64,
-            },
-            &scenes[condition][place],
-        )?;
+        let meta = TemplateMeta {
+            place: place as u64,
+            template: condition as u64,
+        };
+        let template = &scenes[condition][place];
+        match rows {
+            RowPrecision::F32 => builder.add(meta, template)?,
+            lean => builder.add(meta, &lean.read_back(&stored_form(template), frame_len))?,
+        }
     }
     Ok(builder.build())
 }
@@ -696,7 +710,13 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
     for plan in plans {
         let started = Instant::now();
         let templates_kept = plan.templates.len();
-        let index = build_index(dim, plan.templates.into_iter(), &scenes)?;
+        let index = build_index(
+            dim,
+            plan.templates.into_iter(),
+            &scenes,
+            opts.exact_rows,
+            dim / f,
+        )?;
         let train_total_s = plan.learn_s + started.elapsed().as_secs_f64();
         let (outcomes, latency) = run_queries(&index, queries, &bar)?;
         let exact = MethodResult {
@@ -753,6 +773,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             dim,
             (0..places).flat_map(|p| (0..s).map(move |c| (p, c))),
             &scenes,
+            opts.exact_rows,
+            dim / f,
         )?;
         let first_stage: Vec<Vec<PlaceScore>> = scenes[s]
             .iter()

@@ -72,6 +72,14 @@ pub fn markdown(report: &EvalReport) -> String {
         report.descriptor.template_len,
         report.descriptor.prenormalise.as_str()
     );
+    if o.exact_rows != crate::recognize::RowPrecision::F32 {
+        let _ = writeln!(
+            md,
+            "> Rows: every template method's index rows are scored as {} storage reads them back \
+             (each frame on its own scale); the `service` row and the study keep f32.\n",
+            o.exact_rows.label()
+        );
+    }
     for w in &d.warnings {
         let _ = writeln!(md, "> Warning: {w}\n");
     }

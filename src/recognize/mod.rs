@@ -17,6 +17,7 @@ pub mod kernels;
 pub mod leave_one_out;
 pub mod policy;
 pub mod rerank;
+pub mod row_precision;
 
 pub use answer::{
     answer_burst, reads_query_frame, uses_two_stage, Acceptance, Answer, AnswerPolicy,
@@ -35,6 +36,7 @@ pub use index::{
 pub use leave_one_out::{LeaveOneOutConfig, DEFAULT_LOO_SAMPLES};
 pub use policy::{Decision, MatchPolicy, PlaceScore, Recognition, UnknownReason};
 pub use rerank::rerank;
+pub use row_precision::RowPrecision;
 
 #[cfg(test)]
 mod tests;
