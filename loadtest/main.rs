@@ -169,6 +169,9 @@ struct Report {
     /// `GET /v1/admin/stats` `panorama` after the first training (places, bytes per place, w_A, w_M).
     panorama_stats: Value,
     load_average_start: [f64; 3],
+    /// This process's resident memory after each step (`/proc/self/status`): in-process, the
+    /// server's and the load generator's together; with `--addr`, the generator's only.
+    memory: Vec<stats::MemorySample>,
     phases: Vec<PhaseReport>,
     mixed: Option<MixedReport>,
     targets: Vec<Target>,
@@ -378,6 +381,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
         .into();
     }
     report.seed_s = target.seed_s;
+    report.memory.extend(stats::MemorySample::now("seeded"));
     eprintln!(
         "seeded {} places x {} conditions in {:.1} s ({})",
         args.places,
@@ -439,6 +443,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
             );
         }
     }
+    report.memory.extend(stats::MemorySample::now("trained"));
     eprintln!(
         "trained (job {job}: {}) in {:.1} s: {} of {} templates kept, index {:.1} MB",
         finished["state"],
@@ -485,10 +490,22 @@ async fn run(args: Args) -> anyhow::Result<()> {
     let idle = PhaseReport::new("idle", args.concurrency, &samples, wall);
     idle.print();
     report.phases.push(idle);
+    report.memory.extend(stats::MemorySample::now("idle phase"));
 
     if !args.no_mixed {
         let mixed = mixed_phase(&args, &target, &train, &images, &place_ids, &mut report).await?;
         report.mixed = Some(mixed);
+        report
+            .memory
+            .extend(stats::MemorySample::now("mixed phase"));
+    }
+    for m in &report.memory {
+        println!(
+            "memory after {:<12} resident {:>7.0} MB, peak so far {:>7.0} MB",
+            m.after,
+            m.resident_kb as f64 / 1024.0,
+            m.peak_kb as f64 / 1024.0
+        );
     }
     report.targets = targets(&report, args.panorama);
     println!(

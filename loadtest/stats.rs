@@ -222,6 +222,32 @@ pub fn load_average() -> [f64; 3] {
     out
 }
 
+/// Resident memory of this process at one point of the run.
+#[derive(Serialize, Debug, Clone)]
+pub struct MemorySample {
+    pub after: String,
+    /// `VmRSS`: resident now.
+    pub resident_kb: u64,
+    /// `VmHWM`: the most resident so far.
+    pub peak_kb: u64,
+}
+
+impl MemorySample {
+    /// The sample now, or `None` where `/proc/self/status` does not say (not Linux).
+    pub fn now(after: &str) -> Option<Self> {
+        let status = std::fs::read_to_string("/proc/self/status").ok()?;
+        let field = |name: &str| -> Option<u64> {
+            let line = status.lines().find(|l| l.starts_with(name))?;
+            line[name.len()..].split_whitespace().next()?.parse().ok()
+        };
+        Some(MemorySample {
+            after: after.to_string(),
+            resident_kb: field("VmRSS:")?,
+            peak_kb: field("VmHWM:")?,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -233,5 +259,20 @@ mod tests {
         let l = Latency::of(&mut v);
         assert_eq!((l.p50, l.p95, l.p99, l.max), (50.0, 95.0, 99.0, 100.0));
         assert_eq!(Latency::of(&mut []).max, 0.0);
+    }
+
+    #[test]
+    fn memory_samples_read_this_process() {
+        let Some(before) = MemorySample::now("start") else {
+            return; // no /proc: not Linux
+        };
+        let ballast = vec![1u8; 64 << 20];
+        let after = MemorySample::now("ballast").expect("read once already");
+        assert!(before.resident_kb > 0 && before.resident_kb <= before.peak_kb);
+        assert!(
+            after.peak_kb >= before.peak_kb + (60 << 10),
+            "{before:?} -> {after:?}"
+        );
+        drop(ballast);
     }
 }

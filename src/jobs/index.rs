@@ -93,6 +93,16 @@ impl IndexSlot {
 
 /// A place's kept templates and, when the compact policy projects, their projections (see
 /// [`FrameProjector`]), made by the projector of generation `generation`.
+/// A place's templates ready to go into the cache ([`TemplateCache::prepare`]).
+pub struct PreparedPlace(CachedPlace);
+
+impl PreparedPlace {
+    /// The templates as prepared (e.g. to prepare them again under another fusion).
+    pub fn into_templates(self) -> Vec<Template> {
+        self.0.templates
+    }
+}
+
 struct CachedPlace {
     templates: Vec<Template>,
     /// Interned condition of each template, where known (empty: none known).
@@ -242,22 +252,39 @@ impl TemplateCache {
         templates: Vec<Template>,
         conditions: &[S],
     ) {
+        self.insert_prepared(place, self.prepare(templates, conditions));
+    }
+
+    /// A place's templates with their projections (the costly part of [`TemplateCache::set`]),
+    /// made without the cache's lock so that several training threads can prepare at once.
+    pub fn prepare<S: AsRef<str>>(
+        &self,
+        templates: Vec<Template>,
+        conditions: &[S],
+    ) -> PreparedPlace {
         let conditions = self.intern_conditions(conditions);
-        if templates.is_empty() {
+        let (projector, generation) = self.current_projector();
+        let projected = if templates.is_empty() {
+            Vec::new()
+        } else {
+            project_all(projector.as_deref(), &templates)
+        };
+        PreparedPlace(CachedPlace {
+            templates,
+            conditions,
+            projected,
+            generation,
+        })
+    }
+
+    /// Puts a prepared place in (no templates: removes the place). A projection made before the
+    /// compact policy changed is not current, which the next build sees and redoes.
+    pub fn insert_prepared(&self, place: u64, prepared: PreparedPlace) {
+        if prepared.0.templates.is_empty() {
             self.remove(place);
             return;
         }
-        let (projector, generation) = self.current_projector();
-        let projected = project_all(projector.as_deref(), &templates);
-        self.lock().insert(
-            place,
-            CachedPlace {
-                templates,
-                conditions,
-                projected,
-                generation,
-            },
-        );
+        self.lock().insert(place, prepared.0);
     }
 
     fn intern_conditions<S: AsRef<str>>(&self, names: &[S]) -> Vec<Option<u32>> {

@@ -418,13 +418,14 @@ enum Halt {
 /// overlap, so the sums may exceed the wall time of the place loop).
 #[derive(Default)]
 struct JobProfile {
+    /// Places that got a model (the read, solve and write times are theirs).
     places: usize,
     read: Duration,
     solve: Duration,
     write: Duration,
     /// Counting finished places in the job's progress (and the store flushes that brings).
     counting: Duration,
-    /// Putting the kept templates into the template cache.
+    /// Fusing, projecting and putting the kept templates into the template cache.
     caching: Duration,
     /// Index builds published during the place loop.
     publishing: Duration,
@@ -433,11 +434,38 @@ struct JobProfile {
 }
 
 impl JobProfile {
-    fn add(&mut self, cost: &train::PlaceCost) {
-        self.places += 1;
-        self.read += cost.read;
-        self.solve += cost.solve;
-        self.write += cost.write;
+    fn add(&mut self, outcome: &PlaceOutcome) {
+        self.counting += outcome.counting;
+        self.caching += outcome.caching;
+        if let Some(cost) = &outcome.cost {
+            self.places += 1;
+            self.read += cost.read;
+            self.solve += cost.solve;
+            self.write += cost.write;
+        }
+    }
+}
+
+/// What one place of a job's batch cost (a place with no model has no `cost`).
+#[derive(Default)]
+struct PlaceOutcome {
+    cost: Option<train::PlaceCost>,
+    caching: Duration,
+    counting: Duration,
+}
+
+/// `templates` fused by `transform` (as they are without one).
+fn fused_with(
+    transform: Option<&FrameTransform>,
+    templates: Vec<Template>,
+    frame_len: usize,
+) -> Vec<Template> {
+    match transform {
+        None => templates,
+        Some(t) => templates
+            .into_iter()
+            .map(|(id, v)| (id, fuse_template(t, v, frame_len)))
+            .collect(),
     }
 }
 
@@ -928,19 +956,43 @@ impl Engine {
 
     /// `templates` fused with the cache's transform (call with `cache_writer` held).
     fn fused(&self, templates: Vec<Template>) -> Vec<Template> {
-        match self.transform_snapshot() {
-            None => templates,
-            Some(t) => templates
-                .into_iter()
-                .map(|(id, v)| (id, fuse_template(&t, v, self.frame_len)))
-                .collect(),
-        }
+        fused_with(
+            self.transform_snapshot().as_deref(),
+            templates,
+            self.frame_len,
+        )
     }
 
-    /// Puts a place's templates into the cache, fused.
+    /// Puts a place's templates into the cache, fused. Fusing and projecting them happen outside
+    /// `cache_writer`, so the training threads do it side by side; the insert happens under it,
+    /// and only if the fusion is still the one they were fused with (else it is redone there).
     fn set_templates(&self, place: u64, templates: PlaceTemplates) {
+        let transform = self.transform_snapshot();
+        let PlaceTemplates {
+            templates,
+            conditions,
+        } = templates;
+        let originals = transform.as_ref().map(|_| templates.clone());
+        let fused = fused_with(transform.as_deref(), templates, self.frame_len);
+        let prepared = self.cache.prepare(fused, &conditions);
         let _writer = lock(&self.cache_writer);
-        self.cache_fused(place, templates);
+        let unchanged = match (&transform, &self.transform_snapshot()) {
+            (None, None) => true,
+            (Some(then), Some(now)) => Arc::ptr_eq(then, now),
+            _ => false,
+        };
+        if unchanged {
+            self.cache.insert_prepared(place, prepared);
+        } else {
+            let templates = originals.unwrap_or_else(|| prepared.into_templates());
+            self.cache_fused(
+                place,
+                PlaceTemplates {
+                    templates,
+                    conditions,
+                },
+            );
+        }
     }
 
     /// Puts a place's templates into the cache, fused, with their conditions (call with
@@ -1586,59 +1638,49 @@ impl Engine {
             let batch = &todo[next..(next + size).min(todo.len())];
             next += batch.len();
             profile.widest = profile.widest.max(width);
-            // A place is counted (and flushed when due) on the thread that trained it, the moment
-            // it is written, so a long place does not hold the progress of the others of its batch.
-            let train = |place: u64| -> (u64, Duration, Result<Option<train::Trained>, Halt>) {
+            // A place is cached and counted (and flushed when due) on the thread that trained it,
+            // the moment it is written: the cache never lags the stored models, and a long place
+            // does not hold the progress of the others of its batch.
+            let train = |place: u64| -> Result<PlaceOutcome, Halt> {
                 let place_started = Instant::now();
-                let trained =
-                    match train::train_place(&self.store, place, &params, pool, Some(id), &stop) {
-                        Ok(trained) => Some(trained),
-                        Err(TrainError::Store(e)) => {
-                            return (place, Duration::ZERO, Err(Halt::Store(e)))
-                        }
-                        Err(TrainError::Cancelled) => {
-                            return (place, Duration::ZERO, Err(Halt::Stopped))
-                        }
-                        Err(e) => {
-                            tracing::warn!(job = id, place, error = %e, "place failed to train");
-                            let recorded =
-                                self.store.record_job_place(id, place, Some(&e.to_string()));
-                            if let Err(e) = recorded {
-                                return (place, Duration::ZERO, Err(Halt::Store(e)));
-                            }
-                            None
-                        }
-                    };
+                let mut outcome = PlaceOutcome::default();
+                match train::train_place(&self.store, place, &params, pool, Some(id), &stop) {
+                    Ok(train::Trained::Model(_, templates, cost)) => {
+                        let caching = Instant::now();
+                        self.set_templates(place, templates);
+                        outcome.caching = caching.elapsed();
+                        outcome.cost = Some(cost);
+                    }
+                    Ok(train::Trained::Nothing) => self.cache.remove(place),
+                    Err(TrainError::Store(e)) => return Err(Halt::Store(e)),
+                    // Abandoned mid-place: nothing of it was written, so it is neither done nor failed.
+                    Err(TrainError::Cancelled) => return Err(Halt::Stopped),
+                    Err(e) => {
+                        tracing::warn!(job = id, place, error = %e, "place failed to train");
+                        self.store
+                            .record_job_place(id, place, Some(&e.to_string()))
+                            .map_err(Halt::Store)?;
+                    }
+                }
                 let counting = Instant::now();
-                let counted = lock(&progress).place_written(&self.store, place_started.elapsed());
-                let counting = counting.elapsed();
-                (
-                    place,
-                    counting,
-                    counted.map(|()| trained).map_err(Halt::Store),
-                )
+                lock(&progress)
+                    .place_written(&self.store, place_started.elapsed())
+                    .map_err(Halt::Store)?;
+                outcome.counting = counting.elapsed();
+                Ok(outcome)
             };
             let results: Vec<_> = if width == 1 {
                 batch.iter().map(|&place| train(place)).collect()
             } else {
                 pool.install(|| batch.par_iter().map(|&place| train(place)).collect())
             };
-            // Every place of the batch that was written is cached before a store error or a stop
-            // is acted on, so the cache never lags the stored models.
+            // Every place of the batch has finished (written and cached, or not) before a store
+            // error or a stop is acted on.
             let mut store_error = None;
             let mut stopped = false;
-            for (place, counting, trained) in results {
-                profile.counting += counting;
-                match trained {
-                    Ok(Some(train::Trained::Model(_, templates, cost))) => {
-                        profile.add(&cost);
-                        let caching = Instant::now();
-                        self.set_templates(place, templates);
-                        profile.caching += caching.elapsed();
-                    }
-                    Ok(Some(train::Trained::Nothing)) => self.cache.remove(place),
-                    Ok(None) => {}
-                    // Abandoned mid-place: nothing of it was written, so it is neither done nor failed.
+            for result in results {
+                match result {
+                    Ok(outcome) => profile.add(&outcome),
                     Err(Halt::Stopped) => stopped = true,
                     Err(Halt::Store(e)) => {
                         store_error.get_or_insert(e);
