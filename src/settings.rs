@@ -201,9 +201,9 @@ pub struct LimitSettings {
     pub max_height: u32,
     pub max_pixels: u64,
     pub max_decode_alloc_bytes: u64,
-    /// Frames per uploaded scene (at most `frames_per_scene`).
+    /// Frames per uploaded scene (at most `frames_per_scene`; unless set, `frames_per_scene`).
     pub frames_per_upload: usize,
-    /// Frames per query burst (at most `frames_per_scene`).
+    /// Frames per query burst (at most `frames_per_scene`; unless set, `frames_per_scene`).
     pub frames_per_query: usize,
     /// Whole-request deadline, body included (a client trickling bytes gets 408). It starts once
     /// the request head is complete; the head itself is bounded by `header_read_timeout_ms`.
@@ -477,9 +477,24 @@ impl Settings {
         for (path, value) in overrides {
             set_path(&mut merged, path, value)?;
         }
-        let settings: Settings = toml::Value::Table(merged)
+        let given = |key: &str| {
+            merged
+                .get("limits")
+                .and_then(|limits| limits.get(key))
+                .is_some()
+        };
+        let (upload_given, query_given) = (given("frames_per_upload"), given("frames_per_query"));
+        let mut settings: Settings = toml::Value::Table(merged)
             .try_into()
             .map_err(|e: toml::de::Error| SettingsError::Invalid(e.message().to_string()))?;
+        // Unless set, the frames an upload or a query may carry follow `frames_per_scene`, so that
+        // `--frames-per-scene 1` alone is a valid configuration.
+        if !upload_given {
+            settings.limits.frames_per_upload = settings.frames_per_scene;
+        }
+        if !query_given {
+            settings.limits.frames_per_query = settings.frames_per_scene;
+        }
         settings.validate()?;
         Ok(settings)
     }
@@ -753,6 +768,41 @@ mod tests {
         let s = Settings::load(None, Vec::new(), &[])?;
         assert_eq!(s, Settings::default());
         assert!(s.listen.ip().is_loopback());
+        Ok(())
+    }
+
+    #[test]
+    fn frame_limits_follow_frames_per_scene_unless_set() -> Result<(), SettingsError> {
+        let pair = |k: &str, v: &str| (k.to_string(), v.to_string());
+        let one = Settings::load(None, Vec::new(), &[pair("frames_per_scene", "1")])?;
+        assert_eq!(
+            (one.limits.frames_per_upload, one.limits.frames_per_query),
+            (1, 1)
+        );
+        let five = Settings::load(None, Vec::new(), &[pair("frames_per_scene", "5")])?;
+        assert_eq!(
+            (five.limits.frames_per_upload, five.limits.frames_per_query),
+            (5, 5)
+        );
+        let set = Settings::load(
+            None,
+            env(&[("PLACEREC_LIMITS__FRAMES_PER_QUERY", "2")]),
+            &[pair("frames_per_scene", "5")],
+        )?;
+        assert_eq!(
+            (set.limits.frames_per_upload, set.limits.frames_per_query),
+            (5, 2)
+        );
+        // A limit set above frames_per_scene is still refused.
+        assert!(Settings::load(
+            None,
+            Vec::new(),
+            &[
+                pair("frames_per_scene", "1"),
+                pair("limits.frames_per_upload", "2")
+            ]
+        )
+        .is_err());
         Ok(())
     }
 
