@@ -158,6 +158,10 @@ for r in f32 int8; do
     --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --no-study \
     --two-stage 512:int8,512:int8:128@358 --shortlist 50 --exact-rows $r \
     --out $OUT/exact-rows/nordland-f1-$r > /dev/null
+  $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 5 --lambda 1 --gamma 1.0 \
+    --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --no-study \
+    --two-stage 512:int8:128@358 --shortlist 50 --two-stage-single-frame --exact-rows $r \
+    --out $OUT/exact-rows/nordland-f5-$r > /dev/null
   $B eval --dataset "$SYNTH" --train summer,autumn,winter,dusk --query fog --seq-len 1 --lambda 1 \
     --gamma $G --descriptors hog --tolerance 1 --stride 1 --no-study \
     --two-stage 512:int8 --shortlist 5,50 --exact-rows $r --out $OUT/exact-rows/synth-fog-f1-$r > /dev/null
@@ -166,4 +170,4 @@ for r in f32 int8; do
     --two-stage 512:int8 --shortlist 5,50 --two-stage-single-frame --exact-rows $r \
     --out $OUT/exact-rows/synth-winter-f3-$r > /dev/null
 done
-(cd $OUT/exact-rows && python3 compare.py nordland-f1 synth-fog-f1 synth-winter-f3 > compare.md)
+(cd $OUT/exact-rows && python3 compare.py nordland-f1 nordland-f5 synth-fog-f1 synth-winter-f3 > compare.md)

@@ -1,6 +1,6 @@
 """Prints the f32 and int8 rows of paired `placerec eval --exact-rows` runs side by side.
 
-Run from docs/eval/exact-rows: `python3 compare.py nordland-f1 synth-fog-f1 synth-winter-f3`.
+Run from docs/eval/exact-rows: `python3 compare.py nordland-f1 nordland-f5 synth-fog-f1 synth-winter-f3`.
 """
 import json, sys
 def rows(d):
