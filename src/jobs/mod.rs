@@ -357,53 +357,77 @@ enum Build {
 }
 
 /// Flushes a running job's finished places: slow ones at once, fast ones in batches (see
-/// [`PROGRESS_FLUSH_SLOW_FACTOR`] and [`PROGRESS_FLUSH_EVERY`]).
-struct ProgressFlush {
+/// [`PROGRESS_FLUSH_SLOW_FACTOR`] and [`PROGRESS_FLUSH_EVERY`]). Shared by the training threads:
+/// whether a flush is due is decided under the lock and the flush (an fsync) runs outside it, so one
+/// thread's flush does not stall the other threads' counting or their solvers' stop checks. A place
+/// counted while another thread flushes stays pending for the next flush even if that one already
+/// covered it, which errs on the side of flushing twice.
+struct ProgressFlush(Mutex<FlushState>);
+
+struct FlushState {
     pending: usize,
     since: Instant,
     /// Duration of the last flush.
     cost: Duration,
 }
 
+impl FlushState {
+    /// Takes the pending places for a flush when there are [`PROGRESS_FLUSH_PLACES`] of them or
+    /// the last flush is [`PROGRESS_FLUSH_EVERY`] old, or when `slow`.
+    fn take_if_due(&mut self, slow: bool) -> bool {
+        let due = self.pending > 0
+            && (slow
+                || self.pending >= PROGRESS_FLUSH_PLACES
+                || self.since.elapsed() >= PROGRESS_FLUSH_EVERY);
+        if due {
+            self.pending = 0;
+            self.since = Instant::now();
+        }
+        due
+    }
+}
+
 impl ProgressFlush {
     fn new() -> Self {
-        Self {
+        Self(Mutex::new(FlushState {
             pending: 0,
             since: Instant::now(),
             cost: FLUSH_COST_GUESS,
-        }
+        }))
     }
 
     /// Counts one finished place (already written, unflushed) that took `took` to train and
     /// flushes when it was slow or the batch is due.
-    fn place_written(&mut self, store: &Store, took: Duration) -> Result<(), StoreError> {
-        self.pending += 1;
-        if took >= self.cost.saturating_mul(PROGRESS_FLUSH_SLOW_FACTOR) {
-            return self.flush(store);
-        }
-        self.flush_if_due(store)
+    fn place_written(&self, store: &Store, took: Duration) -> Result<(), StoreError> {
+        let due = {
+            let mut state = lock(&self.0);
+            state.pending += 1;
+            let slow = took >= state.cost.saturating_mul(PROGRESS_FLUSH_SLOW_FACTOR);
+            state.take_if_due(slow)
+        };
+        self.flush_taken(store, due)
     }
 
-    /// Flushes the finished places if there are [`PROGRESS_FLUSH_PLACES`] of them or the last
-    /// flush is [`PROGRESS_FLUSH_EVERY`] old. Also called between the solver steps of a place, so
-    /// a long place does not hold the progress of the short ones before it unflushed.
-    fn flush_if_due(&mut self, store: &Store) -> Result<(), StoreError> {
-        if self.pending > 0
-            && (self.pending >= PROGRESS_FLUSH_PLACES
-                || self.since.elapsed() >= PROGRESS_FLUSH_EVERY)
-        {
-            return self.flush(store);
-        }
-        Ok(())
+    /// Flushes the finished places if a batch is due. Also called between the solver steps of a
+    /// place, so a long place does not hold the progress of the short ones before it unflushed.
+    fn flush_if_due(&self, store: &Store) -> Result<(), StoreError> {
+        let due = lock(&self.0).take_if_due(false);
+        self.flush_taken(store, due)
     }
 
-    fn flush(&mut self, store: &Store) -> Result<(), StoreError> {
+    fn flush_taken(&self, store: &Store, due: bool) -> Result<(), StoreError> {
+        if !due {
+            return Ok(());
+        }
         let started = Instant::now();
         store.flush()?;
-        self.cost = started.elapsed();
-        self.pending = 0;
-        self.since = Instant::now();
+        lock(&self.0).cost = started.elapsed();
         Ok(())
+    }
+
+    #[cfg(test)]
+    fn pending(&self) -> usize {
+        lock(&self.0).pending
     }
 }
 
@@ -1606,12 +1630,12 @@ impl Engine {
         let started = Instant::now();
         let mut last_publish = started;
         let mut publishes = 0usize;
-        let progress = Mutex::new(ProgressFlush::new());
+        let progress = ProgressFlush::new();
         let flush_failed: Mutex<Option<StoreError>> = Mutex::new(None);
         // Polled between the solver steps and scene reads of a place: a cancel or shutdown waits
         // for one step of the current place, not for the whole place.
         let stop = || {
-            if let Err(e) = lock(&progress).flush_if_due(&self.store) {
+            if let Err(e) = progress.flush_if_due(&self.store) {
                 *lock(&flush_failed) = Some(e);
                 return true;
             }
@@ -1663,7 +1687,7 @@ impl Engine {
                     }
                 }
                 let counting = Instant::now();
-                lock(&progress)
+                progress
                     .place_written(&self.store, place_started.elapsed())
                     .map_err(Halt::Store)?;
                 outcome.counting = counting.elapsed();
@@ -2851,28 +2875,34 @@ mod tests {
     #[test]
     fn a_slow_place_is_flushed_at_once_and_fast_ones_in_batches() -> Result<(), StoreError> {
         let store = Store::temporary()?;
-        let mut progress = ProgressFlush::new();
-        let cost = progress.cost;
+        let progress = ProgressFlush::new();
+        let cost = lock(&progress.0).cost;
         progress.place_written(&store, Duration::ZERO)?;
-        assert_eq!(progress.pending, 1, "a fast place waits for its batch");
+        assert_eq!(progress.pending(), 1, "a fast place waits for its batch");
         progress.place_written(&store, cost * PROGRESS_FLUSH_SLOW_FACTOR)?;
         assert_eq!(
-            progress.pending, 0,
+            progress.pending(),
+            0,
             "a slow place flushes, with the batch before it"
         );
         progress.place_written(&store, Duration::ZERO)?;
-        progress.since = Instant::now() - PROGRESS_FLUSH_EVERY;
+        lock(&progress.0).since = Instant::now() - PROGRESS_FLUSH_EVERY;
         progress.flush_if_due(&store)?;
         assert_eq!(
-            progress.pending, 0,
+            progress.pending(),
+            0,
             "a batch is due after PROGRESS_FLUSH_EVERY"
         );
         for _ in 0..PROGRESS_FLUSH_PLACES {
             progress.place_written(&store, Duration::ZERO)?;
         }
-        assert_eq!(progress.pending, 0, "or after PROGRESS_FLUSH_PLACES places");
+        assert_eq!(
+            progress.pending(),
+            0,
+            "or after PROGRESS_FLUSH_PLACES places"
+        );
         progress.flush_if_due(&store)?;
-        assert_eq!(progress.pending, 0, "nothing pending, nothing to flush");
+        assert_eq!(progress.pending(), 0, "nothing pending, nothing to flush");
         Ok(())
     }
 
