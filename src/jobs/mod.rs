@@ -63,8 +63,8 @@ use fusion::{FusionInUse, FusionMode, FusionSettings, LearnedWeights};
 use panorama::{FompInUse, FompMode, FompSettings, PanoramaIndex, StoredLearnedFomp};
 
 pub use index::{
-    build_calibrated, CompactPolicy, IndexSlot, PlaceTemplates, Template, TemplateCache,
-    DEFAULT_COMPACT_MIN_TEMPLATES,
+    build_calibrated, CompactPolicy, IndexSlot, PlaceTemplates, PreparedPlace, Template,
+    TemplateCache, DEFAULT_COMPACT_MIN_TEMPLATES,
 };
 pub use plan::{ScenePolicy, DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE};
 pub use rerank::RerankTraining;
@@ -470,12 +470,34 @@ impl JobProfile {
     }
 }
 
-/// What one place of a job's batch cost (a place with no model has no `cost`).
+/// What one place of a job's batch left for the job thread to do and what it cost (a place with
+/// no model has no `cost`).
 #[derive(Default)]
 struct PlaceOutcome {
+    cache: Cached,
     cost: Option<train::PlaceCost>,
     caching: Duration,
     counting: Duration,
+}
+
+/// What a trained place changes in the template cache.
+#[derive(Default)]
+enum Cached {
+    Set(PreparedTemplates),
+    Remove,
+    /// The place failed to train: its cached templates stay.
+    #[default]
+    Keep,
+}
+
+/// A place's templates fused and projected ([`Engine::prepare_templates`]), with what
+/// [`Engine::insert_templates`] needs to check that the fusion did not change meanwhile.
+struct PreparedTemplates {
+    transform: Option<Arc<FrameTransform>>,
+    /// The unfused templates, kept only when there is a fusion to redo.
+    originals: Option<Vec<Template>>,
+    conditions: Vec<String>,
+    prepared: PreparedPlace,
 }
 
 /// `templates` fused by `transform` (as they are without one).
@@ -987,10 +1009,14 @@ impl Engine {
         )
     }
 
-    /// Puts a place's templates into the cache, fused. Fusing and projecting them happen outside
-    /// `cache_writer`, so the training threads do it side by side; the insert happens under it,
-    /// and only if the fusion is still the one they were fused with (else it is redone there).
+    /// Puts a place's templates into the cache, fused.
     fn set_templates(&self, place: u64, templates: PlaceTemplates) {
+        self.insert_templates(place, self.prepare_templates(templates));
+    }
+
+    /// The costly half of [`Engine::set_templates`]: fusing and projecting, under no lock, so the
+    /// training threads do it side by side.
+    fn prepare_templates(&self, templates: PlaceTemplates) -> PreparedTemplates {
         let transform = self.transform_snapshot();
         let PlaceTemplates {
             templates,
@@ -999,6 +1025,24 @@ impl Engine {
         let originals = transform.as_ref().map(|_| templates.clone());
         let fused = fused_with(transform.as_deref(), templates, self.frame_len);
         let prepared = self.cache.prepare(fused, &conditions);
+        PreparedTemplates {
+            transform,
+            originals,
+            conditions,
+            prepared,
+        }
+    }
+
+    /// The other half: the insert, under `cache_writer`, and only if the fusion is still the one
+    /// the templates were fused with (else they are fused again here). Never called on a thread of
+    /// a training pool: a build holds `cache_writer` while it waits for those threads.
+    fn insert_templates(&self, place: u64, templates: PreparedTemplates) {
+        let PreparedTemplates {
+            transform,
+            originals,
+            conditions,
+            prepared,
+        } = templates;
         let _writer = lock(&self.cache_writer);
         let unchanged = match (&transform, &self.transform_snapshot()) {
             (None, None) => true,
@@ -1662,20 +1706,21 @@ impl Engine {
             let batch = &todo[next..(next + size).min(todo.len())];
             next += batch.len();
             profile.widest = profile.widest.max(width);
-            // A place is cached and counted (and flushed when due) on the thread that trained it,
-            // the moment it is written: the cache never lags the stored models, and a long place
-            // does not hold the progress of the others of its batch.
-            let train = |place: u64| -> Result<PlaceOutcome, Halt> {
+            // A place is counted (and flushed when due) on the thread that trained it, the moment
+            // it is written, so a long place does not hold the progress of the others of its
+            // batch; its templates are fused and projected there too, and put into the cache here,
+            // on the job thread (see `insert_templates`).
+            let train = |place: u64| -> Result<(u64, PlaceOutcome), Halt> {
                 let place_started = Instant::now();
                 let mut outcome = PlaceOutcome::default();
                 match train::train_place(&self.store, place, &params, pool, Some(id), &stop) {
                     Ok(train::Trained::Model(_, templates, cost)) => {
                         let caching = Instant::now();
-                        self.set_templates(place, templates);
+                        outcome.cache = Cached::Set(self.prepare_templates(templates));
                         outcome.caching = caching.elapsed();
                         outcome.cost = Some(cost);
                     }
-                    Ok(train::Trained::Nothing) => self.cache.remove(place),
+                    Ok(train::Trained::Nothing) => outcome.cache = Cached::Remove,
                     Err(TrainError::Store(e)) => return Err(Halt::Store(e)),
                     // Abandoned mid-place: nothing of it was written, so it is neither done nor failed.
                     Err(TrainError::Cancelled) => return Err(Halt::Stopped),
@@ -1691,20 +1736,29 @@ impl Engine {
                     .place_written(&self.store, place_started.elapsed())
                     .map_err(Halt::Store)?;
                 outcome.counting = counting.elapsed();
-                Ok(outcome)
+                Ok((place, outcome))
             };
             let results: Vec<_> = if width == 1 {
                 batch.iter().map(|&place| train(place)).collect()
             } else {
                 pool.install(|| batch.par_iter().map(|&place| train(place)).collect())
             };
-            // Every place of the batch has finished (written and cached, or not) before a store
-            // error or a stop is acted on.
+            // Every place of the batch that was written is cached before a store error or a stop
+            // is acted on, so the cache never lags the stored models.
             let mut store_error = None;
             let mut stopped = false;
             for result in results {
                 match result {
-                    Ok(outcome) => profile.add(&outcome),
+                    Ok((place, mut outcome)) => {
+                        let caching = Instant::now();
+                        match std::mem::take(&mut outcome.cache) {
+                            Cached::Set(templates) => self.insert_templates(place, templates),
+                            Cached::Remove => self.cache.remove(place),
+                            Cached::Keep => {}
+                        }
+                        outcome.caching += caching.elapsed();
+                        profile.add(&outcome);
+                    }
                     Err(Halt::Stopped) => stopped = true,
                     Err(Halt::Store(e)) => {
                         store_error.get_or_insert(e);
@@ -2211,6 +2265,42 @@ mod tests {
         assert_eq!(bounded.snapshot().len(), wide.snapshot().len());
         bounded.shutdown();
         wide.shutdown();
+        Ok(())
+    }
+
+    /// A rebuild holds `cache_writer` while it waits for the training pool's threads; a training
+    /// thread that took `cache_writer` itself (putting a place into the cache) used to deadlock
+    /// the two (found by schemathesis: a DELETE of a place during a job never answered).
+    #[test]
+    fn rebuilds_during_a_wide_job_do_not_deadlock() -> Result<(), EngineError> {
+        let mut config = test_config(60_000, ScenePolicy::default());
+        config.train_threads_idle = 2;
+        let engine = engine_from(Arc::new(Store::temporary()?), config)?;
+        let ids = seed_places(&engine, 300, 3)?;
+        engine.enqueue_retrain(None, None)?;
+        engine.start()?;
+        let (done, finished) = std::sync::mpsc::channel();
+        let rebuilding = Arc::clone(&engine);
+        std::thread::spawn(move || {
+            let started = Instant::now();
+            let mut rebuilds = 0usize;
+            while started.elapsed() < Duration::from_secs(3) {
+                // A place that does not exist: only the rebuild matters here.
+                if rebuilding.forget_place(u64::MAX).is_err() {
+                    break;
+                }
+                rebuilds += 1;
+            }
+            let idle = rebuilding.wait_idle(Duration::from_secs(60));
+            let _ = done.send((rebuilds, idle.ok()));
+        });
+        let (rebuilds, idle) = finished
+            .recv_timeout(Duration::from_secs(90))
+            .map_err(|_| EngineError::Invalid("deadlocked: no answer within 90 s".into()))?;
+        assert!(rebuilds > 0);
+        assert_eq!(idle, Some(true), "the job finished");
+        assert_eq!(engine.snapshot().places(), ids.len());
+        engine.shutdown();
         Ok(())
     }
 
