@@ -2221,14 +2221,32 @@ mod tests {
         Ok(ids)
     }
 
+    /// An engine whose training widens to two threads once no query has come for `quiet`.
+    fn wide_engine(quiet: Duration) -> Result<Arc<Engine>, EngineError> {
+        let mut config = test_config(60_000, ScenePolicy::default());
+        config.train_threads_idle = 2;
+        config.query_quiet = quiet;
+        engine_from(Arc::new(Store::temporary()?), config)
+    }
+
+    /// Waits (up to 60 s) until the engine is idle and returns job `id`'s record.
+    fn finished_job(engine: &Engine, id: u64) -> Result<JobRecord, EngineError> {
+        if !engine.wait_idle(Duration::from_secs(60))? {
+            return Err(EngineError::Invalid(format!(
+                "job {id} still running after 60 s"
+            )));
+        }
+        engine
+            .store()
+            .get_job(id)?
+            .ok_or(EngineError::Invalid(format!("job {id} lost")))
+    }
+
     #[test]
     fn a_quiet_service_trains_on_every_core_and_learns_the_same_models() -> Result<(), EngineError>
     {
         let bounded = engine_on(Arc::new(Store::temporary()?), 60_000)?;
-        let mut config = test_config(60_000, ScenePolicy::default());
-        config.train_threads_idle = 2;
-        config.query_quiet = Duration::from_millis(200);
-        let wide = engine_from(Arc::new(Store::temporary()?), config)?;
+        let wide = wide_engine(Duration::from_millis(200))?;
         assert_eq!(bounded.training_threads(), 1, "no wider pool asked for");
         assert_eq!(wide.training_threads(), 2, "no query yet: the wide pool");
         wide.note_query();
@@ -2241,11 +2259,7 @@ mod tests {
         for engine in [&bounded, &wide] {
             let job = engine.enqueue_retrain(None, None)?;
             engine.start()?;
-            assert!(engine.wait_idle(Duration::from_secs(60))?);
-            let job = engine
-                .store()
-                .get_job(job.id)?
-                .ok_or(EngineError::Invalid("job".into()))?;
+            let job = finished_job(engine, job.id)?;
             assert_eq!(job.state, JobState::Succeeded);
             assert_eq!(job.done_places.len(), ids.len());
         }
@@ -2273,9 +2287,7 @@ mod tests {
     /// the two (found by schemathesis: a DELETE of a place during a job never answered).
     #[test]
     fn rebuilds_during_a_wide_job_do_not_deadlock() -> Result<(), EngineError> {
-        let mut config = test_config(60_000, ScenePolicy::default());
-        config.train_threads_idle = 2;
-        let engine = engine_from(Arc::new(Store::temporary()?), config)?;
+        let engine = wide_engine(Duration::from_secs(1))?;
         let ids = seed_places(&engine, 300, 3)?;
         engine.enqueue_retrain(None, None)?;
         engine.start()?;
@@ -2404,11 +2416,7 @@ mod tests {
         let job = engine.enqueue_retrain(Some(vec![ids[1], ids[0], ids[1]]), None)?;
         assert_eq!(job.places, vec![ids[1], ids[0]]);
         engine.start()?;
-        assert!(engine.wait_idle(Duration::from_secs(30))?);
-        let record = engine
-            .store()
-            .get_job(job.id)?
-            .ok_or(EngineError::Invalid("job lost".into()))?;
+        let record = finished_job(&engine, job.id)?;
         assert_eq!(record.state, JobState::Succeeded);
         assert_eq!(sorted(record.done_places), sorted(ids));
         engine.shutdown();
