@@ -16,8 +16,8 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use image::codecs::jpeg::JpegEncoder;
 use image::{ImageEncoder, RgbImage};
 use placerec::features::{
-    self, decode_image, describe_frame, DecodeLimits, DescriptorConfig, DescriptorKind, Frame,
-    HogConfig,
+    self, decode_gray, decode_gray_at, decode_image, describe_frame, DecodeLimits,
+    DescriptorConfig, DescriptorKind, Frame, HogConfig,
 };
 
 fn procedural_rgb(width: u32, height: u32) -> RgbImage {
@@ -188,6 +188,40 @@ fn bench_cpu_time(c: &mut Criterion<ThreadCpuTime>) {
     let limits = DecodeLimits::default();
     c.bench_function("cpu_decode_jpeg_640x480_to_frame", |b| {
         b.iter(|| decode_image(black_box(&jpeg), &limits).expect("decode"))
+    });
+    // What a gray-only query pays: the luma plane alone, straight to the gray working frame.
+    c.bench_function("cpu_decode_jpeg_640x480_to_gray", |b| {
+        b.iter(|| decode_gray(black_box(&jpeg), &limits).expect("decode"))
+    });
+    // What the default query pays: luma resampled straight to HOG's 128x64 working frame.
+    let working = DescriptorConfig::default().shared_gray_size();
+    c.bench_function("cpu_decode_jpeg_640x480_to_working_gray", |b| {
+        b.iter(|| decode_gray_at(black_box(&jpeg), &limits, working).expect("decode"))
+    });
+    // A default query's whole CPU cost from bytes to descriptor, both ways.
+    let service = DescriptorConfig::default();
+    c.bench_function("cpu_query_jpeg_640x480_colour_decode_then_describe", |b| {
+        b.iter(|| {
+            describe_frame(
+                &decode_image(black_box(&jpeg), &limits).expect("decode"),
+                &service,
+            )
+        })
+    });
+    c.bench_function("cpu_query_jpeg_640x480_working_gray_then_describe", |b| {
+        b.iter(|| {
+            describe_frame(
+                &decode_gray_at(black_box(&jpeg), &limits, working).expect("decode"),
+                &service,
+            )
+        })
+    });
+    c.bench_function("cpu_decode_jpeg_640x480_to_frame_then_gray", |b| {
+        b.iter(|| {
+            decode_image(black_box(&jpeg), &limits)
+                .expect("decode")
+                .to_gray()
+        })
     });
     let gray = Frame::from_rgb8(&img).to_gray();
     let native = HogConfig {

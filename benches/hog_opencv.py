@@ -39,6 +39,8 @@ def med_cpu(f, n):
     return sorted(ts)[len(ts)//2] / 1e6
 print('CPU-time medians:')
 print('cpu cv2.imdecode 640x480 ms', round(med_cpu(lambda: cv2.imdecode(buf, cv2.IMREAD_COLOR), 300), 3))
+# libjpeg-turbo straight to gray (it too skips chroma): the like-for-like of decode_gray.
+print('cpu cv2.imdecode 640x480 gray ms', round(med_cpu(lambda: cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), 300), 3))
 for (w, h) in [(640, 480), (320, 240)]:
     g = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
     hog = cv2.HOGDescriptor((w, h), (16, 16), (8, 8), (8, 8), 9)

@@ -171,3 +171,23 @@ for r in f32 int8; do
     --out $OUT/exact-rows/synth-winter-f3-$r > /dev/null
 done
 (cd $OUT/exact-rows && python3 compare.py nordland-f1 nordland-f5 synth-fog-f1 synth-winter-f3 > compare.md)
+
+# Luma-only decode (issue 12): JPEG q90 copies of both sets, each run decoded in colour and as the
+# service decodes gray-only queries (--gray-decode). Needs a Python with opencv-python-headless.
+PY=${PY:-/tmp/cvref/bin/python}
+$PY $OUT/gray-decode/to_jpeg.py "$NORDLAND" /tmp/nordland-jpg 90 > /dev/null
+$PY $OUT/gray-decode/to_jpeg.py "$SYNTH" /tmp/synth500-jpg 90 > /dev/null
+for mode in colour gray; do
+  D=""; [ $mode = gray ] && D="--gray-decode"
+  for f in 1 5; do
+    $B eval --dataset /tmp/nordland-jpg --train summer --query winter --seq-len $f --lambda 1 --gamma 0.5,1.0 \
+      --descriptors hog --tolerance 1 --stride 1 --no-study $D --out $OUT/gray-decode/nordland-f$f-$mode > /dev/null
+  done
+  $B eval --dataset /tmp/synth500-jpg --train summer,autumn,winter,dusk --query fog --seq-len 1 --lambda 1 \
+    --gamma 0.5,0.9,1.0 --descriptors hog --tolerance 1 --stride 1 --no-study $D \
+    --out $OUT/gray-decode/synth-fog-f1-$mode > /dev/null
+  $B eval --dataset /tmp/synth500-jpg --train summer,autumn,winter,fog --query dusk --seq-len 1 --lambda 1 \
+    --gamma 0.5,0.9,1.0 --descriptors hog --tolerance 1 --stride 1 --no-study $D \
+    --out $OUT/gray-decode/synth-dusk-f1-$mode > /dev/null
+done
+(cd $OUT/gray-decode && python3 compare.py nordland-f1 nordland-f5 synth-fog-f1 synth-dusk-f1 > compare.md)

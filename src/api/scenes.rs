@@ -10,7 +10,10 @@ use super::auth::{QueryRole, RobotRole};
 use super::checks::{check_box, check_frame, check_text};
 use super::{ApiError, ApiPath, AppState, Problem};
 use crate::features::panorama::{check_panorama_size, PanoramaConfig};
-use crate::features::{decode_image, describe_frame, DecodeLimits, DescriptorConfig, Frame};
+use crate::features::{
+    decode_gray, decode_gray_at, decode_image, describe_frame, DecodeError, DecodeLimits,
+    DescriptorConfig, Frame,
+};
 use crate::store::{FrameSize, Landmark, NewScene, Projection, SceneRecord};
 
 /// Longest `captured_at` accepted: an RFC 3339 time with nanoseconds and an offset is 35 bytes.
@@ -218,7 +221,13 @@ pub fn describe_keeping(
         .iter()
         .enumerate()
         .map(|(i, bytes)| {
-            let frame = decode_frame(i, bytes, limits)?;
+            // A frame a second stage reads keeps its colour and size; the others need only
+            // what the descriptor reads.
+            let frame = if keep == Some(i) {
+                decode_frame(i, bytes, limits)?
+            } else {
+                decode_frame_for(i, bytes, limits, cfg)?
+            };
             let descriptor = describe_frame(&frame, cfg);
             if keep == Some(i) {
                 kept = Some(frame);
@@ -234,7 +243,26 @@ pub(super) fn decode_frame(
     bytes: &[u8],
     limits: &DecodeLimits,
 ) -> Result<Frame, ApiError> {
-    decode_image(bytes, limits).map_err(|e| match ApiError::from(e) {
+    with_frame_number(i, decode_image(bytes, limits))
+}
+
+/// Decodes frame `i` as far as `cfg`'s descriptor needs: in colour when a modality reads colour;
+/// otherwise only its gray (a JPEG's luma plane, the cheaper decode), straight at the working
+/// size when every modality shares one.
+fn decode_frame_for(
+    i: usize,
+    bytes: &[u8],
+    limits: &DecodeLimits,
+    cfg: &DescriptorConfig,
+) -> Result<Frame, ApiError> {
+    if cfg.needs_colour() {
+        return decode_frame(i, bytes, limits);
+    }
+    with_frame_number(i, decode_gray_at(bytes, limits, cfg.shared_gray_size()))
+}
+
+fn with_frame_number(i: usize, decoded: Result<Frame, DecodeError>) -> Result<Frame, ApiError> {
+    decoded.map_err(|e| match ApiError::from(e) {
         ApiError::InvalidImage(m) => ApiError::InvalidImage(format!("frame {i}: {m}")),
         other => other,
     })
@@ -250,7 +278,12 @@ pub fn describe_sized(
         .iter()
         .enumerate()
         .map(|(i, bytes)| {
-            let frame = decode_frame(i, bytes, limits)?;
+            // The decoded size is checked against landmarks: gray, but at full size.
+            let frame = if cfg.needs_colour() {
+                decode_frame(i, bytes, limits)?
+            } else {
+                with_frame_number(i, decode_gray(bytes, limits))?
+            };
             let size = FrameSize {
                 width: frame.width,
                 height: frame.height,

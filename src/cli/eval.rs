@@ -94,6 +94,11 @@ pub struct EvalArgs {
     /// leaner rows. The `service` row and the study keep f32.
     #[arg(long, default_value = "f32")]
     pub exact_rows: RowPrecision,
+    /// Decode frames to gray as the service does when no descriptor reads colour (a JPEG's luma
+    /// plane alone, no colour conversion), to measure what that decode does to recall; colour
+    /// descriptors then see gray. PNG frames decode alike either way.
+    #[arg(long)]
+    pub gray_decode: bool,
     /// Pre-normalisation of the gray frame before the run's descriptors: "clahe" or "none"
     /// [default: the service's, `descriptor.prenormalise`]. The `service` row always uses the
     /// service's default.
@@ -317,6 +322,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         rerank,
         fomp,
         exact_rows: args.exact_rows,
+        gray_decode: args.gray_decode,
     };
     let report = run_eval(&opts)?;
     for w in &report.dataset.warnings {

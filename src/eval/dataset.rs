@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use crate::features::{decode_image, DecodeError, DecodeLimits, Frame};
+use crate::features::{decode_gray_at, decode_image, DecodeError, DecodeLimits, Frame};
 
 /// Errors opening or reading a folder dataset.
 #[derive(Debug, thiserror::Error)]
@@ -132,23 +132,9 @@ impl ConditionFolder {
         indices
             .par_iter()
             .map(|&index| {
-                let path = self
-                    .files
-                    .get(index)
-                    .ok_or_else(|| DatasetError::OutOfRange {
-                        condition: self.name.clone(),
-                        index,
-                        frames: self.files.len(),
-                    })?;
-                let bytes = std::fs::read(path).map_err(|source| DatasetError::Io {
-                    path: path.clone(),
-                    source,
-                })?;
-                let frame =
-                    decode_image(&bytes, limits).map_err(|source| DatasetError::Decode {
-                        path: path.clone(),
-                        source,
-                    })?;
+                let (path, bytes) = self.read(index)?;
+                let frame = decode_image(&bytes, limits)
+                    .map_err(|source| DatasetError::Decode { path, source })?;
                 on_frame();
                 Ok(match size {
                     Some((w, h)) if (frame.width, frame.height) != (w, h) => frame.resize(w, h),
@@ -156,6 +142,34 @@ impl ConditionFolder {
                 })
             })
             .collect()
+    }
+
+    /// Frame `index` decoded to gray as the service decodes a query for gray-only descriptors
+    /// (a JPEG's luma plane), resampled to `size` when given.
+    pub fn load_gray(
+        &self,
+        index: usize,
+        size: Option<(u32, u32)>,
+        limits: &DecodeLimits,
+    ) -> Result<Frame, DatasetError> {
+        let (path, bytes) = self.read(index)?;
+        decode_gray_at(&bytes, limits, size).map_err(|source| DatasetError::Decode { path, source })
+    }
+
+    fn read(&self, index: usize) -> Result<(PathBuf, Vec<u8>), DatasetError> {
+        let path = self
+            .files
+            .get(index)
+            .ok_or_else(|| DatasetError::OutOfRange {
+                condition: self.name.clone(),
+                index,
+                frames: self.files.len(),
+            })?;
+        let bytes = std::fs::read(path).map_err(|source| DatasetError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        Ok((path.clone(), bytes))
     }
 }
 

@@ -127,6 +127,11 @@ pub struct EvalOptions {
     /// measure what the leaner rows cost in recall. The `service` row and the study keep f32.
     #[serde(default)]
     pub exact_rows: RowPrecision,
+    /// Decode frames as the service decodes them for gray-only descriptors (a JPEG's luma plane
+    /// alone) rather than in colour, to measure what the cheaper decode does to recall. Colour
+    /// modalities then see gray.
+    #[serde(default)]
+    pub gray_decode: bool,
 }
 
 fn default_true() -> bool {
@@ -344,7 +349,11 @@ fn describe_condition(
         .map(|index| {
             let mut out = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             if needed[index] || with_thumbs {
-                let frame = load_one(folder, index, opts.size, &limits)?;
+                let frame = if opts.gray_decode {
+                    folder.load_gray(index, opts.size, &limits)?
+                } else {
+                    load_one(folder, index, opts.size, &limits)?
+                };
                 if needed[index] {
                     out.0 = features::describe_frame(&frame, &opts.descriptors);
                     if let Some(cfg) = &study_cfg {

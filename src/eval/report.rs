@@ -80,6 +80,13 @@ pub fn markdown(report: &EvalReport) -> String {
             o.exact_rows.label()
         );
     }
+    if o.gray_decode {
+        let _ = writeln!(
+            md,
+            "> Decode: frames decoded to gray as the service decodes gray-only queries (a JPEG's \
+             luma plane alone).\n"
+        );
+    }
     for w in &d.warnings {
         let _ = writeln!(md, "> Warning: {w}\n");
     }

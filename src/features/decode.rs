@@ -11,6 +11,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use image::error::{ImageError, LimitErrorKind};
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, Limits};
 
+use super::resize::resize_gray8;
 use super::Frame;
 
 /// Resource limits applied to every decode.
@@ -136,6 +137,115 @@ fn decode_unguarded(bytes: &[u8], limits: &DecodeLimits) -> Result<Frame, Decode
 
     let image = DynamicImage::from_decoder(decoder).map_err(map_image_error)?;
     Ok(Frame::from_dynamic(&image))
+}
+
+/// Decodes JPEG or PNG bytes into a gray (1-channel) frame: what every modality but colour
+/// starts from. A JPEG's luma plane is decoded alone (no chroma upsampling, no colour
+/// conversion); a PNG, or a JPEG the luma path refuses, goes
+/// through [`decode_image`] and BT.601 conversion. The limits and error kinds are
+/// [`decode_image`]'s.
+pub fn decode_gray(bytes: &[u8], limits: &DecodeLimits) -> Result<Frame, DecodeError> {
+    decode_gray_at(bytes, limits, None)
+}
+
+/// [`decode_gray`], resampled to `size` when given. A JPEG's 8-bit luma plane is resampled
+/// straight to `size`, so a query whose descriptors all read one working size never holds its
+/// full-size frame as f32; the values are those of resizing [`decode_gray`]'s frame.
+pub fn decode_gray_at(
+    bytes: &[u8],
+    limits: &DecodeLimits,
+    size: Option<(u32, u32)>,
+) -> Result<Frame, DecodeError> {
+    if bytes.is_empty() {
+        return Err(DecodeError::Empty);
+    }
+    let through_colour = || {
+        decode_image(bytes, limits).map(|frame| match size {
+            Some(size) => frame.gray().resized_to(size).into_owned(),
+            None => frame.to_gray(),
+        })
+    };
+    if !bytes.starts_with(&[0xFF, 0xD8]) {
+        return through_colour();
+    }
+    match catch_unwind(AssertUnwindSafe(|| decode_jpeg_luma(bytes, limits))) {
+        Ok(Ok(luma)) => Ok(match size {
+            Some((width, height)) if (width, height) != (luma.width, luma.height) => {
+                resize_gray8(&luma.samples, luma.width, luma.height, width, height)
+            }
+            _ => Frame {
+                width: luma.width,
+                height: luma.height,
+                channels: 1,
+                data: luma.samples.iter().map(|&v| f32::from(v) / 255.0).collect(),
+            },
+        }),
+        // Oversized is final; anything else the full decoder may still read (and, if not, says
+        // why in its own words).
+        Ok(Err(e @ DecodeError::TooLarge { .. })) => Err(e),
+        Ok(Err(_)) | Err(_) => through_colour(),
+    }
+}
+
+/// A JPEG's decoded luma plane, 8 bits per sample.
+struct LumaPlane {
+    width: u32,
+    height: u32,
+    samples: Vec<u8>,
+}
+
+fn decode_jpeg_luma(bytes: &[u8], limits: &DecodeLimits) -> Result<LumaPlane, DecodeError> {
+    use zune_jpeg::zune_core::bytestream::ZCursor;
+    use zune_jpeg::zune_core::colorspace::ColorSpace;
+    use zune_jpeg::zune_core::options::DecoderOptions;
+
+    let options = DecoderOptions::default()
+        .set_strict_mode(false)
+        .set_max_width(limits.max_width as usize)
+        .set_max_height(limits.max_height as usize)
+        .jpeg_set_out_colorspace(ColorSpace::Luma);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    decoder
+        .decode_headers()
+        .map_err(|e| match claimed_dimensions(bytes) {
+            Some((width, height)) if width > limits.max_width || height > limits.max_height => {
+                DecodeError::TooLarge { width, height }
+            }
+            _ => DecodeError::Corrupt(e.to_string()),
+        })?;
+    let (width, height) = decoder
+        .dimensions()
+        .ok_or_else(|| DecodeError::Corrupt("no frame header".into()))?;
+    let (width, height) = (
+        u32::try_from(width).map_err(|_| DecodeError::Corrupt("width".into()))?,
+        u32::try_from(height).map_err(|_| DecodeError::Corrupt("height".into()))?,
+    );
+    if width == 0 || height == 0 {
+        return Err(DecodeError::ZeroSize);
+    }
+    let pixels = u64::from(width) * u64::from(height);
+    let needed = pixels * (1 + std::mem::size_of::<f32>() as u64);
+    if width > limits.max_width
+        || height > limits.max_height
+        || pixels > limits.max_pixels
+        || needed > limits.max_alloc_bytes
+    {
+        return Err(DecodeError::TooLarge { width, height });
+    }
+    let luma = decoder
+        .decode()
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    if luma.len() != pixels as usize {
+        return Err(DecodeError::Corrupt(format!(
+            "luma plane of {} samples for {width}x{height}",
+            luma.len()
+        )));
+    }
+    Ok(LumaPlane {
+        width,
+        height,
+        samples: luma,
+    })
 }
 
 fn map_image_error(err: ImageError) -> DecodeError {
@@ -446,5 +556,127 @@ mod tests {
     fn zero_width_png_header_is_an_error() {
         let bytes = png_bomb_header(0, 10);
         assert!(decode_image(&bytes, &DecodeLimits::default()).is_err());
+    }
+
+    /// A textured colour scene: edges in every direction and colour that luma alone must match.
+    fn textured_rgb(width: u32, height: u32) -> image::RgbImage {
+        image::RgbImage::from_fn(width, height, |x, y| {
+            let stripes = if (x / 9 + y / 13) % 2 == 0 { 60 } else { 0 };
+            let ring = (((x as f32 - 200.0).hypot(y as f32 - 150.0) / 7.0).sin() * 40.0) as i32;
+            let v = |base: i32| (base + stripes + ring).clamp(0, 255) as u8;
+            Rgb([v(90 + (x % 50) as i32), v(120), v(60 + (y % 70) as i32)])
+        })
+    }
+
+    #[test]
+    fn the_luma_path_matches_the_full_decode_to_gray() {
+        let limits = DecodeLimits::default();
+        // A smooth gradient has almost no gradient for HOG to see, so its descriptor is all
+        // rounding: only its pixels are compared.
+        for (image, quality, textured) in [
+            (textured_rgb(640, 480), 90, true),
+            (textured_rgb(333, 251), 70, true),
+            (gradient_rgb(161, 97), 75, false),
+        ] {
+            let jpeg = encode_jpeg_rgb(&image, quality);
+            let luma = decode_gray(&jpeg, &limits).unwrap();
+            let full = decode_image(&jpeg, &limits).unwrap().to_gray();
+            assert_eq!(
+                (luma.width, luma.height, luma.channels),
+                (full.width, full.height, 1)
+            );
+            let diffs: Vec<f32> = luma
+                .data
+                .iter()
+                .zip(&full.data)
+                .map(|(a, b)| (a - b).abs() * 255.0)
+                .collect();
+            let mean = diffs.iter().sum::<f32>() / diffs.len() as f32;
+            let max = diffs.iter().copied().fold(0.0, f32::max);
+            // Y is what RGB-to-gray rebuilds, up to rounding and clamping in the colour path.
+            assert!(
+                mean < 0.75 && max <= 6.0,
+                "mean {mean}, max {max} grey levels"
+            );
+            if !textured {
+                continue;
+            }
+            let cfg = crate::features::DescriptorConfig::default();
+            let (a, b) = (
+                crate::features::describe_frame(&luma, &cfg),
+                crate::features::describe_frame(&full, &cfg),
+            );
+            let cosine: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+            assert!(cosine > 0.999, "descriptor cosine {cosine}");
+        }
+    }
+
+    #[test]
+    fn decoding_straight_to_a_working_size_matches_resizing_the_gray_frame() {
+        let limits = DecodeLimits::default();
+        let jpeg = encode_jpeg_rgb(&textured_rgb(640, 480), 90);
+        let png = encode_png(&DynamicImage::ImageRgb8(textured_rgb(200, 150)));
+        for bytes in [&jpeg, &png] {
+            let full = decode_gray(bytes, &limits).unwrap();
+            for size in [(128, 64), (full.width, full.height), (700, 500)] {
+                let direct = decode_gray_at(bytes, &limits, Some(size)).unwrap();
+                let resized = full.resize(size.0, size.1);
+                assert_eq!(
+                    (direct.width, direct.height, direct.channels),
+                    (size.0, size.1, 1)
+                );
+                let worst = direct
+                    .data
+                    .iter()
+                    .zip(&resized.data)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                assert!(worst < 1e-5, "{size:?}: {worst}");
+            }
+            assert_eq!(decode_gray_at(bytes, &limits, None).unwrap(), full);
+        }
+        // The limits apply to the encoded size, not the working size.
+        let small = DecodeLimits {
+            max_width: 320,
+            ..DecodeLimits::default()
+        };
+        assert_eq!(
+            decode_gray_at(&jpeg, &small, Some((128, 64))).unwrap_err(),
+            DecodeError::TooLarge {
+                width: 640,
+                height: 480
+            }
+        );
+    }
+
+    #[test]
+    fn the_luma_path_refuses_what_the_full_decoder_refuses() {
+        let limits = DecodeLimits::default();
+        let jpeg = encode_jpeg_rgb(&textured_rgb(640, 480), 90);
+        // Truncated data: the same answer as the full decoder (it reads what it can or says why).
+        let cut = &jpeg[..jpeg.len() / 2];
+        assert_eq!(
+            decode_gray(cut, &limits).map(|f| (f.width, f.height)),
+            decode_image(cut, &limits).map(|f| (f.width, f.height))
+        );
+        let small = DecodeLimits {
+            max_width: 320,
+            ..DecodeLimits::default()
+        };
+        assert_eq!(
+            decode_gray(&jpeg, &small).unwrap_err(),
+            DecodeError::TooLarge {
+                width: 640,
+                height: 480
+            }
+        );
+        assert_eq!(decode_gray(&[], &limits).unwrap_err(), DecodeError::Empty);
+        assert!(decode_gray(&[0xFF, 0xD8, 0xFF], &limits).is_err());
+        // A PNG is decoded in full and converted.
+        let png = encode_png(&DynamicImage::ImageRgb8(gradient_rgb(64, 48)));
+        assert_eq!(
+            decode_gray(&png, &limits).unwrap(),
+            decode_image(&png, &limits).unwrap().to_gray()
+        );
     }
 }

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 
 pub use colour::{colour, ColourConfig};
 pub use contrast::{clahe, ClaheConfig, Prenormalise};
-pub use decode::{decode_image, DecodeError, DecodeLimits};
+pub use decode::{decode_gray, decode_gray_at, decode_image, DecodeError, DecodeLimits};
 pub use frame::Frame;
 pub use fusion::{FrameTransform, FusionError};
 pub use gist::{gist, GistConfig};
@@ -305,6 +305,30 @@ impl DescriptorConfig {
     }
 }
 
+impl DescriptorConfig {
+    /// Whether a frame's colour reaches the descriptor (only the colour modality reads it; the
+    /// others start from gray), so that gray-only configurations may decode luma alone.
+    pub fn needs_colour(&self) -> bool {
+        self.kinds.contains(&DescriptorKind::Colour)
+    }
+
+    /// The one working size every modality reads, when there is one and none reads colour: a
+    /// frame decoded straight to it gives the descriptor of the full-size gray frame (each
+    /// modality resizes to its working size first, and resizing to the size a frame has is
+    /// the identity). `None` when a modality reads colour or native size, or sizes differ.
+    pub fn shared_gray_size(&self) -> Option<(u32, u32)> {
+        let mut sizes = self.kinds.iter().map(|kind| match kind {
+            DescriptorKind::Hog => self.hog.working_size,
+            DescriptorKind::Lbp => Some(self.lbp.working_size),
+            DescriptorKind::Gist => Some(self.gist.working_size),
+            DescriptorKind::Seqslam => Some(self.seqslam.working_size),
+            DescriptorKind::Colour => None,
+        });
+        let first = sizes.next()??;
+        sizes.all(|size| size == Some(first)).then_some(first)
+    }
+}
+
 /// One frame's descriptor: each modality L2-normalised, concatenated in `kinds` order, whole vector unit norm.
 ///
 /// Length `cfg.frame_len()` (for fixed working sizes). If every modality is zero (a blank frame) the result
@@ -399,6 +423,24 @@ pub(crate) mod working_size_serde {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_shared_gray_size_exists_only_when_every_modality_reads_it_in_gray() {
+        let default = DescriptorConfig::default();
+        assert_eq!(default.shared_gray_size(), default.hog.working_size);
+        assert!(default.shared_gray_size().is_some());
+        let with_colour =
+            DescriptorConfig::with_kinds(&[DescriptorKind::Hog, DescriptorKind::Colour]);
+        assert_eq!(with_colour.shared_gray_size(), None);
+        let mut native = DescriptorConfig::default();
+        native.hog.working_size = None;
+        assert_eq!(native.shared_gray_size(), None);
+        let mut mixed = DescriptorConfig::with_kinds(&[DescriptorKind::Hog, DescriptorKind::Lbp]);
+        mixed.lbp.working_size = (96, 48);
+        assert_eq!(mixed.shared_gray_size(), None);
+        mixed.lbp.working_size = mixed.hog.working_size.unwrap_or((1, 1));
+        assert_eq!(mixed.shared_gray_size(), mixed.hog.working_size);
+    }
     use proptest::prelude::*;
 
     fn random_frame(width: u32, height: u32, channels: u8, seed: u64) -> Frame {

@@ -72,26 +72,82 @@ pub fn resize(frame: &Frame, width: u32, height: u32) -> Frame {
     if (frame.width, frame.height) == (width, height) {
         return frame.clone();
     }
-    let channels = frame.channels as usize;
-    let (src_w, src_h) = (frame.width as usize, frame.height as usize);
-    let (dst_w, dst_h) = (width as usize, height as usize);
+    let source = Plane {
+        samples: &frame.data,
+        width: frame.width as usize,
+        height: frame.height as usize,
+        channels: frame.channels as usize,
+    };
+    Frame {
+        width,
+        height,
+        channels: frame.channels,
+        data: resample(&source, width as usize, height as usize, 1.0),
+    }
+}
 
+/// One-channel frame at `width x height` resampled straight from 8-bit samples (`src_width` per row),
+/// scaled to [0,1]: the same values as building the full-size frame and resizing it, without the
+/// full-size f32 copy a decoded query would otherwise pass through.
+pub fn resize_gray8(
+    samples: &[u8],
+    src_width: u32,
+    src_height: u32,
+    width: u32,
+    height: u32,
+) -> Frame {
+    let pixels = src_width as usize * src_height as usize;
+    if samples.len() != pixels || pixels == 0 || width == 0 || height == 0 {
+        return Frame::zeros(width, height, 1);
+    }
+    let source = Plane {
+        samples,
+        width: src_width as usize,
+        height: src_height as usize,
+        channels: 1,
+    };
+    Frame {
+        width,
+        height,
+        channels: 1,
+        data: resample(&source, width as usize, height as usize, 1.0 / 255.0),
+    }
+}
+
+/// Row-major samples with interleaved channels, of any type that widens to f32.
+struct Plane<'a, T> {
+    samples: &'a [T],
+    width: usize,
+    height: usize,
+    channels: usize,
+}
+
+/// The resampled samples at `dst_w x dst_h`, each multiplied by `gain` (folded into the vertical
+/// taps, so it costs nothing per pixel).
+fn resample<T: Copy + Into<f32>>(
+    src: &Plane<'_, T>,
+    dst_w: usize,
+    dst_h: usize,
+    gain: f32,
+) -> Vec<f32> {
+    let channels = src.channels;
     // Vertical pass first: it works on whole rows (a vectorisable multiply-add per tap) and, when shrinking,
     // leaves only `dst_h` rows for the horizontal pass, whose gather cannot vectorise as well.
-    let y_taps = AxisTaps::new(src_h, dst_h);
-    let src_stride = src_w * channels;
+    let y_taps = AxisTaps::new(src.height, dst_h);
+    let src_stride = src.width * channels;
     let mut mid = vec![0.0f32; src_stride * dst_h];
     for (out_y, mid_row) in mid.chunks_exact_mut(src_stride).enumerate() {
         let (start, weights) = y_taps.taps(out_y);
         for (k, &w) in weights.iter().enumerate() {
-            let src_row = &frame.data[(start + k) * src_stride..(start + k + 1) * src_stride];
+            let w = w * gain;
+            let src_row = &src.samples[(start + k) * src_stride..(start + k + 1) * src_stride];
             for (out, &v) in mid_row.iter_mut().zip(src_row) {
-                *out += w * v;
+                *out += w * v.into();
             }
         }
     }
 
-    let x_taps = AxisTaps::new(src_w, dst_w);
+    let x_taps = AxisTaps::new(src.width, dst_w);
     let dst_stride = dst_w * channels;
     let mut data = vec![0.0f32; dst_stride * dst_h];
     if channels == 3 {
@@ -99,12 +155,7 @@ pub fn resize(frame: &Frame, width: u32, height: u32) -> Frame {
     } else {
         horizontal::<1>(&mid, src_stride, &x_taps, &mut data, dst_stride);
     }
-    Frame {
-        width,
-        height,
-        channels: frame.channels,
-        data,
-    }
+    data
 }
 
 fn horizontal<const C: usize>(
@@ -189,6 +240,32 @@ mod tests {
         };
         assert_eq!(frame.resize(2, 2).data, vec![0.0; 12]);
         assert_eq!(frame.resize(4, 4).data, vec![0.0; 48]);
+    }
+
+    #[test]
+    fn resizing_8_bit_samples_matches_resizing_their_frame() {
+        let (w, h) = (61u32, 47u32);
+        let samples: Vec<u8> = (0..w * h).map(|i| ((i * 37 + i / 7) % 256) as u8).collect();
+        let frame = Frame::new(
+            w,
+            h,
+            1,
+            samples.iter().map(|&v| f32::from(v) / 255.0).collect(),
+        )
+        .unwrap();
+        for (dw, dh) in [(16, 8), (61, 47), (30, 60), (1, 1)] {
+            let direct = resize_gray8(&samples, w, h, dw, dh);
+            let via_frame = frame.resize(dw, dh);
+            assert_eq!((direct.width, direct.height, direct.channels), (dw, dh, 1));
+            let worst = direct
+                .data
+                .iter()
+                .zip(&via_frame.data)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-5, "{dw}x{dh}: {worst}");
+        }
+        assert_eq!(resize_gray8(&samples[1..], w, h, 4, 4).data, vec![0.0; 16]);
     }
 
     #[test]
