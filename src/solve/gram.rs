@@ -133,8 +133,11 @@ fn gram_auto_f64<T: Copy + Into<f64>>(
 /// Rows per pass of the dot-product kernel: a pass touches s chunks of this many rows, which stay
 /// in L1/L2 while every pair (i, j) is accumulated, so X is streamed from memory once.
 const DOT_CHUNK_ROWS: usize = 2048;
-/// f64 lanes per accumulator: two AVX2 registers, enough independent sums to hide FMA latency.
-const LANES: usize = 8;
+/// f64 lanes per accumulator: four AVX2 registers, four independent FMA chains. With two (8 lanes)
+/// each dot product waited on FMA latency: the 40000 x 10 Gram took 0.30 ms warm, 0.17-0.25 ms with
+/// 16 lanes; 32 lanes, or the same code compiled for AVX-512, gained nothing more (`placerec lors`
+/// timings, one machine and session).
+const LANES: usize = 16;
 
 fn gram_dot_f64<T: Copy + Into<f64>>(
     columns: &[&[T]],
