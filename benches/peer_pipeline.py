@@ -120,10 +120,16 @@ def placerec_pass(args, train, places, jpegs):
             top = answer.get('place') or answer.get('closest') or {}
             return frame_of.get(top.get('id'), -1)
         list(ThreadPoolExecutor(2).map(query, jpegs[:50]))  # warm-up, not counted
+        # --perf: a call-graph profile of the server over the query pass alone (needs perf).
+        perf = (subprocess.Popen(['perf', 'record', '-q', '-g', '-F', '2000', '-p', str(server.pid), '-o', args.perf])
+                if args.perf else None)
         cpu, wall = cpu_seconds(server.pid), time.perf_counter()
         with ThreadPoolExecutor(2) as pool:
             top = list(pool.map(query, jpegs))
         wall, cpu = time.perf_counter() - wall, cpu_seconds(server.pid) - cpu
+        if perf:
+            perf.send_signal(2)
+            perf.wait(timeout=60)
         server.terminate()
         server.wait(timeout=30)
         return top, cpu, wall, seed_s, train_s
@@ -144,6 +150,8 @@ def main():
     ap.add_argument('--nprobe', type=int, default=16)
     ap.add_argument('--placerec', default='target/release/placerec')
     ap.add_argument('--no-placerec', action='store_true')
+    ap.add_argument('--no-peer', action='store_true', help='skip the OpenCV/FAISS passes (placerec alone)')
+    ap.add_argument('--perf', help='write a perf profile of the server over its query pass to this file')
     ap.add_argument('--json')
     args = ap.parse_args()
     train = args.train.split(',')
@@ -182,7 +190,7 @@ def main():
         return sum(abs(a - b) <= args.tolerance for a, b in zip(rows_top, truth)) / len(truth)
 
     results = {}
-    for name, index in (('opencv+faiss-flat', flat), ('opencv+faiss-ivfpq', ivfpq)):
+    for name, index in (() if args.no_peer else (('opencv+faiss-flat', flat), ('opencv+faiss-ivfpq', ivfpq))):
         peer_pass(index, jpegs[:50], 1)  # warm-up
         top, cpu, _ = peer_pass(index, jpegs, 1)
         top2, cpu2, wall2 = peer_pass(index, jpegs, 2)
@@ -195,7 +203,7 @@ def main():
         results['placerec'] = {'cpu_ms_per_query': 1e3 * cpu / len(jpegs), 'qps_concurrency_2': len(jpegs) / wall,
                                'recall_at_1': hits, 'seed_http_s': seed_s, 'train_s': train_s}
         print('placerec', json.dumps(results['placerec']))
-        for name in ('opencv+faiss-flat', 'opencv+faiss-ivfpq'):
+        for name in (() if args.no_peer else ('opencv+faiss-flat', 'opencv+faiss-ivfpq')):
             ratio = results['placerec']['qps_concurrency_2'] / results[name]['qps_concurrency_2']
             results['placerec'][f'qps_ratio_vs_{name}'] = ratio
             print(f'placerec q/s / {name} q/s = {ratio:.2f}')

@@ -455,12 +455,17 @@ struct JobProfile {
     publishing: Duration,
     /// The most threads a batch of places ran on.
     widest: usize,
+    /// Places of a dirty job found clean (trained by another job since it was queued): skipped.
+    already_clean: usize,
+    /// Whether any place changed the template cache (a model set or removed).
+    changed: bool,
 }
 
 impl JobProfile {
     fn add(&mut self, outcome: &PlaceOutcome) {
         self.counting += outcome.counting;
         self.caching += outcome.caching;
+        self.already_clean += usize::from(outcome.already_clean);
         if let Some(cost) = &outcome.cost {
             self.places += 1;
             self.read += cost.read;
@@ -478,6 +483,8 @@ struct PlaceOutcome {
     cost: Option<train::PlaceCost>,
     caching: Duration,
     counting: Duration,
+    /// A dirty job's place that was no longer dirty: counted as done, not trained.
+    already_clean: bool,
 }
 
 /// What a trained place changes in the template cache.
@@ -1713,6 +1720,25 @@ impl Engine {
             let train = |place: u64| -> Result<(u64, PlaceOutcome), Halt> {
                 let place_started = Instant::now();
                 let mut outcome = PlaceOutcome::default();
+                // The debouncer queues a dirty job while another job may still be training the
+                // same places (seeding, then "retrain all"): whatever that job trained since is
+                // current, so it is counted as done here rather than trained a second time.
+                let clean = job.kind == JobKind::Dirty
+                    && self
+                        .store
+                        .dirty_generation(place)
+                        .map_err(Halt::Store)?
+                        .is_none();
+                if clean {
+                    self.store
+                        .record_job_place(id, place, None)
+                        .map_err(Halt::Store)?;
+                    progress
+                        .place_written(&self.store, place_started.elapsed())
+                        .map_err(Halt::Store)?;
+                    outcome.already_clean = true;
+                    return Ok((place, outcome));
+                }
                 match train::train_place(&self.store, place, &params, pool, Some(id), &stop) {
                     Ok(train::Trained::Model(_, templates, cost)) => {
                         let caching = Instant::now();
@@ -1752,8 +1778,14 @@ impl Engine {
                     Ok((place, mut outcome)) => {
                         let caching = Instant::now();
                         match std::mem::take(&mut outcome.cache) {
-                            Cached::Set(templates) => self.insert_templates(place, templates),
-                            Cached::Remove => self.cache.remove(place),
+                            Cached::Set(templates) => {
+                                self.insert_templates(place, templates);
+                                profile.changed = true;
+                            }
+                            Cached::Remove => {
+                                self.cache.remove(place);
+                                profile.changed = true;
+                            }
                             Cached::Keep => {}
                         }
                         outcome.caching += caching.elapsed();
@@ -1787,9 +1819,16 @@ impl Engine {
             }
         }
         let trained_at = Instant::now();
-        self.learn_fusion()?;
+        // A dirty job that found every place already trained changed nothing the index or the
+        // fusion is built from, and at 10,000 places a rebuild costs seconds of both cores.
+        let unchanged = job.kind == JobKind::Dirty && !profile.changed;
+        if !unchanged {
+            self.learn_fusion()?;
+        }
         let fused_at = Instant::now();
-        self.rebuild_and_calibrate()?;
+        if !unchanged {
+            self.rebuild_and_calibrate()?;
+        }
         let built_at = Instant::now();
         // A FOMP solve costs about 25 s of two cores at 100 places: a job learns the weights when
         // it covers every place (as HALGE measures its map mean) or none were learned yet, and a
@@ -1837,6 +1876,7 @@ impl Engine {
             publishing_ms = profile.publishing.as_millis(),
             publishes_during = publishes,
             widest = profile.widest,
+            already_clean = profile.already_clean,
             fusion_ms = fused_at.duration_since(trained_at).as_millis(),
             final_build_ms = built_at.duration_since(fused_at).as_millis(),
             panorama_ms = panorama_at.duration_since(built_at).as_millis(),
@@ -3029,6 +3069,58 @@ mod tests {
         assert_eq!(jobs.len(), 1, "{jobs:?}");
         assert_eq!(jobs[0].kind, JobKind::Dirty);
         assert_eq!(jobs[0].state, JobState::Succeeded);
+        assert!(engine.store().dirty_places()?.is_empty());
+        assert_eq!(engine.snapshot().places(), 2);
+        engine.shutdown();
+        Ok(())
+    }
+
+    #[test]
+    fn a_dirty_job_skips_places_another_job_trained_since() -> Result<(), EngineError> {
+        let engine = engine(60_000)?;
+        let ids = seed_places(&engine, 2, 2)?;
+        engine.enqueue_retrain(None, None)?;
+        engine.start()?;
+        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let model = |place: u64| -> Result<ModelRecord, EngineError> {
+            engine
+                .store()
+                .get_model(place)?
+                .ok_or(EngineError::Invalid("no model".into()))
+        };
+        let (clean_before, dirty_before) = (model(ids[0])?, model(ids[1])?);
+        assert!(engine.store().dirty_places()?.is_empty());
+        // A new scene makes the second place dirty again; the first stays as trained.
+        std::thread::sleep(Duration::from_millis(5));
+        engine.store().add_scene(NewScene {
+            place: ids[1],
+            condition: "c9".into(),
+            captured_at: None,
+            landmarks: Vec::new(),
+            descriptors: vec![descriptor(999, engine.frame_len())],
+            frame_sizes: Vec::new(),
+            raw_frames: Vec::new(),
+            label_maps: Vec::new(),
+            projection: crate::store::Projection::Perspective,
+            depth_maps: Vec::new(),
+            panorama_views: None,
+        })?;
+        // As the debouncer queues it when a retrain cleared the marks in the meantime.
+        let job = engine.enqueue(JobKind::Dirty, ids.clone(), None)?;
+        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let job = engine
+            .store()
+            .get_job(job.id)?
+            .ok_or(EngineError::Invalid("no job".into()))?;
+        assert_eq!(job.state, JobState::Succeeded, "{job:?}");
+        let mut done = job.done_places.clone();
+        done.sort_unstable();
+        assert_eq!(done, ids);
+        // The clean place kept its model; the dirty one was trained with its new scene.
+        assert_eq!(model(ids[0])?, clean_before);
+        let retrained = model(ids[1])?;
+        assert!(retrained.trained_at_ms > dirty_before.trained_at_ms);
+        assert_eq!(retrained.scene_ids.len(), dirty_before.scene_ids.len() + 1);
         assert!(engine.store().dirty_places()?.is_empty());
         assert_eq!(engine.snapshot().places(), 2);
         engine.shutdown();
