@@ -625,12 +625,8 @@ mod tests {
                     (direct.width, direct.height, direct.channels),
                     (size.0, size.1, 1)
                 );
-                let worst = direct
-                    .data
-                    .iter()
-                    .zip(&resized.data)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0f32, f32::max);
+                let worst =
+                    crate::features::resize::tests::largest_difference(&direct.data, &resized.data);
                 assert!(worst < 1e-5, "{size:?}: {worst}");
             }
             assert_eq!(decode_gray_at(bytes, &limits, None).unwrap(), full);

@@ -184,7 +184,7 @@ fn horizontal<const C: usize>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn ramp(width: u32, height: u32) -> Frame {
@@ -242,6 +242,14 @@ mod tests {
         assert_eq!(frame.resize(4, 4).data, vec![0.0; 48]);
     }
 
+    /// The largest absolute difference between two equally long sample runs.
+    pub(crate) fn largest_difference(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    }
+
     #[test]
     fn resizing_8_bit_samples_matches_resizing_their_frame() {
         let (w, h) = (61u32, 47u32);
@@ -257,12 +265,7 @@ mod tests {
             let direct = resize_gray8(&samples, w, h, dw, dh);
             let via_frame = frame.resize(dw, dh);
             assert_eq!((direct.width, direct.height, direct.channels), (dw, dh, 1));
-            let worst = direct
-                .data
-                .iter()
-                .zip(&via_frame.data)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0f32, f32::max);
+            let worst = largest_difference(&direct.data, &via_frame.data);
             assert!(worst < 1e-5, "{dw}x{dh}: {worst}");
         }
         assert_eq!(resize_gray8(&samples[1..], w, h, 4, 4).data, vec![0.0; 16]);

@@ -2242,23 +2242,43 @@ mod tests {
         for p in 0..places {
             let id = engine.store().create_place(&format!("p{p}"), &[])?.id;
             for s in 0..scenes {
-                engine.store().add_scene(NewScene {
-                    place: id,
-                    condition: format!("c{s}"),
-                    captured_at: None,
-                    landmarks: Vec::new(),
-                    descriptors: vec![descriptor(p * 100 + s, len)],
-                    frame_sizes: Vec::new(),
-                    raw_frames: Vec::new(),
-                    label_maps: Vec::new(),
-                    projection: crate::store::Projection::Perspective,
-                    depth_maps: Vec::new(),
-                    panorama_views: None,
-                })?;
+                engine.store().add_scene(one_frame_scene(
+                    id,
+                    &format!("c{s}"),
+                    p * 100 + s,
+                    len,
+                ))?;
             }
             ids.push(id);
         }
         Ok(ids)
+    }
+
+    /// A scene of one frame whose descriptor is `descriptor(seed, len)`.
+    fn one_frame_scene(place: u64, condition: &str, seed: u64, len: usize) -> NewScene {
+        NewScene {
+            place,
+            condition: condition.to_owned(),
+            captured_at: None,
+            landmarks: Vec::new(),
+            descriptors: vec![descriptor(seed, len)],
+            frame_sizes: Vec::new(),
+            raw_frames: Vec::new(),
+            label_maps: Vec::new(),
+            projection: crate::store::Projection::Perspective,
+            depth_maps: Vec::new(),
+            panorama_views: None,
+        }
+    }
+
+    /// A started engine whose `places` places (of `scenes` scenes each) one retrain has trained.
+    fn trained_engine(places: u64, scenes: u64) -> Result<(Arc<Engine>, Vec<u64>), EngineError> {
+        let engine = engine(60_000)?;
+        let ids = seed_places(&engine, places, scenes)?;
+        engine.enqueue_retrain(None, None)?;
+        engine.start()?;
+        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        Ok((engine, ids))
     }
 
     /// An engine whose training widens to two threads once no query has come for `quiet`.
@@ -3077,11 +3097,7 @@ mod tests {
 
     #[test]
     fn a_dirty_job_skips_places_another_job_trained_since() -> Result<(), EngineError> {
-        let engine = engine(60_000)?;
-        let ids = seed_places(&engine, 2, 2)?;
-        engine.enqueue_retrain(None, None)?;
-        engine.start()?;
-        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let (engine, ids) = trained_engine(2, 2)?;
         let model = |place: u64| -> Result<ModelRecord, EngineError> {
             engine
                 .store()
@@ -3092,19 +3108,9 @@ mod tests {
         assert!(engine.store().dirty_places()?.is_empty());
         // A new scene makes the second place dirty again; the first stays as trained.
         std::thread::sleep(Duration::from_millis(5));
-        engine.store().add_scene(NewScene {
-            place: ids[1],
-            condition: "c9".into(),
-            captured_at: None,
-            landmarks: Vec::new(),
-            descriptors: vec![descriptor(999, engine.frame_len())],
-            frame_sizes: Vec::new(),
-            raw_frames: Vec::new(),
-            label_maps: Vec::new(),
-            projection: crate::store::Projection::Perspective,
-            depth_maps: Vec::new(),
-            panorama_views: None,
-        })?;
+        engine
+            .store()
+            .add_scene(one_frame_scene(ids[1], "c9", 999, engine.frame_len()))?;
         // As the debouncer queues it when a retrain cleared the marks in the meantime.
         let job = engine.enqueue(JobKind::Dirty, ids.clone(), None)?;
         assert!(engine.wait_idle(Duration::from_secs(30))?);
@@ -3129,11 +3135,7 @@ mod tests {
 
     #[test]
     fn gamma_change_reselects_without_solving() -> Result<(), EngineError> {
-        let engine = engine(60_000)?;
-        let ids = seed_places(&engine, 2, 4)?;
-        engine.enqueue_retrain(None, None)?;
-        engine.start()?;
-        assert!(engine.wait_idle(Duration::from_secs(30))?);
+        let (engine, ids) = trained_engine(2, 4)?;
         let trained = engine
             .store()
             .get_model(ids[0])?
