@@ -193,6 +193,19 @@ fn bench_cpu_time(c: &mut Criterion<ThreadCpuTime>) {
     c.bench_function("cpu_decode_jpeg_640x480_to_gray", |b| {
         b.iter(|| decode_gray(black_box(&jpeg), &limits).expect("decode"))
     });
+    // The decoder's own share of that: zune-jpeg's luma plane alone, no frame built from it.
+    c.bench_function("cpu_decode_jpeg_640x480_zune_luma_plane_only", |b| {
+        b.iter(|| {
+            let options = zune_jpeg::zune_core::options::DecoderOptions::default()
+                .jpeg_set_out_colorspace(zune_jpeg::zune_core::colorspace::ColorSpace::Luma);
+            zune_jpeg::JpegDecoder::new_with_options(
+                zune_jpeg::zune_core::bytestream::ZCursor::new(black_box(&jpeg)),
+                options,
+            )
+            .decode()
+            .expect("decode")
+        })
+    });
     // What the default query pays: luma resampled straight to HOG's 128x64 working frame.
     let working = DescriptorConfig::default().shared_gray_size();
     c.bench_function("cpu_decode_jpeg_640x480_to_working_gray", |b| {

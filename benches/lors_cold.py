@@ -13,24 +13,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).parent))
-from lors_numpy import algorithm1  # noqa: E402
+from lors_numpy import SIZES, timed  # noqa: E402
 
 LAMBDA, TOL = 2.1, 1e-9
-SIZES = [(4096, 5), (4096, 20), (40000, 10), (4096, 50)]
-
-
-def numpy_ms(path):
-    import time
-    X = np.load(path).astype(np.float64)
-    times, start = [], time.perf_counter()
-    while len(times) < 5 or (time.perf_counter() - start < 2.0 and len(times) < 500):
-        t0 = time.perf_counter()
-        _, f, _ = algorithm1(X, LAMBDA, TOL)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3, f
 
 
 def main():
@@ -46,7 +32,7 @@ def main():
             ).stdout
             runs.append(json.loads(out))
         ms = [r["solve_ms"] for r in runs]
-        reference, f_numpy = numpy_ms(path)
+        reference, f_numpy, _ = timed(path, LAMBDA, TOL)
         median = statistics.median(ms)
         print(f"{d}x{s:<8} {median:8.3f} ({min(ms):.3f}-{max(ms):.3f})            {reference:8.3f}   "
               f"{reference / median:5.1f}x, {reference / max(ms):5.1f}x        "

@@ -157,25 +157,26 @@ def main():
     train = args.train.split(',')
     report = {'args': vars(args), 'load_average_start': open('/proc/loadavg').read().split()[:3]}
 
-    t = time.perf_counter()
-    rows = [describe_gray(cv2.imread(frame_path(args.dataset, c, p), cv2.IMREAD_GRAYSCALE))
-            for c in train for p in range(args.places)]
-    x = np.stack(rows)
     place_of_row = np.tile(np.arange(args.places), len(train))
-    report['describe_templates_s'] = time.perf_counter() - t
+    if not args.no_peer:
+        t = time.perf_counter()
+        rows = [describe_gray(cv2.imread(frame_path(args.dataset, c, p), cv2.IMREAD_GRAYSCALE))
+                for c in train for p in range(args.places)]
+        x = np.stack(rows)
+        report['describe_templates_s'] = time.perf_counter() - t
 
-    flat = faiss.IndexFlatIP(x.shape[1])
-    flat.add(x)
-    t = time.perf_counter()
-    quantiser = faiss.IndexFlatIP(x.shape[1])
-    ivfpq = faiss.IndexIVFPQ(quantiser, x.shape[1], args.nlist, args.pq_m, 8, faiss.METRIC_INNER_PRODUCT)
-    faiss.omp_set_num_threads(2)
-    ivfpq.train(x)
-    ivfpq.add(x)
-    faiss.omp_set_num_threads(1)
-    ivfpq.nprobe = args.nprobe
-    report['ivfpq_build_s'] = time.perf_counter() - t
-    report['template_bytes'] = {'flat': int(x.nbytes), 'ivfpq_codes': int(x.shape[0] * args.pq_m)}
+        flat = faiss.IndexFlatIP(x.shape[1])
+        flat.add(x)
+        t = time.perf_counter()
+        quantiser = faiss.IndexFlatIP(x.shape[1])
+        ivfpq = faiss.IndexIVFPQ(quantiser, x.shape[1], args.nlist, args.pq_m, 8, faiss.METRIC_INNER_PRODUCT)
+        faiss.omp_set_num_threads(2)
+        ivfpq.train(x)
+        ivfpq.add(x)
+        faiss.omp_set_num_threads(1)
+        ivfpq.nprobe = args.nprobe
+        report['ivfpq_build_s'] = time.perf_counter() - t
+        report['template_bytes'] = {'flat': int(x.nbytes), 'ivfpq_codes': int(x.shape[0] * args.pq_m)}
 
     rng = random.Random(1)
     truth = rng.sample(range(args.places), min(args.queries, args.places))
@@ -190,7 +191,8 @@ def main():
         return sum(abs(a - b) <= args.tolerance for a, b in zip(rows_top, truth)) / len(truth)
 
     results = {}
-    for name, index in (() if args.no_peer else (('opencv+faiss-flat', flat), ('opencv+faiss-ivfpq', ivfpq))):
+    peers = () if args.no_peer else (('opencv+faiss-flat', flat), ('opencv+faiss-ivfpq', ivfpq))
+    for name, index in peers:
         peer_pass(index, jpegs[:50], 1)  # warm-up
         top, cpu, _ = peer_pass(index, jpegs, 1)
         top2, cpu2, wall2 = peer_pass(index, jpegs, 2)
@@ -203,7 +205,7 @@ def main():
         results['placerec'] = {'cpu_ms_per_query': 1e3 * cpu / len(jpegs), 'qps_concurrency_2': len(jpegs) / wall,
                                'recall_at_1': hits, 'seed_http_s': seed_s, 'train_s': train_s}
         print('placerec', json.dumps(results['placerec']))
-        for name in (() if args.no_peer else ('opencv+faiss-flat', 'opencv+faiss-ivfpq')):
+        for name, _ in peers:
             ratio = results['placerec']['qps_concurrency_2'] / results[name]['qps_concurrency_2']
             results['placerec'][f'qps_ratio_vs_{name}'] = ratio
             print(f'placerec q/s / {name} q/s = {ratio:.2f}')

@@ -11,8 +11,8 @@ use super::checks::{check_box, check_frame, check_text};
 use super::{ApiError, ApiPath, AppState, Problem};
 use crate::features::panorama::{check_panorama_size, PanoramaConfig};
 use crate::features::{
-    decode_gray, decode_gray_at, decode_image, describe_frame, DecodeError, DecodeLimits,
-    DescriptorConfig, Frame,
+    decode_gray_at, decode_image, describe_frame, DecodeError, DecodeLimits, DescriptorConfig,
+    Frame,
 };
 use crate::store::{FrameSize, Landmark, NewScene, Projection, SceneRecord};
 
@@ -226,7 +226,7 @@ pub fn describe_keeping(
             let frame = if keep == Some(i) {
                 decode_frame(i, bytes, limits)?
             } else {
-                decode_frame_for(i, bytes, limits, cfg)?
+                decode_frame_for(i, bytes, limits, cfg, cfg.shared_gray_size())?
             };
             let descriptor = describe_frame(&frame, cfg);
             if keep == Some(i) {
@@ -247,18 +247,19 @@ pub(super) fn decode_frame(
 }
 
 /// Decodes frame `i` as far as `cfg`'s descriptor needs: in colour when a modality reads colour;
-/// otherwise only its gray (a JPEG's luma plane, the cheaper decode), straight at the working
-/// size when every modality shares one.
+/// otherwise only its gray (a JPEG's luma plane, the cheaper decode), resampled to `size` when
+/// given (a working size every modality shares; `None` keeps the frame's own size).
 fn decode_frame_for(
     i: usize,
     bytes: &[u8],
     limits: &DecodeLimits,
     cfg: &DescriptorConfig,
+    size: Option<(u32, u32)>,
 ) -> Result<Frame, ApiError> {
     if cfg.needs_colour() {
         return decode_frame(i, bytes, limits);
     }
-    with_frame_number(i, decode_gray_at(bytes, limits, cfg.shared_gray_size()))
+    with_frame_number(i, decode_gray_at(bytes, limits, size))
 }
 
 fn with_frame_number(i: usize, decoded: Result<Frame, DecodeError>) -> Result<Frame, ApiError> {
@@ -278,12 +279,8 @@ pub fn describe_sized(
         .iter()
         .enumerate()
         .map(|(i, bytes)| {
-            // The decoded size is checked against landmarks: gray, but at full size.
-            let frame = if cfg.needs_colour() {
-                decode_frame(i, bytes, limits)?
-            } else {
-                with_frame_number(i, decode_gray(bytes, limits))?
-            };
+            // The decoded size is checked against landmarks, so the frame keeps its own.
+            let frame = decode_frame_for(i, bytes, limits, cfg, None)?;
             let size = FrameSize {
                 width: frame.width,
                 height: frame.height,

@@ -182,6 +182,28 @@ impl Default for DescriptorConfig {
 }
 
 impl DescriptorConfig {
+    /// Whether a frame's colour reaches the descriptor (only the colour modality reads it; the
+    /// others start from gray), so that gray-only configurations may decode luma alone.
+    pub fn needs_colour(&self) -> bool {
+        self.kinds.contains(&DescriptorKind::Colour)
+    }
+
+    /// The one working size every modality reads, when there is one and none reads colour: a
+    /// frame decoded straight to it gives the descriptor of the full-size gray frame (each
+    /// modality resizes to its working size first, and resizing to the size a frame has is
+    /// the identity). `None` when a modality reads colour or native size, or sizes differ.
+    pub fn shared_gray_size(&self) -> Option<(u32, u32)> {
+        let mut sizes = self.kinds.iter().map(|kind| match kind {
+            DescriptorKind::Hog => self.hog.working_size,
+            DescriptorKind::Lbp => Some(self.lbp.working_size),
+            DescriptorKind::Gist => Some(self.gist.working_size),
+            DescriptorKind::Seqslam => Some(self.seqslam.working_size),
+            DescriptorKind::Colour => None,
+        });
+        let first = sizes.next()??;
+        sizes.all(|size| size == Some(first)).then_some(first)
+    }
+
     /// A config with the default parameters and the given kinds.
     pub fn with_kinds(kinds: &[DescriptorKind]) -> Self {
         DescriptorConfig {
@@ -305,30 +327,6 @@ impl DescriptorConfig {
     }
 }
 
-impl DescriptorConfig {
-    /// Whether a frame's colour reaches the descriptor (only the colour modality reads it; the
-    /// others start from gray), so that gray-only configurations may decode luma alone.
-    pub fn needs_colour(&self) -> bool {
-        self.kinds.contains(&DescriptorKind::Colour)
-    }
-
-    /// The one working size every modality reads, when there is one and none reads colour: a
-    /// frame decoded straight to it gives the descriptor of the full-size gray frame (each
-    /// modality resizes to its working size first, and resizing to the size a frame has is
-    /// the identity). `None` when a modality reads colour or native size, or sizes differ.
-    pub fn shared_gray_size(&self) -> Option<(u32, u32)> {
-        let mut sizes = self.kinds.iter().map(|kind| match kind {
-            DescriptorKind::Hog => self.hog.working_size,
-            DescriptorKind::Lbp => Some(self.lbp.working_size),
-            DescriptorKind::Gist => Some(self.gist.working_size),
-            DescriptorKind::Seqslam => Some(self.seqslam.working_size),
-            DescriptorKind::Colour => None,
-        });
-        let first = sizes.next()??;
-        sizes.all(|size| size == Some(first)).then_some(first)
-    }
-}
-
 /// One frame's descriptor: each modality L2-normalised, concatenated in `kinds` order, whole vector unit norm.
 ///
 /// Length `cfg.frame_len()` (for fixed working sizes). If every modality is zero (a blank frame) the result
@@ -424,6 +422,8 @@ pub(crate) mod working_size_serde {
 mod tests {
     use super::*;
 
+    use proptest::prelude::*;
+
     #[test]
     fn a_shared_gray_size_exists_only_when_every_modality_reads_it_in_gray() {
         let default = DescriptorConfig::default();
@@ -441,7 +441,6 @@ mod tests {
         mixed.lbp.working_size = mixed.hog.working_size.unwrap_or((1, 1));
         assert_eq!(mixed.shared_gray_size(), mixed.hog.working_size);
     }
-    use proptest::prelude::*;
 
     fn random_frame(width: u32, height: u32, channels: u8, seed: u64) -> Frame {
         let mut state = seed | 1;

@@ -2271,6 +2271,13 @@ mod tests {
         }
     }
 
+    /// The stored model of `place`, which a test expects to be trained.
+    fn stored_model(store: &Store, place: u64) -> Result<ModelRecord, EngineError> {
+        store
+            .get_model(place)?
+            .ok_or(EngineError::Invalid(format!("place {place} has no model")))
+    }
+
     /// A started engine whose `places` places (of `scenes` scenes each) one retrain has trained.
     fn trained_engine(places: u64, scenes: u64) -> Result<(Arc<Engine>, Vec<u64>), EngineError> {
         let engine = engine(60_000)?;
@@ -2879,9 +2886,7 @@ mod tests {
         assert_eq!(record.state, JobState::Succeeded, "{record:?}");
         assert_eq!(sorted(record.done_places), sorted(places.clone()));
         assert!(took < Duration::from_secs(30), "capped job took {took:?}");
-        let model = store
-            .get_model(big)?
-            .ok_or(EngineError::Invalid("big place untrained".into()))?;
+        let model = stored_model(&store, big)?;
         assert_eq!(
             (
                 model.scene_ids.len(),
@@ -2916,9 +2921,7 @@ mod tests {
         engine.start()?;
         let record = wait_final(&store, job.id, Duration::from_secs(60))?;
         assert_eq!(record.state, JobState::Succeeded, "{record:?}");
-        let model = store
-            .get_model(big)?
-            .ok_or(EngineError::Invalid("big place untrained".into()))?;
+        let model = stored_model(&store, big)?;
         assert_eq!(
             (
                 model.scene_ids.len(),
@@ -3098,12 +3101,7 @@ mod tests {
     #[test]
     fn a_dirty_job_skips_places_another_job_trained_since() -> Result<(), EngineError> {
         let (engine, ids) = trained_engine(2, 2)?;
-        let model = |place: u64| -> Result<ModelRecord, EngineError> {
-            engine
-                .store()
-                .get_model(place)?
-                .ok_or(EngineError::Invalid("no model".into()))
-        };
+        let model = |place| stored_model(engine.store(), place);
         let (clean_before, dirty_before) = (model(ids[0])?, model(ids[1])?);
         assert!(engine.store().dirty_places()?.is_empty());
         // A new scene makes the second place dirty again; the first stays as trained.
@@ -3113,15 +3111,9 @@ mod tests {
             .add_scene(one_frame_scene(ids[1], "c9", 999, engine.frame_len()))?;
         // As the debouncer queues it when a retrain cleared the marks in the meantime.
         let job = engine.enqueue(JobKind::Dirty, ids.clone(), None)?;
-        assert!(engine.wait_idle(Duration::from_secs(30))?);
-        let job = engine
-            .store()
-            .get_job(job.id)?
-            .ok_or(EngineError::Invalid("no job".into()))?;
+        let job = finished_job(&engine, job.id)?;
         assert_eq!(job.state, JobState::Succeeded, "{job:?}");
-        let mut done = job.done_places.clone();
-        done.sort_unstable();
-        assert_eq!(done, ids);
+        assert_eq!(sorted(job.done_places), ids);
         // The clean place kept its model; the dirty one was trained with its new scene.
         assert_eq!(model(ids[0])?, clean_before);
         let retrained = model(ids[1])?;
@@ -3136,17 +3128,11 @@ mod tests {
     #[test]
     fn gamma_change_reselects_without_solving() -> Result<(), EngineError> {
         let (engine, ids) = trained_engine(2, 4)?;
-        let trained = engine
-            .store()
-            .get_model(ids[0])?
-            .ok_or(EngineError::Invalid("no model".into()))?;
+        let trained = stored_model(engine.store(), ids[0])?;
         let mut runtime = engine.runtime();
         runtime.gamma = 0.2;
         engine.set_runtime(runtime)?;
-        let reselected = engine
-            .store()
-            .get_model(ids[0])?
-            .ok_or(EngineError::Invalid("no model".into()))?;
+        let reselected = stored_model(engine.store(), ids[0])?;
         // Same solve (W, rho, training time), fewer templates.
         assert_eq!(reselected.w, trained.w);
         assert_eq!(reselected.trained_at_ms, trained.trained_at_ms);

@@ -134,9 +134,9 @@ fn gram_auto_f64<T: Copy + Into<f64>>(
 /// in L1/L2 while every pair (i, j) is accumulated, so X is streamed from memory once.
 const DOT_CHUNK_ROWS: usize = 2048;
 /// f64 lanes per accumulator: four AVX2 registers, four independent FMA chains. With two (8 lanes)
-/// each dot product waited on FMA latency: the 40000 x 10 Gram took 0.30 ms warm, 0.17-0.25 ms with
-/// 16 lanes; 32 lanes, or the same code compiled for AVX-512, gained nothing more (`placerec lors`
-/// timings, one machine and session).
+/// each dot product waited on FMA latency: `cargo bench --bench lors -- gram_f64/` gave 307 us at
+/// 40000 x 10 with 8 lanes and 205 us with 16, back to back; 32 lanes, or the same code compiled
+/// for AVX-512, gained nothing more in cold `placerec lors` calls.
 const LANES: usize = 16;
 
 fn gram_dot_f64<T: Copy + Into<f64>>(
