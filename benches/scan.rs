@@ -10,7 +10,8 @@
 //! Group `frames_10000x4x3x3780`: the service's shape -- one query frame against templates of 3 HOG
 //! frames (3780 values each), 4 templates per place -- scanned exactly (`recognize_frames`, the
 //! baseline) and two-stage with per-frame compact rows (`recognize_frames_two_stage`) at 512 and 256
-//! projected int8 dimensions.
+//! projected int8 dimensions; both again over int8 exact rows (`exact_aligned_scan_int8`,
+//! `two_stage_int8_512_int8_rows`).
 //! Group `int8_dot_512`: the general int8 kernel against the symmetric-code kernel the compact scan
 //! uses.
 //! Data are random non-negative unit vectors (descriptor-like); scan speed does not depend on their
@@ -22,7 +23,7 @@ use std::time::Instant;
 use criterion::{criterion_group, criterion_main, Criterion, SamplingMode, Throughput};
 use placerec::recognize::kernels;
 use placerec::recognize::{
-    CompactConfig, IndexBuilder, MatchPolicy, ScanMode, TemplateIndex, TemplateMeta,
+    CompactConfig, IndexBuilder, MatchPolicy, RowPrecision, ScanMode, TemplateIndex, TemplateMeta,
     DEFAULT_PARALLEL_MIN_BYTES,
 };
 use rand::rngs::StdRng;
@@ -81,7 +82,7 @@ fn query_near(index: &TemplateIndex, row: usize, seed: u64) -> Vec<f32> {
 /// Sum of all rows, read row by row like the scan reads them.
 fn memread_sequential(index: &TemplateIndex) -> f32 {
     (0..index.len())
-        .map(|r| kernels::sum(index.row(r).unwrap_or(&[])))
+        .map(|r| index.row(r).as_deref().map_or(0.0, kernels::sum))
         .sum()
 }
 
@@ -90,7 +91,7 @@ fn memread_parallel(index: &TemplateIndex) -> f32 {
     (0..index.len())
         .into_par_iter()
         .with_min_len(16)
-        .map(|r| kernels::sum(index.row(r).unwrap_or(&[])))
+        .map(|r| index.row(r).as_deref().map_or(0.0, kernels::sum))
         .sum()
 }
 
@@ -279,9 +280,14 @@ const FRAME: usize = 3780;
 const FRAMES: usize = 3;
 
 /// Templates of `FRAMES` unit frames scaled by 1/sqrt(FRAMES), as the service stores them.
-fn build_frame_index(places: u64, templates_per_place: u64, seed: u64) -> TemplateIndex {
+fn build_frame_index(
+    places: u64,
+    templates_per_place: u64,
+    seed: u64,
+    precision: RowPrecision,
+) -> TemplateIndex {
     let mut rng = StdRng::seed_from_u64(seed);
-    let mut builder = IndexBuilder::new(FRAME * FRAMES);
+    let mut builder = IndexBuilder::new(FRAME * FRAMES).with_row_precision(precision, FRAME);
     builder.reserve((places * templates_per_place) as usize);
     let mut frame = vec![0.0f32; FRAME];
     let mut row = Vec::with_capacity(FRAME * FRAMES);
@@ -302,7 +308,9 @@ fn build_frame_index(places: u64, templates_per_place: u64, seed: u64) -> Templa
 }
 
 fn bench_frames_two_stage(c: &mut Criterion) {
-    let exact = build_frame_index(places(), 4, 4);
+    let exact = build_frame_index(places(), 4, 4, RowPrecision::F32);
+    // The same rows in int8 (one scale a frame), as `index.exact_rows = "int8"` keeps them.
+    let lean = build_frame_index(places(), 4, 4, RowPrecision::Int8);
     let mut rng = StdRng::seed_from_u64(40);
     // One stored frame plus noise: a single-frame query with a real answer.
     let queries: Vec<Vec<f32>> = (0..16)
@@ -323,43 +331,67 @@ fn bench_frames_two_stage(c: &mut Criterion) {
     group.sampling_mode(SamplingMode::Flat);
     group.sample_size(20);
     let mut next = 0usize;
-    group.bench_function("exact_aligned_scan", |b| {
-        b.iter(|| {
-            next = (next + 1) % queries.len();
-            black_box(
-                exact
-                    .recognize_frames(&[&queries[next]], FRAME, 5, &policy)
-                    .map(|r| r.best),
-            )
+    for (name, index) in [
+        ("exact_aligned_scan", &exact),
+        ("exact_aligned_scan_int8", &lean),
+    ] {
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                next = (next + 1) % queries.len();
+                black_box(
+                    index
+                        .recognize_frames(&[&queries[next]], FRAME, 5, &policy)
+                        .map(|r| r.best),
+                )
+            })
+        });
+    }
+    let agree = queries
+        .iter()
+        .filter(|q| {
+            let e = exact.recognize_frames(&[q], FRAME, 1, &policy);
+            let l = lean.recognize_frames(&[q], FRAME, 1, &policy);
+            matches!((e, l), (Ok(e), Ok(l)) if e.best.map(|b| b.place) == l.best.map(|b| b.place))
         })
-    });
-    for projection in [512usize, 256] {
+        .count();
+    eprintln!(
+        "int8 exact rows: {} MB against {} MB f32; best place agrees on {agree}/{} queries",
+        lean.bytes() / 1_000_000,
+        exact.bytes() / 1_000_000,
+        queries.len()
+    );
+    for (projection, rows) in [(512usize, &exact), (256, &exact), (512, &lean)] {
         let cfg = CompactConfig {
             projection_dim: Some(projection),
             ..CompactConfig::default()
         };
         let started = Instant::now();
-        let index = exact
+        let index = rows
             .clone()
             .with_compact_frames(cfg, FRAME)
             .expect("valid config");
+        let label = match rows.row_precision() {
+            RowPrecision::F32 => format!("two_stage_int8_{projection}"),
+            RowPrecision::Int8 => format!("two_stage_int8_{projection}_int8_rows"),
+        };
         let agree = queries
             .iter()
             .filter(|q| {
                 let e = exact.recognize_frames(&[q], FRAME, 1, &policy);
                 let f = index.recognize_frames_two_stage(&[q], FRAME, 1, &policy);
-                matches!((e, f), (Ok(e), Ok(f)) if e.best == f.best)
+                matches!((e, f), (Ok(e), Ok(f))
+                    if e.best.map(|b| b.place) == f.best.map(|b| b.place))
             })
             .count();
         eprintln!(
-            "per-frame compact {projection}: built in {:.2} s; f32 rows {} MB, compact rows {} MB; \
-             best place agrees with the exact scan on {agree}/{} queries",
+            "{label}: built in {:.2} s; exact rows {} MB, compact rows {} MB; \
+             best place agrees with the exact f32 scan on {agree}/{} queries",
             started.elapsed().as_secs_f64(),
             index.bytes() / 1_000_000,
             index.compact_bytes() / 1_000_000,
             queries.len()
         );
-        group.bench_function(format!("two_stage_int8_{projection}"), |b| {
+        group.bench_function(label, |b| {
             b.iter(|| {
                 next = (next + 1) % queries.len();
                 black_box(

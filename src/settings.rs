@@ -21,7 +21,7 @@ use crate::jobs::{
 };
 use crate::recognize::rerank::{RerankMode, DEFAULT_RERANK_SHORTLIST};
 use crate::recognize::{
-    Acceptance, CompactConfig, HubConfig, LeaveOneOutConfig, DEFAULT_LOO_SAMPLES,
+    Acceptance, CompactConfig, HubConfig, LeaveOneOutConfig, RowPrecision, DEFAULT_LOO_SAMPLES,
     DEFAULT_TARGET_PRECISION,
 };
 
@@ -284,6 +284,10 @@ pub struct IndexSettings {
     pub compact_coarse_dim: usize,
     /// Places the coarse scan passes on (at least `compact_shortlist`). Default 1000.
     pub compact_coarse_shortlist: usize,
+    /// Precision of the exact rows every query is decided on: `f32` (default) or `int8`, one
+    /// byte a value with a scale per frame, a quarter of the memory (issue 12; the recall cost
+    /// is measured in docs/eval, "Exact rows in int8").
+    pub exact_rows: RowPrecision,
 }
 
 /// Logging.
@@ -394,6 +398,7 @@ impl Default for IndexSettings {
             compact_shortlist: compact.shortlist,
             compact_coarse_dim: DEFAULT_COMPACT_COARSE_DIM,
             compact_coarse_shortlist: compact.coarse_shortlist,
+            exact_rows: RowPrecision::F32,
         }
     }
 }
@@ -670,6 +675,7 @@ impl Settings {
                     ..RerankTraining::default()
                 },
                 panorama: crate::features::panorama::PanoramaConfig::default(),
+                exact_rows: self.index.exact_rows,
             },
             RuntimeSettings {
                 gamma: self.lors.gamma,
@@ -970,6 +976,11 @@ mod tests {
             "coarse shortlist below the shortlist"
         );
         assert!(always.applies_to(1) && !always.applies_to(0));
+        assert_eq!(s.index.exact_rows, RowPrecision::F32);
+        let lean = Settings::load(None, env(&[("PLACEREC_INDEX__EXACT_ROWS", "int8")]), &[])?;
+        assert_eq!(lean.engine_config().0.exact_rows, RowPrecision::Int8);
+        let f16 = env(&[("PLACEREC_INDEX__EXACT_ROWS", "f16")]);
+        assert!(Settings::load(None, f16, &[]).is_err(), "no f16 rows");
         Ok(())
     }
 }

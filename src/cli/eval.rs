@@ -91,7 +91,8 @@ pub struct EvalArgs {
     pub two_stage_single_frame: bool,
     /// Precision of the template methods' index rows: "f32" or "int8" (each frame quantised on
     /// its own scale and read back, as int8 storage would keep it), to measure the recall cost of
-    /// leaner rows. The `service` row and the study keep f32.
+    /// leaner rows. The study keeps f32; the `service` row keeps its rows as the server does
+    /// (`--service-set index.exact_rows=int8` stores them in int8).
     #[arg(long, default_value = "f32")]
     pub exact_rows: RowPrecision,
     /// Decode frames to gray as the service does when no descriptor reads colour (a JPEG's luma

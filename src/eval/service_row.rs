@@ -118,7 +118,7 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
         .map_err(|e| invalid(format!("training pool: {e}")))?;
     let window = |c: usize, p: usize| &input.frames[c][p * input.stride..p * input.stride + f];
     let started = Instant::now();
-    let cache = TemplateCache::per_frame(dim, frame_len);
+    let cache = TemplateCache::per_frame(dim, frame_len).with_row_precision(config.exact_rows);
     cache.set_compact_policy(settings.index.compact_policy());
     cache.set_hub_config(config.hub);
     let mut kept_total = 0usize;

@@ -10,8 +10,8 @@ use std::sync::{Arc, Mutex, RwLock};
 
 use crate::recognize::index::stored_form;
 use crate::recognize::{
-    hub_levels, CalibrationParams, CompactConfig, FrameProjector, HubConfig, IndexBuilder,
-    IndexError, LeaveOneOutConfig, MapCalibration, TemplateIndex, TemplateMeta,
+    hub_levels, CalibrationParams, CompactConfig, FrameProjector, HubConfig, IndexError,
+    LeaveOneOutConfig, MapCalibration, PlaceRows, RowPrecision, TemplateIndex,
 };
 
 /// Default of [`CompactPolicy::min_templates`]. The exact scan streams every f32 row: 2,000
@@ -91,23 +91,27 @@ impl IndexSlot {
     }
 }
 
-/// A place's kept templates and, when the compact policy projects, their projections (see
-/// [`FrameProjector`]), made by the projector of generation `generation`.
 /// A place's templates ready to go into the cache ([`TemplateCache::prepare`]).
 pub struct PreparedPlace(CachedPlace);
 
-impl PreparedPlace {
-    /// The templates as prepared (e.g. to prepare them again under another fusion).
-    pub fn into_templates(self) -> Vec<Template> {
-        self.0.templates
-    }
-}
+/// The compact projection of each of a place's templates (one row per template, one projected
+/// frame per projection dimension, in the cache's row precision), shared with the builds that
+/// read them so that a build copies none; `None` without a projector.
+type PlaceProjections = Option<Arc<PlaceRows>>;
 
+/// An exact index and, when every cached projection is current, one projection block per place.
+type ExactBuild = (TemplateIndex, Option<Vec<Arc<PlaceRows>>>);
+
+/// A place's kept templates, in the block every index built from the cache shares, and, when
+/// the compact policy projects, their projections (see [`FrameProjector`]), made by the
+/// projector of generation `generation`.
 struct CachedPlace {
-    templates: Vec<Template>,
+    rows: Arc<PlaceRows>,
+    /// Why the templates could not become rows (a build reports it), if they could not.
+    invalid: Option<IndexError>,
     /// Interned condition of each template, where known (empty: none known).
     conditions: Vec<Option<u32>>,
-    projected: Vec<Vec<f32>>,
+    projected: PlaceProjections,
     generation: u64,
 }
 
@@ -125,6 +129,8 @@ struct ProjectorSlot {
 /// which keeps the periodic republishing of a long job cheap even at 10,000 places.
 pub struct TemplateCache {
     dim: usize,
+    /// The precision rows are kept in (see [`TemplateCache::with_row_precision`]).
+    precision: RowPrecision,
     /// Segment length of the compact form: one frame, so that bursts of 1..=f frames are
     /// shortlisted by their best alignment (`dim` would serve only full-length queries).
     frame_len: usize,
@@ -156,6 +162,7 @@ impl TemplateCache {
         let policy = CompactPolicy::default();
         Self {
             dim,
+            precision: RowPrecision::F32,
             frame_len,
             places: Mutex::new(BTreeMap::new()),
             compact: RwLock::new(policy),
@@ -167,6 +174,18 @@ impl TemplateCache {
             levels: Mutex::new(HashMap::new()),
             condition_ids: Mutex::new(HashMap::new()),
         }
+    }
+
+    /// Keeps the rows of places set from now on in `precision` (int8: a quarter of the memory of
+    /// f32, one scale per frame). Set it before filling the cache.
+    pub fn with_row_precision(mut self, precision: RowPrecision) -> Self {
+        self.precision = precision;
+        self
+    }
+
+    /// The precision rows are kept in.
+    pub fn row_precision(&self) -> RowPrecision {
+        self.precision
     }
 
     /// The hub correction applied by [`TemplateCache::build`].
@@ -221,7 +240,7 @@ impl TemplateCache {
         };
         let mut places = self.lock();
         for place in places.values_mut() {
-            place.projected = project_all(projector.as_deref(), &place.templates);
+            place.projected = project_all(projector.as_deref(), &place.rows, self.precision);
             place.generation = generation;
         }
     }
@@ -264,13 +283,23 @@ impl TemplateCache {
     ) -> PreparedPlace {
         let conditions = self.intern_conditions(conditions);
         let (projector, generation) = self.current_projector();
-        let projected = if templates.is_empty() {
-            Vec::new()
+        let mut rows = PlaceRows::new(self.dim, self.frame_len, self.precision);
+        let mut invalid = None;
+        for (template, vector) in &templates {
+            if let Err(e) = check_template(self.dim, &rows, *template, vector) {
+                invalid = Some(e);
+                break;
+            }
+            rows.push(*template, &stored_form(vector));
+        }
+        let projected = if rows.is_empty() || invalid.is_some() {
+            None
         } else {
-            project_all(projector.as_deref(), &templates)
+            project_all(projector.as_deref(), &rows, self.precision)
         };
         PreparedPlace(CachedPlace {
-            templates,
+            rows: Arc::new(rows),
+            invalid,
             conditions,
             projected,
             generation,
@@ -280,7 +309,7 @@ impl TemplateCache {
     /// Puts a prepared place in (no templates: removes the place). A projection made before the
     /// compact policy changed is not current, which the next build sees and redoes.
     pub fn insert_prepared(&self, place: u64, prepared: PreparedPlace) {
-        if prepared.0.templates.is_empty() {
+        if prepared.0.rows.is_empty() && prepared.0.invalid.is_none() {
             self.remove(place);
             return;
         }
@@ -312,7 +341,7 @@ impl TemplateCache {
 
     /// Total templates held.
     pub fn template_count(&self) -> usize {
-        self.lock().values().map(|p| p.templates.len()).sum()
+        self.lock().values().map(|p| p.rows.len()).sum()
     }
 
     /// Builds an index of every cached template, with the compact form when the
@@ -386,46 +415,48 @@ impl TemplateCache {
     }
 
     /// The exact index and, if asked and every cached projection is current, the projections
-    /// of its rows in index order.
-    fn build_exact(
-        &self,
-        with_projections: bool,
-    ) -> Result<(TemplateIndex, Option<Vec<f32>>), IndexError> {
+    /// of its rows in index order (one block per place).
+    fn build_exact(&self, with_projections: bool) -> Result<ExactBuild, IndexError> {
         let (projector, generation) = self.current_projector();
         let places = self.lock();
         let current = with_projections
             && projector.is_some()
-            && places.values().all(|p| p.generation == generation);
-        let mut projected = current.then(|| {
-            let values = places
+            && places
                 .values()
-                .flat_map(|p| p.projected.iter().map(Vec::len))
-                .sum();
-            Vec::with_capacity(values)
-        });
-        let mut builder = IndexBuilder::new(self.dim);
-        builder.reserve(places.values().map(|p| p.templates.len()).sum());
-        // BTreeMap order is ascending place id and the builder keeps insertion order within a
-        // place, so the concatenated projections line up with the index rows.
-        for (&place, cached) in places.iter() {
-            for (scene, vector) in &cached.templates {
-                builder.add(
-                    TemplateMeta {
-                        place,
-                        template: *scene,
-                    },
-                    vector,
-                )?;
-            }
-            if let Some(all) = projected.as_mut() {
-                for p in &cached.projected {
-                    all.extend_from_slice(p);
+                .all(|p| p.generation == generation && p.projected.is_some());
+        let mut projected = current.then(|| Vec::with_capacity(places.len()));
+        let invalid = places
+            .iter()
+            .find_map(|(&place, p)| match p.invalid.clone()? {
+                IndexError::DuplicateTemplate { template, .. } => {
+                    Some(IndexError::DuplicateTemplate { place, template })
                 }
+                other => Some(other),
+            });
+        if let Some(e) = invalid {
+            return Err(e);
+        }
+        // BTreeMap order is ascending place id, the index's row order, so the concatenated
+        // projections line up with the index rows.
+        let mut blocks = Vec::with_capacity(places.len());
+        for (&place, cached) in places.iter() {
+            blocks.push((place, Arc::clone(&cached.rows)));
+            if let (Some(all), Some(block)) = (projected.as_mut(), &cached.projected) {
+                all.push(Arc::clone(block));
             }
         }
-        let index = builder.build().with_conditions(|place, template| {
+        let index = if blocks.is_empty() {
+            TemplateIndex::empty(self.dim)
+        } else {
+            TemplateIndex::from_place_blocks(self.dim, blocks)?
+        };
+        let index = index.with_conditions(|place, template| {
             let cached = places.get(&place)?;
-            let i = cached.templates.iter().position(|(t, _)| *t == template)?;
+            let i = cached
+                .rows
+                .templates()
+                .iter()
+                .position(|&t| t == template)?;
             cached.conditions.get(i).copied().flatten()
         });
         Ok((index, projected))
@@ -471,14 +502,51 @@ fn row_keys(index: &TemplateIndex) -> Vec<(u64, u64)> {
         .collect()
 }
 
-fn project_all(projector: Option<&FrameProjector>, templates: &[Template]) -> Vec<Vec<f32>> {
-    let Some(projector) = projector else {
-        return Vec::new();
-    };
-    templates
-        .iter()
-        .map(|(_, v)| projector.project(&stored_form(v)))
-        .collect()
+/// The projection of every row as stored (int8 rows read back), which is what a direct compact
+/// build of the index projects, so the two agree, kept in `precision`.
+fn project_all(
+    projector: Option<&FrameProjector>,
+    rows: &PlaceRows,
+    precision: RowPrecision,
+) -> PlaceProjections {
+    let projector = projector?;
+    let frame_len = projector.projection_dim();
+    let mut projected = PlaceRows::new(
+        rows.dim() / projector.frame_len() * frame_len,
+        frame_len,
+        precision,
+    );
+    for (i, &template) in rows.templates().iter().enumerate() {
+        projected.push(template, &projector.project(&rows.row_values(i)));
+    }
+    Some(Arc::new(projected))
+}
+
+/// What [`crate::recognize::IndexBuilder::add`] would refuse of a template: a wrong length, a
+/// non-finite value, or an id already in the place.
+fn check_template(
+    dim: usize,
+    rows: &PlaceRows,
+    template: u64,
+    vector: &[f32],
+) -> Result<(), IndexError> {
+    if dim == 0 {
+        return Err(IndexError::ZeroDim);
+    }
+    if vector.len() != dim {
+        return Err(IndexError::DimMismatch {
+            expected: dim,
+            got: vector.len(),
+        });
+    }
+    if let Some(position) = vector.iter().position(|x| !x.is_finite()) {
+        return Err(IndexError::NonFinite { position });
+    }
+    if rows.templates().contains(&template) {
+        // The place is filled in by the build that reports it.
+        return Err(IndexError::DuplicateTemplate { place: 0, template });
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -516,6 +584,102 @@ mod tests {
                 built.score_places_frames_two_stage(&[&q], frame_len)?,
                 direct.score_places_frames_two_stage(&[&q], frame_len)?
             );
+        }
+        Ok(())
+    }
+
+    /// [`template`] centred on zero: distinct enough for a 16-dimension shortlist to find.
+    fn signed_template(seed: u64, frames: usize, frame_len: usize) -> Vec<f32> {
+        let values = template(seed, frames, frame_len, 1.0);
+        let mean = values.iter().sum::<f32>() / values.len() as f32;
+        let raw: Vec<f32> = values.into_iter().map(|x| x - mean).collect();
+        let norm = raw.iter().map(|x| x * x).sum::<f32>().sqrt();
+        raw.into_iter().map(|x| x / norm).collect()
+    }
+
+    /// A cache of `places` places of two templates each ([`signed_template`]), in `precision`,
+    /// with a compact form of 16 projected dimensions over every build.
+    fn two_template_cache(places: u64, precision: RowPrecision) -> TemplateCache {
+        let (frames, frame_len) = (3, 40);
+        let cache =
+            TemplateCache::per_frame(frames * frame_len, frame_len).with_row_precision(precision);
+        cache.set_hub_config(HubConfig::off());
+        let mut policy = CompactPolicy {
+            min_templates: 0,
+            ..CompactPolicy::default()
+        };
+        policy.config.projection_dim = Some(16);
+        policy.config.shortlist = 4;
+        cache.set_compact_policy(policy);
+        for place in 0..places {
+            cache.set(
+                place,
+                vec![
+                    (1, signed_template(place * 2, frames, frame_len)),
+                    (2, signed_template(place * 2 + 1, frames, frame_len)),
+                ],
+            );
+        }
+        cache
+    }
+
+    #[test]
+    fn every_build_shares_the_cache_s_rows_instead_of_copying_them() -> Result<(), IndexError> {
+        let cache = two_template_cache(20, RowPrecision::Int8);
+        let first = cache.build()?;
+        cache.set(
+            5,
+            vec![(3, template(900, 3, 40, 1.0))], // one place changes
+        );
+        let second = cache.build()?;
+        let (a, b) = (first.place_blocks(), second.place_blocks());
+        assert_eq!((a.len(), b.len()), (20, 20));
+        for (p, (x, y)) in a.iter().zip(b).enumerate() {
+            // The same allocation in both snapshots, except the place that was set again.
+            assert_eq!(Arc::ptr_eq(x, y), p != 5, "place {p}");
+        }
+        assert_eq!(first.row_precision(), RowPrecision::Int8);
+        // int8 rows: a byte a value and a scale a frame, against 4 bytes a value.
+        assert_eq!(first.bytes(), 40 * RowPrecision::Int8.row_bytes(3, 40));
+        let f32_build = two_template_cache(20, RowPrecision::F32).build()?;
+        assert_eq!(f32_build.bytes(), 40 * 3 * 40 * 4);
+        Ok(())
+    }
+
+    #[test]
+    fn an_int8_cache_answers_as_its_f32_twin_within_rounding() -> Result<(), IndexError> {
+        let exact = two_template_cache(30, RowPrecision::F32).build()?;
+        let lean = two_template_cache(30, RowPrecision::Int8).build()?;
+        let frame_len = 40;
+        for place in 0..30u64 {
+            // A query near one template's middle frame: both find its place first, the exact
+            // scores within the int8 rounding of a unit frame.
+            let row = signed_template(place * 2 + 1, 3, frame_len);
+            let noise: Vec<f32> = signed_template(5000 + place, 1, frame_len)
+                .iter()
+                .map(|x| x * 0.05)
+                .collect();
+            let q: Vec<f32> = row[frame_len..2 * frame_len]
+                .iter()
+                .zip(&noise)
+                .map(|(a, b)| a + b)
+                .collect();
+            for two_stage in [false, true] {
+                let (a, b) = if two_stage {
+                    (
+                        exact.score_places_frames_two_stage(&[&q], frame_len)?,
+                        lean.score_places_frames_two_stage(&[&q], frame_len)?,
+                    )
+                } else {
+                    (
+                        exact.score_places_frames(&[&q], frame_len)?,
+                        lean.score_places_frames(&[&q], frame_len)?,
+                    )
+                };
+                assert_eq!(a[0].place, place);
+                assert_eq!(b[0].place, place, "two-stage {two_stage}");
+                assert!((a[0].score - b[0].score).abs() < 0.01);
+            }
         }
         Ok(())
     }

@@ -53,7 +53,7 @@ use crate::recognize::rerank::{
 };
 use crate::recognize::{
     Acceptance, AnswerPolicy, HubConfig, LeaveOneOutConfig, MapCalibration, MatchPolicy,
-    TemplateIndex, DEFAULT_TARGET_PRECISION,
+    RowPrecision, TemplateIndex, DEFAULT_TARGET_PRECISION,
 };
 use crate::store::migrate::PRENORMALISE_KEY;
 use crate::store::{
@@ -268,6 +268,8 @@ pub struct EngineConfig {
     pub rerank: RerankTraining,
     /// How panorama scenes and queries are cut into views and described (FOMP).
     pub panorama: PanoramaConfig,
+    /// The precision the index keeps its exact rows in.
+    pub exact_rows: RowPrecision,
 }
 
 /// Job counts by state.
@@ -501,8 +503,8 @@ enum Cached {
 /// [`Engine::insert_templates`] needs to check that the fusion did not change meanwhile.
 struct PreparedTemplates {
     transform: Option<Arc<FrameTransform>>,
-    /// The unfused templates, kept only when there is a fusion to redo.
-    originals: Option<Vec<Template>>,
+    /// The unfused templates, to fuse again if the fusion changes before the insert.
+    originals: Vec<Template>,
     conditions: Vec<String>,
     prepared: PreparedPlace,
 }
@@ -676,7 +678,7 @@ impl Engine {
             frame_len,
             runtime: RwLock::new(runtime),
             index: IndexSlot::new(dim),
-            cache: TemplateCache::per_frame(dim, frame_len),
+            cache: TemplateCache::per_frame(dim, frame_len).with_row_precision(config.exact_rows),
             queue: Mutex::new(Queue::default()),
             wake: Condvar::new(),
             cancel: Mutex::new(HashSet::new()),
@@ -1029,7 +1031,9 @@ impl Engine {
             templates,
             conditions,
         } = templates;
-        let originals = transform.as_ref().map(|_| templates.clone());
+        // Kept as given: the cache holds the fused rows in its own precision, from which the
+        // unfused templates cannot be had back if the fusion changes before the insert.
+        let originals = templates.clone();
         let fused = fused_with(transform.as_deref(), templates, self.frame_len);
         let prepared = self.cache.prepare(fused, &conditions);
         PreparedTemplates {
@@ -1059,7 +1063,7 @@ impl Engine {
         if unchanged {
             self.cache.insert_prepared(place, prepared);
         } else {
-            let templates = originals.unwrap_or_else(|| prepared.into_templates());
+            let templates = originals;
             self.cache_fused(
                 place,
                 PlaceTemplates {
@@ -1960,6 +1964,7 @@ mod tests {
             scenes,
             rerank: RerankTraining::default(),
             panorama: crate::features::panorama::PanoramaConfig::default(),
+            exact_rows: RowPrecision::F32,
         }
     }
 
@@ -2036,6 +2041,7 @@ mod tests {
             scenes: ScenePolicy::default(),
             rerank: RerankTraining::default(),
             panorama: crate::features::panorama::PanoramaConfig::default(),
+            exact_rows: RowPrecision::F32,
         };
         let runtime = RuntimeSettings {
             gamma: 1.0,

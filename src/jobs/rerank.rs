@@ -18,6 +18,7 @@
 //! was fitted on, so a place retrained or re-selected since is answered by the first stage until
 //! its next job.
 
+use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 
 use image::GrayImage;
@@ -225,11 +226,12 @@ pub fn fit_halge_place(
     let Some(p) = ctx.index.place_ids().binary_search(&place).ok() else {
         return Ok(None);
     };
-    let rows: Vec<&[f32]> = ctx
+    let owned: Vec<Cow<'_, [f32]>> = ctx
         .index
         .place_rows(p)
         .filter_map(|row| ctx.index.row(row))
         .collect();
+    let rows: Vec<&[f32]> = owned.iter().map(|r| r.as_ref()).collect();
     let mut crops = Vec::new();
     for (t, &template) in templates.iter().enumerate() {
         if let Some((scene, slot, frame_index, frame)) = template_frame(ctx, place, template)? {

@@ -16,12 +16,14 @@
 //! recomputed whenever an index snapshot is built.
 
 use std::borrow::Cow;
+use std::sync::Arc;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::index::{IndexError, PlaceBest, ScanMode, TemplateIndex};
 use super::kernels::{dot, dot_i8_symmetric};
+use super::rows::PlaceRows;
 
 /// Configuration of the compact first stage.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
@@ -231,6 +233,11 @@ impl FrameProjector {
             && frame_len == self.frame_len
     }
 
+    /// The frame length it projects.
+    pub fn frame_len(&self) -> usize {
+        self.frame_len
+    }
+
     /// Values per frame of [`FrameProjector::project`]'s output.
     pub fn projection_dim(&self) -> usize {
         self.projection_dim
@@ -240,35 +247,82 @@ impl FrameProjector {
     /// the stored frame, f = frames in the row): `f * projection_dim` values. A trailing partial
     /// frame is ignored.
     pub fn project(&self, row: &[f32]) -> Vec<f32> {
-        let frames = row.len() / self.frame_len;
-        project_segments(&self.projection, row, self.frame_len, frames.max(1))
+        let frames = (row.len() / self.frame_len).max(1);
+        let out_dim = self.projection.out_dim;
+        let mut out = vec![0.0f32; row.len() / self.frame_len * out_dim];
+        let mut scaled = vec![0.0f32; self.frame_len];
+        project_row_into(
+            &self.projection,
+            row,
+            (frames as f32).sqrt(),
+            &mut scaled,
+            &mut out,
+        );
+        out
     }
 }
 
-/// The uncentered projection of every `segment_len`-long segment of `data` at unit-frame scale
-/// (`sqrt(segments_per_row)` times the stored segment), `out_dim` values per segment. Both the
-/// template cache ([`FrameProjector`]) and a direct compact build go through it, so the two give
-/// the same compact rows.
+/// The uncentered projection of every `segment_len`-long segment of every row of `index` at
+/// unit-frame scale (`sqrt(segments_per_row)` times the stored segment), `out_dim` values per
+/// segment. Both the template cache ([`FrameProjector`]) and a direct compact build project
+/// through [`project_row_into`], so the two give the same compact rows.
 fn project_segments(
     projection: &SparseProjection,
-    data: &[f32],
+    index: &TemplateIndex,
     segment_len: usize,
     segments_per_row: usize,
 ) -> Vec<f32> {
     let unit_scale = (segments_per_row as f32).sqrt();
-    let mut out = vec![0.0f32; data.len() / segment_len * projection.out_dim];
-    out.par_chunks_mut(projection.out_dim)
-        .zip(data.par_chunks_exact(segment_len))
+    let mut out = vec![0.0f32; index.len() * segments_per_row * projection.out_dim];
+    out.par_chunks_mut(projection.out_dim * segments_per_row)
+        .enumerate()
         .for_each_init(
             || vec![0.0f32; segment_len],
-            |scaled, (o, segment)| {
-                for (d, x) in scaled.iter_mut().zip(segment) {
-                    *d = x * unit_scale;
-                }
-                projection.apply(scaled, o);
+            |scaled, (r, projected)| {
+                let row = index.row_unchecked(r).to_f32();
+                project_row_into(projection, &row, unit_scale, scaled, projected);
             },
         );
     out
+}
+
+/// Where a compact build reads each segment's values from.
+enum SegmentSource<'a> {
+    /// Uncentered projections, and the projected mean to subtract.
+    Projected {
+        rows: Projections<'a>,
+        mean: Vec<f32>,
+    },
+    /// The index rows themselves (no projection).
+    Raw,
+}
+
+/// Uncentered projections of an index's rows: computed for the build, by row, or kept by the
+/// caller, one block per place.
+enum Projections<'a> {
+    Rows(Vec<&'a [f32]>),
+    Blocks(&'a [Arc<PlaceRows>]),
+}
+
+/// Projects every `scaled.len()`-long segment of `row`, times `unit_scale`, into the
+/// `out_dim`-long chunks of `out` (a trailing partial segment is ignored).
+fn project_row_into(
+    projection: &SparseProjection,
+    row: &[f32],
+    unit_scale: f32,
+    scaled: &mut [f32],
+    out: &mut [f32],
+) {
+    let segment_len = scaled.len();
+    for (segment, o) in row
+        .chunks_exact(segment_len)
+        .zip(out.chunks_exact_mut(projection.out_dim))
+    {
+        for (d, x) in scaled.iter_mut().zip(segment) {
+            *d = x * unit_scale;
+        }
+        projection.apply(scaled, o);
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -334,13 +388,13 @@ impl CompactIndex {
     }
 
     /// Compresses every `segment_len`-long segment of every row of `index`. `projected`, if
-    /// given, holds [`FrameProjector::project`] of every row in index order, so the projection
+    /// given, holds [`FrameProjector::project`] of each row in index order, so the projection
     /// (the costly part) is not recomputed: by linearity `P(t - m) = Pt - Pm`.
     pub(crate) fn build(
         index: &TemplateIndex,
         cfg: CompactConfig,
         segment_len: usize,
-        projected: Option<&[f32]>,
+        projected: Option<&[Arc<PlaceRows>]>,
     ) -> Result<Self, IndexError> {
         cfg.validate()?;
         let dim = index.dim();
@@ -355,18 +409,22 @@ impl CompactIndex {
         }
         let segments_per_row = dim / segment_len;
         let segments = index.len() * segments_per_row;
-        let data = index.data();
+        let rows = index.len();
         // Segments are compressed at the scale of a unit frame (see `unit_scale`), so that the
         // mean centers unit query frames as well as stored segments.
         let unit_scale = (segments_per_row as f32).sqrt();
         let mean = (cfg.center && segments > 0).then(|| {
-            let m = mean_row(data, segment_len, segments);
+            let m = mean_segment(index, segment_len, segments);
             m.into_iter().map(|x| x * unit_scale).collect::<Vec<f32>>()
         });
         let segment_offsets: Vec<f32> = match &mean {
-            Some(m) => data
-                .par_chunks(segment_len)
-                .map(|s| dot(m, s) * unit_scale)
+            Some(m) => (0..rows)
+                .into_par_iter()
+                .flat_map_iter(|r| {
+                    let mut dots = Vec::with_capacity(segments_per_row);
+                    index.row_unchecked(r).segment_dots(m, &mut dots);
+                    dots.into_iter().map(|d| d * unit_scale)
+                })
                 .collect(),
             None => vec![0.0; segments],
         };
@@ -385,23 +443,33 @@ impl CompactIndex {
             rows: CompactRows::F32(Vec::new()),
             coarse_codes: Vec::new(),
         };
-        let reduced = match &compact.projection {
+        // Each segment's compressed values are made and quantised one at a time, so a build
+        // holds no f32 copy of every compressed segment (2.5 GB at 100,000 places).
+        let computed;
+        let source = match &compact.projection {
             Some(projection) => {
-                let computed;
-                let projected = match projected {
+                let rows_projected = match projected {
                     Some(given) => {
-                        if given.len() != segments * cdim {
+                        let row_values = segments_per_row * cdim;
+                        let fits = given.len() == index.places()
+                            && given.iter().enumerate().all(|(p, block)| {
+                                block.dim() == row_values
+                                    && block.len() == index.place_rows(p).len()
+                            });
+                        if !fits {
                             return Err(IndexError::InvalidCompact(format!(
-                                "{} precomputed projection values for {segments} segments of {cdim}",
-                                given.len()
+                                "precomputed projections of {} places for {} places of {rows} \
+                                 rows of {row_values} values",
+                                given.len(),
+                                index.places()
                             )));
                         }
-                        given
+                        Projections::Blocks(given)
                     }
                     None => {
                         computed =
-                            project_segments(projection, data, segment_len, segments_per_row);
-                        &computed[..]
+                            project_segments(projection, index, segment_len, segments_per_row);
+                        Projections::Rows(computed.chunks(segments_per_row * cdim).collect())
                     }
                 };
                 // P(t - m) = Pt - Pm: centering after the projection costs one projection.
@@ -409,26 +477,49 @@ impl CompactIndex {
                 if let Some(m) = &compact.mean {
                     projection.apply(m, &mut projected_mean);
                 }
-                projected
-                    .par_chunks(cdim)
-                    .flat_map_iter(|p| p.iter().zip(&projected_mean).map(|(a, b)| a - b))
-                    .collect()
+                SegmentSource::Projected {
+                    rows: rows_projected,
+                    mean: projected_mean,
+                }
             }
-            None => {
-                let mut reduced = vec![0.0f32; segments * cdim];
-                reduced
-                    .par_chunks_mut(cdim)
-                    .zip(data.par_chunks(segment_len))
-                    .for_each(|(out, segment)| compact.reduce_into(segment, unit_scale, out));
-                reduced
+            None => SegmentSource::Raw,
+        };
+        let fill = |segment: usize, out: &mut [f32]| {
+            let (r, j) = (segment / segments_per_row, segment % segments_per_row);
+            match &source {
+                SegmentSource::Projected { rows, mean } => {
+                    match rows {
+                        Projections::Rows(rows) => {
+                            out.copy_from_slice(&rows[r][j * cdim..(j + 1) * cdim]);
+                        }
+                        Projections::Blocks(blocks) => {
+                            let (p, i) = index.place_and_offset(r);
+                            blocks[p].read_into(i, j * cdim, out);
+                        }
+                    }
+                    for (o, b) in out.iter_mut().zip(mean) {
+                        *o -= b;
+                    }
+                }
+                SegmentSource::Raw => {
+                    let row = index.row_unchecked(r).to_f32();
+                    let values = &row[j * segment_len..(j + 1) * segment_len];
+                    compact.reduce_into(values, unit_scale, out);
+                }
             }
         };
         compact.rows = if cfg.int8 {
             let mut codes = vec![0i8; segments * cdim];
             let scales: Vec<f32> = codes
                 .par_chunks_mut(cdim)
-                .zip(reduced.par_chunks(cdim))
-                .map(|(c, v)| quantise_into(v, c))
+                .enumerate()
+                .map_init(
+                    || vec![0.0f32; cdim],
+                    |values, (segment, c)| {
+                        fill(segment, values);
+                        quantise_into(values, c)
+                    },
+                )
                 .collect();
             if let Some(coarse) = cfg.coarse_dim {
                 compact.coarse_codes = codes
@@ -438,6 +529,11 @@ impl CompactIndex {
             }
             CompactRows::I8 { codes, scales }
         } else {
+            let mut reduced = vec![0.0f32; segments * cdim];
+            reduced
+                .par_chunks_mut(cdim)
+                .enumerate()
+                .for_each(|(segment, out)| fill(segment, out));
             CompactRows::F32(reduced)
         };
         Ok(compact)
@@ -658,15 +754,14 @@ fn top_places(bests: &[PlaceBest], n: usize) -> Vec<usize> {
 
 /// Mean of the `rows` consecutive `dim`-long rows of `data` (f64 accumulation: millions of rows
 /// may be summed).
-fn mean_row(data: &[f32], dim: usize, rows: usize) -> Vec<f32> {
-    let acc = data
-        .par_chunks(dim)
+/// The mean of every `dim`-long segment of every row of `index` (`segments` of them).
+fn mean_segment(index: &TemplateIndex, dim: usize, segments: usize) -> Vec<f32> {
+    let acc = (0..index.len())
+        .into_par_iter()
         .fold(
             || vec![0.0f64; dim],
-            |mut acc, row| {
-                for (a, x) in acc.iter_mut().zip(row) {
-                    *a += f64::from(*x);
-                }
+            |mut acc, r| {
+                index.row_unchecked(r).add_segments_to(&mut acc);
                 acc
             },
         )
@@ -679,7 +774,9 @@ fn mean_row(data: &[f32], dim: usize, rows: usize) -> Vec<f32> {
                 a
             },
         );
-    acc.into_iter().map(|a| (a / rows as f64) as f32).collect()
+    acc.into_iter()
+        .map(|a| (a / segments as f64) as f32)
+        .collect()
 }
 
 /// Symmetric int8 quantisation with a per-vector scale; returns the scale (`v ~ scale * codes`).

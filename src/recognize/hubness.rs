@@ -87,7 +87,7 @@ pub fn hub_levels(index: &TemplateIndex, cfg: &HubConfig) -> Vec<f32> {
     if !cfg.enabled() || places < 2 {
         return vec![0.0; rows];
     }
-    let (data, width) = (index.data(), index.dim());
+    let width = index.dim();
     let reference = reference_places(places, cfg);
     // Reference rows, grouped by reference place (a place's rows are adjacent in the index).
     let mut group_starts = Vec::with_capacity(reference.len() + 1);
@@ -98,17 +98,23 @@ pub fn hub_levels(index: &TemplateIndex, cfg: &HubConfig) -> Vec<f32> {
     }
     group_starts.push(reference_rows.len());
     let mut gathered = Vec::with_capacity(reference_rows.len() * width);
-    for &r in &reference_rows {
-        gathered.extend_from_slice(&data[r * width..(r + 1) * width]);
-    }
+    let gather = |rows: &mut dyn Iterator<Item = usize>, into: &mut Vec<f32>| {
+        into.clear();
+        for r in rows {
+            into.extend_from_slice(&index.row_unchecked(r).to_f32());
+        }
+    };
+    gather(&mut reference_rows.iter().copied(), &mut gathered);
     let b = MatRef::from_row_major_slice(&gathered, reference_rows.len(), width);
     let place_of_row = index.place_of_rows();
     let mut levels = Vec::with_capacity(rows);
     let mut block = Mat::<f32>::zeros(ROW_CHUNK.min(rows), reference_rows.len());
     let mut scores = Vec::with_capacity(reference.len());
+    let mut chunk = Vec::with_capacity(ROW_CHUNK.min(rows) * width);
     for start in (0..rows).step_by(ROW_CHUNK) {
         let end = (start + ROW_CHUNK).min(rows);
-        let a = MatRef::from_row_major_slice(&data[start * width..end * width], end - start, width);
+        gather(&mut (start..end), &mut chunk);
+        let a = MatRef::from_row_major_slice(&chunk, end - start, width);
         let mut out = block
             .as_mut()
             .submatrix_mut(0, 0, end - start, reference_rows.len());
@@ -192,7 +198,7 @@ mod tests {
                             .row(r)
                             .unwrap()
                             .iter()
-                            .zip(index.row(s).unwrap())
+                            .zip(index.row(s).unwrap().iter())
                             .map(|(a, b)| a * b)
                             .sum();
                         per_place[owners[s]] = per_place[owners[s]].max(d);

@@ -1,4 +1,5 @@
-//! The in-memory template index: contiguous rows, one per kept template, grouped by place.
+//! The in-memory template index: one row per kept template, the rows of a place in one shared
+//! block ([`PlaceRows`]), places by ascending id.
 
 use std::borrow::Cow;
 use std::collections::HashSet;
@@ -7,12 +8,13 @@ use std::sync::Arc;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::alignment::{alignment_at, best_alignment};
+use super::alignment::alignment_at;
 use super::answer::MapCalibration;
 use super::compact::{CompactConfig, CompactIndex};
-use super::kernels::dot;
 use super::policy::{MatchPolicy, PlaceScore, Recognition};
 use super::rerank::RerankModels;
+use super::rows::{PlaceRows, RowRef};
+use super::RowPrecision;
 use crate::features::FrameTransform;
 
 /// Identifies one stored template.
@@ -40,6 +42,8 @@ pub enum IndexError {
     FrameLen { dim: usize, frame_len: usize },
     #[error("{got} query frames given; between 1 and {max} allowed")]
     FrameCount { got: usize, max: usize },
+    #[error("place blocks must be non-empty, of dimension {dim}, by ascending unique place id")]
+    PlaceBlocks { dim: usize },
     #[error("a row subset has {got} entries; the index has {rows} rows")]
     SubsetLen { rows: usize, got: usize },
     #[error("invalid compact configuration: {0}")]
@@ -76,6 +80,9 @@ const PARALLEL_CHUNK_BYTES: usize = 256 << 10;
 #[derive(Clone, Debug)]
 pub struct IndexBuilder {
     dim: usize,
+    /// Precision of the built rows, and the frame length int8 rows are scaled by.
+    precision: RowPrecision,
+    frame_len: usize,
     data: Vec<f32>,
     metas: Vec<TemplateMeta>,
     seen: HashSet<TemplateMeta>,
@@ -86,10 +93,20 @@ impl IndexBuilder {
     pub fn new(dim: usize) -> Self {
         IndexBuilder {
             dim,
+            precision: RowPrecision::F32,
+            frame_len: dim,
             data: Vec::new(),
             metas: Vec::new(),
             seen: HashSet::new(),
         }
+    }
+
+    /// Builds rows in `precision`; int8 rows get one scale per `frame_len`-long frame (see
+    /// [`PlaceRows::new`]).
+    pub fn with_row_precision(mut self, precision: RowPrecision, frame_len: usize) -> Self {
+        self.precision = precision;
+        self.frame_len = frame_len;
+        self
     }
 
     /// Reserves room for `templates` more templates.
@@ -133,46 +150,32 @@ impl IndexBuilder {
     /// Groups the templates by place (places by ascending id, templates in insertion order).
     pub fn build(self) -> TemplateIndex {
         let IndexBuilder {
-            dim, data, metas, ..
+            dim,
+            precision,
+            frame_len,
+            data,
+            metas,
+            ..
         } = self;
         let mut order: Vec<usize> = (0..metas.len()).collect();
         order.sort_by_key(|&i| metas[i].place); // stable: keeps insertion order within a place
-        let already_grouped = order.iter().enumerate().all(|(pos, &i)| pos == i);
-        let data = if already_grouped {
-            data
-        } else {
-            let mut grouped = Vec::with_capacity(data.len());
-            for &i in &order {
-                grouped.extend_from_slice(&data[i * dim..(i + 1) * dim]);
-            }
-            grouped
-        };
-        let mut templates = Vec::with_capacity(order.len());
-        let mut place_ids = Vec::new();
-        let mut place_starts = Vec::new();
-        for (row, &i) in order.iter().enumerate() {
+        let mut blocks: Vec<(u64, PlaceRows)> = Vec::new();
+        for &i in &order {
             let meta = metas[i];
-            if place_ids.last() != Some(&meta.place) {
-                place_ids.push(meta.place);
-                place_starts.push(row);
+            if blocks.last().map(|(place, _)| *place) != Some(meta.place) {
+                blocks.push((meta.place, PlaceRows::new(dim, frame_len, precision)));
             }
-            templates.push(meta.template);
+            if let Some((_, block)) = blocks.last_mut() {
+                block.push(meta.template, &data[i * dim..(i + 1) * dim]);
+            }
         }
-        place_starts.push(order.len());
-        TemplateIndex {
+        TemplateIndex::assemble(
             dim,
-            data,
-            templates,
-            place_ids,
-            place_starts,
-            parallel_min_bytes: DEFAULT_PARALLEL_MIN_BYTES,
-            compact: None,
-            hub: None,
-            calibration: None,
-            conditions: None,
-            frame_transform: None,
-            rerank: None,
-        }
+            blocks
+                .into_iter()
+                .map(|(place, block)| (place, Arc::new(block)))
+                .collect(),
+        )
     }
 }
 
@@ -184,13 +187,19 @@ struct HubOffsets {
     k: usize,
 }
 
-/// Kept templates of many places in one row-major `Vec<f32>` (one row per template, the templates
-/// of a place adjacent), with parallel metadata arrays. Immutable once built; `Send + Sync`, so a
-/// snapshot can be shared behind an `Arc` and swapped atomically.
+/// Kept templates of many places: one block of rows per place ([`PlaceRows`], f32 or int8),
+/// rows numbered across places in ascending place id order, with parallel metadata arrays.
+/// Immutable once built; `Send + Sync`, so a snapshot can be shared behind an `Arc` and swapped
+/// atomically, and its blocks can be shared with the next snapshot.
 #[derive(Clone)]
 pub struct TemplateIndex {
     dim: usize,
-    data: Vec<f32>,
+    /// The rows of place `p`, aligned with `place_ids`.
+    blocks: Vec<Arc<PlaceRows>>,
+    /// Place index of every row.
+    row_place: Vec<u32>,
+    /// Bytes of all blocks' rows.
+    exact_bytes: usize,
     /// Caller's template id per row.
     templates: Vec<u64>,
     /// Place id per place, ascending.
@@ -252,9 +261,76 @@ impl TemplateIndex {
         self.place_ids.len()
     }
 
-    /// Bytes of the f32 template rows (what one exact scan streams).
+    /// Bytes of the exact rows (what one exact scan streams).
     pub fn bytes(&self) -> usize {
-        std::mem::size_of_val(self.data.as_slice())
+        self.exact_bytes
+    }
+
+    fn bytes_per_row(&self) -> usize {
+        self.exact_bytes / self.len().max(1)
+    }
+
+    /// The precision of the exact rows (int8 if any block is).
+    pub fn row_precision(&self) -> RowPrecision {
+        if self
+            .blocks
+            .iter()
+            .any(|b| b.precision() == RowPrecision::Int8)
+        {
+            RowPrecision::Int8
+        } else {
+            RowPrecision::F32
+        }
+    }
+
+    /// An index over shared place blocks, `places` by ascending id, each non-empty and
+    /// `dim` wide: the blocks are not copied, so the template cache and every index built from it
+    /// hold the rows once.
+    pub fn from_place_blocks(
+        dim: usize,
+        places: Vec<(u64, Arc<PlaceRows>)>,
+    ) -> Result<Self, IndexError> {
+        if dim == 0 {
+            return Err(IndexError::ZeroDim);
+        }
+        let ordered = places.windows(2).all(|w| w[0].0 < w[1].0);
+        if !ordered || places.iter().any(|(_, b)| b.is_empty() || b.dim() != dim) {
+            return Err(IndexError::PlaceBlocks { dim });
+        }
+        Ok(Self::assemble(dim, places))
+    }
+
+    fn assemble(dim: usize, places: Vec<(u64, Arc<PlaceRows>)>) -> Self {
+        let rows: usize = places.iter().map(|(_, b)| b.len()).sum();
+        let mut templates = Vec::with_capacity(rows);
+        let mut row_place = Vec::with_capacity(rows);
+        let mut place_ids = Vec::with_capacity(places.len());
+        let mut place_starts = Vec::with_capacity(places.len() + 1);
+        let mut blocks = Vec::with_capacity(places.len());
+        for (p, (place, block)) in places.into_iter().enumerate() {
+            place_ids.push(place);
+            place_starts.push(templates.len());
+            templates.extend_from_slice(block.templates());
+            row_place.extend(std::iter::repeat_n(p as u32, block.len()));
+            blocks.push(block);
+        }
+        place_starts.push(templates.len());
+        TemplateIndex {
+            dim,
+            exact_bytes: blocks.iter().map(|b| b.bytes()).sum(),
+            blocks,
+            row_place,
+            templates,
+            place_ids,
+            place_starts,
+            parallel_min_bytes: DEFAULT_PARALLEL_MIN_BYTES,
+            compact: None,
+            hub: None,
+            calibration: None,
+            conditions: None,
+            frame_transform: None,
+            rerank: None,
+        }
     }
 
     /// Place ids, ascending.
@@ -268,9 +344,9 @@ impl TemplateIndex {
         Some(&self.templates[self.place_starts[p]..self.place_starts[p + 1]])
     }
 
-    /// The stored (unit) vector of row `row`.
-    pub fn row(&self, row: usize) -> Option<&[f32]> {
-        self.data.get(row * self.dim..(row + 1) * self.dim)
+    /// The stored (unit) vector of row `row`, as f32 (read back from int8 rows).
+    pub fn row(&self, row: usize) -> Option<Cow<'_, [f32]>> {
+        (row < self.len()).then(|| self.row_unchecked(row).to_f32())
     }
 
     /// Rows of place index `p` (0-based, ascending place id order).
@@ -384,7 +460,7 @@ impl TemplateIndex {
         let p = self.place_ids.binary_search(&place).ok()?;
         Some(
             self.place_rows(p)
-                .map(|row| best_alignment(self.row_unchecked(row), burst, frame_len))
+                .map(|row| self.row_unchecked(row).best_alignment(burst, frame_len))
                 .collect(),
         )
     }
@@ -403,8 +479,8 @@ impl TemplateIndex {
     /// The mean of every stored row.
     pub fn mean_row(&self) -> Vec<f32> {
         let mut mean = vec![0.0f64; self.dim];
-        for row in self.data.chunks_exact(self.dim.max(1)) {
-            for (m, &v) in mean.iter_mut().zip(row) {
+        for row in 0..self.len() {
+            for (m, &v) in mean.iter_mut().zip(self.row_unchecked(row).to_f32().iter()) {
                 *m += f64::from(v);
             }
         }
@@ -540,15 +616,17 @@ impl TemplateIndex {
     }
 
     /// [`TemplateIndex::with_compact_frames`] from projections computed ahead of time:
-    /// `projected` concatenates [`FrameProjector::project`](super::compact::FrameProjector) of
-    /// every row in index order (ascending place, then insertion order). The result equals
-    /// `with_compact_frames` (both project through the same routine); a length mismatch is an
-    /// [`IndexError::InvalidCompact`]. Without a projection in `cfg`, `projected` is ignored.
+    /// `projected[p]` holds [`FrameProjector::project`](super::compact::FrameProjector) of
+    /// each row of place index `p`, in row order, one projected frame per `frame_len` of the
+    /// block. With f32 blocks the result equals `with_compact_frames` (both project through the
+    /// same routine); int8 blocks add their rounding to the first stage only. A shape mismatch
+    /// is an [`IndexError::InvalidCompact`]. Without a projection in `cfg`, `projected` is
+    /// ignored.
     pub fn with_compact_frames_projected(
         mut self,
         cfg: CompactConfig,
         frame_len: usize,
-        projected: &[f32],
+        projected: &[Arc<PlaceRows>],
     ) -> Result<Self, IndexError> {
         let compact = CompactIndex::build(&self, cfg, frame_len, Some(projected))?;
         self.compact = Some(compact);
@@ -658,7 +736,7 @@ impl TemplateIndex {
         };
         let exact = shortlist
             .iter()
-            .map(|&p| self.place_best(p, |row| dot(self.row_unchecked(row), &query)))
+            .map(|&p| self.place_best(p, |row| self.row_unchecked(row).dot(&query)))
             .collect();
         Ok((exact, shortlist))
     }
@@ -697,7 +775,7 @@ impl TemplateIndex {
                     if held_out(row) {
                         f32::NEG_INFINITY
                     } else {
-                        best_alignment(self.row_unchecked(row), &burst, frame_len)
+                        self.row_unchecked(row).best_alignment(&burst, frame_len)
                     }
                 })
             })
@@ -743,22 +821,30 @@ impl TemplateIndex {
         top: usize,
     ) -> Result<Vec<PlaceScore>, IndexError> {
         let burst = self.burst(frames, frame_len)?;
-        let bests = self.best_per_place(ScanMode::Auto, self.dim * 4, |row| {
+        let bests = self.best_per_place(ScanMode::Auto, self.bytes_per_row(), |row| {
             if excluded(row) {
                 f32::NEG_INFINITY
             } else {
-                best_alignment(self.row_unchecked(row), &burst, frame_len)
+                self.row_unchecked(row).best_alignment(&burst, frame_len)
             }
         });
         Ok(self.rank(&bests, None, top))
     }
 
-    pub(super) fn row_unchecked(&self, row: usize) -> &[f32] {
-        &self.data[row * self.dim..(row + 1) * self.dim]
+    pub(super) fn row_unchecked(&self, row: usize) -> RowRef<'_> {
+        let (p, i) = self.place_and_offset(row);
+        self.blocks[p].row(i)
     }
 
-    pub(super) fn data(&self) -> &[f32] {
-        &self.data
+    /// The place index of `row` and its position among that place's rows.
+    pub(super) fn place_and_offset(&self, row: usize) -> (usize, usize) {
+        let p = self.row_place[row] as usize;
+        (p, row - self.place_starts[p])
+    }
+
+    /// The place blocks, aligned with [`TemplateIndex::place_ids`].
+    pub fn place_blocks(&self) -> &[Arc<PlaceRows>] {
+        &self.blocks
     }
 
     fn best_per_place_exact(
@@ -768,8 +854,8 @@ impl TemplateIndex {
     ) -> Result<Vec<PlaceBest>, IndexError> {
         let query = normalised_query(query, self.dim)?;
         let query = query.as_ref();
-        Ok(self.best_per_place(mode, self.dim * 4, |row| {
-            dot(self.row_unchecked(row), query)
+        Ok(self.best_per_place(mode, self.bytes_per_row(), |row| {
+            self.row_unchecked(row).dot(query)
         }))
     }
 
@@ -780,8 +866,8 @@ impl TemplateIndex {
         mode: ScanMode,
     ) -> Result<Vec<PlaceBest>, IndexError> {
         let burst = self.burst(frames, frame_len)?;
-        Ok(self.best_per_place(mode, self.dim * 4, |row| {
-            best_alignment(self.row_unchecked(row), &burst, frame_len)
+        Ok(self.best_per_place(mode, self.bytes_per_row(), |row| {
+            self.row_unchecked(row).best_alignment(&burst, frame_len)
         }))
     }
 

@@ -40,6 +40,20 @@ pub fn sum(a: &[f32]) -> f32 {
     sum_portable(a)
 }
 
+/// Dot product of f32 values with int8 codes read as f32 (the exact rows of an int8 index
+/// against a query frame), accumulated like [`dot`]; extra elements of the longer are ignored.
+#[inline]
+pub fn dot_f32_i8(a: &[f32], b: &[i8]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 support was checked just above.
+            return unsafe { dot_f32_i8_avx2(a, b) };
+        }
+    }
+    dot_f32_i8_portable(a, b)
+}
+
 /// Integer dot product of two equally long i8 slices, accumulated exactly in i32.
 ///
 /// Exact for lengths up to 2^31 / 127^2 (about 133,000), far above any compact dimension.
@@ -129,6 +143,12 @@ unsafe fn dot_i8_avx2(a: &[i8], b: &[i8]) -> i32 {
     dot_i8_portable(a, b)
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn dot_f32_i8_avx2(a: &[f32], b: &[i8]) -> f32 {
+    dot_f32_i8_portable(a, b)
+}
+
 #[inline(always)]
 fn reduce_lanes(acc: &[f32; LANES]) -> f32 {
     // A plain left-to-right sum: fixed order, and (unlike a hand-written pairwise tree, which
@@ -168,6 +188,26 @@ fn sum_portable(a: &[f32]) -> f32 {
         acc.iter_mut().zip(x).for_each(|(s, p)| *s += p);
     }
     let tail: f32 = tail_part.iter().sum();
+    reduce_lanes(&acc) + tail
+}
+
+#[inline(always)]
+fn dot_f32_i8_portable(a: &[f32], b: &[i8]) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f32; LANES];
+    let chunks_a = a.chunks_exact(LANES);
+    let chunks_b = b.chunks_exact(LANES);
+    let (tail_a, tail_b) = (chunks_a.remainder(), chunks_b.remainder());
+    for (x, y) in chunks_a.zip(chunks_b) {
+        acc.iter_mut()
+            .zip(x.iter().zip(y))
+            .for_each(|(s, (p, q))| *s += p * f32::from(*q));
+    }
+    let mut tail = 0.0f32;
+    for (x, y) in tail_a.iter().zip(tail_b) {
+        tail += x * f32::from(*y);
+    }
     reduce_lanes(&acc) + tail
 }
 
@@ -255,6 +295,25 @@ mod tests {
             let a = vec![x; 96];
             let b = vec![y; 96];
             assert_eq!(dot_i8_symmetric(&a, &b), 96 * i32::from(x) * i32::from(y));
+        }
+    }
+
+    #[test]
+    fn f32_by_int8_dot_is_the_f32_dot_of_the_codes_read_as_f32() {
+        for n in [0usize, 1, 31, 32, 33, 100, 3780, 4099] {
+            let a = ramp(n, 0.4);
+            let codes: Vec<i8> = (0..n).map(|i| ((i * 53) % 255) as i8).collect();
+            let as_f32: Vec<f32> = codes.iter().map(|&c| f32::from(c)).collect();
+            // Same lanes, same order: the same bits as the f32 kernel on the widened codes.
+            assert_eq!(
+                dot_f32_i8(&a, &codes).to_bits(),
+                dot(&a, &as_f32).to_bits(),
+                "n={n}"
+            );
+            assert_eq!(
+                dot_f32_i8(&a, &codes).to_bits(),
+                dot_f32_i8_portable(&a, &codes).to_bits()
+            );
         }
     }
 

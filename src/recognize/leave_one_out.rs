@@ -61,20 +61,21 @@ fn query_frame_span(
     ((frames_per_row - k) / 2, k)
 }
 
-/// Frames `first..first + k` of a row as a query burst; `None` when the row is missing or one of
-/// those frames carries no descriptor (all zero).
+/// Frames `first..first + k` of a row, concatenated, as a query burst; `None` when the row is
+/// missing or one of those frames carries no descriptor (all zero).
 fn query_frames_of(
     index: &TemplateIndex,
     row: usize,
     first: usize,
     k: usize,
     frame_len: usize,
-) -> Option<Vec<&[f32]>> {
+) -> Option<Vec<f32>> {
     let values = index.row(row)?;
-    let frames: Vec<&[f32]> = (first..first + k)
-        .map(|f| &values[f * frame_len..(f + 1) * frame_len])
-        .collect();
-    (!frames.iter().any(|f| f.iter().all(|&v| v == 0.0))).then_some(frames)
+    let burst = values
+        .get(first * frame_len..(first + k) * frame_len)?
+        .to_vec();
+    let blank = burst.chunks(frame_len).any(|f| f.iter().all(|&v| v == 0.0));
+    (!blank).then_some(burst)
 }
 
 /// The candidate rows, or a seeded sample of `cfg.max_samples` of them, ascending.
@@ -130,9 +131,10 @@ pub fn leave_one_out_recall_of_subsets(
     let outcomes: Vec<Option<Vec<bool>>> = sampled_rows(index, cfg)
         .par_iter()
         .map(|&row| {
-            let Some(frames) = query_frames_of(index, row, first, k, frame_len) else {
+            let Some(burst) = query_frames_of(index, row, first, k, frame_len) else {
                 return Ok(None);
             };
+            let frames: Vec<&[f32]> = burst.chunks(frame_len).collect();
             let held_out = index.held_out_with(row);
             let own = index.place_ids()[place_of[row]];
             answers
@@ -183,9 +185,10 @@ pub fn leave_one_out_samples(
     let samples: Vec<Option<CalibrationSample>> = rows
         .par_iter()
         .map(|&row| {
-            let Some(frames) = query_frames_of(index, row, first, k, frame_len) else {
+            let Some(burst) = query_frames_of(index, row, first, k, frame_len) else {
                 return Ok(None);
             };
+            let frames: Vec<&[f32]> = burst.chunks(frame_len).collect();
             let ranked = index.score_places_frames_without(
                 &frames,
                 frame_len,

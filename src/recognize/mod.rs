@@ -2,8 +2,8 @@
 //!
 //! A place's score is the max cosine over its kept templates; the answer is the best place,
 //! accepted only above a threshold and with a margin over the runner-up place
-//! ([`MatchPolicy`]), otherwise "unknown" with a reason. Templates live in one contiguous
-//! row-major buffer ([`TemplateIndex`]); large indexes are scanned in parallel by chunks of places,
+//! ([`MatchPolicy`]), otherwise "unknown" with a reason. Templates live in one block of rows per
+//! place ([`TemplateIndex`], [`PlaceRows`]), f32 or int8; large indexes are scanned in parallel by chunks of places,
 //! and very large ones can use a compact two-stage search ([`CompactConfig`]).
 
 pub mod alignment;
@@ -18,6 +18,7 @@ pub mod leave_one_out;
 pub mod policy;
 pub mod rerank;
 pub mod row_precision;
+pub mod rows;
 
 pub use answer::{
     answer_burst, reads_query_frame, uses_two_stage, Acceptance, Answer, AnswerPolicy,
@@ -37,6 +38,7 @@ pub use leave_one_out::{LeaveOneOutConfig, DEFAULT_LOO_SAMPLES};
 pub use policy::{Decision, MatchPolicy, PlaceScore, Recognition, UnknownReason};
 pub use rerank::rerank;
 pub use row_precision::RowPrecision;
+pub use rows::PlaceRows;
 
 #[cfg(test)]
 mod tests;

@@ -1,5 +1,7 @@
 //! Tests of the index, the policy applied to it, frame alignment and the two-stage search.
 
+use std::sync::Arc;
+
 use proptest::prelude::*;
 
 use super::compact::SplitMix64;
@@ -89,8 +91,8 @@ fn builder_groups_by_place_and_reports_sizes() {
     assert_eq!(idx.templates_of(10), Some(&[5u64, 6][..]));
     assert_eq!(idx.templates_of(99), None);
     // Rows were moved with their place: place 10's rows come first.
-    assert_eq!(idx.row(0), Some(&[1.0, 0.0, 0.0, 0.0][..]));
-    assert_eq!(idx.row(1), Some(&[0.0, 1.0, 0.0, 0.0][..]));
+    assert_eq!(idx.row(0).as_deref(), Some(&[1.0, 0.0, 0.0, 0.0][..]));
+    assert_eq!(idx.row(1).as_deref(), Some(&[0.0, 1.0, 0.0, 0.0][..]));
 }
 
 #[test]
@@ -947,10 +949,19 @@ fn precomputed_projections_give_the_same_compact_form() {
     let projector = FrameProjector::new(&cfg, frame_len).unwrap();
     assert!(projector.matches(&cfg, frame_len));
     assert!(!projector.matches(&CompactConfig { seed: 12, ..cfg }, frame_len));
-    let projected: Vec<f32> = (0..idx.len())
-        .flat_map(|r| projector.project(idx.row(r).unwrap()))
-        .collect();
-    assert_eq!(projected.len(), idx.len() * frames * 64);
+    // One block of projections per place, as the template cache keeps them.
+    let blocks_of = |rows_of: &dyn Fn(usize) -> Vec<usize>| -> Vec<Arc<PlaceRows>> {
+        (0..idx.places())
+            .map(|p| {
+                let mut block = PlaceRows::new(frames * 64, 64, RowPrecision::F32);
+                for r in rows_of(p) {
+                    block.push(r as u64, &projector.project(&idx.row(r).unwrap()));
+                }
+                Arc::new(block)
+            })
+            .collect()
+    };
+    let projected = blocks_of(&|p| idx.place_rows(p).collect());
     let direct = idx.clone().with_compact_frames(cfg, frame_len).unwrap();
     let cached = idx
         .clone()
@@ -972,6 +983,12 @@ fn precomputed_projections_give_the_same_compact_form() {
     assert!(matches!(
         idx.clone()
             .with_compact_frames_projected(cfg, frame_len, &projected[1..]),
+        Err(IndexError::InvalidCompact(_))
+    ));
+    let short = blocks_of(&|p| idx.place_rows(p).skip(1).collect());
+    assert!(matches!(
+        idx.clone()
+            .with_compact_frames_projected(cfg, frame_len, &short),
         Err(IndexError::InvalidCompact(_))
     ));
     let no_projection = CompactConfig {
