@@ -1,6 +1,6 @@
 //! How much of what sled stores stays resident: writes `count` values of one scene's descriptors
 //! (45,360 bytes: 3 HOG frames of 3780 f32) into a fresh database with `cache_capacity` set, then
-//! reads them all back in a fresh handle, printing the process's resident memory as it goes.
+//! reads them all back in a fresh process, printing each process's resident memory as it goes.
 //!
 //! `cargo run --release --example sled_resident -- 40000 256` (values, cache MB). Issue 12 needs
 //! to know whether the store or the index fills memory at 100,000 places; loadtest/README.md
@@ -21,19 +21,18 @@ fn resident_mb() -> f64 {
 }
 
 fn main() -> Result<(), Box<dyn Error>> {
-    let mut args = std::env::args().skip(1);
-    let count: usize = args.next().as_deref().unwrap_or("40000").parse()?;
-    let cache_mb: u64 = args.next().as_deref().unwrap_or("256").parse()?;
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if let [mode, dir, cache_mb] = args.as_slice() {
+        if mode == "read" {
+            return read_back(std::path::Path::new(dir), cache_mb.parse()?);
+        }
+    }
+    let count: usize = args.first().map_or("40000", String::as_str).parse()?;
+    let cache_mb: u64 = args.get(1).map_or("256", String::as_str).parse()?;
     let dir = tempfile::tempdir()?;
-    let open = || {
-        sled::Config::new()
-            .path(dir.path())
-            .cache_capacity(cache_mb << 20)
-            .open()
-    };
     println!("start: resident {:.0} MB", resident_mb());
     {
-        let db = open()?;
+        let db = open(dir.path(), cache_mb)?;
         let tree = db.open_tree("frames")?;
         let mut value = vec![7u8; SCENE_BYTES];
         for i in 0..count {
@@ -50,14 +49,35 @@ fn main() -> Result<(), Box<dyn Error>> {
         }
         db.flush()?;
     }
-    let db = open()?;
+    // A fresh process reads them back, so nothing the writer's allocator kept is counted.
+    let status = std::process::Command::new(std::env::current_exe()?)
+        .arg("read")
+        .arg(dir.path())
+        .arg(cache_mb.to_string())
+        .status()?;
+    if !status.success() {
+        return Err(format!("the reading process failed: {status}").into());
+    }
+    Ok(())
+}
+
+fn open(dir: &std::path::Path, cache_mb: u64) -> sled::Result<sled::Db> {
+    sled::Config::new()
+        .path(dir)
+        .cache_capacity(cache_mb << 20)
+        .open()
+}
+
+fn read_back(dir: &std::path::Path, cache_mb: u64) -> Result<(), Box<dyn Error>> {
+    let db = open(dir, cache_mb)?;
+    println!("reader opened the database: resident {:.0} MB", resident_mb());
     let tree = db.open_tree("frames")?;
     let mut read = 0usize;
     for entry in tree.iter() {
         read += entry?.1.len();
     }
     println!(
-        "reopened and read {:.0} MB with cache_capacity {cache_mb} MB: resident {:.0} MB",
+        "reader read {:.0} MB back with cache_capacity {cache_mb} MB: resident {:.0} MB",
         read as f64 / 1e6,
         resident_mb()
     );

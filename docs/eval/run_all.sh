@@ -172,6 +172,22 @@ for r in f32 int8; do
 done
 (cd $OUT/exact-rows && python3 compare.py nordland-f1 nordland-f5 synth-fog-f1 synth-winter-f3 > compare.md)
 
+# Stored int8 rows (issue 12): the service row with index.exact_rows f32 and int8 (README, "Stored int8
+# rows: the service row"); its figures are read from each results.json's service method row.
+for r in f32 int8; do
+  for f in 1 5; do
+    $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len $f --lambda 1 --gamma 1.0 \
+      --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --no-study \
+      --service-set index.exact_rows=$r --out /tmp/ev/nordland-f$f-$r > /dev/null
+  done
+  for q in fog dusk; do
+    train=$(echo summer,autumn,winter,dusk,fog | tr , '\n' | grep -vx $q | paste -sd,)
+    $B eval --dataset "$SYNTH" --train $train --query $q --seq-len 1 --lambda 1 --gamma 1.0 \
+      --descriptors hog --tolerance 1 --stride 1 --no-study \
+      --service-set index.exact_rows=$r --out /tmp/ev/synth-$q-$r > /dev/null
+  done
+done
+
 # Luma-only decode (issue 12): JPEG q90 copies of both sets, each run decoded in colour and as the
 # service decodes gray-only queries (--gray-decode). Needs a Python with opencv-python-headless.
 PY=${PY:-/tmp/cvref/bin/python}
