@@ -8,7 +8,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex, RwLock};
 
-use crate::recognize::index::stored_form;
+use crate::recognize::index::{check_shape_and_finite, stored_form};
 use crate::recognize::{
     hub_levels, CalibrationParams, CompactConfig, FrameProjector, HubConfig, IndexError,
     LeaveOneOutConfig, MapCalibration, PlaceRows, RowPrecision, TemplateIndex,
@@ -533,15 +533,7 @@ fn check_template(
     if dim == 0 {
         return Err(IndexError::ZeroDim);
     }
-    if vector.len() != dim {
-        return Err(IndexError::DimMismatch {
-            expected: dim,
-            got: vector.len(),
-        });
-    }
-    if let Some(position) = vector.iter().position(|x| !x.is_finite()) {
-        return Err(IndexError::NonFinite { position });
-    }
+    check_shape_and_finite(vector, dim)?;
     if rows.templates().contains(&template) {
         // The place is filled in by the build that reports it.
         return Err(IndexError::DuplicateTemplate { place: 0, template });
@@ -588,6 +580,27 @@ mod tests {
         Ok(())
     }
 
+    /// An empty cache of `frames` x `frame_len` templates in `precision` whose every build has a
+    /// compact form (16 projected dimensions, shortlist 4) and no hub correction (compared in its
+    /// own test), with that policy.
+    fn compact_cache(
+        frames: usize,
+        frame_len: usize,
+        precision: RowPrecision,
+    ) -> (TemplateCache, CompactPolicy) {
+        let cache =
+            TemplateCache::per_frame(frames * frame_len, frame_len).with_row_precision(precision);
+        cache.set_hub_config(HubConfig::off());
+        let mut policy = CompactPolicy {
+            min_templates: 0,
+            ..CompactPolicy::default()
+        };
+        policy.config.projection_dim = Some(16);
+        policy.config.shortlist = 4;
+        cache.set_compact_policy(policy);
+        (cache, policy)
+    }
+
     /// [`template`] centred on zero: distinct enough for a 16-dimension shortlist to find.
     fn signed_template(seed: u64, frames: usize, frame_len: usize) -> Vec<f32> {
         let values = template(seed, frames, frame_len, 1.0);
@@ -601,16 +614,7 @@ mod tests {
     /// with a compact form of 16 projected dimensions over every build.
     fn two_template_cache(places: u64, precision: RowPrecision) -> TemplateCache {
         let (frames, frame_len) = (3, 40);
-        let cache =
-            TemplateCache::per_frame(frames * frame_len, frame_len).with_row_precision(precision);
-        cache.set_hub_config(HubConfig::off());
-        let mut policy = CompactPolicy {
-            min_templates: 0,
-            ..CompactPolicy::default()
-        };
-        policy.config.projection_dim = Some(16);
-        policy.config.shortlist = 4;
-        cache.set_compact_policy(policy);
+        let (cache, _) = compact_cache(frames, frame_len, precision);
         for place in 0..places {
             cache.set(
                 place,
@@ -772,16 +776,7 @@ mod tests {
     fn cached_projections_build_the_same_compact_form_as_a_direct_build() -> Result<(), IndexError>
     {
         let (frames, frame_len) = (3, 40);
-        let cache = TemplateCache::per_frame(frames * frame_len, frame_len);
-        // The compact form alone; the hub correction is compared in its own test.
-        cache.set_hub_config(HubConfig::off());
-        let mut policy = CompactPolicy {
-            min_templates: 0,
-            ..CompactPolicy::default()
-        };
-        policy.config.projection_dim = Some(16);
-        policy.config.shortlist = 4;
-        cache.set_compact_policy(policy);
+        let (cache, mut policy) = compact_cache(frames, frame_len, RowPrecision::F32);
         for place in 0..30u64 {
             // One template off unit norm: the cache must project what the index stores.
             let scale = if place == 7 { 2.0 } else { 1.0 };

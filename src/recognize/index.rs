@@ -1070,7 +1070,8 @@ fn squared_norm(v: &[f32]) -> f64 {
     v.iter().map(|x| f64::from(*x) * f64::from(*x)).sum()
 }
 
-fn check_shape_and_finite(v: &[f32], dim: usize) -> Result<(), IndexError> {
+/// A row or query of length `dim` with only finite values, or the error saying which it is not.
+pub(crate) fn check_shape_and_finite(v: &[f32], dim: usize) -> Result<(), IndexError> {
     if v.len() != dim {
         return Err(IndexError::DimMismatch {
             expected: dim,

@@ -158,6 +158,13 @@ fn reduce_lanes(acc: &[f32; LANES]) -> f32 {
 
 #[inline(always)]
 fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
+    dot_widened(a, b)
+}
+
+/// The dot kernel's body over any second operand that widens to f32 exactly (f32 itself, int8
+/// codes), so the int8 rows are summed in the same lanes and order as f32 rows.
+#[inline(always)]
+fn dot_widened<B: Copy + Into<f32>>(a: &[f32], b: &[B]) -> f32 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut acc = [0.0f32; LANES];
@@ -170,11 +177,11 @@ fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
         // which emitted 2-wide code with register shuffles (rustc 1.95).
         acc.iter_mut()
             .zip(x.iter().zip(y))
-            .for_each(|(s, (p, q))| *s += p * q);
+            .for_each(|(s, (p, q))| *s += p * (*q).into());
     }
     let mut tail = 0.0f32;
     for (x, y) in tail_a.iter().zip(tail_b) {
-        tail += x * y;
+        tail += x * (*y).into();
     }
     reduce_lanes(&acc) + tail
 }
@@ -193,22 +200,7 @@ fn sum_portable(a: &[f32]) -> f32 {
 
 #[inline(always)]
 fn dot_f32_i8_portable(a: &[f32], b: &[i8]) -> f32 {
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0f32; LANES];
-    let chunks_a = a.chunks_exact(LANES);
-    let chunks_b = b.chunks_exact(LANES);
-    let (tail_a, tail_b) = (chunks_a.remainder(), chunks_b.remainder());
-    for (x, y) in chunks_a.zip(chunks_b) {
-        acc.iter_mut()
-            .zip(x.iter().zip(y))
-            .for_each(|(s, (p, q))| *s += p * f32::from(*q));
-    }
-    let mut tail = 0.0f32;
-    for (x, y) in tail_a.iter().zip(tail_b) {
-        tail += x * f32::from(*y);
-    }
-    reduce_lanes(&acc) + tail
+    dot_widened(a, b)
 }
 
 #[inline(always)]
