@@ -70,7 +70,10 @@ fn open(dir: &std::path::Path, cache_mb: u64) -> sled::Result<sled::Db> {
 
 fn read_back(dir: &std::path::Path, cache_mb: u64) -> Result<(), Box<dyn Error>> {
     let db = open(dir, cache_mb)?;
-    println!("reader opened the database: resident {:.0} MB", resident_mb());
+    println!(
+        "reader opened the database: resident {:.0} MB",
+        resident_mb()
+    );
     let tree = db.open_tree("frames")?;
     let mut read = 0usize;
     for entry in tree.iter() {
