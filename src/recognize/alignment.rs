@@ -18,13 +18,28 @@ pub fn best_alignment(template: &[f32], frames: &[f32], frame_len: usize) -> f32
     if frame_len == 0 {
         return f32::NEG_INFINITY;
     }
-    let f = template.len() / frame_len;
+    best_alignment_by(template.len() / frame_len, frames, frame_len, |at, q| {
+        dot(q, &template[at * frame_len..(at + 1) * frame_len])
+    })
+}
+
+/// [`best_alignment`] against a template of `f` stored frames that `frame_dot(at, q)` reads: the
+/// dot of stored frame `at` with query frame `q` (how int8 rows take part without a read-back).
+pub(crate) fn best_alignment_by<D: Fn(usize, &[f32]) -> f32>(
+    f: usize,
+    frames: &[f32],
+    frame_len: usize,
+    frame_dot: D,
+) -> f32 {
+    if frame_len == 0 {
+        return f32::NEG_INFINITY;
+    }
     let k = frames.len() / frame_len;
     if k == 0 || k > f {
         return f32::NEG_INFINITY;
     }
     (0..=f - k)
-        .map(|offset| alignment_at(template, frames, frame_len, offset))
+        .map(|offset| alignment_at_by(f, frames, frame_len, offset, &frame_dot))
         .fold(f32::NEG_INFINITY, f32::max)
 }
 
@@ -34,17 +49,31 @@ pub fn alignment_at(template: &[f32], frames: &[f32], frame_len: usize, offset: 
     if frame_len == 0 {
         return f32::NEG_INFINITY;
     }
-    let f = template.len() / frame_len;
+    alignment_at_by(
+        template.len() / frame_len,
+        frames,
+        frame_len,
+        offset,
+        |at, q| dot(q, &template[at * frame_len..(at + 1) * frame_len]),
+    )
+}
+
+fn alignment_at_by<D: Fn(usize, &[f32]) -> f32>(
+    f: usize,
+    frames: &[f32],
+    frame_len: usize,
+    offset: usize,
+    frame_dot: D,
+) -> f32 {
     let k = frames.len() / frame_len;
     if k == 0 || offset + k > f {
         return f32::NEG_INFINITY;
     }
     let scale = (f as f32).sqrt() / k as f32;
-    let window = &template[offset * frame_len..(offset + k) * frame_len];
     let total: f32 = frames
         .chunks_exact(frame_len)
-        .zip(window.chunks_exact(frame_len))
-        .map(|(q, s)| dot(q, s))
+        .enumerate()
+        .map(|(j, q)| frame_dot(offset + j, q))
         .sum();
     total * scale
 }

@@ -480,9 +480,7 @@ impl TemplateIndex {
     pub fn mean_row(&self) -> Vec<f32> {
         let mut mean = vec![0.0f64; self.dim];
         for row in 0..self.len() {
-            for (m, &v) in mean.iter_mut().zip(self.row_unchecked(row).to_f32().iter()) {
-                *m += f64::from(v);
-            }
+            self.row_unchecked(row).add_segments_to(&mut mean);
         }
         let n = self.len().max(1) as f64;
         mean.into_iter().map(|m| (m / n) as f32).collect()

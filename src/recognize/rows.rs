@@ -252,46 +252,17 @@ impl<'a> RowRef<'a> {
         match self {
             RowRef::F32(values) => alignment::best_alignment(values, frames, frame_len),
             RowRef::Int8 {
-                frame_len: segment, ..
-            } if segment == frame_len && frame_len > 0 => {
-                let f = self.frames();
-                let k = frames.len() / frame_len;
-                if k == 0 || k > f {
-                    return f32::NEG_INFINITY;
-                }
-                (0..=f - k)
-                    .map(|offset| self.aligned_at(frames, frame_len, offset))
-                    .fold(f32::NEG_INFINITY, f32::max)
+                codes,
+                scales,
+                frame_len: segment,
+            } if segment == frame_len => {
+                alignment::best_alignment_by(scales.len(), frames, frame_len, |at, q| {
+                    scales[at] * dot_f32_i8(q, &codes[at * frame_len..(at + 1) * frame_len])
+                })
             }
             // Whole-row scales with a per-frame burst: read the row back and align that.
             RowRef::Int8 { .. } => alignment::best_alignment(&self.to_f32(), frames, frame_len),
         }
-    }
-
-    fn frames(self) -> usize {
-        match self {
-            RowRef::F32(_) => 1,
-            RowRef::Int8 { scales, .. } => scales.len(),
-        }
-    }
-
-    /// `alignment::alignment_at` for an int8 row whose segments are the burst's frames.
-    fn aligned_at(self, frames: &[f32], frame_len: usize, offset: usize) -> f32 {
-        let RowRef::Int8 { codes, scales, .. } = self else {
-            return f32::NEG_INFINITY;
-        };
-        let f = scales.len();
-        let k = frames.len() / frame_len;
-        let scale = (f as f32).sqrt() / k as f32;
-        let total: f32 = frames
-            .chunks_exact(frame_len)
-            .enumerate()
-            .map(|(j, q)| {
-                let at = offset + j;
-                scales[at] * dot_f32_i8(q, &codes[at * frame_len..(at + 1) * frame_len])
-            })
-            .sum();
-        total * scale
     }
 }
 
