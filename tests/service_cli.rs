@@ -271,11 +271,11 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
                         break;
                     };
                     if let Some(id) = body["id"].as_u64() {
-                        ids.push((place, id));
+                        ids.push((place, id, i % frames.len()));
                     }
                     tokio::time::sleep(Duration::from_millis(5)).await;
                 }
-                Ok::<Vec<(u64, u64)>, String>(ids)
+                Ok::<Vec<(u64, u64, usize)>, String>(ids)
             })
         };
         // Kill at a varying moment (deterministic per round).
@@ -284,7 +284,7 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
         running.kill()?; // SIGKILL
         running.wait()?;
         let ids = uploader.await??;
-        acknowledged.extend(ids);
+        acknowledged.extend(ids.iter().map(|&(place, id, _)| (place, id)));
         let (next, next_base, next_logs) = start_serving(dir.path())?;
         drop(std::mem::replace(&mut logs, next_logs));
         child = Some(next);
@@ -320,6 +320,19 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
             lost.is_empty(),
             "round {round}: acknowledged scenes lost: {lost:?}"
         );
+        // Their bytes too: the raw frame lives in a segment file that sled only points into.
+        for &(place, id, frame) in &ids {
+            let kept = http
+                .get(format!("{base}/v1/places/{place}/scenes/{id}/frames/0"))
+                .bearer_auth(&key)
+                .send_checked()
+                .await?;
+            assert!(
+                kept.status() == reqwest::StatusCode::OK
+                    && kept.bytes() == frames[frame].as_slice(),
+                "round {round}: scene {id}'s raw frame came back changed"
+            );
+        }
     }
     assert!(
         acknowledged.len() as u64 >= ROUNDS,

@@ -4,10 +4,16 @@
 //! idempotent: the version is bumped (and flushed) only after a migration's writes are flushed, so a crash
 //! in the middle re-runs that migration at the next open.
 
+use super::segments::SegmentLog;
 use super::{be_u64, StoreError};
 
 /// The newest schema version this binary understands.
-pub const LATEST_VERSION: u32 = 9;
+pub const LATEST_VERSION: u32 = 10;
+
+/// The tree of frame descriptor locations (from version 10; before, `frames` held the bytes).
+pub const FRAME_LOCATIONS: &str = "frame_locations";
+/// The tree of raw frame locations (from version 10; before, `blobs` held the bytes).
+pub const BLOB_LOCATIONS: &str = "blob_locations";
 
 /// Key of the schema version in the `meta` tree.
 pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
@@ -16,7 +22,7 @@ pub const SCHEMA_VERSION_KEY: &[u8] = b"schema_version";
 pub struct Migration {
     pub version: u32,
     pub name: &'static str,
-    apply: fn(&sled::Db) -> Result<(), StoreError>,
+    apply: fn(&sled::Db, &SegmentLog) -> Result<(), StoreError>,
 }
 
 /// All migrations, in order; `MIGRATIONS[i].version == i + 1`.
@@ -66,14 +72,73 @@ pub const MIGRATIONS: &[Migration] = &[
         name: "0009_panorama_views",
         apply: panorama_views,
     },
+    Migration {
+        version: 10,
+        name: "0010_segment_files",
+        apply: segment_files,
+    },
 ];
+
+/// Values moved per sled batch by [`segment_files`]: bounds what one batch holds in memory.
+const MOVE_BATCH_BYTES: usize = 64 << 20;
+
+/// 0010: descriptors and raw frames move out of sled into the segment files (see
+/// `store::segments` for why), and sled keeps a location per value in `frame_locations` and
+/// `blob_locations`. Values are copied in batches: appended and synced, then their locations
+/// written. A crash part-way leaves the old trees whole, so the migration re-runs and copies
+/// what has no location yet (bytes of a batch whose locations were lost are wasted, not wrong).
+/// The old trees are dropped once every value has a flushed location.
+fn segment_files(db: &sled::Db, segments: &SegmentLog) -> Result<(), StoreError> {
+    for (old, new) in [("frames", FRAME_LOCATIONS), ("blobs", BLOB_LOCATIONS)] {
+        let old_tree = db.open_tree(old)?;
+        let new_tree = db.open_tree(new)?;
+        let mut moved = 0usize;
+        let mut pending: Vec<(sled::IVec, sled::IVec)> = Vec::new();
+        let mut pending_bytes = 0usize;
+        let mut entries = old_tree.iter();
+        loop {
+            let next = entries.next().transpose()?;
+            if let Some((key, value)) = next.clone() {
+                if new_tree.contains_key(&key)? {
+                    continue;
+                }
+                pending_bytes += value.len();
+                pending.push((key, value));
+                if pending_bytes < MOVE_BATCH_BYTES {
+                    continue;
+                }
+            }
+            if !pending.is_empty() {
+                let values: Vec<&[u8]> = pending.iter().map(|(_, v)| v.as_ref()).collect();
+                let locations = segments.append(&values)?;
+                let mut batch = sled::Batch::default();
+                for ((key, _), location) in pending.iter().zip(&locations) {
+                    batch.insert(key.as_ref(), location.to_bytes().as_slice());
+                }
+                new_tree.apply_batch(batch)?;
+                moved += pending.len();
+                pending.clear();
+                pending_bytes = 0;
+            }
+            if next.is_none() {
+                break;
+            }
+        }
+        db.flush()?;
+        tracing::info!(tree = old, moved, "values moved to the segment files");
+    }
+    db.flush()?;
+    db.drop_tree("frames")?;
+    db.drop_tree("blobs")?;
+    Ok(())
+}
 
 /// 0009: the `panoramas` tree holds the view-by-view descriptor of every panorama scene uploaded
 /// from now on. The tree is created empty; panorama scenes stored at version 8 have none and are
 /// described from their kept raw frame when the engine loads (see `jobs::panorama`). The bump
 /// keeps a version-8 binary, which would leave a new scene's views behind when it deletes the
 /// place, from opening the database.
-fn panorama_views(db: &sled::Db) -> Result<(), StoreError> {
+fn panorama_views(db: &sled::Db, _segments: &SegmentLog) -> Result<(), StoreError> {
     db.open_tree("panoramas")?;
     Ok(())
 }
@@ -82,7 +147,7 @@ fn panorama_views(db: &sled::Db) -> Result<(), StoreError> {
 /// reference depth maps (`depth_maps`, sha256 per frame, in the `blobs` tree). Older records read
 /// as perspective scenes without depth, so nothing is rewritten; the bump keeps a version-7
 /// binary, which would drop both fields when it rewrites a record, from opening the database.
-fn scene_projection_depth(_db: &sled::Db) -> Result<(), StoreError> {
+fn scene_projection_depth(_db: &sled::Db, _segments: &SegmentLog) -> Result<(), StoreError> {
     Ok(())
 }
 
@@ -90,7 +155,7 @@ fn scene_projection_depth(_db: &sled::Db) -> Result<(), StoreError> {
 /// progress of their re-rank phase (`rerank`). The tree is created empty; job records without
 /// the field read as having none, so nothing is rewritten. The bump keeps a version-6 binary,
 /// which would drop the field, from opening the database.
-fn rerank_models(db: &sled::Db) -> Result<(), StoreError> {
+fn rerank_models(db: &sled::Db, _segments: &SegmentLog) -> Result<(), StoreError> {
     db.open_tree("rerank")?;
     Ok(())
 }
@@ -98,7 +163,7 @@ fn rerank_models(db: &sled::Db) -> Result<(), StoreError> {
 /// 0006: scenes may reference label maps (`label_maps`, sha256 per frame, in the `blobs` tree).
 /// Older scene records have none and parse as such, so nothing is rewritten; the version bump keeps a
 /// version-5 binary, which would drop the field when it rewrites a record, from opening the database.
-fn scene_label_maps(_db: &sled::Db) -> Result<(), StoreError> {
+fn scene_label_maps(_db: &sled::Db, _segments: &SegmentLog) -> Result<(), StoreError> {
     Ok(())
 }
 
@@ -122,7 +187,11 @@ pub fn schema_version(db: &sled::Db) -> Result<u32, StoreError> {
 
 /// Applies every migration above the current version up to `target` (at most [`LATEST_VERSION`]).
 /// Returns the versions applied. Refuses a database newer than this binary.
-pub fn migrate_to(db: &sled::Db, target: u32) -> Result<Vec<u32>, StoreError> {
+pub fn migrate_to(
+    db: &sled::Db,
+    segments: &SegmentLog,
+    target: u32,
+) -> Result<Vec<u32>, StoreError> {
     let found = schema_version(db)?;
     if found > LATEST_VERSION {
         return Err(StoreError::SchemaTooNew {
@@ -142,7 +211,7 @@ pub fn migrate_to(db: &sled::Db, target: u32) -> Result<Vec<u32>, StoreError> {
             name = migration.name,
             "applying migration"
         );
-        (migration.apply)(db)?;
+        (migration.apply)(db, segments)?;
         db.flush()?;
         meta.insert(SCHEMA_VERSION_KEY, &migration.version.to_be_bytes())?;
         db.flush()?;
@@ -152,7 +221,7 @@ pub fn migrate_to(db: &sled::Db, target: u32) -> Result<Vec<u32>, StoreError> {
 }
 
 /// 0001: the trees of the first schema.
-fn initial(db: &sled::Db) -> Result<(), StoreError> {
+fn initial(db: &sled::Db, _segments: &SegmentLog) -> Result<(), StoreError> {
     for name in [
         "places",
         "annotations",
@@ -171,7 +240,7 @@ fn initial(db: &sled::Db) -> Result<(), StoreError> {
 
 /// 0002: the `dirty` tree (places awaiting training). Places that already have scenes but no model are
 /// marked dirty so that a database from version 1 gets trained after the upgrade.
-fn dirty_tree(db: &sled::Db) -> Result<(), StoreError> {
+fn dirty_tree(db: &sled::Db, _segments: &SegmentLog) -> Result<(), StoreError> {
     let dirty = db.open_tree("dirty")?;
     let scenes = db.open_tree("scenes")?;
     let models = db.open_tree("models")?;
@@ -190,7 +259,7 @@ fn dirty_tree(db: &sled::Db) -> Result<(), StoreError> {
 /// 0003: the `job_progress` tree (one row per finished place of a job, so recording progress costs O(1)
 /// instead of rewriting the job record). Existing `done_places` lists in job records stay valid: readers
 /// take the union of both, so there is nothing to convert.
-fn job_progress_tree(db: &sled::Db) -> Result<(), StoreError> {
+fn job_progress_tree(db: &sled::Db, _segments: &SegmentLog) -> Result<(), StoreError> {
     db.open_tree("job_progress")?;
     Ok(())
 }
@@ -198,7 +267,7 @@ fn job_progress_tree(db: &sled::Db) -> Result<(), StoreError> {
 /// 0004: every stored annotation payload becomes a JSON object (see [`super::payload_object`]), because
 /// the API documents `payload` as an object and older versions stored `null` or any JSON value.
 /// Scene records gain `frame_sizes`, which needs no rewrite: absent reads as empty.
-fn annotation_payload_object(db: &sled::Db) -> Result<(), StoreError> {
+fn annotation_payload_object(db: &sled::Db, _segments: &SegmentLog) -> Result<(), StoreError> {
     let annotations = db.open_tree("annotations")?;
     for entry in annotations.iter() {
         let (key, value) = entry?;
@@ -219,7 +288,7 @@ fn annotation_payload_object(db: &sled::Db) -> Result<(), StoreError> {
 /// exist before version 5), so that is recorded; the service then keeps describing this database's
 /// frames that way whatever the `descriptor.prenormalise` setting says. An empty database records
 /// nothing here: the service records its setting when it first opens it.
-fn descriptor_prenormalise(db: &sled::Db) -> Result<(), StoreError> {
+fn descriptor_prenormalise(db: &sled::Db, _segments: &SegmentLog) -> Result<(), StoreError> {
     let meta = db.open_tree("meta")?;
     let scenes = db.open_tree("scenes")?;
     if meta.contains_key(PRENORMALISE_KEY)? || scenes.first()?.is_none() {

@@ -1,4 +1,5 @@
-//! Durable storage on sled (embedded, one directory).
+//! Durable storage on sled (embedded, one directory), with the bulky bytes (frame descriptors, raw
+//! frames) in append-only segment files beside it ([`segments`]): sled holds their locations.
 //!
 //! # Key layout
 //! All ids are `u64` drawn from sled's `generate_id() + 1` (so 0 is never an id) and encoded big-endian, so
@@ -9,8 +10,8 @@
 //! | `places`      | place (8)                             | JSON [`PlaceRecord`]                          |
 //! | `annotations` | place (8) ++ annotation (8)           | JSON [`AnnotationRecord`]                     |
 //! | `scenes`      | place (8) ++ scene (8)                | JSON [`SceneRecord`]                          |
-//! | `frames`      | scene (8) ++ frame index (4, u32 BE)  | descriptor: `descriptor_len` f32 little-endian|
-//! | `blobs`       | sha256 of the raw bytes (32)          | the raw JPEG/PNG bytes as uploaded            |
+//! | `frame_locations` | scene (8) ++ frame index (4, u32 BE) | [`segments::Location`] (20) of the descriptor: `descriptor_len` f32 little-endian |
+//! | `blob_locations`  | sha256 of the raw bytes (32)     | [`segments::Location`] (20) of the JPEG/PNG bytes as uploaded |
 //! | `models`      | place (8)                             | JSON [`ModelRecord`]                          |
 //! | `dirty`       | place (8)                             | dirty generation (8, u64 BE)                  |
 //! | `jobs`        | job (8)                               | JSON [`JobRecord`]                            |
@@ -29,6 +30,9 @@
 //! the rows are folded into the record's `done_places` / `failures` and removed; until then [`Store::get_job`]
 //! and the job listings return the union of record and rows.
 //!
+//! A scene's bytes are appended to the segments and synced before the transaction that records
+//! their locations, so a committed location always finds its bytes.
+//!
 //! Every write method returns only after `Db::flush`, so a caller may acknowledge it as durable, except the
 //! `*_in_job` methods of the training worker, which leave the flush to the caller so that it can flush many
 //! places at once; sled recovers a prefix of its log with transactions whole, so after a crash a progress
@@ -41,15 +45,17 @@
 
 pub mod migrate;
 pub mod records;
+pub mod segments;
 
 use std::collections::HashSet;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
 
 use sha2::{Digest, Sha256};
 use sled::transaction::{ConflictableTransactionError, TransactionError, Transactional};
 
 pub use records::*;
+use segments::{Location, SegmentLog};
 
 /// Storage errors.
 #[derive(Debug, thiserror::Error)]
@@ -69,9 +75,15 @@ pub enum StoreError {
     Invalid(String),
     #[error("a store lock was poisoned by a panic")]
     Poisoned,
+    #[error("segment file error: {0}")]
+    Io(String),
 }
 
-/// The key of an entity id.
+/// Where a database directory keeps its segment files.
+fn segment_dir(dir: &Path) -> PathBuf {
+    dir.join("segments")
+}
+
 /// Key of a place's second-stage model of one mode.
 fn rerank_key(place: u64, mode: u8) -> [u8; 9] {
     let mut key = [0u8; 9];
@@ -80,6 +92,7 @@ fn rerank_key(place: u64, mode: u8) -> [u8; 9] {
     key
 }
 
+/// The key of an entity id.
 pub fn be_u64(id: u64) -> [u8; 8] {
     id.to_be_bytes()
 }
@@ -196,8 +209,14 @@ pub struct Store {
     places: sled::Tree,
     annotations: sled::Tree,
     scenes: sled::Tree,
-    frames: sled::Tree,
-    blobs: sled::Tree,
+    /// Where each frame descriptor lives in [`Store::segments`].
+    frame_locations: sled::Tree,
+    /// Where each raw frame, label map and depth map lives in [`Store::segments`].
+    blob_locations: sled::Tree,
+    /// The descriptor and raw-frame bytes (see [`segments`] for why they are not in sled).
+    segments: SegmentLog,
+    /// The directory of a [`Store::temporary`]'s segments, removed with the store.
+    _temporary_dir: Option<tempfile::TempDir>,
     models: sled::Tree,
     dirty: sled::Tree,
     jobs: sled::Tree,
@@ -222,7 +241,7 @@ impl Store {
     /// Opens (creating if needed) the database in `dir` and migrates it to the latest schema.
     pub fn open(dir: &Path) -> Result<Self, StoreError> {
         let db = sled::Config::new().path(dir).open()?;
-        Self::from_db(db)
+        Self::from_db(db, SegmentLog::open(&segment_dir(dir))?, None)
     }
 
     /// [`Store::open`] without sled's periodic background flush, so that only explicit flushes
@@ -230,23 +249,31 @@ impl Store {
     #[doc(hidden)]
     pub fn open_without_background_flush(dir: &Path) -> Result<Self, StoreError> {
         let db = sled::Config::new().path(dir).flush_every_ms(None).open()?;
-        Self::from_db(db)
+        Self::from_db(db, SegmentLog::open(&segment_dir(dir))?, None)
     }
 
     /// Opens a database held in memory only (tests).
     pub fn temporary() -> Result<Self, StoreError> {
         let db = sled::Config::new().temporary(true).open()?;
-        Self::from_db(db)
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Io(e.to_string()))?;
+        let segments = SegmentLog::open(dir.path())?;
+        Self::from_db(db, segments, Some(dir))
     }
 
-    fn from_db(db: sled::Db) -> Result<Self, StoreError> {
-        migrate::migrate_to(&db, migrate::LATEST_VERSION)?;
+    fn from_db(
+        db: sled::Db,
+        segments: SegmentLog,
+        temporary_dir: Option<tempfile::TempDir>,
+    ) -> Result<Self, StoreError> {
+        migrate::migrate_to(&db, &segments, migrate::LATEST_VERSION)?;
         Ok(Self {
             places: db.open_tree("places")?,
             annotations: db.open_tree("annotations")?,
             scenes: db.open_tree("scenes")?,
-            frames: db.open_tree("frames")?,
-            blobs: db.open_tree("blobs")?,
+            frame_locations: db.open_tree(migrate::FRAME_LOCATIONS)?,
+            blob_locations: db.open_tree(migrate::BLOB_LOCATIONS)?,
+            segments,
+            _temporary_dir: temporary_dir,
             models: db.open_tree("models")?,
             dirty: db.open_tree("dirty")?,
             jobs: db.open_tree("jobs")?,
@@ -400,7 +427,7 @@ impl Store {
             &self.places,
             &self.annotations,
             &self.scenes,
-            &self.frames,
+            &self.frame_locations,
             &self.models,
             &self.dirty,
         )
@@ -614,14 +641,45 @@ impl Store {
             .iter()
             .map(|d| encode_descriptor(d))
             .collect();
+        // Refused before any bytes are appended, so a common mistake wastes no segment space
+        // (the transaction checks again).
+        if !self.places.contains_key(be_u64(scene.place))? {
+            return Err(StoreError::NotFound {
+                what: "place",
+                id: scene.place,
+            });
+        }
+        // Bytes first, durably, then the sled records that point at them (see `segments`).
+        // Blobs already stored (by content) are not written again; two uploads racing with the
+        // same new bytes both write them and the first location committed wins.
+        let mut new_blobs: Vec<(&[u8; 32], &[u8])> = Vec::new();
+        let kept = blob_hashes
+            .iter()
+            .zip(&scene.raw_frames)
+            .chain(label_hashes.iter().zip(&scene.label_maps))
+            .chain(depth_hashes.iter().zip(&scene.depth_maps));
+        for (hash, bytes) in kept {
+            if !new_blobs.iter().any(|(h, _)| *h == hash)
+                && !self.blob_locations.contains_key(hash)?
+            {
+                new_blobs.push((hash, bytes.as_slice()));
+            }
+        }
+        let values: Vec<&[u8]> = encoded
+            .iter()
+            .map(Vec::as_slice)
+            .chain(new_blobs.iter().map(|(_, bytes)| *bytes))
+            .collect();
+        let locations = self.segments.append(&values)?;
+        let (frame_places, blob_places) = locations.split_at(encoded.len());
         let place_key = be_u64(scene.place);
         let scene_key = pair_key(scene.place, record.id);
         let _guard = self.lock()?;
         let result = (
             &self.places,
             &self.scenes,
-            &self.frames,
-            &self.blobs,
+            &self.frame_locations,
+            &self.blob_locations,
             &self.dirty,
             &self.panoramas,
         )
@@ -633,17 +691,12 @@ impl Store {
                     }));
                 }
                 scenes.insert(&scene_key, value.as_slice())?;
-                for (index, bytes) in (0u32..).zip(&encoded) {
-                    frames.insert(&frame_key(record.id, index), bytes.as_slice())?;
+                for (index, location) in (0u32..).zip(frame_places) {
+                    frames.insert(&frame_key(record.id, index), &location.to_bytes())?;
                 }
-                let kept = blob_hashes
-                    .iter()
-                    .zip(&scene.raw_frames)
-                    .chain(label_hashes.iter().zip(&scene.label_maps))
-                    .chain(depth_hashes.iter().zip(&scene.depth_maps));
-                for (hash, bytes) in kept {
+                for ((hash, _), location) in new_blobs.iter().zip(blob_places) {
                     if blobs.get(hash)?.is_none() {
-                        blobs.insert(hash, bytes.as_slice())?;
+                        blobs.insert(hash.as_slice(), &location.to_bytes())?;
                     }
                 }
                 if let Some(views) = &scene.panorama_views {
@@ -678,8 +731,8 @@ impl Store {
     pub fn scene_descriptors(&self, scene: &SceneRecord) -> Result<Vec<Vec<f32>>, StoreError> {
         (0..scene.frames)
             .map(|frame| {
-                let bytes = self
-                    .frames
+                let location = self
+                    .frame_locations
                     .get(frame_key(scene.id, frame))?
                     .ok_or_else(|| {
                         StoreError::Corrupt(format!(
@@ -687,7 +740,7 @@ impl Store {
                             scene.id
                         ))
                     })?;
-                decode_descriptor(&bytes)
+                decode_descriptor(&self.segments.read(Location::from_bytes(&location)?)?)
             })
             .collect()
     }
@@ -714,7 +767,10 @@ impl Store {
 
     /// A raw frame by its sha256.
     pub fn blob(&self, hash: &[u8; 32]) -> Result<Option<Vec<u8>>, StoreError> {
-        Ok(self.blobs.get(hash)?.map(|v| v.to_vec()))
+        self.blob_locations
+            .get(hash)?
+            .map(|location| self.segments.read(Location::from_bytes(&location)?))
+            .transpose()
     }
 
     /// A raw frame by its sha256 in hex, as a scene record names it (`None` also for a malformed
@@ -1110,14 +1166,14 @@ impl Store {
         Ok(StoreStats {
             places: self.places.len(),
             scenes: self.scenes.len(),
-            frames: self.frames.len(),
+            frames: self.frame_locations.len(),
             models: self.models.len(),
             dirty_places: self.dirty.len(),
-            blobs: self.blobs.len(),
+            blobs: self.blob_locations.len(),
             jobs: self.jobs.len(),
             keys: self.keys.len(),
             rerank_models: self.rerank.len(),
-            bytes_on_disk: self.db.size_on_disk()?,
+            bytes_on_disk: self.db.size_on_disk()? + self.segments.bytes_on_disk()?,
         })
     }
 }
@@ -1401,7 +1457,10 @@ mod tests {
         let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
         {
             let db = sled::Config::new().path(dir.path()).open()?;
-            assert_eq!(migrate::migrate_to(&db, 2)?, vec![1, 2]);
+            assert_eq!(
+                migrate::migrate_to(&db, &SegmentLog::open(&segment_dir(dir.path()))?, 2)?,
+                vec![1, 2]
+            );
             assert!(!db
                 .tree_names()
                 .iter()
@@ -1428,7 +1487,10 @@ mod tests {
         let empty = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
         for (dir, scene) in [(&with_scenes, true), (&empty, false)] {
             let db = sled::Config::new().path(dir.path()).open()?;
-            assert_eq!(migrate::migrate_to(&db, 4)?, vec![1, 2, 3, 4]);
+            assert_eq!(
+                migrate::migrate_to(&db, &SegmentLog::open(&segment_dir(dir.path()))?, 4)?,
+                vec![1, 2, 3, 4]
+            );
             if scene {
                 db.open_tree("scenes")?
                     .insert(pair_key(7, 8), b"{}".as_slice())?;
@@ -1457,7 +1519,10 @@ mod tests {
         ];
         {
             let db = sled::Config::new().path(dir.path()).open()?;
-            assert_eq!(migrate::migrate_to(&db, 3)?, vec![1, 2, 3]);
+            assert_eq!(
+                migrate::migrate_to(&db, &SegmentLog::open(&segment_dir(dir.path()))?, 3)?,
+                vec![1, 2, 3]
+            );
             let annotations = db.open_tree("annotations")?;
             for (i, payload) in payloads.iter().enumerate() {
                 let record = AnnotationRecord {
@@ -1495,7 +1560,10 @@ mod tests {
         let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
         {
             let db = sled::Config::new().path(dir.path()).open()?;
-            assert_eq!(migrate::migrate_to(&db, 1)?, vec![1]);
+            assert_eq!(
+                migrate::migrate_to(&db, &SegmentLog::open(&segment_dir(dir.path()))?, 1)?,
+                vec![1]
+            );
             // A version-1 database: a place with a scene, no model, and no dirty tree yet.
             let place = PlaceRecord {
                 id: 7,
@@ -1514,6 +1582,102 @@ mod tests {
         let store = Store::open(dir.path())?;
         assert_eq!(store.schema_version()?, migrate::LATEST_VERSION);
         assert!(store.dirty_generation(7)?.is_some());
+        Ok(())
+    }
+
+    #[test]
+    fn version_nine_values_move_to_the_segment_files_even_after_an_interrupted_move(
+    ) -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let descriptors: Vec<Vec<f32>> = (0..5).map(|i| vec![i as f32, -0.5, 2.0]).collect();
+        let raw: Vec<Vec<u8>> = (0..3u8).map(|i| vec![i; 40]).collect();
+        let record = SceneRecord {
+            id: 8,
+            place: 7,
+            condition: "old".into(),
+            captured_at: None,
+            landmarks: vec![],
+            frames: 5,
+            frame_sizes: vec![],
+            blobs: raw.iter().map(|b| hex::encode(sha256(b))).collect(),
+            label_maps: vec![],
+            projection: Projection::Perspective,
+            depth_maps: vec![],
+            descriptor_len: 3,
+            created_at_ms: 0,
+        };
+        {
+            let db = sled::Config::new().path(dir.path()).open()?;
+            let segments = SegmentLog::open(&segment_dir(dir.path()))?;
+            assert_eq!(migrate::migrate_to(&db, &segments, 9)?.len(), 9);
+            db.open_tree("scenes")?
+                .insert(pair_key(7, 8), to_json(&record)?)?;
+            let frames = db.open_tree("frames")?;
+            for (i, d) in (0u32..).zip(&descriptors) {
+                frames.insert(frame_key(8, i), encode_descriptor(d))?;
+            }
+            let blobs = db.open_tree("blobs")?;
+            for b in &raw {
+                blobs.insert(sha256(b), b.as_slice())?;
+            }
+            // An earlier attempt that died part-way: frame 0 moved with its location recorded,
+            // and a batch appended whose locations never reached sled.
+            let moved = segments.append(&[&encode_descriptor(&descriptors[0])])?;
+            db.open_tree(migrate::FRAME_LOCATIONS)?
+                .insert(frame_key(8, 0), &moved[0].to_bytes())?;
+            segments.append(&[b"a lost batch".as_slice()])?;
+            db.flush()?;
+        }
+        let store = Store::open(dir.path())?;
+        assert_eq!(store.schema_version()?, migrate::LATEST_VERSION);
+        assert_eq!(store.scene_descriptors(&record)?, descriptors);
+        for b in &raw {
+            assert_eq!(store.blob(&sha256(b))?.as_ref(), Some(b));
+        }
+        let stats = store.stats()?;
+        assert_eq!((stats.frames, stats.blobs), (5, 3));
+        assert!(!store
+            .db
+            .tree_names()
+            .iter()
+            .any(|n| n.as_ref() == b"frames" || n.as_ref() == b"blobs"));
+        drop(store);
+        // Reopening (nothing left to migrate) reads the same.
+        let store = Store::open(dir.path())?;
+        assert_eq!(store.scene_descriptors(&record)?, descriptors);
+        Ok(())
+    }
+
+    #[test]
+    fn scene_bytes_survive_reopening_and_shared_blobs_are_stored_once() -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let frame = b"same jpeg bytes".to_vec();
+        let (first, second) = {
+            let store = Store::open(dir.path())?;
+            let place = store.create_place("p", &[])?;
+            let mut new = scene(place.id, "day", 2);
+            new.raw_frames = vec![frame.clone(), frame.clone()];
+            let first = store.add_scene(new)?;
+            let on_disk = store.segments.bytes_on_disk()?;
+            let mut again = scene(place.id, "night", 2);
+            again.raw_frames = vec![frame.clone(), frame.clone()];
+            let second = store.add_scene(again)?;
+            // The second scene adds its two descriptors, not the frame again.
+            assert_eq!(
+                store.segments.bytes_on_disk()? - on_disk,
+                2 * 3 * std::mem::size_of::<f32>() as u64
+            );
+            (first, second)
+        };
+        let store = Store::open(dir.path())?;
+        assert_eq!(store.stats()?.blobs, 1);
+        for record in [&first, &second] {
+            assert_eq!(
+                store.scene_descriptors(record)?,
+                scene(record.place, "", 2).descriptors
+            );
+            assert_eq!(store.blob_hex(&record.blobs[1])?, Some(frame.clone()));
+        }
         Ok(())
     }
 
