@@ -106,6 +106,10 @@ const CALIBRATION_KEY: &str = "map_calibration";
 /// How often (at most) a long job publishes the index it has so far.
 pub const PUBLISH_EVERY: Duration = Duration::from_secs(3);
 
+/// A segment whose live bytes are at most this fraction of it is rewritten by the compaction that
+/// follows a delete: the copy costs at most the space it gives back.
+pub const COMPACT_MAX_LIVE_FRACTION: f64 = 0.5;
+
 /// During a job, the gap between index rebuilds is at least this many times the last build's duration
 /// (so rebuilding takes at most ~1/(1 + this) of the job thread's time).
 pub const PUBLISH_BUILD_FACTOR: u32 = 4;
@@ -287,6 +291,8 @@ struct Queue {
     queued: VecDeque<u64>,
     last_upload: Option<Instant>,
     shutdown: bool,
+    /// A place was deleted since the last segment compaction.
+    compaction_due: bool,
 }
 
 /// The training side of the service and the live index.
@@ -1445,6 +1451,8 @@ impl Engine {
 
     /// Drops a deleted place from the index at once.
     pub fn forget_place(&self, place: u64) -> Result<(), EngineError> {
+        lock(&self.queue).compaction_due = true;
+        self.wake.notify_all();
         self.cache.remove(place);
         self.rebuild_index()?;
         if self
@@ -1560,6 +1568,13 @@ impl Engine {
             if queue.shutdown {
                 return;
             }
+            if queue.compaction_due && queue.last_upload.is_none() {
+                queue.compaction_due = false;
+                drop(queue);
+                self.compact_storage();
+                queue = lock(&self.queue);
+                continue;
+            }
             let wait = match queue.last_upload {
                 Some(at) if at.elapsed() >= self.config.debounce => {
                     drop(queue);
@@ -1581,6 +1596,23 @@ impl Engine {
                 Ok((g, _)) => g,
                 Err(poisoned) => poisoned.into_inner().0,
             };
+        }
+    }
+
+    /// Gives the segment space of deleted places back (see `Store::compact_segments`); run by the
+    /// debouncer after a delete, once uploads pause.
+    pub fn compact_storage(&self) {
+        let started = Instant::now();
+        match self.store.compact_segments(COMPACT_MAX_LIVE_FRACTION) {
+            Ok(report) => tracing::info!(
+                blobs_dropped = report.blobs_dropped,
+                segments_retired = report.segments_retired,
+                bytes_moved = report.bytes_moved,
+                bytes_freed = report.bytes_freed,
+                ms = started.elapsed().as_millis() as u64,
+                "segment compaction"
+            ),
+            Err(e) => tracing::error!(error = %e, "segment compaction failed"),
         }
     }
 

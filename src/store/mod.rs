@@ -23,7 +23,8 @@
 //!
 //! The dirty generation changes on every upload to a place; a training run clears the mark only if the
 //! generation is still the one it read (compare-and-swap), so a scene uploaded during training is not lost.
-//! Blobs are shared by content and are not removed when a place is deleted (no reference counts yet).
+//! Blobs are shared by content, so deleting a place leaves them; [`Store::compact_segments`] drops those
+//! no scene names and gives back the segment space of everything deleted.
 //!
 //! A running job records each finished place as one `job_progress` row, written in the same transaction as
 //! the place's model, instead of rewriting its whole record (which holds every place id). When the job ends
@@ -187,6 +188,21 @@ pub struct NewScene {
     pub panorama_views: Option<Vec<u8>>,
 }
 
+/// Values copied per batch by [`Store::compact_segments`]: bounds what one batch holds in memory.
+const COMPACTION_BATCH_BYTES: usize = 64 << 20;
+
+/// What one [`Store::compact_segments`] did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct CompactionReport {
+    /// Raw frames (and label and depth maps) that no scene named any more.
+    pub blobs_dropped: usize,
+    pub segments_retired: usize,
+    /// Live bytes copied to the tail.
+    pub bytes_moved: u64,
+    /// Bytes given back to the file system.
+    pub bytes_freed: u64,
+}
+
 /// Counts and sizes for the stats endpoint.
 #[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
 pub struct StoreStats {
@@ -232,6 +248,8 @@ pub struct Store {
     /// Serialises writes that first scan a prefix and then delete it (sled transactions cannot scan), and
     /// key writes with the reload of [`Store::key_cache`] (so an older reload never replaces a newer one).
     structure_lock: Mutex<()>,
+    /// One [`Store::compact_segments`] at a time.
+    compaction_lock: Mutex<()>,
 }
 
 /// Key records with the sha256 of their key.
@@ -284,6 +302,7 @@ impl Store {
             panoramas: db.open_tree("panoramas")?,
             key_cache: RwLock::new(Arc::new(Vec::new())),
             structure_lock: Mutex::new(()),
+            compaction_lock: Mutex::new(()),
             db,
         })
         .and_then(|store| {
@@ -653,15 +672,23 @@ impl Store {
         // Blobs already stored (by content) are not written again; two uploads racing with the
         // same new bytes both write them and the first location committed wins.
         let mut new_blobs: Vec<(&[u8; 32], &[u8])> = Vec::new();
+        let mut stored_blobs: Vec<(&[u8; 32], &[u8])> = Vec::new();
         let kept = blob_hashes
             .iter()
             .zip(&scene.raw_frames)
             .chain(label_hashes.iter().zip(&scene.label_maps))
             .chain(depth_hashes.iter().zip(&scene.depth_maps));
         for (hash, bytes) in kept {
-            if !new_blobs.iter().any(|(h, _)| *h == hash)
-                && !self.blob_locations.contains_key(hash)?
+            if new_blobs
+                .iter()
+                .chain(&stored_blobs)
+                .any(|(h, _)| *h == hash)
             {
+                continue;
+            }
+            if self.blob_locations.contains_key(hash)? {
+                stored_blobs.push((hash, bytes.as_slice()));
+            } else {
                 new_blobs.push((hash, bytes.as_slice()));
             }
         }
@@ -670,11 +697,24 @@ impl Store {
             .map(Vec::as_slice)
             .chain(new_blobs.iter().map(|(_, bytes)| *bytes))
             .collect();
-        let locations = self.segments.append(&values)?;
-        let (frame_places, blob_places) = locations.split_at(encoded.len());
+        let mut locations = self.segments.append(&values)?;
         let place_key = be_u64(scene.place);
         let scene_key = pair_key(scene.place, record.id);
         let _guard = self.lock()?;
+        // A compaction (which runs under the same lock) may have dropped a blob found stored
+        // above, if every scene that used it was deleted meanwhile: such a blob is written now.
+        let mut dropped = Vec::new();
+        for &(hash, bytes) in &stored_blobs {
+            if !self.blob_locations.contains_key(hash)? {
+                dropped.push((hash, bytes));
+            }
+        }
+        if !dropped.is_empty() {
+            let values: Vec<&[u8]> = dropped.iter().map(|(_, bytes)| *bytes).collect();
+            locations.extend(self.segments.append(&values)?);
+            new_blobs.extend(dropped);
+        }
+        let (frame_places, blob_places) = locations.split_at(encoded.len());
         let result = (
             &self.places,
             &self.scenes,
@@ -740,7 +780,11 @@ impl Store {
                             scene.id
                         ))
                     })?;
-                decode_descriptor(&self.segments.read(Location::from_bytes(&location)?)?)
+                decode_descriptor(&self.read_located(
+                    &self.frame_locations,
+                    &frame_key(scene.id, frame),
+                    location,
+                )?)
             })
             .collect()
     }
@@ -769,8 +813,28 @@ impl Store {
     pub fn blob(&self, hash: &[u8; 32]) -> Result<Option<Vec<u8>>, StoreError> {
         self.blob_locations
             .get(hash)?
-            .map(|location| self.segments.read(Location::from_bytes(&location)?))
+            .map(|location| self.read_located(&self.blob_locations, hash, location))
             .transpose()
+    }
+
+    /// The bytes at `location`, read from `tree`'s `key`. A compaction may move the value and
+    /// retire its old segment between the lookup and the read; then the read fails, the location
+    /// has changed, and the new one is read.
+    fn read_located(
+        &self,
+        tree: &sled::Tree,
+        key: &[u8],
+        location: sled::IVec,
+    ) -> Result<Vec<u8>, StoreError> {
+        match self.segments.read(Location::from_bytes(&location)?) {
+            Ok(bytes) => Ok(bytes),
+            Err(first) => match tree.get(key)? {
+                Some(moved) if moved != location => {
+                    self.segments.read(Location::from_bytes(&moved)?)
+                }
+                _ => Err(first),
+            },
+        }
     }
 
     /// A raw frame by its sha256 in hex, as a scene record names it (`None` also for a malformed
@@ -783,6 +847,148 @@ impl Store {
             return Ok(None);
         };
         self.blob(&hash)
+    }
+
+    // ---- segment compaction -------------------------------------------------------------------
+
+    /// Gives back the space of deleted scenes: drops the locations of raw frames no scene names
+    /// any more, then copies the live values of every segment (but the one appended to) whose
+    /// live bytes are at most `max_live_fraction` of it to the tail, and retires it. Uploads and
+    /// reads go on meanwhile: a value's location is swapped only if it is still the one that was
+    /// copied, and a segment is retired only once no flushed location points into it.
+    pub fn compact_segments(&self, max_live_fraction: f64) -> Result<CompactionReport, StoreError> {
+        let _one_at_a_time = self
+            .compaction_lock
+            .lock()
+            .map_err(|_| StoreError::Poisoned)?;
+        let blobs_dropped = self.drop_unnamed_blobs()?;
+        let lengths = self.segments.segment_lengths()?;
+        let tail = self.segments.tail_segment()?;
+        let live = self.live_bytes(lengths.len())?;
+        let candidates: HashSet<u32> = (0u32..)
+            .zip(lengths.iter().zip(&live))
+            .filter(|&(segment, (&len, &live))| {
+                segment < tail && len > 0 && live as f64 <= max_live_fraction * len as f64
+            })
+            .map(|(segment, _)| segment)
+            .collect();
+        let mut report = CompactionReport {
+            blobs_dropped,
+            ..CompactionReport::default()
+        };
+        if candidates.is_empty() {
+            return Ok(report);
+        }
+        for tree in [&self.frame_locations, &self.blob_locations] {
+            let mut pending: Vec<(sled::IVec, sled::IVec, Vec<u8>)> = Vec::new();
+            let mut pending_bytes = 0usize;
+            let mut entries = tree.iter();
+            loop {
+                let next = entries.next().transpose()?;
+                if let Some((key, location)) = &next {
+                    if !candidates.contains(&Location::from_bytes(location)?.segment) {
+                        continue;
+                    }
+                    match self.read_located(tree, key, location.clone()) {
+                        Ok(bytes) => {
+                            pending_bytes += bytes.len();
+                            pending.push((key.clone(), location.clone(), bytes));
+                        }
+                        // Deleted (or moved) since the scan read it.
+                        Err(_) if tree.get(key)?.as_ref() != Some(location) => continue,
+                        Err(e) => return Err(e),
+                    }
+                    if pending_bytes < COMPACTION_BATCH_BYTES {
+                        continue;
+                    }
+                }
+                if !pending.is_empty() {
+                    report.bytes_moved += self.move_values(tree, &pending)?;
+                    pending.clear();
+                    pending_bytes = 0;
+                }
+                if next.is_none() {
+                    break;
+                }
+            }
+        }
+        self.flush()?;
+        // Whatever still points into a candidate (a swap that lost to a concurrent change cannot:
+        // only uploads write locations, and they write the tail) keeps it alive.
+        let still_live = self.live_bytes(lengths.len())?;
+        for segment in candidates {
+            if still_live[segment as usize] == 0 {
+                report.bytes_freed += self.segments.retire(segment)?;
+                report.segments_retired += 1;
+            }
+        }
+        Ok(report)
+    }
+
+    /// Copies `values` (key, old location, bytes) to the tail and swaps their locations; returns
+    /// the bytes copied.
+    fn move_values(
+        &self,
+        tree: &sled::Tree,
+        values: &[(sled::IVec, sled::IVec, Vec<u8>)],
+    ) -> Result<u64, StoreError> {
+        let bytes: Vec<&[u8]> = values.iter().map(|(_, _, b)| b.as_slice()).collect();
+        let moved = self.segments.append(&bytes)?;
+        for ((key, old, _), new) in values.iter().zip(&moved) {
+            // Lost only to a delete (uploads never rewrite a location): nothing to move then.
+            let _ = tree.compare_and_swap(key, Some(old), Some(new.to_bytes().as_slice()))?;
+        }
+        Ok(moved.iter().map(|l| u64::from(l.len)).sum())
+    }
+
+    /// Live bytes per segment: the lengths of the values that a location points at.
+    fn live_bytes(&self, segments: usize) -> Result<Vec<u64>, StoreError> {
+        let mut live = vec![0u64; segments];
+        for tree in [&self.frame_locations, &self.blob_locations] {
+            for location in tree.iter().values() {
+                let location = Location::from_bytes(&location?)?;
+                if let Some(bytes) = live.get_mut(location.segment as usize) {
+                    *bytes += u64::from(location.len);
+                }
+            }
+        }
+        Ok(live)
+    }
+
+    /// Removes the locations of raw frames, label maps and depth maps that no scene names (their
+    /// scenes were deleted; blobs are shared by content, so only a full scan knows). Runs under
+    /// the structure lock, which `add_scene` holds from its last look at the blobs to its commit.
+    fn drop_unnamed_blobs(&self) -> Result<usize, StoreError> {
+        let _guard = self.lock()?;
+        let mut named: HashSet<[u8; 32]> = HashSet::new();
+        for value in self.scenes.iter().values() {
+            let scene: SceneRecord = from_json(&value?)?;
+            for hex_hash in scene
+                .blobs
+                .iter()
+                .chain(&scene.label_maps)
+                .chain(&scene.depth_maps)
+            {
+                if let Some(hash) = hex::decode(hex_hash)
+                    .ok()
+                    .and_then(|h| <[u8; 32]>::try_from(h).ok())
+                {
+                    named.insert(hash);
+                }
+            }
+        }
+        let mut dropped = 0;
+        for key in self.blob_locations.iter().keys() {
+            let key = key?;
+            if !<[u8; 32]>::try_from(key.as_ref()).is_ok_and(|hash| named.contains(&hash)) {
+                self.blob_locations.remove(&key)?;
+                dropped += 1;
+            }
+        }
+        if dropped > 0 {
+            self.flush()?;
+        }
+        Ok(dropped)
     }
 
     // ---- models and dirty marks ---------------------------------------------------------------
@@ -1678,6 +1884,80 @@ mod tests {
             );
             assert_eq!(store.blob_hex(&record.blobs[1])?, Some(frame.clone()));
         }
+        Ok(())
+    }
+
+    #[test]
+    fn compaction_gives_back_deleted_scenes_while_uploads_go_on() -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let open = |dir: &Path| -> Result<Store, StoreError> {
+            let db = sled::Config::new().path(dir).open()?;
+            Store::from_db(
+                db,
+                SegmentLog::open_with_segment_bytes(&segment_dir(dir), 2048)?,
+                None,
+            )
+        };
+        let store = open(dir.path())?;
+        let keep = store.create_place("keep", &[])?.id;
+        let gone = store.create_place("gone", &[])?.id;
+        // Every scene shares the raw frame "raw" (see `scene`) and has a label map of its own.
+        let with_map = |place: u64, i: usize| {
+            let mut new = scene(place, "c", 1);
+            new.label_maps = vec![vec![i as u8; 500]];
+            new
+        };
+        let mut kept = Vec::new();
+        for i in 0..12 {
+            kept.push((store.add_scene(with_map(keep, 2 * i))?, 2 * i));
+            store.add_scene(with_map(gone, 2 * i + 1))?;
+        }
+        store.delete_place(gone)?;
+        let before = store.segments.bytes_on_disk()?;
+        let (report, uploaded) = std::thread::scope(|s| {
+            let uploader = s.spawn(|| {
+                (100..120)
+                    .map(|i| Ok((store.add_scene(with_map(keep, i))?, i)))
+                    .collect::<Result<Vec<_>, StoreError>>()
+            });
+            let report = store.compact_segments(0.7);
+            (report, uploader.join())
+        });
+        let report = report?;
+        kept.extend(uploaded.map_err(|_| StoreError::Poisoned)??);
+        assert_eq!(report.blobs_dropped, 12, "{report:?}");
+        assert!(report.segments_retired >= 2, "{report:?}");
+        assert!(report.bytes_freed > report.bytes_moved, "{report:?}");
+        let check = |store: &Store| -> Result<(), StoreError> {
+            for (record, i) in &kept {
+                assert_eq!(
+                    store.scene_descriptors(record)?,
+                    scene(keep, "", 1).descriptors
+                );
+                assert_eq!(store.blob_hex(&record.blobs[0])?, Some(b"raw".to_vec()));
+                assert_eq!(
+                    store.blob_hex(&record.label_maps[0])?,
+                    Some(vec![*i as u8; 500])
+                );
+            }
+            Ok(())
+        };
+        check(&store)?;
+        // Every byte is accounted for: the 20 uploads (a 3-float descriptor and a 500-byte map
+        // each), the copies, and what was given back.
+        let uploaded = 20 * (3 * 4 + 500);
+        assert_eq!(
+            store.segments.bytes_on_disk()?,
+            before + uploaded + report.bytes_moved - report.bytes_freed,
+            "{report:?}"
+        );
+        assert_eq!(store.stats()?.blobs, 1 + kept.len());
+        drop(store);
+        let store = open(dir.path())?;
+        check(&store)?;
+        // Nothing is dead any more: a compaction that only takes empty segments moves nothing.
+        let again = store.compact_segments(0.0)?;
+        assert_eq!((again.blobs_dropped, again.bytes_moved), (0, 0));
         Ok(())
     }
 

@@ -18,7 +18,8 @@
 //! `segments/NNNNNNNN.seg` beside sled's files, numbered from 0; a new segment starts once the
 //! current one exceeds [`SEGMENT_BYTES`]. A segment is a plain concatenation of values; it has no
 //! header, since the locations in sled are the only index. Bytes of deleted values stay until a
-//! compaction (not written yet) rewrites the live ones.
+//! compaction (`Store::compact_segments`) copies a mostly dead segment's live values to the tail
+//! and retires it: truncated to zero bytes, its name kept so that the numbering has no gaps.
 
 use std::fs::{File, OpenOptions};
 use std::io::Write;
@@ -82,6 +83,7 @@ struct Tail {
 /// reads do not wait for them.
 pub struct SegmentLog {
     dir: PathBuf,
+    segment_bytes: u64,
     /// Open files by segment number (every segment so far; the last is the one appended to).
     files: RwLock<Vec<Arc<File>>>,
     tail: Mutex<Tail>,
@@ -108,6 +110,11 @@ impl SegmentLog {
     /// Opens (creating if needed) the segments in `dir`. Segments are numbered without gaps; a
     /// gap means a file was lost, which is refused rather than papered over.
     pub fn open(dir: &Path) -> Result<Self, StoreError> {
+        Self::open_with_segment_bytes(dir, SEGMENT_BYTES)
+    }
+
+    /// [`SegmentLog::open`] with segments of about `segment_bytes` (tests use small ones).
+    pub fn open_with_segment_bytes(dir: &Path, segment_bytes: u64) -> Result<Self, StoreError> {
         std::fs::create_dir_all(dir).map_err(|e| io_error("creating", dir, e))?;
         let mut numbers = Vec::new();
         let entries = std::fs::read_dir(dir).map_err(|e| io_error("listing", dir, e))?;
@@ -144,6 +151,7 @@ impl SegmentLog {
         let len = Self::length_of(&files[last as usize], &segment_path(dir, last))?;
         Ok(Self {
             dir: dir.to_path_buf(),
+            segment_bytes: segment_bytes.max(1),
             files: RwLock::new(files),
             tail: Mutex::new(Tail { segment: last, len }),
         })
@@ -179,7 +187,7 @@ impl SegmentLog {
                 let len = u32::try_from(value.len()).map_err(|_| {
                     StoreError::Invalid(format!("a value of {} bytes is too long", value.len()))
                 })?;
-                if tail.len > 0 && tail.len + u64::from(len) > SEGMENT_BYTES {
+                if tail.len > 0 && tail.len + u64::from(len) > self.segment_bytes {
                     self.start_segment(&mut tail)?;
                 }
                 let file = self.file(tail.segment)?;
@@ -248,6 +256,37 @@ impl SegmentLog {
             )));
         }
         Ok(bytes)
+    }
+
+    /// The segment appended to now (never retired).
+    pub fn tail_segment(&self) -> Result<u32, StoreError> {
+        Ok(self.tail.lock().map_err(|_| StoreError::Poisoned)?.segment)
+    }
+
+    /// The size of every segment file, by number.
+    pub fn segment_lengths(&self) -> Result<Vec<u64>, StoreError> {
+        let files = self.files.read().map_err(|_| StoreError::Poisoned)?;
+        (0u32..)
+            .zip(files.iter())
+            .map(|(segment, file)| Self::length_of(file, &segment_path(&self.dir, segment)))
+            .collect()
+    }
+
+    /// Frees a segment that nothing points into any more: truncated to zero bytes and synced. The
+    /// file stays (empty) so that the numbering has no gaps. The tail is never retired.
+    pub fn retire(&self, segment: u32) -> Result<u64, StoreError> {
+        if segment >= self.tail_segment()? {
+            return Err(StoreError::Invalid(format!(
+                "segment {segment} is the one appended to; it cannot be retired"
+            )));
+        }
+        let file = self.file(segment)?;
+        let path = segment_path(&self.dir, segment);
+        let freed = Self::length_of(&file, &path)?;
+        file.set_len(0)
+            .and_then(|()| file.sync_all())
+            .map_err(|e| io_error("truncating", &path, e))?;
+        Ok(freed)
     }
 
     /// Total size of the segment files.
@@ -341,16 +380,18 @@ mod tests {
     }
 
     #[test]
-    fn a_full_segment_rolls_over_to_the_next() -> Result<(), StoreError> {
+    fn a_full_segment_rolls_over_and_a_retired_one_keeps_its_number() -> Result<(), StoreError> {
         let dir = temp()?;
-        let log = SegmentLog::open(dir.path())?;
-        // Pretend the first segment is full instead of writing a gigabyte.
-        log.tail.lock().map_err(|_| StoreError::Poisoned)?.len = SEGMENT_BYTES - 3;
+        let log = SegmentLog::open_with_segment_bytes(dir.path(), 3)?;
         let locations = log.append(&[b"ab".as_slice(), b"cd".as_slice()])?;
-        assert_eq!(locations[0].segment, 0);
+        assert_eq!((locations[0].segment, locations[0].offset), (0, 0));
         assert_eq!((locations[1].segment, locations[1].offset), (1, 0));
+        assert!(matches!(log.retire(1), Err(StoreError::Invalid(_))));
+        assert_eq!(log.retire(0)?, 2);
+        assert_eq!(log.segment_lengths()?, vec![0, 2]);
         let reopened = SegmentLog::open(dir.path())?;
         assert_eq!(reopened.read(locations[1])?, b"cd");
+        assert!(reopened.read(locations[0]).is_err());
         assert_eq!(reopened.append(&[b"e".as_slice()])?[0].offset, 2);
         Ok(())
     }
