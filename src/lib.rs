@@ -1,6 +1,7 @@
 //! placerec: long-term visual place recognition.
 //!
-//! The math lives in [`features`], [`solve`] and [`recognize`]; they know nothing of HTTP or storage.
+//! The math lives in [`features`], [`geometry`], [`solve`] and [`recognize`]; they know nothing of HTTP
+//! or storage.
 //! [`eval`] runs the papers' evaluation protocol on folder datasets. The service is built from
 //! [`store`] (sled), [`jobs`] (background training) and [`api`] (axum).
 
@@ -8,6 +9,7 @@ pub mod api;
 pub mod cli;
 pub mod eval;
 pub mod features;
+pub mod geometry;
 pub mod jobs;
 pub mod recognize;
 pub mod settings;
