@@ -202,6 +202,45 @@ fn an_affine_view_with_outliers_is_recovered_and_three_points_fit_only_an_affine
     assert_eq!(affine.map(|m| m.kind), Some(ModelKind::Affine));
 }
 
+fn map64(h: &[f64; 9], (x, y): (f64, f64)) -> (f64, f64) {
+    let w = h[6] * x + h[7] * y + h[8];
+    (
+        (h[0] * x + h[1] * y + h[2]) / w,
+        (h[3] * x + h[4] * y + h[5]) / w,
+    )
+}
+
+/// The homography through 4 pairs with `h33 = 1`: 8 equations in 8 unknowns, solved by Gaussian
+/// elimination with partial pivoting (`None` if singular).
+fn four_point_by_elimination(pairs: &[Pair]) -> Option<[f64; 9]> {
+    let mut a = [[0.0f64; 9]; 8];
+    for (i, &((x, y), (u, v))) in pairs.iter().take(4).enumerate() {
+        a[2 * i] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
+        a[2 * i + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, v];
+    }
+    for col in 0..8 {
+        let pivot = (col..8).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[pivot][col].abs() < 1e-12 {
+            return None;
+        }
+        a.swap(col, pivot);
+        for row in 0..8 {
+            if row != col {
+                let f = a[row][col] / a[col][col];
+                let pivot_row = a[col];
+                for (entry, p) in a[row].iter_mut().zip(pivot_row) {
+                    *entry -= f * p;
+                }
+            }
+        }
+    }
+    let mut h = [1.0f64; 9];
+    for (i, row) in a.iter().enumerate() {
+        h[i] = row[8] / row[i];
+    }
+    Some(h)
+}
+
 /// The algebraic DLT objective `hᵀ AᵀA h` of a unit vector.
 fn algebraic(ata: &[[f64; 9]; 9], h: &[f64; 9]) -> f64 {
     (0..9)
@@ -227,15 +266,20 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(48))]
 
     /// Exact correspondences of a random homography: the fit recovers it, and on 4 points it
-    /// agrees with `imageproc`'s control-point solver (an 8x8 linear system, solved another way).
+    /// agrees with an 8x8 linear solve with `h33 = 1` (the problem written another way).
     #[test]
-    fn the_homography_fit_recovers_exact_views_and_agrees_with_imageproc(seed in 0u64..10_000) {
+    fn the_homography_fit_recovers_exact_views_and_agrees_with_a_linear_solve(seed in 0u64..10_000) {
         let mut rng = StdRng::seed_from_u64(seed);
         let truth = random_homography(&mut rng);
         let truth32 = truth.map(|v| v as f32);
+        // The first four in the four corners of the frame (well spread), the rest anywhere.
+        let corners = [(10.0, 10.0), (210.0, 10.0), (210.0, 160.0), (10.0, 160.0)];
         let pairs: Vec<Pair> = (0..12)
-            .map(|_| {
-                let p = (rng.random_range(0.0..320.0), rng.random_range(0.0..240.0));
+            .map(|i| {
+                let p = match corners.get(i) {
+                    Some(&(x, y)) => (x + rng.random_range(0.0..100.0), y + rng.random_range(0.0..70.0)),
+                    None => (rng.random_range(0.0..320.0), rng.random_range(0.0..240.0)),
+                };
                 (p, map(&truth32, p))
             })
             .collect();
@@ -244,6 +288,15 @@ proptest! {
             prop_assert!(fitted.error(pair) < 1e-6, "error {}", fitted.error(pair));
         }
         let four: Vec<Pair> = pairs[..4].to_vec();
+        // Four points of which three are nearly collinear pin a homography down badly for any
+        // solver; such draws say nothing about this one.
+        let area = |a: (f64, f64), b: (f64, f64), c: (f64, f64)| {
+            ((b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0)).abs() / 2.0
+        };
+        prop_assume!((0..4).all(|skip| {
+            let rest: Vec<(f64, f64)> = (0..4).filter(|&i| i != skip).map(|i| four[i].0).collect();
+            area(rest[0], rest[1], rest[2]) > 3000.0
+        }));
         let ours = PlanarModel::fit_homography(&four).expect("a fit");
         let probes = [(10.0, 10.0), (300.0, 20.0), (160.0, 120.0), (30.0, 230.0)];
         for &probe in &probes {
@@ -252,26 +305,15 @@ proptest! {
             prop_assert!((ax - tx).hypot(ay - ty) < 1e-4 * (1.0 + tx.hypot(ty)),
                 "4 points, {probe:?}: ({ax}, {ay}) against the truth ({tx}, {ty})");
         }
-        // imageproc solves the same 4-point problem as an 8x8 linear system in f32, so it is
-        // compared where the points are well spread (f32 loses more on a near-collinear set).
-        let area = |a: (f64, f64), b: (f64, f64), c: (f64, f64)| {
-            ((b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0)).abs() / 2.0
-        };
-        let spread = (0..4).all(|skip| {
-            let rest: Vec<(f64, f64)> = (0..4).filter(|&i| i != skip).map(|i| four[i].0).collect();
-            area(rest[0], rest[1], rest[2]) > 3000.0
-        });
-        let to_f32 = |p: (f64, f64)| (p.0 as f32, p.1 as f32);
-        let theirs = Projection::from_control_points(
-            [to_f32(four[0].0), to_f32(four[1].0), to_f32(four[2].0), to_f32(four[3].0)],
-            [to_f32(four[0].1), to_f32(four[1].1), to_f32(four[2].1), to_f32(four[3].1)],
-        );
-        if let (true, Some(theirs)) = (spread, theirs) {
-            for &(x, y) in &probes {
-                let (ax, ay) = ours.apply((x, y)).expect("finite");
-                let (bx, by) = theirs * (x as f32, y as f32);
-                prop_assert!((ax - f64::from(bx)).hypot(ay - f64::from(by)) < 0.1,
-                    "({x}, {y}): ours ({ax}, {ay}), imageproc ({bx}, {by})");
+        // The same 4-point problem solved another way: h33 = 1 and the 8 other entries from
+        // the 8x8 linear system, by Gaussian elimination in f64 (imageproc's control-point
+        // solver does the same in f32, which loses several pixels on some draws).
+        if let Some(theirs) = four_point_by_elimination(&four) {
+            for &probe in &probes {
+                let (ax, ay) = ours.apply(probe).expect("finite");
+                let (bx, by) = map64(&theirs, probe);
+                prop_assert!((ax - bx).hypot(ay - by) < 1e-6 * (1.0 + bx.hypot(by)),
+                    "{probe:?}: ours ({ax}, {ay}), elimination ({bx}, {by})");
             }
         }
     }

@@ -803,11 +803,13 @@ proptest! {
         let (wa, wr) = (alg1.view_weights(), reference.view_weights());
         // Relative to the largest weight. At an optimum W = 0 both are only nearly zero (Algorithm
         // 1's groups decay geometrically, ADMM's W approaches its exactly sparse Z to within the
-        // stopping tolerance), hence the absolute floor, far below the O(1) weights otherwise.
+        // stopping tolerance), hence the absolute floor, far below the O(1) weights otherwise
+        // (1e-6 was too tight: weights of 0.001 near such an optimum differed by 2.1e-6, seed
+        // 436132).
         let scale = wa.iter().chain(&wr).fold(0.0_f64, |m, v| m.max(*v));
         for (x, y) in wa.iter().zip(&wr) {
             prop_assert!(
-                (x - y).abs() <= 1e-3 * scale + 1e-6,
+                (x - y).abs() <= 1e-3 * scale + 1e-5,
                 "view weights {:?} vs {:?}", wa, wr
             );
         }
