@@ -284,6 +284,13 @@ pub struct IndexSettings {
     pub compact_coarse_dim: usize,
     /// Places the coarse scan passes on (at least `compact_shortlist`). Default 1000.
     pub compact_coarse_shortlist: usize,
+    /// Inverted lists in front of the coarse scan: the stored frames are grouped into this many
+    /// lists by spherical k-means at every index build, and a one-frame query reads only the
+    /// frames of the `compact_ivf_probe` lists nearest to it, so the first step stops growing
+    /// with the map. In effect where the coarse scan is. 0 (default) turns it off.
+    pub compact_ivf_lists: usize,
+    /// Lists a one-frame query reads (1..=`compact_ivf_lists`). Default 16.
+    pub compact_ivf_probe: usize,
     /// Precision of the exact rows every query is decided on: `f32` (default) or `int8`, one
     /// byte a value with a scale per frame, a quarter of the memory (issue 12; the recall cost
     /// is measured in docs/eval, "Exact rows in int8").
@@ -398,6 +405,8 @@ impl Default for IndexSettings {
             compact_shortlist: compact.shortlist,
             compact_coarse_dim: DEFAULT_COMPACT_COARSE_DIM,
             compact_coarse_shortlist: compact.coarse_shortlist,
+            compact_ivf_lists: compact.ivf_lists,
+            compact_ivf_probe: compact.ivf_probe,
             exact_rows: RowPrecision::F32,
         }
     }
@@ -424,6 +433,12 @@ impl IndexSettings {
                 shortlist: self.compact_shortlist,
                 coarse_dim: self.coarse_in_effect().then_some(self.compact_coarse_dim),
                 coarse_shortlist: self.compact_coarse_shortlist,
+                ivf_lists: if self.coarse_in_effect() {
+                    self.compact_ivf_lists
+                } else {
+                    0
+                },
+                ivf_probe: self.compact_ivf_probe,
                 ..CompactConfig::default()
             },
         }
@@ -579,6 +594,16 @@ impl Settings {
             return invalid(
                 "index.compact_coarse_shortlist must be at least index.compact_shortlist".into(),
             );
+        }
+        if self.index.compact_ivf_lists > 0
+            && !(1..=self.index.compact_ivf_lists).contains(&self.index.compact_ivf_probe)
+        {
+            return invalid(
+                "index.compact_ivf_probe must be in 1..=index.compact_ivf_lists".into(),
+            );
+        }
+        if self.index.compact_ivf_lists > 65_536 {
+            return invalid("index.compact_ivf_lists must be at most 65536".into());
         }
         if self.index.compact_projection_dim == 0 && !self.index.compact_int8 {
             return invalid(

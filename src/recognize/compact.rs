@@ -22,6 +22,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::index::{IndexError, PlaceBest, ScanMode, TemplateIndex};
+use super::inverted::InvertedLists;
 use super::kernels::{dot, dot_i8_symmetric};
 use super::rows::PlaceRows;
 
@@ -50,6 +51,12 @@ pub struct CompactConfig {
     pub coarse_dim: Option<usize>,
     /// Places the coarse scan passes on (at least `shortlist`).
     pub coarse_shortlist: usize,
+    /// Inverted lists in front of the coarse scan (`super::inverted`): single-frame queries read
+    /// only the frames of the `ivf_probe` lists nearest to them instead of every frame's coarse
+    /// prefix. Needs `coarse_dim`; in effect where the coarse scan is. 0: off.
+    pub ivf_lists: usize,
+    /// Lists a query reads (1..=`ivf_lists`).
+    pub ivf_probe: usize,
 }
 
 impl Default for CompactConfig {
@@ -64,6 +71,8 @@ impl Default for CompactConfig {
             seed: 0x9e37_79b9_7f4a_7c15,
             coarse_dim: None,
             coarse_shortlist: 1000,
+            ivf_lists: 0,
+            ivf_probe: 16,
         }
     }
 }
@@ -92,6 +101,14 @@ impl CompactConfig {
                     self.coarse_shortlist, self.shortlist
                 )));
             }
+        }
+        if self.ivf_lists > 0
+            && (self.coarse_dim.is_none() || self.ivf_probe == 0 || self.ivf_probe > self.ivf_lists)
+        {
+            return Err(IndexError::InvalidCompact(format!(
+                "ivf_lists {} needs coarse_dim and 1 <= ivf_probe ({}) <= ivf_lists",
+                self.ivf_lists, self.ivf_probe
+            )));
         }
         match self.projection_dim {
             Some(0) => Err(IndexError::InvalidCompact(
@@ -351,6 +368,8 @@ pub(crate) struct CompactIndex {
     /// The first `coarse_dim` codes of every int8 segment, contiguous (see
     /// [`CompactConfig::coarse_dim`]); empty without a coarse stage.
     coarse_codes: Vec<i8>,
+    /// The coarse codes grouped into lists ([`CompactConfig::ivf_lists`]).
+    inverted: Option<InvertedLists>,
 }
 
 /// The segments of a query in the compact space, with the weight that turns their summed
@@ -384,7 +403,9 @@ impl CompactIndex {
                 codes.len() + std::mem::size_of_val(scales.as_slice())
             }
         };
-        rows + self.coarse_codes.len() + std::mem::size_of_val(self.segment_offsets.as_slice())
+        rows + self.coarse_codes.len()
+            + std::mem::size_of_val(self.segment_offsets.as_slice())
+            + self.inverted.as_ref().map_or(0, InvertedLists::bytes)
     }
 
     /// Compresses every `segment_len`-long segment of every row of `index`. `projected`, if
@@ -442,6 +463,7 @@ impl CompactIndex {
             projection,
             rows: CompactRows::F32(Vec::new()),
             coarse_codes: Vec::new(),
+            inverted: None,
         };
         // Each segment's compressed values are made and quantised one at a time, so a build
         // holds no f32 copy of every compressed segment (2.5 GB at 100,000 places).
@@ -526,6 +548,14 @@ impl CompactIndex {
                     .chunks_exact(cdim)
                     .flat_map(|c| c[..coarse].iter().copied())
                     .collect();
+                if cfg.ivf_lists > 0 && !compact.coarse_codes.is_empty() {
+                    compact.inverted = Some(InvertedLists::build(
+                        &compact.coarse_codes,
+                        coarse,
+                        cfg.ivf_lists,
+                        cfg.seed,
+                    )?);
+                }
             }
             CompactRows::I8 { codes, scales }
         } else {
@@ -699,10 +729,17 @@ impl CompactIndex {
                             );
                             d as f32 * scales[s] * qs[j] * widen
                         };
-                        let coarse_bests = index.best_per_place(mode, c + 8, |r| {
-                            self.estimate_kept_row(q, r, &held_out, &coarse)
-                        });
-                        let candidates = top_places(&coarse_bests, self.cfg.coarse_shortlist);
+                        let candidates = match &self.inverted {
+                            Some(lists) if q.segments == 1 => {
+                                self.probed_places(index, lists, q, &held_out, &coarse, &qc[..c])
+                            }
+                            _ => {
+                                let coarse_bests = index.best_per_place(mode, c + 8, |r| {
+                                    self.estimate_kept_row(q, r, &held_out, &coarse)
+                                });
+                                top_places(&coarse_bests, self.cfg.coarse_shortlist)
+                            }
+                        };
                         let fine: Vec<PlaceBest> = candidates
                             .par_iter()
                             .with_min_len(64)
@@ -737,6 +774,48 @@ impl CompactIndex {
             _ => return Vec::new(),
         };
         top_places(&bests, self.cfg.shortlist)
+    }
+}
+
+impl CompactIndex {
+    /// The coarse shortlist of a one-frame query from the inverted lists: every frame in the
+    /// probed lists is scored as the coarse scan scores it (its row's estimate at that frame's
+    /// offset, hub-corrected), maximised per place; the `coarse_shortlist` best places found.
+    fn probed_places<H: Fn(usize) -> bool, R: Fn(usize, usize) -> f32>(
+        &self,
+        index: &TemplateIndex,
+        lists: &InvertedLists,
+        q: &CompactQuery,
+        held_out: &H,
+        coarse: &R,
+        query_codes: &[i8],
+    ) -> Vec<usize> {
+        let mut best = vec![f32::NEG_INFINITY; index.places()];
+        let mut touched = Vec::new();
+        for l in lists.probe(query_codes, self.cfg.ivf_probe) {
+            let (segments, _) = lists.list(l);
+            for &s in segments {
+                let s = s as usize;
+                let row = s / self.segments_per_row;
+                if held_out(row) {
+                    continue;
+                }
+                let estimate = (coarse(0, s) + self.segment_offsets[s] + q.constants[0]) * q.weight;
+                let score = estimate - index.hub_offset(row);
+                let (p, _) = index.place_and_offset(row);
+                if best[p] == f32::NEG_INFINITY {
+                    touched.push(p);
+                }
+                if score > best[p] {
+                    best[p] = score;
+                }
+            }
+        }
+        let found: Vec<PlaceBest> = touched.iter().map(|&p| (best[p], p)).collect();
+        top_places(&found, self.cfg.coarse_shortlist)
+            .into_iter()
+            .map(|i| touched[i])
+            .collect()
     }
 }
 

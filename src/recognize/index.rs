@@ -840,6 +840,12 @@ impl TemplateIndex {
         (p, row - self.place_starts[p])
     }
 
+    /// What the hub correction subtracts from `row`'s score (0 without one), as
+    /// [`TemplateIndex::place_best`] does.
+    pub(super) fn hub_offset(&self, row: usize) -> f32 {
+        self.hub.as_ref().map_or(0.0, |h| h.offsets[row])
+    }
+
     /// The place blocks, aligned with [`TemplateIndex::place_ids`].
     pub fn place_blocks(&self) -> &[Arc<PlaceRows>] {
         &self.blocks

@@ -13,6 +13,7 @@ pub mod compact;
 pub mod fomp;
 pub mod hubness;
 pub mod index;
+pub(crate) mod inverted;
 pub mod kernels;
 pub mod leave_one_out;
 pub mod policy;

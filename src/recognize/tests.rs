@@ -1141,3 +1141,85 @@ fn coarse_stage_configuration_is_checked_and_skipped_for_small_indexes() {
             .unwrap()
     );
 }
+
+#[test]
+fn inverted_lists_probing_every_list_answer_as_the_coarse_scan_and_half_keep_most_recall() {
+    let (places, frames, frame_len) = (400, 3, 256);
+    let mut rng = SplitMix64::new(31);
+    let data = ClusteredData::new(&mut rng, places * frames, frame_len);
+    let idx = sequence_index(&data, &mut rng, places, frames, 2, 1.5);
+    let coarse = CompactConfig {
+        projection_dim: Some(128),
+        shortlist: 50,
+        seed: 5,
+        coarse_dim: Some(64),
+        coarse_shortlist: 120,
+        ..CompactConfig::default()
+    };
+    let every = CompactConfig {
+        ivf_lists: 16,
+        ivf_probe: 16,
+        ..coarse
+    };
+    let few = CompactConfig {
+        ivf_probe: 8,
+        ..every
+    };
+    let scan = idx.clone().with_compact_frames(coarse, frame_len).unwrap();
+    let all_lists = idx.clone().with_compact_frames(every, frame_len).unwrap();
+    let some_lists = idx.clone().with_compact_frames(few, frame_len).unwrap();
+    // The lists hold a second copy of the coarse codes and a segment number per frame.
+    assert!(all_lists.compact_bytes() >= scan.compact_bytes() + 2400 * (64 + 4));
+    let policy = accept_all();
+    let (mut scan_right, mut few_right) = (0, 0);
+    for _ in 0..200 {
+        let place = rng.below(places);
+        let frame = rng.below(frames);
+        let q = data.sample(&mut rng, place * frames + frame, 1.5);
+        let right = |r: &Recognition| r.best.map(|b| b.place) == Some(place as u64);
+        let by_scan = scan
+            .recognize_frames_two_stage(&[&q], frame_len, 3, &policy)
+            .unwrap();
+        let by_all = all_lists
+            .recognize_frames_two_stage(&[&q], frame_len, 3, &policy)
+            .unwrap();
+        // Every list probed: every frame scored as the scan scores it, so the same answer.
+        assert_eq!(by_all.ranked, by_scan.ranked);
+        scan_right += usize::from(right(&by_scan));
+        let by_few = some_lists
+            .recognize_frames_two_stage(&[&q], frame_len, 3, &policy)
+            .unwrap();
+        few_right += usize::from(right(&by_few));
+    }
+    // Measured on this (noisy) data: 2 of 16 lists kept 103 of the coarse scan's 170, 4 kept
+    // 134, 8 kept 161, 12 kept 169.
+    eprintln!("R@1 coarse scan {scan_right}, 8 of 16 lists {few_right} of 200");
+    assert!(
+        scan_right >= 150,
+        "coarse R@1 too low to judge: {scan_right}"
+    );
+    assert!(
+        few_right * 100 >= scan_right * 90,
+        "{few_right} vs {scan_right}"
+    );
+    // Lists without a coarse stage, or probing more lists than exist, are refused.
+    for bad in [
+        CompactConfig {
+            coarse_dim: None,
+            ..every
+        },
+        CompactConfig {
+            ivf_probe: 17,
+            ..every
+        },
+        CompactConfig {
+            ivf_probe: 0,
+            ..every
+        },
+    ] {
+        assert!(matches!(
+            idx.clone().with_compact_frames(bad, frame_len),
+            Err(IndexError::InvalidCompact(_))
+        ));
+    }
+}

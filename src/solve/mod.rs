@@ -6,12 +6,14 @@
 //! from a graph of holistic images and landmark crops) is solved by [`halge`], in the span of a
 //! basis of node descriptors. FOMP (view and modality weights from a least-squares fit with a
 //! cone-structured penalty over the views and a modality penalty) is solved by [`fomp`], checked
-//! against the independent ADMM solver in [`fomp_reference`].
+//! against the independent ADMM solver in [`fomp_reference`]. Spherical k-means ([`kmeans`])
+//! trains the inverted lists of the coarse scan.
 
 pub mod fomp;
 pub mod fomp_reference;
 pub mod gram;
 pub mod halge;
+pub mod kmeans;
 pub mod lors;
 pub mod reference;
 pub mod selection;
