@@ -1,4 +1,4 @@
-//! Decode and descriptor speed.
+//! Decode, descriptor and geometric verification speed.
 //!
 //! Run: `cargo bench --bench descriptors -- --warm-up-time 1 --measurement-time 3`
 //!
@@ -255,10 +255,77 @@ fn bench_cpu_time(c: &mut Criterion<ThreadCpuTime>) {
     });
 }
 
+/// Geometric verification as a query would pay it (issue 14): local features of the 640x480 gray
+/// query, then matching and RANSAC against a shortlist of 5 templates whose features are stored.
+/// The templates are the query under 5 mild homographies, so every one verifies (the costly case:
+/// an unrelated template is rejected after fewer rounds).
+fn bench_cpu_verify(c: &mut Criterion<ThreadCpuTime>) {
+    use imageproc::geometric_transformations::{warp, Interpolation, Projection};
+    use placerec::geometry::{detect, verify, FeatureConfig, MatchConfig, RansacConfig};
+    let gray = image::DynamicImage::ImageRgb8(procedural_rgb(640, 480)).to_luma8();
+    let features = FeatureConfig::default();
+    let templates: Vec<_> = (0..5)
+        .map(|i| {
+            let t = i as f32;
+            let h = [
+                1.0 - 0.02 * t,
+                0.01 * t,
+                6.0 * t, //
+                -0.01 * t,
+                1.0 + 0.01 * t,
+                -4.0 * t, //
+                0.00002 * t,
+                0.0,
+                1.0,
+            ];
+            let projection = Projection::from_matrix(h).expect("invertible");
+            let view = warp(
+                &gray,
+                &projection,
+                Interpolation::Bilinear,
+                image::Luma([0]),
+            );
+            detect(&view, &features).expect("features")
+        })
+        .collect();
+    let (matching, ransac) = (MatchConfig::default(), RansacConfig::default());
+    let stored: usize = templates.iter().map(|t| t.to_bytes().len()).sum();
+    eprintln!(
+        "stored local features: {} bytes per template frame on average ({} keypoints at most)",
+        stored / templates.len(),
+        features.max_keypoints
+    );
+    let query = detect(&gray, &features).expect("features");
+    let verified = templates
+        .iter()
+        .filter(|t| matches!(verify(t, &query, &matching, &ransac), Ok(Some(_))))
+        .count();
+    assert_eq!(verified, templates.len(), "every warped view should verify");
+    c.bench_function("cpu_match_local_features_query_against_1_template", |b| {
+        b.iter(|| placerec::geometry::match_features(black_box(&query), &templates[1], &matching))
+    });
+    c.bench_function("cpu_detect_local_features_640x480_gray", |b| {
+        b.iter(|| detect(black_box(&gray), &features).expect("features"))
+    });
+    c.bench_function("cpu_verify_640x480_query_against_5_templates", |b| {
+        b.iter(|| {
+            let query = detect(black_box(&gray), &features).expect("features");
+            templates
+                .iter()
+                .filter(|t| {
+                    verify(t, &query, &matching, &ransac)
+                        .expect("valid")
+                        .is_some()
+                })
+                .count()
+        })
+    });
+}
+
 criterion_group!(benches, bench_decode, bench_hog, bench_descriptors);
 criterion_group! {
     name = cpu_benches;
     config = Criterion::default().with_measurement(ThreadCpuTime);
-    targets = bench_cpu_time
+    targets = bench_cpu_time, bench_cpu_verify
 }
 criterion_main!(benches, cpu_benches);

@@ -35,27 +35,59 @@ pub struct Match {
     pub distance: u32,
 }
 
+#[inline(always)]
 fn hamming(a: &[u128; 2], b: &[u128; 2]) -> u32 {
     (a[0] ^ b[0]).count_ones() + (a[1] ^ b[1]).count_ones()
 }
 
 /// The two smallest distances from `d` to `others`, with the index of the smallest.
-fn two_nearest(d: &[u128; 2], others: &[[u128; 2]]) -> Option<(usize, u32, u32)> {
-    let mut best: Option<(usize, u32)> = None;
-    let mut second = u32::MAX;
+#[inline(always)]
+fn two_nearest_body(d: &[u128; 2], others: &[[u128; 2]]) -> Option<(usize, u32, u32)> {
+    let (mut best, mut second, mut at) = (u32::MAX, u32::MAX, 0);
+    // After the first few, a new best is rare: the branches predict well.
     for (j, other) in others.iter().enumerate() {
         let distance = hamming(d, other);
-        match best {
-            Some((_, b)) if distance >= b => second = second.min(distance),
-            _ => {
-                if let Some((_, b)) = best {
-                    second = b;
-                }
-                best = Some((j, distance));
-            }
+        if distance < best {
+            second = best;
+            best = distance;
+            at = j;
+        } else if distance < second {
+            second = distance;
         }
     }
-    best.map(|(j, b)| (j, b, second))
+    (!others.is_empty()).then_some((at, best, second))
+}
+
+#[inline(always)]
+fn all_nearest_body(from: &[[u128; 2]], to: &[[u128; 2]]) -> Vec<Option<(usize, u32, u32)>> {
+    // A plain loop, not `map(..).collect()`: the collect is a function of its own, which would
+    // not be compiled with the caller's POPCNT.
+    let mut out = Vec::with_capacity(from.len());
+    for d in from {
+        out.push(two_nearest_body(d, to));
+    }
+    out
+}
+
+/// [`all_nearest_body`] compiled with the POPCNT instruction: without it (the x86-64 baseline)
+/// a 128-bit popcount is a dozen shifts and masks, and matching took milliseconds a template.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "popcnt")]
+unsafe fn all_nearest_popcnt(
+    from: &[[u128; 2]],
+    to: &[[u128; 2]],
+) -> Vec<Option<(usize, u32, u32)>> {
+    all_nearest_body(from, to)
+}
+
+/// For every descriptor of `from`: its nearest in `to`, that distance and the second smallest.
+fn all_nearest(from: &[[u128; 2]], to: &[[u128; 2]]) -> Vec<Option<(usize, u32, u32)>> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("popcnt") {
+        // SAFETY: the CPU has POPCNT, checked just above.
+        return unsafe { all_nearest_popcnt(from, to) };
+    }
+    all_nearest_body(from, to)
 }
 
 /// Matches every query keypoint to its nearest template keypoint that passes the tests.
@@ -65,17 +97,19 @@ pub fn match_features(
     config: &MatchConfig,
 ) -> Vec<Match> {
     let backward: Vec<Option<usize>> = if config.cross_check {
-        template
-            .descriptors
-            .iter()
-            .map(|d| two_nearest(d, &query.descriptors).map(|(i, _, _)| i))
+        all_nearest(&template.descriptors, &query.descriptors)
+            .into_iter()
+            .map(|n| n.map(|(i, _, _)| i))
             .collect()
     } else {
         Vec::new()
     };
     let mut matches = Vec::new();
-    for (i, d) in query.descriptors.iter().enumerate() {
-        let Some((j, best, second)) = two_nearest(d, &template.descriptors) else {
+    for (i, nearest) in all_nearest(&query.descriptors, &template.descriptors)
+        .into_iter()
+        .enumerate()
+    {
+        let Some((j, best, second)) = nearest else {
             continue;
         };
         let distinct = second == u32::MAX || (best as f32) < config.ratio * second as f32;

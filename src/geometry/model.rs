@@ -140,6 +140,43 @@ impl PlanarModel {
         Self::scaled(ModelKind::Homography, matrix)
     }
 
+    /// The homography through exactly 4 pairs, with `h33 = 1`: the 8x8 linear system solved by
+    /// Gaussian elimination with partial pivoting. RANSAC's minimal samples take this path: a
+    /// tenth of the time of the eigen-solve in [`PlanarModel::fit_homography`], and the same
+    /// answer on exact pairs (a sample's model is only a candidate; the refit uses the DLT).
+    pub fn fit_homography_through_4(pairs: &[Pair]) -> Option<Self> {
+        let [p0, p1, p2, p3] = pairs else {
+            return None;
+        };
+        let mut a = [[0.0f64; 9]; 8];
+        for (i, &((x, y), (u, v))) in [p0, p1, p2, p3].into_iter().enumerate() {
+            a[2 * i] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
+            a[2 * i + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, v];
+        }
+        let scale = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+        for col in 0..8 {
+            let pivot = (col..8).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+            if !scale.is_finite() || a[pivot][col].abs() <= scale * 1e-12 {
+                return None;
+            }
+            a.swap(col, pivot);
+            let pivot_row = a[col];
+            for (row, entries) in a.iter_mut().enumerate() {
+                if row != col {
+                    let f = entries[col] / pivot_row[col];
+                    for (entry, p) in entries.iter_mut().zip(pivot_row) {
+                        *entry -= f * p;
+                    }
+                }
+            }
+        }
+        let mut matrix = [1.0f64; 9];
+        for (i, row) in a.iter().enumerate() {
+            matrix[i] = row[8] / row[i];
+        }
+        Self::scaled(ModelKind::Homography, matrix)
+    }
+
     /// The least-squares affine map of at least 3 pairs (`None` if degenerate).
     pub fn fit_affine(pairs: &[Pair]) -> Option<Self> {
         if pairs.len() < 3 {

@@ -95,9 +95,13 @@ fn search(
     config: &RansacConfig,
     rng: &mut rand::rngs::StdRng,
 ) -> (Option<Best>, usize) {
-    let (size, fit): (usize, Fit) = match kind {
-        ModelKind::Homography => (4, PlanarModel::fit_homography),
-        ModelKind::Affine => (3, PlanarModel::fit_affine),
+    let (size, fit_sample, fit): (usize, Fit, Fit) = match kind {
+        ModelKind::Homography => (
+            4,
+            PlanarModel::fit_homography_through_4,
+            PlanarModel::fit_homography,
+        ),
+        ModelKind::Affine => (3, PlanarModel::fit_affine, PlanarModel::fit_affine),
     };
     if pairs.len() < size.max(config.min_inliers) {
         return (None, 0);
@@ -114,7 +118,7 @@ fn search(
         if degenerate(&picked) {
             continue;
         }
-        let Some(model) = fit(&picked).filter(|m| m.is_plausible(frame.0, frame.1)) else {
+        let Some(model) = fit_sample(&picked).filter(|m| m.is_plausible(frame.0, frame.1)) else {
             continue;
         };
         let inliers = inliers_of(&model, pairs, config.threshold_px);

@@ -202,45 +202,6 @@ fn an_affine_view_with_outliers_is_recovered_and_three_points_fit_only_an_affine
     assert_eq!(affine.map(|m| m.kind), Some(ModelKind::Affine));
 }
 
-fn map64(h: &[f64; 9], (x, y): (f64, f64)) -> (f64, f64) {
-    let w = h[6] * x + h[7] * y + h[8];
-    (
-        (h[0] * x + h[1] * y + h[2]) / w,
-        (h[3] * x + h[4] * y + h[5]) / w,
-    )
-}
-
-/// The homography through 4 pairs with `h33 = 1`: 8 equations in 8 unknowns, solved by Gaussian
-/// elimination with partial pivoting (`None` if singular).
-fn four_point_by_elimination(pairs: &[Pair]) -> Option<[f64; 9]> {
-    let mut a = [[0.0f64; 9]; 8];
-    for (i, &((x, y), (u, v))) in pairs.iter().take(4).enumerate() {
-        a[2 * i] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
-        a[2 * i + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, v];
-    }
-    for col in 0..8 {
-        let pivot = (col..8).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
-        if a[pivot][col].abs() < 1e-12 {
-            return None;
-        }
-        a.swap(col, pivot);
-        for row in 0..8 {
-            if row != col {
-                let f = a[row][col] / a[col][col];
-                let pivot_row = a[col];
-                for (entry, p) in a[row].iter_mut().zip(pivot_row) {
-                    *entry -= f * p;
-                }
-            }
-        }
-    }
-    let mut h = [1.0f64; 9];
-    for (i, row) in a.iter().enumerate() {
-        h[i] = row[8] / row[i];
-    }
-    Some(h)
-}
-
 /// The algebraic DLT objective `hᵀ AᵀA h` of a unit vector.
 fn algebraic(ata: &[[f64; 9]; 9], h: &[f64; 9]) -> f64 {
     (0..9)
@@ -306,15 +267,14 @@ proptest! {
                 "4 points, {probe:?}: ({ax}, {ay}) against the truth ({tx}, {ty})");
         }
         // The same 4-point problem solved another way: h33 = 1 and the 8 other entries from
-        // the 8x8 linear system, by Gaussian elimination in f64 (imageproc's control-point
-        // solver does the same in f32, which loses several pixels on some draws).
-        if let Some(theirs) = four_point_by_elimination(&four) {
-            for &probe in &probes {
-                let (ax, ay) = ours.apply(probe).expect("finite");
-                let (bx, by) = map64(&theirs, probe);
-                prop_assert!((ax - bx).hypot(ay - by) < 1e-6 * (1.0 + bx.hypot(by)),
-                    "{probe:?}: ours ({ax}, {ay}), elimination ({bx}, {by})");
-            }
+        // the 8x8 linear system by elimination (the path RANSAC's samples take; imageproc's
+        // control-point solver does the same in f32, which loses several pixels on some draws).
+        let through = PlanarModel::fit_homography_through_4(&four).expect("a solution");
+        for &probe in &probes {
+            let (ax, ay) = ours.apply(probe).expect("finite");
+            let (bx, by) = through.apply(probe).expect("finite");
+            prop_assert!((ax - bx).hypot(ay - by) < 1e-6 * (1.0 + bx.hypot(by)),
+                "{probe:?}: DLT ({ax}, {ay}), elimination ({bx}, {by})");
         }
     }
 
