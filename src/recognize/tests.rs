@@ -1002,12 +1002,14 @@ fn precomputed_projections_give_the_same_compact_form() {
         .is_ok());
 }
 
-#[test]
-fn coarse_prefix_stage_at_half_the_dimensions_keeps_most_of_the_recall() {
-    // Measured on this data: a 64-of-128 prefix keeps 170 of the 176 queries the full compact
-    // scan answers right; a 32-of-128 prefix kept only 156.
-    let (places, frames, frame_len) = (400, 3, 256);
-    let mut rng = SplitMix64::new(26);
+/// Places, frames per template and frame length of [`coarse_stage_map`].
+const COARSE_MAP: (usize, usize, usize) = (400, 3, 256);
+
+/// The map the coarse-stage tests measure on: 400 places of two noisy three-frame templates
+/// over clustered frames, with a 128-dimension compact configuration and a 50-place shortlist.
+fn coarse_stage_map(seed: u64) -> (SplitMix64, ClusteredData, TemplateIndex, CompactConfig) {
+    let (places, frames, frame_len) = COARSE_MAP;
+    let mut rng = SplitMix64::new(seed);
     let data = ClusteredData::new(&mut rng, places * frames, frame_len);
     let idx = sequence_index(&data, &mut rng, places, frames, 2, 1.5);
     let fine = CompactConfig {
@@ -1016,6 +1018,15 @@ fn coarse_prefix_stage_at_half_the_dimensions_keeps_most_of_the_recall() {
         seed: 5,
         ..CompactConfig::default()
     };
+    (rng, data, idx, fine)
+}
+
+#[test]
+fn coarse_prefix_stage_at_half_the_dimensions_keeps_most_of_the_recall() {
+    // Measured on this data: a 64-of-128 prefix keeps 170 of the 176 queries the full compact
+    // scan answers right; a 32-of-128 prefix kept only 156.
+    let (places, frames, frame_len) = COARSE_MAP;
+    let (mut rng, data, idx, fine) = coarse_stage_map(26);
     let coarse = CompactConfig {
         coarse_dim: Some(64),
         coarse_shortlist: 120,
@@ -1144,17 +1155,12 @@ fn coarse_stage_configuration_is_checked_and_skipped_for_small_indexes() {
 
 #[test]
 fn inverted_lists_probing_every_list_answer_as_the_coarse_scan_and_half_keep_most_recall() {
-    let (places, frames, frame_len) = (400, 3, 256);
-    let mut rng = SplitMix64::new(31);
-    let data = ClusteredData::new(&mut rng, places * frames, frame_len);
-    let idx = sequence_index(&data, &mut rng, places, frames, 2, 1.5);
+    let (places, frames, frame_len) = COARSE_MAP;
+    let (mut rng, data, idx, fine) = coarse_stage_map(31);
     let coarse = CompactConfig {
-        projection_dim: Some(128),
-        shortlist: 50,
-        seed: 5,
         coarse_dim: Some(64),
         coarse_shortlist: 120,
-        ..CompactConfig::default()
+        ..fine
     };
     let every = CompactConfig {
         ivf_lists: 16,
