@@ -1006,8 +1006,17 @@ fn precomputed_projections_give_the_same_compact_form() {
 const COARSE_MAP: (usize, usize, usize) = (400, 3, 256);
 
 /// The map the coarse-stage tests measure on: 400 places of two noisy three-frame templates
-/// over clustered frames, with a 128-dimension compact configuration and a 50-place shortlist.
-fn coarse_stage_map(seed: u64) -> (SplitMix64, ClusteredData, TemplateIndex, CompactConfig) {
+/// over clustered frames, with a 128-dimension compact configuration and a 50-place shortlist,
+/// and the same with a 64-code coarse prefix passing 120 places on.
+fn coarse_stage_map(
+    seed: u64,
+) -> (
+    SplitMix64,
+    ClusteredData,
+    TemplateIndex,
+    CompactConfig,
+    CompactConfig,
+) {
     let (places, frames, frame_len) = COARSE_MAP;
     let mut rng = SplitMix64::new(seed);
     let data = ClusteredData::new(&mut rng, places * frames, frame_len);
@@ -1018,7 +1027,12 @@ fn coarse_stage_map(seed: u64) -> (SplitMix64, ClusteredData, TemplateIndex, Com
         seed: 5,
         ..CompactConfig::default()
     };
-    (rng, data, idx, fine)
+    let coarse = CompactConfig {
+        coarse_dim: Some(64),
+        coarse_shortlist: 120,
+        ..fine
+    };
+    (rng, data, idx, fine, coarse)
 }
 
 #[test]
@@ -1026,12 +1040,7 @@ fn coarse_prefix_stage_at_half_the_dimensions_keeps_most_of_the_recall() {
     // Measured on this data: a 64-of-128 prefix keeps 170 of the 176 queries the full compact
     // scan answers right; a 32-of-128 prefix kept only 156.
     let (places, frames, frame_len) = COARSE_MAP;
-    let (mut rng, data, idx, fine) = coarse_stage_map(26);
-    let coarse = CompactConfig {
-        coarse_dim: Some(64),
-        coarse_shortlist: 120,
-        ..fine
-    };
+    let (mut rng, data, idx, fine, coarse) = coarse_stage_map(26);
     let one = idx.clone().with_compact_frames(fine, frame_len).unwrap();
     let two = idx.clone().with_compact_frames(coarse, frame_len).unwrap();
     // 800 templates x 3 frames: 128 codes, a 64-code prefix copy, a scale and an offset each.
@@ -1156,12 +1165,7 @@ fn coarse_stage_configuration_is_checked_and_skipped_for_small_indexes() {
 #[test]
 fn inverted_lists_probing_every_list_answer_as_the_coarse_scan_and_half_keep_most_recall() {
     let (places, frames, frame_len) = COARSE_MAP;
-    let (mut rng, data, idx, fine) = coarse_stage_map(31);
-    let coarse = CompactConfig {
-        coarse_dim: Some(64),
-        coarse_shortlist: 120,
-        ..fine
-    };
+    let (mut rng, data, idx, _, coarse) = coarse_stage_map(31);
     let every = CompactConfig {
         ivf_lists: 16,
         ivf_probe: 16,
