@@ -92,38 +92,22 @@ fn segment_files(db: &sled::Db, segments: &SegmentLog) -> Result<(), StoreError>
     for (old, new) in [("frames", FRAME_LOCATIONS), ("blobs", BLOB_LOCATIONS)] {
         let old_tree = db.open_tree(old)?;
         let new_tree = db.open_tree(new)?;
+        let unmoved = old_tree
+            .iter()
+            .map(|entry| -> Result<Option<_>, StoreError> {
+                let (key, value) = entry?;
+                Ok((!new_tree.contains_key(&key)?).then_some((key, value)))
+            })
+            .filter_map(Result::transpose);
         let mut moved = 0usize;
-        let mut pending: Vec<(sled::IVec, sled::IVec)> = Vec::new();
-        let mut pending_bytes = 0usize;
-        let mut entries = old_tree.iter();
-        loop {
-            let next = entries.next().transpose()?;
-            if let Some((key, value)) = next.clone() {
-                if new_tree.contains_key(&key)? {
-                    continue;
-                }
-                pending_bytes += value.len();
-                pending.push((key, value));
-                if pending_bytes < MOVE_BATCH_BYTES {
-                    continue;
-                }
+        segments.append_in_batches(unmoved, MOVE_BATCH_BYTES, |located| {
+            moved += located.len();
+            let mut batch = sled::Batch::default();
+            for (key, location) in located {
+                batch.insert(key, location.to_bytes().as_slice());
             }
-            if !pending.is_empty() {
-                let values: Vec<&[u8]> = pending.iter().map(|(_, v)| v.as_ref()).collect();
-                let locations = segments.append(&values)?;
-                let mut batch = sled::Batch::default();
-                for ((key, _), location) in pending.iter().zip(&locations) {
-                    batch.insert(key.as_ref(), location.to_bytes().as_slice());
-                }
-                new_tree.apply_batch(batch)?;
-                moved += pending.len();
-                pending.clear();
-                pending_bytes = 0;
-            }
-            if next.is_none() {
-                break;
-            }
-        }
+            Ok(new_tree.apply_batch(batch)?)
+        })?;
         db.flush()?;
         tracing::info!(tree = old, moved, "values moved to the segment files");
     }

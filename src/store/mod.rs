@@ -80,6 +80,13 @@ pub enum StoreError {
     Io(String),
 }
 
+/// A sha256 named in hex, as scene records name blobs (`None` if malformed).
+fn parse_hash(hash_hex: &str) -> Option<[u8; 32]> {
+    hex::decode(hash_hex)
+        .ok()
+        .and_then(|h| <[u8; 32]>::try_from(h).ok())
+}
+
 /// Where a database directory keeps its segment files.
 fn segment_dir(dir: &Path) -> PathBuf {
     dir.join("segments")
@@ -771,20 +778,15 @@ impl Store {
     pub fn scene_descriptors(&self, scene: &SceneRecord) -> Result<Vec<Vec<f32>>, StoreError> {
         (0..scene.frames)
             .map(|frame| {
-                let location = self
-                    .frame_locations
-                    .get(frame_key(scene.id, frame))?
+                let bytes = self
+                    .read_value(&self.frame_locations, &frame_key(scene.id, frame))?
                     .ok_or_else(|| {
                         StoreError::Corrupt(format!(
                             "scene {} lacks frame {frame} descriptor",
                             scene.id
                         ))
                     })?;
-                decode_descriptor(&self.read_located(
-                    &self.frame_locations,
-                    &frame_key(scene.id, frame),
-                    location,
-                )?)
+                decode_descriptor(&bytes)
             })
             .collect()
     }
@@ -811,26 +813,21 @@ impl Store {
 
     /// A raw frame by its sha256.
     pub fn blob(&self, hash: &[u8; 32]) -> Result<Option<Vec<u8>>, StoreError> {
-        self.blob_locations
-            .get(hash)?
-            .map(|location| self.read_located(&self.blob_locations, hash, location))
-            .transpose()
+        self.read_value(&self.blob_locations, hash)
     }
 
-    /// The bytes at `location`, read from `tree`'s `key`. A compaction may move the value and
-    /// retire its old segment between the lookup and the read; then the read fails, the location
-    /// has changed, and the new one is read.
-    fn read_located(
-        &self,
-        tree: &sled::Tree,
-        key: &[u8],
-        location: sled::IVec,
-    ) -> Result<Vec<u8>, StoreError> {
+    /// The bytes that `tree`'s `key` locates in the segments, if it has a location. A
+    /// compaction may move the value and retire its old segment between the lookup and the read;
+    /// then the read fails, the location has changed, and the new one is read.
+    fn read_value(&self, tree: &sled::Tree, key: &[u8]) -> Result<Option<Vec<u8>>, StoreError> {
+        let Some(location) = tree.get(key)? else {
+            return Ok(None);
+        };
         match self.segments.read(Location::from_bytes(&location)?) {
-            Ok(bytes) => Ok(bytes),
+            Ok(bytes) => Ok(Some(bytes)),
             Err(first) => match tree.get(key)? {
                 Some(moved) if moved != location => {
-                    self.segments.read(Location::from_bytes(&moved)?)
+                    self.segments.read(Location::from_bytes(&moved)?).map(Some)
                 }
                 _ => Err(first),
             },
@@ -840,13 +837,10 @@ impl Store {
     /// A raw frame by its sha256 in hex, as a scene record names it (`None` also for a malformed
     /// name).
     pub fn blob_hex(&self, hash_hex: &str) -> Result<Option<Vec<u8>>, StoreError> {
-        let Some(hash) = hex::decode(hash_hex)
-            .ok()
-            .and_then(|h| <[u8; 32]>::try_from(h).ok())
-        else {
-            return Ok(None);
-        };
-        self.blob(&hash)
+        match parse_hash(hash_hex) {
+            Some(hash) => self.blob(&hash),
+            None => Ok(None),
+        }
     }
 
     // ---- segment compaction -------------------------------------------------------------------
@@ -880,37 +874,32 @@ impl Store {
             return Ok(report);
         }
         for tree in [&self.frame_locations, &self.blob_locations] {
-            let mut pending: Vec<(sled::IVec, sled::IVec, Vec<u8>)> = Vec::new();
-            let mut pending_bytes = 0usize;
-            let mut entries = tree.iter();
-            loop {
-                let next = entries.next().transpose()?;
-                if let Some((key, location)) = &next {
-                    if !candidates.contains(&Location::from_bytes(location)?.segment) {
-                        continue;
+            // Only a compaction moves values (and one runs at a time), while deletes leave the
+            // bytes in place, so every location found here can be read.
+            let in_candidates = tree
+                .iter()
+                .map(|entry| -> Result<Option<_>, StoreError> {
+                    let (key, location) = entry?;
+                    let at = Location::from_bytes(&location)?;
+                    if !candidates.contains(&at.segment) {
+                        return Ok(None);
                     }
-                    match self.read_located(tree, key, location.clone()) {
-                        Ok(bytes) => {
-                            pending_bytes += bytes.len();
-                            pending.push((key.clone(), location.clone(), bytes));
-                        }
-                        // Deleted (or moved) since the scan read it.
-                        Err(_) if tree.get(key)?.as_ref() != Some(location) => continue,
-                        Err(e) => return Err(e),
+                    Ok(Some(((key, location), self.segments.read(at)?)))
+                })
+                .filter_map(Result::transpose);
+            report.bytes_moved += self.segments.append_in_batches(
+                in_candidates,
+                COMPACTION_BATCH_BYTES,
+                |moved| {
+                    for ((key, old), new) in moved {
+                        // Lost only to a delete (uploads never rewrite a location): nothing
+                        // to move then.
+                        let _ =
+                            tree.compare_and_swap(key, Some(old), Some(new.to_bytes().as_slice()))?;
                     }
-                    if pending_bytes < COMPACTION_BATCH_BYTES {
-                        continue;
-                    }
-                }
-                if !pending.is_empty() {
-                    report.bytes_moved += self.move_values(tree, &pending)?;
-                    pending.clear();
-                    pending_bytes = 0;
-                }
-                if next.is_none() {
-                    break;
-                }
-            }
+                    Ok(())
+                },
+            )?;
         }
         self.flush()?;
         // Whatever still points into a candidate (a swap that lost to a concurrent change cannot:
@@ -923,22 +912,6 @@ impl Store {
             }
         }
         Ok(report)
-    }
-
-    /// Copies `values` (key, old location, bytes) to the tail and swaps their locations; returns
-    /// the bytes copied.
-    fn move_values(
-        &self,
-        tree: &sled::Tree,
-        values: &[(sled::IVec, sled::IVec, Vec<u8>)],
-    ) -> Result<u64, StoreError> {
-        let bytes: Vec<&[u8]> = values.iter().map(|(_, _, b)| b.as_slice()).collect();
-        let moved = self.segments.append(&bytes)?;
-        for ((key, old, _), new) in values.iter().zip(&moved) {
-            // Lost only to a delete (uploads never rewrite a location): nothing to move then.
-            let _ = tree.compare_and_swap(key, Some(old), Some(new.to_bytes().as_slice()))?;
-        }
-        Ok(moved.iter().map(|l| u64::from(l.len)).sum())
     }
 
     /// Live bytes per segment: the lengths of the values that a location points at.
@@ -969,12 +942,7 @@ impl Store {
                 .chain(&scene.label_maps)
                 .chain(&scene.depth_maps)
             {
-                if let Some(hash) = hex::decode(hex_hash)
-                    .ok()
-                    .and_then(|h| <[u8; 32]>::try_from(h).ok())
-                {
-                    named.insert(hash);
-                }
+                named.extend(parse_hash(hex_hash));
             }
         }
         let mut dropped = 0;

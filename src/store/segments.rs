@@ -216,6 +216,48 @@ impl SegmentLog {
         Ok(locations)
     }
 
+    /// Appends `values` (a tag and its bytes) in batches of about `batch_bytes`. Once a batch is
+    /// durable, `commit` gets its tags with their new locations, so a caller can record them
+    /// batch by batch while holding only one batch of bytes. Returns the bytes appended.
+    pub fn append_in_batches<T, B: AsRef<[u8]>>(
+        &self,
+        values: impl IntoIterator<Item = Result<(T, B), StoreError>>,
+        batch_bytes: usize,
+        mut commit: impl FnMut(Vec<(T, Location)>) -> Result<(), StoreError>,
+    ) -> Result<u64, StoreError> {
+        let mut appended = 0u64;
+        let mut write = |batch: Vec<(T, B)>| -> Result<(), StoreError> {
+            if batch.is_empty() {
+                return Ok(());
+            }
+            let locations = {
+                let bytes: Vec<&[u8]> = batch.iter().map(|(_, b)| b.as_ref()).collect();
+                self.append(&bytes)?
+            };
+            appended += locations.iter().map(|l| u64::from(l.len)).sum::<u64>();
+            commit(
+                batch
+                    .into_iter()
+                    .map(|(tag, _)| tag)
+                    .zip(locations)
+                    .collect(),
+            )
+        };
+        let mut pending = Vec::new();
+        let mut pending_bytes = 0usize;
+        for value in values {
+            let (tag, bytes) = value?;
+            pending_bytes += bytes.as_ref().len();
+            pending.push((tag, bytes));
+            if pending_bytes >= batch_bytes {
+                write(std::mem::take(&mut pending))?;
+                pending_bytes = 0;
+            }
+        }
+        write(pending)?;
+        Ok(appended)
+    }
+
     fn start_segment(&self, tail: &mut Tail) -> Result<(), StoreError> {
         let next = tail
             .segment
@@ -363,6 +405,38 @@ mod tests {
         assert!(matches!(log.read(past), Err(StoreError::Io(_))));
         let missing = Location { segment: 9, ..next };
         assert!(matches!(log.read(missing), Err(StoreError::Corrupt(_))));
+        Ok(())
+    }
+
+    #[test]
+    fn batched_appends_commit_each_batch_once_its_bytes_are_durable() -> Result<(), StoreError> {
+        let dir = temp()?;
+        let log = SegmentLog::open(dir.path())?;
+        let values: Vec<(usize, Vec<u8>)> = (0..10).map(|i| (i, vec![i as u8; 100])).collect();
+        let mut batches = Vec::new();
+        let appended = log.append_in_batches(
+            values.iter().map(|(i, v)| Ok((*i, v.as_slice()))),
+            250,
+            |located| {
+                for (i, location) in &located {
+                    // Readable by the time the batch is handed over.
+                    assert_eq!(log.read(*location)?, values[*i].1);
+                }
+                batches.push(located.iter().map(|(i, _)| *i).collect::<Vec<_>>());
+                Ok(())
+            },
+        )?;
+        assert_eq!(appended, 1000);
+        assert_eq!(
+            batches,
+            vec![vec![0, 1, 2], vec![3, 4, 5], vec![6, 7, 8], vec![9]]
+        );
+        // An error from the values stops the appends and is returned.
+        let failing = [Ok((0, b"a".as_slice())), Err(StoreError::Poisoned)];
+        assert!(matches!(
+            log.append_in_batches(failing, 250, |_| Ok(())),
+            Err(StoreError::Poisoned)
+        ));
         Ok(())
     }
 
