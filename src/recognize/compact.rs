@@ -793,8 +793,7 @@ impl CompactIndex {
         let mut best = vec![f32::NEG_INFINITY; index.places()];
         let mut touched = Vec::new();
         for l in lists.probe(query_codes, self.cfg.ivf_probe) {
-            let (segments, _) = lists.list(l);
-            for &s in segments {
+            for &s in lists.list(l) {
                 let s = s as usize;
                 let row = s / self.segments_per_row;
                 if held_out(row) {

@@ -7,8 +7,8 @@
 //! centroids are nearest to its own coarse codes. The places found there go on to the full
 //! compact rows and the exact re-rank as before, so what the lists can cost is a right place
 //! whose frames all sit in lists the query did not probe (measured in docs/eval, "Inverted lists").
-//!
-//! Codes are copied into list order so that a probed list is one contiguous read.
+//! A list holds segment numbers only; the scoring reads the coarse codes where the coarse scan
+//! does.
 
 use rand::SeedableRng;
 use rayon::prelude::*;
@@ -33,8 +33,6 @@ pub(crate) struct InvertedLists {
     starts: Vec<usize>,
     /// The segment (frame) number of every entry, in list order.
     segments: Vec<u32>,
-    /// The coarse codes of every entry, in list order.
-    codes: Vec<i8>,
 }
 
 impl InvertedLists {
@@ -77,7 +75,6 @@ impl InvertedLists {
             centroid_scales,
             starts: Vec::new(),
             segments: Vec::new(),
-            codes: Vec::new(),
         };
         let assignment: Vec<usize> = coarse
             .par_chunks(dim)
@@ -92,17 +89,12 @@ impl InvertedLists {
         }
         let mut next = starts.clone();
         let mut segments = vec![0u32; n];
-        let mut codes = vec![0i8; n * dim];
         for (s, &l) in (0..segments_u32).zip(&assignment) {
-            let at = next[l];
+            segments[next[l]] = s;
             next[l] += 1;
-            segments[at] = s;
-            codes[at * dim..(at + 1) * dim]
-                .copy_from_slice(&coarse[s as usize * dim..(s as usize + 1) * dim]);
         }
         lists.starts = starts;
         lists.segments = segments;
-        lists.codes = codes;
         Ok(lists)
     }
 
@@ -136,18 +128,13 @@ impl InvertedLists {
         scored.into_iter().map(|(l, _)| l).collect()
     }
 
-    /// The segment numbers of list `l` and their coarse codes (`dim` each, same order).
-    pub(crate) fn list(&self, l: usize) -> (&[u32], &[i8]) {
-        let (start, end) = (self.starts[l], self.starts[l + 1]);
-        (
-            &self.segments[start..end],
-            &self.codes[start * self.dim..end * self.dim],
-        )
+    /// The segment numbers of list `l`.
+    pub(crate) fn list(&self, l: usize) -> &[u32] {
+        &self.segments[self.starts[l]..self.starts[l + 1]]
     }
 
     pub(crate) fn bytes(&self) -> usize {
-        self.codes.len()
-            + self.centroid_codes.len()
+        self.centroid_codes.len()
             + std::mem::size_of_val(self.segments.as_slice())
             + std::mem::size_of_val(self.starts.as_slice())
             + std::mem::size_of_val(self.centroid_scales.as_slice())
@@ -172,25 +159,21 @@ mod tests {
         }
         let lists = InvertedLists::build(&coarse, dim, 3, 5)?;
         let mut seen: Vec<u32> = (0..lists.lists())
-            .flat_map(|l| lists.list(l).0.to_vec())
+            .flat_map(|l| lists.list(l).to_vec())
             .collect();
         seen.sort_unstable();
         assert_eq!(seen, (0..300).collect::<Vec<u32>>());
+        // Each direction is one list: segments of the same direction share a list.
         for l in 0..lists.lists() {
-            let (segments, codes) = lists.list(l);
-            for (i, &s) in segments.iter().enumerate() {
-                let s = s as usize;
-                assert_eq!(
-                    &codes[i * dim..(i + 1) * dim],
-                    &coarse[s * dim..(s + 1) * dim]
-                );
-            }
+            let kinds: std::collections::HashSet<u32> =
+                lists.list(l).iter().map(|s| s % 3).collect();
+            assert_eq!(kinds.len(), 1, "list {l} mixes directions {kinds:?}");
         }
         // A segment's own list is the one probed first.
         for s in [0usize, 1, 2, 150, 299] {
             let query = &coarse[s * dim..(s + 1) * dim];
             let first = lists.probe(query, 1)[0];
-            assert!(lists.list(first).0.contains(&(s as u32)), "segment {s}");
+            assert!(lists.list(first).contains(&(s as u32)), "segment {s}");
         }
         assert!(InvertedLists::build(&coarse, dim, 0, 5).is_err());
         assert!(InvertedLists::build(&coarse[..31], dim, 3, 5).is_err());

@@ -1178,8 +1178,8 @@ fn inverted_lists_probing_every_list_answer_as_the_coarse_scan_and_half_keep_mos
     let scan = idx.clone().with_compact_frames(coarse, frame_len).unwrap();
     let all_lists = idx.clone().with_compact_frames(every, frame_len).unwrap();
     let some_lists = idx.clone().with_compact_frames(few, frame_len).unwrap();
-    // The lists hold a second copy of the coarse codes and a segment number per frame.
-    assert!(all_lists.compact_bytes() >= scan.compact_bytes() + 2400 * (64 + 4));
+    // The lists add a segment number per frame (and their centroids).
+    assert!(all_lists.compact_bytes() >= scan.compact_bytes() + 2400 * 4);
     let policy = accept_all();
     let (mut scan_right, mut few_right) = (0, 0);
     for _ in 0..200 {
