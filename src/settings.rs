@@ -14,12 +14,15 @@ use serde::{Deserialize, Serialize};
 use std::time::Duration;
 
 use crate::features::{DecodeLimits, DescriptorConfig};
+use crate::geometry::{FeatureConfig, RansacConfig};
+use crate::jobs::verify::VerifyConfig;
 use crate::jobs::{
-    check_rerank_shortlist, check_target_precision, CompactPolicy, EngineConfig, RerankTraining,
-    RuntimeSettings, ScenePolicy, DEFAULT_COMPACT_MIN_TEMPLATES, DEFAULT_MAX_SOLVE_SCENES,
-    DEFAULT_MERGE_COSINE,
+    check_rerank_shortlist, check_target_precision, check_verify_top_n, CompactPolicy,
+    EngineConfig, RerankTraining, RuntimeSettings, ScenePolicy, DEFAULT_COMPACT_MIN_TEMPLATES,
+    DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE,
 };
 use crate::recognize::rerank::{RerankMode, DEFAULT_RERANK_SHORTLIST};
+use crate::recognize::verification::{VerifyMode, DEFAULT_VERIFY_TOP_N};
 use crate::recognize::{
     Acceptance, CompactConfig, HubConfig, LeaveOneOutConfig, RowPrecision, DEFAULT_LOO_SAMPLES,
     DEFAULT_TARGET_PRECISION,
@@ -167,6 +170,17 @@ pub struct MatchSettings {
     pub rerank: RerankMode,
     /// Places the second stage re-scores, 1 to 50. Default 10.
     pub rerank_shortlist: usize,
+    /// Geometric verification of the shortlist: `off` (default), `rerank` or
+    /// `accept-only-verified` (see `placerec::recognize::verification`); an admin changes it at
+    /// runtime.
+    pub verify: VerifyMode,
+    /// Places verified, best first, 1 to 20. Default 5.
+    pub verify_top_n: usize,
+    /// Keypoints kept per template frame and per query, 16 to 2000. Default 500. A template's
+    /// stored features take 16 + 40 bytes a keypoint, so this bounds them (20,016 bytes at 500).
+    pub verify_max_keypoints: usize,
+    /// Inliers a planar model needs to verify a place, at least 6. Default 12.
+    pub verify_min_inliers: usize,
 }
 
 /// Default of `limits.header_read_timeout_ms`: a real client sends its head in one write, so 5 s
@@ -355,6 +369,10 @@ impl Default for MatchSettings {
             max_top_k: 50,
             rerank: RerankMode::None,
             rerank_shortlist: DEFAULT_RERANK_SHORTLIST,
+            verify: VerifyMode::Off,
+            verify_top_n: DEFAULT_VERIFY_TOP_N,
+            verify_max_keypoints: FeatureConfig::default().max_keypoints,
+            verify_min_inliers: RansacConfig::default().min_inliers,
         }
     }
 }
@@ -552,6 +570,19 @@ impl Settings {
         .map_err(SettingsError::Invalid)?;
         check_target_precision(self.matching.target_precision).map_err(SettingsError::Invalid)?;
         check_rerank_shortlist(self.matching.rerank_shortlist).map_err(SettingsError::Invalid)?;
+        check_verify_top_n(self.matching.verify_top_n).map_err(SettingsError::Invalid)?;
+        if !(16..=2000).contains(&self.matching.verify_max_keypoints) {
+            return invalid(format!(
+                "matching.verify_max_keypoints {} must be in 16..=2000",
+                self.matching.verify_max_keypoints
+            ));
+        }
+        if self.matching.verify_min_inliers < 6 {
+            return invalid(format!(
+                "matching.verify_min_inliers {} must be at least 6 (a homography has 8 unknowns)",
+                self.matching.verify_min_inliers
+            ));
+        }
         self.labels.check().map_err(SettingsError::Invalid)?;
         self.scene_policy()
             .check()
@@ -701,6 +732,18 @@ impl Settings {
                 },
                 panorama: crate::features::panorama::PanoramaConfig::default(),
                 exact_rows: self.index.exact_rows,
+                verify: VerifyConfig {
+                    features: FeatureConfig {
+                        max_keypoints: self.matching.verify_max_keypoints,
+                        ..FeatureConfig::default()
+                    },
+                    ransac: RansacConfig {
+                        min_inliers: self.matching.verify_min_inliers,
+                        ..RansacConfig::default()
+                    },
+                    decode: self.decode_limits(),
+                    ..VerifyConfig::default()
+                },
             },
             RuntimeSettings {
                 gamma: self.lors.gamma,
@@ -711,6 +754,8 @@ impl Settings {
                 target_precision: self.matching.target_precision,
                 rerank: self.matching.rerank,
                 rerank_shortlist: self.matching.rerank_shortlist,
+                verify: self.matching.verify,
+                verify_top_n: self.matching.verify_top_n,
             },
         )
     }

@@ -654,6 +654,7 @@ async fn job_left_running_by_a_crash_resumes() -> TestResult {
             cancel_requested: false,
             resumed: 0,
             rerank: None,
+            features: None,
         })?;
     }
     let (ts, keys) = TestServer::start(settings).await?;
@@ -2540,4 +2541,251 @@ async fn assert_get_problem(ts: &TestServer, path: &str, key: &str, kind: &str) 
         "{path}"
     );
     Ok(())
+}
+
+/// A frame of random grey rectangles: corners everywhere, none repeated (seeded per place).
+fn corner_texture(seed: u64, width: u32, height: u32) -> image::GrayImage {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut frame = image::GrayImage::from_pixel(width, height, image::Luma([128]));
+    for _ in 0..(width * height / 400) {
+        let (x, y) = (
+            rng.random_range(-10..width as i32),
+            rng.random_range(-10..height as i32),
+        );
+        let rect = imageproc::rect::Rect::at(x, y)
+            .of_size(rng.random_range(6..40), rng.random_range(6..40));
+        imageproc::drawing::draw_filled_rect_mut(&mut frame, rect, image::Luma([rng.random()]));
+    }
+    imageproc::filter::gaussian_blur_f32(&frame, 0.7)
+}
+
+/// The same view under another light: darker, lower contrast.
+fn at_dusk(frame: &image::GrayImage) -> image::GrayImage {
+    image::GrayImage::from_fn(frame.width(), frame.height(), |x, y| {
+        image::Luma([(20.0 + 0.6 * f32::from(frame.get_pixel(x, y)[0])) as u8])
+    })
+}
+
+/// Template pixels to query pixels: a mild view change (rotation, scale, shift, perspective).
+const QUERY_VIEW: [f32; 9] = [
+    0.93, -0.10, 24.0, //
+    0.08, 0.96, 10.0, //
+    0.00012, -0.00008, 1.0,
+];
+
+fn in_query_view((x, y): (f64, f64)) -> (f64, f64) {
+    let h = QUERY_VIEW.map(f64::from);
+    let w = h[6] * x + h[7] * y + h[8];
+    (
+        (h[0] * x + h[1] * y + h[2]) / w,
+        (h[3] * x + h[4] * y + h[5]) / w,
+    )
+}
+
+fn gray_png(frame: &image::GrayImage) -> Result<Vec<u8>, AnyError> {
+    png_of(&image::DynamicImage::ImageLuma8(frame.clone()))
+}
+
+/// Uploads one single-frame scene; returns its id.
+async fn upload_gray_scene(
+    ts: &TestServer,
+    key: &str,
+    place: u64,
+    condition: &str,
+    frame: &image::GrayImage,
+) -> Result<u64, AnyError> {
+    let meta = json!({"condition": condition}).to_string();
+    let response = ts
+        .req(
+            Method::POST,
+            &format!("/v1/places/{place}/scenes"),
+            Some(key),
+        )
+        .multipart(scene_form(&meta, vec![gray_png(frame)?])?)
+        .send_checked()
+        .await?;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let scene: Value = serde_json::from_str(&response.text().await?)?;
+    scene["id"].as_u64().ok_or_else(|| "scene id".into())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn verification_places_annotation_regions_in_a_warped_query_of_another_condition(
+) -> TestResult {
+    const SIZE: (u32, u32) = (320, 240);
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    let mut places = Vec::new();
+    let mut day_scenes = Vec::new();
+    for seed in 1..=4u64 {
+        let place = create_place(&ts, &keys.robot, &format!("hall {seed}")).await?;
+        let day = corner_texture(seed, SIZE.0, SIZE.1);
+        day_scenes.push(upload_gray_scene(&ts, &keys.robot, place, "day", &day).await?);
+        upload_gray_scene(&ts, &keys.robot, place, "dusk", &at_dusk(&day)).await?;
+        places.push(place);
+    }
+    // The valve is drawn on the day scene; a note without a region; and a region on the second
+    // frame of any template, whose features are not stored (single-frame scenes verify frame 0).
+    let region = (100u32, 80u32, 60u32, 40u32);
+    let target = places[2];
+    for (text, region) in [
+        (
+            "valve 3 leaks",
+            json!({"scene": day_scenes[2], "frame": 0, "x": region.0, "y": region.1,
+                   "width": region.2, "height": region.3}),
+        ),
+        ("hall note", Value::Null),
+        (
+            "gauge",
+            json!({"frame": 1, "x": 10, "y": 10, "width": 5, "height": 5}),
+        ),
+    ] {
+        let mut body = json!({ "text": text });
+        if !region.is_null() {
+            body["region"] = region;
+        }
+        let (status, created) = ts
+            .json(
+                Method::POST,
+                &format!("/v1/places/{target}/annotations"),
+                &keys.robot,
+                body,
+            )
+            .await?;
+        assert_eq!(status, StatusCode::CREATED, "{created}");
+    }
+    ts.wait_trained(&keys.admin).await?;
+
+    // The query: the dusk frame seen from elsewhere.
+    let dusk = at_dusk(&corner_texture(3, SIZE.0, SIZE.1));
+    let view = imageproc::geometric_transformations::Projection::from_matrix(QUERY_VIEW)
+        .ok_or("projection")?;
+    let query = imageproc::geometric_transformations::warp(
+        &dusk,
+        &view,
+        imageproc::geometric_transformations::Interpolation::Bilinear,
+        image::Luma([128]),
+    );
+    let query = gray_png(&query)?;
+
+    // Off: no verification in the answer.
+    let (status, answer) = query_png(&ts, &keys.query, "top_k=3", query.clone()).await?;
+    assert_eq!(status, StatusCode::OK, "{answer}");
+    assert!(answer.get("verification").is_none(), "{answer}");
+    assert_eq!(answer["timing"]["verify_ms"], 0.0);
+
+    for bad in [json!({"verify_top_n": 0}), json!({"verify_top_n": 21})] {
+        let (status, body) = put_settings(&ts, &keys.admin, bad).await?;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+    }
+    let (status, _) = put_settings(&ts, &keys.admin, json!({"verify": "bogus"})).await?;
+    assert!(status.is_client_error());
+
+    let (status, changed) = put_settings(&ts, &keys.admin, json!({"verify": "rerank"})).await?;
+    assert_eq!(status, StatusCode::OK, "{changed}");
+    assert_eq!(changed["settings"]["verify"], "rerank");
+    assert_eq!(changed["settings"]["verify_top_n"], 5);
+    let job = changed["verify_job"]
+        .as_u64()
+        .ok_or("a retrain is queued")?;
+    let job = wait_job(&ts, &keys.admin, job).await?;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let extracted = job["features"]["templates_extracted"]
+        .as_u64()
+        .ok_or("features")?;
+    // Every kept template, and the annotated day scene whether kept or not.
+    assert!(extracted >= places.len() as u64, "{job}");
+    assert_eq!(job["features"]["templates_without"], 0, "{job}");
+    let (_, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
+    assert_eq!(
+        stats["store"]["local_feature_templates"], extracted,
+        "{stats}"
+    );
+    let per_template = stats["store"]["local_feature_bytes_per_template"]
+        .as_u64()
+        .ok_or("bytes")?;
+    assert!(
+        per_template > 16 && per_template <= 16 + 40 * 500,
+        "{per_template} bytes a template"
+    );
+
+    let (status, answer) = query_png(&ts, &keys.query, "top_k=3", query.clone()).await?;
+    assert_eq!(status, StatusCode::OK, "{answer}");
+    assert_eq!(answer["status"], "match", "{answer}");
+    assert_eq!(answer["place"]["id"], target, "{answer}");
+    let verification = &answer["verification"];
+    assert_eq!(verification["mode"], "rerank", "{answer}");
+    assert_eq!(verification["verified"], true, "{answer}");
+    assert!(verification["inliers"].as_u64() >= Some(12), "{answer}");
+    assert_eq!(verification["model"], "homography", "{answer}");
+    assert!(
+        verification["checked_places"].as_u64() >= Some(1),
+        "{answer}"
+    );
+    assert!(
+        answer["timing"]["verify_ms"].as_f64() > Some(0.0),
+        "{answer}"
+    );
+    let annotations = answer["annotations"].as_array().ok_or("annotations")?;
+    let find = |text: &str| annotations.iter().find(|a| a["text"] == text);
+    let valve = find("valve 3 leaks").ok_or("valve")?;
+    let polygon = valve["query_polygon"].as_array().ok_or("a polygon")?;
+    assert_eq!(polygon.len(), 4, "{valve}");
+    let (x, y, w, h) = (
+        f64::from(region.0),
+        f64::from(region.1),
+        f64::from(region.2),
+        f64::from(region.3),
+    );
+    let truth = [(x, y), (x + w, y), (x + w, y + h), (x, y + h)].map(in_query_view);
+    let mut error = 0.0;
+    for (corner, (tx, ty)) in polygon.iter().zip(truth) {
+        let (px, py) = (
+            corner[0].as_f64().ok_or("x")?,
+            corner[1].as_f64().ok_or("y")?,
+        );
+        error += (px - tx).hypot(py - ty) / 4.0;
+    }
+    // The stated bound: a mean corner error of at most 2 query pixels.
+    assert!(error <= 2.0, "mean corner error {error:.2} px: {valve}");
+    let note = find("hall note").ok_or("note")?;
+    assert!(note.get("query_polygon").is_none() && note.get("query_polygon_absent").is_none());
+    let gauge = find("gauge").ok_or("gauge")?;
+    assert_eq!(gauge["query_polygon_absent"], "other_frame", "{gauge}");
+
+    // A frame too small for local features (HOG still reads it): the first stage's answer
+    // stands under `rerank`, and `accept-only-verified` refuses it.
+    let small = image::imageops::resize(
+        &at_dusk(&corner_texture(2, SIZE.0, SIZE.1)),
+        60,
+        45,
+        image::imageops::FilterType::Triangle,
+    );
+    let (_, first_stage) = query_png(&ts, &keys.query, "top_k=3", gray_png(&small)?).await?;
+    assert_eq!(
+        first_stage["verification"]["verified"], false,
+        "{first_stage}"
+    );
+    assert_eq!(
+        first_stage["verification"]["reason"], "query_features",
+        "{first_stage}"
+    );
+    let (status, _) = put_settings(
+        &ts,
+        &keys.admin,
+        json!({"verify": "accept-only-verified", "verify_top_n": 2}),
+    )
+    .await?;
+    assert_eq!(status, StatusCode::OK);
+    let (_, refused) = query_png(&ts, &keys.query, "top_k=3", gray_png(&small)?).await?;
+    assert_eq!(refused["status"], "unknown", "{refused}");
+    assert_eq!(refused["reason"], "not_verified", "{refused}");
+    let (_, accepted) = query_png(&ts, &keys.query, "top_k=1", query).await?;
+    assert_eq!(accepted["status"], "match", "{accepted}");
+    assert_eq!(accepted["place"]["id"], target, "{accepted}");
+    assert_eq!(accepted["verification"]["checked_places"], 2, "{accepted}");
+    assert_eq!(accepted["alternatives"].as_array().map(Vec::len), Some(0));
+    ts.stop().await
 }

@@ -13,8 +13,11 @@ use crate::jobs::panorama::{FompInUse, FompSettings};
 use crate::jobs::rerank::mode_byte;
 use crate::jobs::{Engine, JobCounts, RuntimeSettings};
 use crate::recognize::rerank::RerankMode;
+use crate::recognize::verification::VerifyMode;
 use crate::recognize::Acceptance;
-use crate::store::{JobKind, JobRecord, JobState, PlaceFailure, RerankProgress, Role, StoreStats};
+use crate::store::{
+    FeatureProgress, JobKind, JobRecord, JobState, PlaceFailure, RerankProgress, Role, StoreStats,
+};
 
 /// A retraining request.
 #[derive(Deserialize, Debug, Default, utoipa::ToSchema)]
@@ -50,6 +53,9 @@ pub struct Job {
     /// The re-rank phase (after every place is trained, when `rerank` is set): the second stage's
     /// models fitted so far.
     pub rerank: Option<RerankProgress>,
+    /// The feature phase (after every place is trained, while `verify` is on): local features of
+    /// the kept templates for geometric verification.
+    pub features: Option<FeatureProgress>,
 }
 
 /// Places done out of total.
@@ -85,6 +91,7 @@ impl From<JobRecord> for Job {
             cancel_requested: j.cancel_requested,
             resumed: j.resumed,
             rerank: j.rerank,
+            features: j.features,
         }
     }
 }
@@ -112,6 +119,12 @@ pub struct SettingsUpdate {
     pub rerank: Option<RerankMode>,
     /// Places the second stage re-scores, 1 to 50.
     pub rerank_shortlist: Option<usize>,
+    /// Geometric verification of the shortlist: `off`, `rerank` or `accept-only-verified`.
+    /// Turning it on queues a retrain of every place (`verify_job`), which extracts the kept
+    /// templates' local features; a place is verified once its templates have them.
+    pub verify: Option<VerifyMode>,
+    /// Places verified, best first, 1 to 20.
+    pub verify_top_n: Option<usize>,
     /// Modality fusion: `mode` off (default), learned (SRAL at every retrain) or pinned (these
     /// `weights`, one per `descriptor.kinds` modality, >= 0, summing to 1). Replaces the whole
     /// fusion setting; checked before anything is changed.
@@ -185,6 +198,9 @@ pub struct SettingsChanged {
     pub retrain_needed: bool,
     /// The retrain queued by a change of `rerank`.
     pub rerank_job: Option<u64>,
+    /// The retrain queued when `verify` was turned on (the same job as `rerank_job` when both
+    /// changed).
+    pub verify_job: Option<u64>,
 }
 
 /// Service statistics.
@@ -355,6 +371,8 @@ pub async fn put_settings(
                 target_precision: body.target_precision.unwrap_or(old.target_precision),
                 rerank: body.rerank.unwrap_or(old.rerank),
                 rerank_shortlist: body.rerank_shortlist.unwrap_or(old.rerank_shortlist),
+                verify: body.verify.unwrap_or(old.verify),
+                verify_top_n: body.verify_top_n.unwrap_or(old.verify_top_n),
             };
             let change = engine.set_runtime(new)?;
             if let Some(fusion) = body.fusion {
@@ -371,6 +389,7 @@ pub async fn put_settings(
                 retrain_needed: new.lambda != old.lambda
                     || (new.rerank != RerankMode::None && change.reselected > 0),
                 rerank_job: change.rerank_job,
+                verify_job: change.verify_job,
             })
         })
         .await?;

@@ -9,6 +9,7 @@ use super::auth::{QueryRole, RobotRole};
 use super::checks::{check_box, check_frame, check_text};
 use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
 use crate::jobs::Engine;
+use crate::recognize::{CheckOutcome, PlaceCheck};
 use crate::store::{AnnotationChange, AnnotationRecord, PlaceRecord, Region};
 
 /// An annotation as returned.
@@ -21,6 +22,17 @@ pub struct Annotation {
     pub payload: serde_json::Map<String, serde_json::Value>,
     pub region: Option<Region>,
     pub created_at_ms: i64,
+    /// Only in a query answer while `verify` is on, for an annotation with a region: the region's
+    /// corners in query-frame pixels (x, y), clockwise from its top-left, mapped through the
+    /// verified template's planar model. May reach outside the frame.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub query_polygon: Option<Vec<[f32; 2]>>,
+    /// Why `query_polygon` is absent: `not_verified` (the answer's template did not verify),
+    /// `other_template` (the region is on another scene than the verified one), `other_frame`
+    /// (on another frame of it than the verified middle frame) or `not_in_view` (the model sends
+    /// part of it behind the camera).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub query_polygon_absent: Option<String>,
 }
 
 impl From<AnnotationRecord> for Annotation {
@@ -31,6 +43,45 @@ impl From<AnnotationRecord> for Annotation {
             payload: crate::store::payload_object(a.payload),
             region: a.region,
             created_at_ms: a.created_at_ms,
+            query_polygon: None,
+            query_polygon_absent: None,
+        }
+    }
+}
+
+impl Annotation {
+    /// Places the annotation's region (if any) in the query frame through `check`, a verified
+    /// template of its place, or says why it cannot (`check`'s error).
+    pub fn place_in_query(&mut self, check: Result<&PlaceCheck, &'static str>) {
+        let Some(region) = &self.region else {
+            return;
+        };
+        let placed = match check.map(|c| (c, &c.outcome)) {
+            Ok((c, CheckOutcome::Verified { model, .. })) => {
+                if region.scene.is_some_and(|scene| scene != c.template) {
+                    Err("other_template")
+                } else if region.frame != c.frame {
+                    Err("other_frame")
+                } else {
+                    model
+                        .map_rectangle(
+                            f64::from(region.x),
+                            f64::from(region.y),
+                            f64::from(region.width),
+                            f64::from(region.height),
+                        )
+                        .ok_or("not_in_view")
+                }
+            }
+            Ok(_) => Err("not_verified"),
+            Err(reason) => Err(reason),
+        };
+        match placed {
+            Ok(corners) => {
+                self.query_polygon =
+                    Some(corners.iter().map(|&(x, y)| [x as f32, y as f32]).collect())
+            }
+            Err(reason) => self.query_polygon_absent = Some(reason.into()),
         }
     }
 }

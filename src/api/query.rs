@@ -15,7 +15,10 @@ use super::scenes::{check_depth_header, check_image_type, decode_frame, describe
 use super::{ApiError, ApiQuery, AppState, Problem};
 use crate::features::panorama::check_panorama_size;
 use crate::jobs::panorama::distance_ratio_decision;
-use crate::recognize::{answer_burst, reads_query_frame, Decision, PlaceScore, UnknownReason};
+use crate::recognize::verification::{self, VerifyMode};
+use crate::recognize::{
+    answer_burst, reads_query_frame, CheckOutcome, Decision, PlaceCheck, PlaceScore, UnknownReason,
+};
 use crate::store::Projection;
 
 /// Query parameters.
@@ -121,6 +124,37 @@ pub struct Timing {
     pub reranked_places: usize,
     /// Time of the second stage (inside `match_ms`), the query frame's edges included.
     pub rerank_ms: f64,
+    /// Time of the geometric verification (after `match_ms`), the query frame's local features
+    /// included; 0 while `verify` is off.
+    pub verify_ms: f64,
+}
+
+/// What the geometric verification of the shortlist found (present while `verify` is on).
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct VerificationAnswer {
+    /// `rerank` or `accept-only-verified`.
+    pub mode: String,
+    /// Whether the best place's template verified: a planar model of its frame in the query frame
+    /// with at least `matching.verify_min_inliers` inliers.
+    pub verified: bool,
+    /// Inliers of that model (0 when not verified).
+    pub inliers: usize,
+    /// `homography` or `affine` (absent when not verified).
+    pub model: Option<String>,
+    /// Mean reprojection error of the inliers, query pixels.
+    pub mean_error_px: Option<f64>,
+    /// The verified template (scene) and its frame.
+    pub template: Option<u64>,
+    pub frame: Option<u32>,
+    /// Why the best place is not verified: `rejected` (no model had enough inliers),
+    /// `no_features` (its template has no stored local features yet: no raw frame, a frame too
+    /// small, or not extracted by a retrain since verification was turned on), `query_features`
+    /// (the query frame has none: too small, too large or uniform), or `no_place`.
+    pub reason: Option<String>,
+    /// Places whose best template was verified against the query (the first `verify_top_n`),
+    /// and how many of them verified.
+    pub checked_places: usize,
+    pub verified_places: usize,
 }
 
 /// The answer to a query: `status` is `match` or `unknown`.
@@ -135,13 +169,17 @@ pub struct QueryAnswer {
     pub reason: Option<String>,
     /// The recognised place (absent when unknown).
     pub place: Option<MatchedPlace>,
-    /// Annotations of the recognised place.
+    /// Annotations of the recognised place (with `query_polygon` while `verify` is on).
     pub annotations: Vec<Annotation>,
     /// The closest place even when unknown.
     pub closest: Option<Alternative>,
     /// The other ranked places, best first.
     pub alternatives: Vec<Alternative>,
     pub frames: usize,
+    /// The geometric verification (absent while `verify` is off, and for equirectangular
+    /// queries).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub verification: Option<VerificationAnswer>,
     pub timing: Timing,
 }
 
@@ -174,6 +212,7 @@ fn answer_panorama(
         closest: None,
         alternatives: Vec::new(),
         frames: 1,
+        verification: None,
         timing: Timing {
             scan: "panorama".into(),
             rerank: "none".into(),
@@ -237,6 +276,7 @@ fn answer_panorama(
                 (best.score, best.score),
                 confidence,
                 "heuristic",
+                None,
             )?;
             place.heading_deg = Some(best.heading_deg);
             place.heading_resolution_deg = Some(index.config().view_degrees());
@@ -252,7 +292,9 @@ fn answer_panorama(
 }
 
 /// Marks `answer` a match on `place`'s template `(place, scene)` with its annotations, and
-/// returns the matched place (no heading yet) for the caller to complete.
+/// returns the matched place (no heading yet) for the caller to complete. With verification on,
+/// `placement` is `Some` and each annotation region is placed in the query frame: through the
+/// verified template, or through the region's own template when that one verifies too.
 fn accept(
     answer: &mut QueryAnswer,
     store: &crate::store::Store,
@@ -260,6 +302,7 @@ fn accept(
     (score, cosine): (f32, f32),
     confidence: f32,
     kind: &str,
+    placement: Option<&Placement>,
 ) -> Result<MatchedPlace, ApiError> {
     let condition = store.get_scene(place, scene)?.map(|s| s.condition);
     answer.status = "match".into();
@@ -268,6 +311,22 @@ fn accept(
         .into_iter()
         .map(Annotation::from)
         .collect();
+    if let Some(placement) = placement {
+        let mut checks: std::collections::HashMap<Option<u64>, Result<PlaceCheck, &str>> =
+            std::collections::HashMap::new();
+        for annotation in &mut answer.annotations {
+            let Some(region_scene) = annotation.region.as_ref().map(|r| r.scene) else {
+                continue;
+            };
+            let check = match checks.entry(region_scene) {
+                std::collections::hash_map::Entry::Occupied(known) => known.into_mut(),
+                std::collections::hash_map::Entry::Vacant(new) => {
+                    new.insert(placement.check_for(store, place, region_scene)?)
+                }
+            };
+            annotation.place_in_query(check.as_ref().map_err(|reason| *reason));
+        }
+    }
     Ok(MatchedPlace {
         id: place,
         name: store.get_place(place)?.map(|p| p.name).unwrap_or_default(),
@@ -293,12 +352,127 @@ fn check_query_depth(
         .map_err(|e| ApiError::InvalidBody(format!("depth: {e}")))
 }
 
+/// Verifies the shortlist of `answered` against the query `frame` and applies the mode to it.
+/// Returns the summary and the best place's check when it verified.
+fn verify_answer(
+    engine: &crate::jobs::Engine,
+    answered: &mut crate::recognize::Answer,
+    frame: &crate::features::Frame,
+    runtime: &crate::jobs::RuntimeSettings,
+) -> Result<(VerificationAnswer, Placement), ApiError> {
+    let config = engine.verify_config();
+    let query = crate::jobs::verify::query_features(frame, config).ok();
+    let checks = match &query {
+        Some(features) => crate::jobs::verify::check_shortlist(
+            engine.store(),
+            &answered.ranked,
+            runtime.verify_top_n,
+            features,
+            config,
+        )?,
+        None => Vec::new(),
+    };
+    let query_has_features = !checks.is_empty() || answered.ranked.is_empty();
+    let best = verification::apply(
+        answered,
+        &checks,
+        runtime.verify,
+        &runtime.answer_policy().threshold,
+    )
+    .cloned();
+    let verified = best.as_ref().filter(|c| c.inliers().is_some()).cloned();
+    let reason = match (&best, answered.best) {
+        (_, None) => Some("no_place"),
+        _ if !query_has_features => Some("query_features"),
+        (Some(c), _) => match c.outcome {
+            CheckOutcome::Verified { .. } => None,
+            CheckOutcome::Rejected => Some("rejected"),
+            CheckOutcome::NoFeatures => Some("no_features"),
+        },
+        (None, Some(_)) => Some("rejected"),
+    };
+    let summary = VerificationAnswer {
+        mode: runtime.verify.as_str().into(),
+        verified: verified.is_some(),
+        inliers: verified.as_ref().and_then(PlaceCheck::inliers).unwrap_or(0),
+        model: verified
+            .as_ref()
+            .and_then(PlaceCheck::model_kind)
+            .map(|k| k.as_str().into()),
+        mean_error_px: match verified.as_ref().map(|c| &c.outcome) {
+            Some(CheckOutcome::Verified { mean_error_px, .. }) => Some(*mean_error_px),
+            _ => None,
+        },
+        template: verified.as_ref().map(|c| c.template),
+        frame: verified.as_ref().map(|c| c.frame),
+        reason: reason.map(Into::into),
+        checked_places: checks.len(),
+        verified_places: checks.iter().filter(|c| c.inliers().is_some()).count(),
+    };
+    Ok((
+        summary,
+        Placement {
+            verified,
+            query,
+            config: config.clone(),
+        },
+    ))
+}
+
+/// What placing annotation regions in the query frame needs: the best place's verified check
+/// and the query's local features, to verify a region's own template when it is another one.
+struct Placement {
+    verified: Option<PlaceCheck>,
+    query: Option<crate::geometry::LocalFeatures>,
+    config: crate::jobs::verify::VerifyConfig,
+}
+
+impl Placement {
+    /// The check to place a region of `scene` (of `place`) through: the verified best template
+    /// when it is that scene (or the region names none), else that scene's own template verified
+    /// now if it has stored features; or why there is none.
+    fn check_for(
+        &self,
+        store: &crate::store::Store,
+        place: u64,
+        scene: Option<u64>,
+    ) -> Result<Result<PlaceCheck, &'static str>, ApiError> {
+        let own = match (scene, &self.verified) {
+            (None, Some(v)) => return Ok(Ok(v.clone())),
+            (None, None) => return Ok(Err("not_verified")),
+            (Some(scene), Some(v)) if v.template == scene => return Ok(Ok(v.clone())),
+            (Some(scene), _) => scene,
+        };
+        let unplaced = if self.verified.is_some() {
+            "other_template"
+        } else {
+            "not_verified"
+        };
+        let Some(query) = &self.query else {
+            return Ok(Err(unplaced));
+        };
+        let candidate = PlaceScore {
+            place,
+            score: 0.0,
+            cosine: 0.0,
+            template: own,
+        };
+        let checks =
+            crate::jobs::verify::check_shortlist(store, &[candidate], 1, query, &self.config)?;
+        Ok(checks
+            .into_iter()
+            .find(|c| c.inliers().is_some())
+            .ok_or(unplaced))
+    }
+}
+
 fn reason_name(reason: UnknownReason) -> &'static str {
     match reason {
         UnknownReason::BelowThreshold => "below_threshold",
         UnknownReason::BelowMargin => "below_margin",
         UnknownReason::EmptyIndex => "empty_index",
         UnknownReason::BelowConfidence => "below_confidence",
+        UnknownReason::NotVerified => "not_verified",
     }
 }
 
@@ -452,24 +626,42 @@ pub async fn query(
             let panoramas = engine.panorama_snapshot();
             // The hierarchical stage reads the burst's middle frame itself, and so does the
             // heading against a panorama place.
-            let keep = (reads_query_frame(&index, &policy) || panoramas.is_some())
+            let verifying = runtime.verify != VerifyMode::Off;
+            let keep = (reads_query_frame(&index, &policy) || panoramas.is_some() || verifying)
                 .then_some(frames.len() / 2);
             let (descriptors, kept_frame) =
                 describe_keeping(&frames, &limits, engine.descriptor(), keep)?;
             let decode_ms = ms(decode_started);
             let match_started = Instant::now();
-            let answered = answer_burst(
+            // Verification re-orders the first verify_top_n places, so at least those are ranked.
+            let ranks = if verifying {
+                top_k.max(runtime.verify_top_n)
+            } else {
+                top_k
+            };
+            let mut answered = answer_burst(
                 &index,
                 &descriptors,
                 kept_frame.as_ref(),
                 engine.frame_len(),
                 engine.frames_per_scene(),
-                top_k,
+                ranks,
                 &policy,
             )
             .map_err(|e| ApiError::InvalidBody(format!("query: {e}")))?;
             let match_ms = ms(match_started);
             let store = engine.store();
+            let verify_started = Instant::now();
+            let (verification, best_check) = match (verifying, &kept_frame) {
+                (true, Some(frame)) => {
+                    let (summary, placement) =
+                        verify_answer(engine, &mut answered, frame, &runtime)?;
+                    (Some(summary), Some(placement))
+                }
+                _ => (None, None),
+            };
+            answered.ranked.truncate(top_k);
+            let verify_ms = if verifying { ms(verify_started) } else { 0.0 };
             let name_of = |place: u64| -> Result<String, ApiError> {
                 Ok(store.get_place(place)?.map(|p| p.name).unwrap_or_default())
             };
@@ -495,6 +687,7 @@ pub async fn query(
                 closest: best.as_ref().map(alternative).transpose()?,
                 alternatives: others,
                 frames: descriptors.len(),
+                verification,
                 timing: Timing {
                     decode_ms,
                     match_ms,
@@ -503,6 +696,7 @@ pub async fn query(
                     rerank: answered.rerank.mode.as_str().into(),
                     reranked_places: answered.rerank.rescored,
                     rerank_ms: answered.rerank.ms,
+                    verify_ms,
                 },
             };
             match (answered.decision, best) {
@@ -519,6 +713,7 @@ pub async fn query(
                         (best.score, best.cosine),
                         answered.confidence,
                         kind,
+                        best_check.as_ref(),
                     )?;
                     answer.place = Some(place);
                     if let (Some(panoramas), Some(frame), Some(place)) =
@@ -551,11 +746,12 @@ pub async fn query(
     answer.timing.total_ms = ms(started);
     metrics::counter!("placerec_queries_total", "status" => answer.status.clone()).increment(1);
     let timing = format!(
-        "decode;dur={:.2}, match;dur={:.2}, rerank;dur={:.2};desc=\"{}\", total;dur={:.2}",
+        "decode;dur={:.2}, match;dur={:.2}, rerank;dur={:.2};desc=\"{}\", verify;dur={:.2}, total;dur={:.2}",
         answer.timing.decode_ms,
         answer.timing.match_ms,
         answer.timing.rerank_ms,
         answer.timing.rerank,
+        answer.timing.verify_ms,
         answer.timing.total_ms
     );
     let mut response = Json(answer).into_response();

@@ -185,6 +185,19 @@ impl Frame {
         }
     }
 
+    /// 8-bit gray image (BT.601 luma of a colour frame), samples scaled by 255 and rounded: what
+    /// local-feature detectors read.
+    pub fn to_gray8(&self) -> GrayImage {
+        let gray = self.gray();
+        let pixels = gray
+            .data
+            .iter()
+            .map(|&v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
+            .collect();
+        GrayImage::from_raw(self.width, self.height, pixels)
+            .unwrap_or_else(|| GrayImage::new(self.width, self.height))
+    }
+
     /// Gray view: borrows a gray frame, converts a colour one.
     pub fn gray(&self) -> std::borrow::Cow<'_, Frame> {
         if self.channels == 1 {

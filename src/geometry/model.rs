@@ -16,6 +16,15 @@ pub enum ModelKind {
     Affine,
 }
 
+impl ModelKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ModelKind::Homography => "homography",
+            ModelKind::Affine => "affine",
+        }
+    }
+}
+
 /// `matrix` (row-major 3x3) maps template pixels `(x, y, 1)` to query pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlanarModel {
@@ -138,6 +147,37 @@ impl PlanarModel {
         let h = dlt_unit_vector(&normalised)?;
         let matrix = multiply(&multiply(&denormaliser(&to), &h), &from);
         Self::scaled(ModelKind::Homography, matrix)
+    }
+
+    /// The corners of the rectangle `(x, y, width, height)` (template pixels), clockwise from its
+    /// top-left, mapped into the query frame; `None` when one maps to infinity (the rectangle
+    /// crosses the horizon of the model).
+    pub fn map_rectangle(
+        &self,
+        x: f64,
+        y: f64,
+        width: f64,
+        height: f64,
+    ) -> Option<[(f64, f64); 4]> {
+        let corners = [
+            (x, y),
+            (x + width, y),
+            (x + width, y + height),
+            (x, y + height),
+        ];
+        let mapped = [
+            self.apply(corners[0])?,
+            self.apply(corners[1])?,
+            self.apply(corners[2])?,
+            self.apply(corners[3])?,
+        ];
+        // A corner behind the camera flips the sign of the homogeneous coordinate on the way:
+        // the quadrilateral then is not the region's image.
+        let sign = |c| apply_matrix(&self.matrix, c).2.signum();
+        corners
+            .iter()
+            .all(|&c| sign(c) == sign(corners[0]))
+            .then_some(mapped)
     }
 
     /// The homography through exactly 4 pairs, with `h33 = 1`: the 8x8 linear system solved by

@@ -94,6 +94,30 @@ fn a_frame_warped_by_a_known_homography_is_recovered_within_a_pixel() -> Result<
 }
 
 #[test]
+fn a_rectangle_maps_through_the_model_and_not_across_its_horizon() -> Result<(), GeometryError> {
+    let model = PlanarModel {
+        kind: ModelKind::Homography,
+        matrix: TRUE_H.map(f64::from),
+    };
+    let corners = model
+        .map_rectangle(100.0, 80.0, 60.0, 40.0)
+        .ok_or(GeometryError::Featureless)?;
+    let truth =
+        [(100.0, 80.0), (160.0, 80.0), (160.0, 120.0), (100.0, 120.0)].map(|c| map(&TRUE_H, c));
+    for (found, expected) in corners.iter().zip(truth) {
+        assert!((found.0 - expected.0).hypot(found.1 - expected.1) < 1e-9);
+    }
+    // A homography whose horizon (w = 0) is the line x = 50: a rectangle across it has no image.
+    let tilted = PlanarModel {
+        kind: ModelKind::Homography,
+        matrix: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, -0.02, 0.0, 1.0],
+    };
+    assert!(tilted.map_rectangle(10.0, 10.0, 20.0, 20.0).is_some());
+    assert!(tilted.map_rectangle(40.0, 10.0, 20.0, 20.0).is_none());
+    Ok(())
+}
+
+#[test]
 fn unrelated_frames_give_no_verified_model() -> Result<(), GeometryError> {
     for seed in 2..6 {
         let found = verified(&texture(seed, 320, 240), &texture(seed + 100, 320, 240))?;

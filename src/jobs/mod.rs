@@ -37,6 +37,7 @@ pub mod panorama;
 pub mod plan;
 pub mod rerank;
 pub mod train;
+pub mod verify;
 
 use rayon::prelude::*;
 use std::collections::{HashMap, HashSet, VecDeque};
@@ -51,13 +52,15 @@ use crate::features::{DescriptorConfig, FrameTransform, Prenormalise};
 use crate::recognize::rerank::{
     RerankMode, RerankModels, DEFAULT_RERANK_SHORTLIST, MAX_RERANK_SHORTLIST,
 };
+use crate::recognize::verification::{VerifyMode, DEFAULT_VERIFY_TOP_N, MAX_VERIFY_TOP_N};
 use crate::recognize::{
     Acceptance, AnswerPolicy, HubConfig, LeaveOneOutConfig, MapCalibration, MatchPolicy,
     RowPrecision, TemplateIndex, DEFAULT_TARGET_PRECISION,
 };
 use crate::store::migrate::PRENORMALISE_KEY;
 use crate::store::{
-    now_ms, JobKind, JobRecord, JobState, ModelRecord, RerankProgress, Store, StoreError,
+    now_ms, FeatureProgress, JobKind, JobRecord, JobState, ModelRecord, RerankProgress, Store,
+    StoreError,
 };
 use fusion::{FusionInUse, FusionMode, FusionSettings, LearnedWeights};
 use panorama::{FompInUse, FompMode, FompSettings, PanoramaIndex, StoredLearnedFomp};
@@ -145,6 +148,8 @@ pub enum EngineError {
     Invalid(String),
     #[error("cannot start the training pool: {0}")]
     Pool(String),
+    #[error("geometric verification: {0}")]
+    Geometry(#[from] crate::geometry::GeometryError),
 }
 
 /// Range checks shared by the settings file and the runtime settings endpoint.
@@ -199,6 +204,28 @@ pub struct RuntimeSettings {
     /// Places the second stage re-scores: 1 to 50 (default 10).
     #[serde(default = "default_rerank_shortlist")]
     pub rerank_shortlist: usize,
+    /// Geometric verification of the shortlist (`recognize::verification`): `off` (default),
+    /// `rerank` or `accept-only-verified`. Turning it on queues a retrain of every place, which
+    /// extracts the kept templates' local features; a place without them is not verified.
+    #[serde(default)]
+    pub verify: VerifyMode,
+    /// Places verified, best first: 1 to 20 (default 5).
+    #[serde(default = "default_verify_top_n")]
+    pub verify_top_n: usize,
+}
+
+fn default_verify_top_n() -> usize {
+    DEFAULT_VERIFY_TOP_N
+}
+
+/// The verified shortlist must lie in 1..=[`MAX_VERIFY_TOP_N`].
+pub fn check_verify_top_n(top_n: usize) -> Result<(), String> {
+    if !(1..=MAX_VERIFY_TOP_N).contains(&top_n) {
+        return Err(format!(
+            "verify_top_n {top_n} must be in 1..={MAX_VERIFY_TOP_N}"
+        ));
+    }
+    Ok(())
 }
 
 fn default_target_precision() -> f64 {
@@ -247,6 +274,8 @@ pub struct RuntimeChange {
     pub reselected: usize,
     /// The retrain queued to fit the models of a new `rerank` mode.
     pub rerank_job: Option<u64>,
+    /// The retrain queued to extract local features when `verify` was turned on.
+    pub verify_job: Option<u64>,
 }
 
 /// Fixed configuration of the engine.
@@ -274,6 +303,8 @@ pub struct EngineConfig {
     pub panorama: PanoramaConfig,
     /// The precision the index keeps its exact rows in.
     pub exact_rows: RowPrecision,
+    /// Local features and the verification of shortlists.
+    pub verify: verify::VerifyConfig,
 }
 
 /// Job counts by state.
@@ -1011,6 +1042,51 @@ impl Engine {
         Ok(finished)
     }
 
+    /// The feature phase of job `id`: extracts the local features of the kept templates of
+    /// `places` that have none yet (geometric verification is on), with progress in the job
+    /// record. `false` if it stopped for a shutdown or cancel before the end.
+    fn feature_phase(&self, id: u64, places: &[u64]) -> Result<bool, EngineError> {
+        let index = self.snapshot();
+        let started_at_ms = now_ms();
+        let record = |extraction: Option<verify::Extraction>| {
+            let progress = FeatureProgress {
+                templates_extracted: extraction.map_or(0, |e| e.extracted),
+                templates_already: extraction.map_or(0, |e| e.already),
+                templates_without: extraction.map_or(0, |e| e.without),
+                started_at_ms,
+                finished_at_ms: extraction.map(|_| now_ms()),
+            };
+            if let Err(e) = self.update_job(id, |job| job.features = Some(progress)) {
+                tracing::warn!(job = id, error = %e, "feature progress not recorded");
+            }
+        };
+        record(None);
+        let stop = || self.is_shutting_down() || lock(&self.cancel).contains(&id);
+        let started = Instant::now();
+        let extraction = self.training_pool().0.install(|| {
+            verify::extract_and_store(
+                &self.store,
+                &index,
+                self.config.frames_per_scene,
+                &self.config.verify,
+                places,
+                &stop,
+            )
+        })?;
+        let finished = !stop();
+        record(Some(extraction));
+        tracing::info!(
+            job = id,
+            extracted = extraction.extracted,
+            already = extraction.already,
+            without = extraction.without,
+            ms = started.elapsed().as_millis(),
+            finished,
+            "local features extracted"
+        );
+        Ok(finished)
+    }
+
     fn transform_snapshot(&self) -> Option<Arc<FrameTransform>> {
         read_lock(&self.transform).clone()
     }
@@ -1282,6 +1358,11 @@ impl Engine {
     }
 
     /// The descriptor configuration.
+    /// How local features are extracted and shortlists verified.
+    pub fn verify_config(&self) -> &verify::VerifyConfig {
+        &self.config.verify
+    }
+
     pub fn descriptor(&self) -> &DescriptorConfig {
         &self.config.descriptor
     }
@@ -1332,6 +1413,7 @@ impl Engine {
         check_runtime(new.lambda, new.gamma, new.threshold, new.margin)
             .and_then(|()| check_target_precision(new.target_precision))
             .and_then(|()| check_rerank_shortlist(new.rerank_shortlist))
+            .and_then(|()| check_verify_top_n(new.verify_top_n))
             .map_err(EngineError::Invalid)?;
         let old = self.runtime();
         self.store.put_meta_json(RUNTIME_KEY, &new)?;
@@ -1348,6 +1430,13 @@ impl Engine {
             if old.gamma == new.gamma {
                 self.rebuild_index()?;
             }
+        }
+        if old.verify == VerifyMode::Off && new.verify != VerifyMode::Off {
+            change.verify_job = match change.rerank_job {
+                // One retrain extracts the features too.
+                Some(job) => Some(job),
+                None => Some(self.enqueue_retrain(None, None)?.id),
+            };
         }
         if old.gamma == new.gamma {
             return Ok(change);
@@ -1515,6 +1604,7 @@ impl Engine {
             cancel_requested: false,
             resumed: 0,
             rerank: None,
+            features: None,
         };
         self.store.put_job(&job)?;
         lock(&self.queue).queued.push_back(job.id);
@@ -1882,6 +1972,15 @@ impl Engine {
             }
             cancelled = true;
         }
+        if self.runtime().verify != VerifyMode::Off
+            && !cancelled
+            && !self.feature_phase(id, &job.places)?
+        {
+            if self.is_shutting_down() {
+                return self.requeue_at_shutdown(id);
+            }
+            cancelled = true;
+        }
         // A cancel that arrived after the last place has nothing left to stop.
         lock(&self.cancel).remove(&id);
         let _records = lock(&self.job_records);
@@ -1997,6 +2096,7 @@ mod tests {
             rerank: RerankTraining::default(),
             panorama: crate::features::panorama::PanoramaConfig::default(),
             exact_rows: RowPrecision::F32,
+            verify: verify::VerifyConfig::default(),
         }
     }
 
@@ -2010,6 +2110,8 @@ mod tests {
             target_precision: DEFAULT_TARGET_PRECISION,
             rerank: RerankMode::None,
             rerank_shortlist: DEFAULT_RERANK_SHORTLIST,
+            verify: VerifyMode::Off,
+            verify_top_n: DEFAULT_VERIFY_TOP_N,
         };
         Engine::open(store, config, runtime)
     }
@@ -2074,6 +2176,7 @@ mod tests {
             rerank: RerankTraining::default(),
             panorama: crate::features::panorama::PanoramaConfig::default(),
             exact_rows: RowPrecision::F32,
+            verify: verify::VerifyConfig::default(),
         };
         let runtime = RuntimeSettings {
             gamma: 1.0,
@@ -2084,6 +2187,8 @@ mod tests {
             target_precision: DEFAULT_TARGET_PRECISION,
             rerank: RerankMode::None,
             rerank_shortlist: DEFAULT_RERANK_SHORTLIST,
+            verify: VerifyMode::Off,
+            verify_top_n: DEFAULT_VERIFY_TOP_N,
         };
         (config, runtime)
     }
@@ -2592,6 +2697,7 @@ mod tests {
             cancel_requested: false,
             resumed: 0,
             rerank: None,
+            features: None,
         };
         store.put_job(&job)?;
         let earlier = TrainParams {

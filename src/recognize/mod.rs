@@ -20,6 +20,7 @@ pub mod policy;
 pub mod rerank;
 pub mod row_precision;
 pub mod rows;
+pub mod verification;
 
 pub use answer::{
     answer_burst, reads_query_frame, uses_two_stage, Acceptance, Answer, AnswerPolicy,
@@ -40,6 +41,7 @@ pub use policy::{Decision, MatchPolicy, PlaceScore, Recognition, UnknownReason};
 pub use rerank::rerank;
 pub use row_precision::RowPrecision;
 pub use rows::PlaceRows;
+pub use verification::{CheckOutcome, PlaceCheck, VerifyMode};
 
 #[cfg(test)]
 mod tests;

@@ -54,6 +54,8 @@ pub enum UnknownReason {
     EmptyIndex,
     /// The calibrated confidence is below what the target precision needs.
     BelowConfidence,
+    /// `verify = accept-only-verified` and the best place's template did not verify.
+    NotVerified,
 }
 
 /// Outcome of a query.

@@ -12,6 +12,7 @@
 //! | `scenes`      | place (8) ++ scene (8)                | JSON [`SceneRecord`]                          |
 //! | `frame_locations` | scene (8) ++ frame index (4, u32 BE) | [`segments::Location`] (20) of the descriptor: `descriptor_len` f32 little-endian |
 //! | `blob_locations`  | sha256 of the raw bytes (32)     | [`segments::Location`] (20) of the JPEG/PNG bytes as uploaded |
+//! | `feature_locations` | place (8) ++ scene (8)         | [`segments::Location`] (20) of a template frame's local features: frame (4, u32 BE) ++ `geometry::LocalFeatures::to_bytes` |
 //! | `models`      | place (8)                             | JSON [`ModelRecord`]                          |
 //! | `dirty`       | place (8)                             | dirty generation (8, u64 BE)                  |
 //! | `jobs`        | job (8)                               | JSON [`JobRecord`]                            |
@@ -198,6 +199,10 @@ pub struct NewScene {
 /// Values copied per batch by [`Store::compact_segments`]: bounds what one batch holds in memory.
 const COMPACTION_BATCH_BYTES: usize = 64 << 20;
 
+/// The tree of template frames' local-feature locations. New trees need no migration: an older
+/// database simply has none, and its templates are extracted at their next training.
+const FEATURE_LOCATIONS: &str = "feature_locations";
+
 /// What one [`Store::compact_segments`] did.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct CompactionReport {
@@ -223,6 +228,12 @@ pub struct StoreStats {
     pub keys: usize,
     /// Stored second-stage models (one per place and re-rank mode).
     pub rerank_models: usize,
+    /// Template frames with stored local features (geometric verification), their bytes, and
+    /// the mean per template (bounded by `matching.verify_max_keypoints`: 16 + 40 bytes a
+    /// keypoint).
+    pub local_feature_templates: usize,
+    pub local_feature_bytes: u64,
+    pub local_feature_bytes_per_template: u64,
     pub bytes_on_disk: u64,
 }
 
@@ -236,6 +247,9 @@ pub struct Store {
     frame_locations: sled::Tree,
     /// Where each raw frame, label map and depth map lives in [`Store::segments`].
     blob_locations: sled::Tree,
+    /// Where the local features of a template frame live in [`Store::segments`]: key (place,
+    /// scene). Derived data, written by training while geometric verification is on.
+    feature_locations: sled::Tree,
     /// The descriptor and raw-frame bytes (see [`segments`] for why they are not in sled).
     segments: SegmentLog,
     /// The directory of a [`Store::temporary`]'s segments, removed with the store.
@@ -297,6 +311,7 @@ impl Store {
             scenes: db.open_tree("scenes")?,
             frame_locations: db.open_tree(migrate::FRAME_LOCATIONS)?,
             blob_locations: db.open_tree(migrate::BLOB_LOCATIONS)?,
+            feature_locations: db.open_tree(FEATURE_LOCATIONS)?,
             segments,
             _temporary_dir: temporary_dir,
             models: db.open_tree("models")?,
@@ -481,6 +496,9 @@ impl Store {
         }
         for key in self.panoramas.scan_prefix(place_key).keys() {
             self.panoramas.remove(key?)?;
+        }
+        for key in self.feature_locations.scan_prefix(place_key).keys() {
+            self.feature_locations.remove(key?)?;
         }
         self.flush()?;
         Ok(true)
@@ -811,6 +829,46 @@ impl Store {
         self.flush()
     }
 
+    /// Stores the local features of template frames, `((place, scene), bytes)`, durably: the
+    /// bytes are appended and synced before their locations are committed. A place's features
+    /// replace what it had for the same scene.
+    pub fn put_local_features(&self, features: &[((u64, u64), Vec<u8>)]) -> Result<(), StoreError> {
+        if features.is_empty() {
+            return Ok(());
+        }
+        let values: Vec<&[u8]> = features.iter().map(|(_, b)| b.as_slice()).collect();
+        let locations = self.segments.append(&values)?;
+        let mut batch = sled::Batch::default();
+        for (((place, scene), _), location) in features.iter().zip(locations) {
+            batch.insert(&pair_key(*place, *scene)[..], &location.to_bytes()[..]);
+        }
+        self.feature_locations.apply_batch(batch)?;
+        self.flush()
+    }
+
+    /// The stored local features of a template frame, if training extracted them.
+    pub fn local_features(&self, place: u64, scene: u64) -> Result<Option<Vec<u8>>, StoreError> {
+        self.read_value(&self.feature_locations, &pair_key(place, scene))
+    }
+
+    /// Whether a template frame has stored local features (a lookup, no read).
+    pub fn has_local_features(&self, place: u64, scene: u64) -> Result<bool, StoreError> {
+        Ok(self
+            .feature_locations
+            .contains_key(pair_key(place, scene))?)
+    }
+
+    /// How many template frames have stored local features, and their bytes.
+    pub fn local_feature_bytes(&self) -> Result<(usize, u64), StoreError> {
+        let mut count = 0;
+        let mut bytes = 0;
+        for location in self.feature_locations.iter().values() {
+            count += 1;
+            bytes += u64::from(Location::from_bytes(&location?)?.len);
+        }
+        Ok((count, bytes))
+    }
+
     /// A raw frame by its sha256.
     pub fn blob(&self, hash: &[u8; 32]) -> Result<Option<Vec<u8>>, StoreError> {
         self.read_value(&self.blob_locations, hash)
@@ -873,7 +931,11 @@ impl Store {
         if candidates.is_empty() {
             return Ok(report);
         }
-        for tree in [&self.frame_locations, &self.blob_locations] {
+        for tree in [
+            &self.frame_locations,
+            &self.blob_locations,
+            &self.feature_locations,
+        ] {
             // Only a compaction moves values (and one runs at a time), while deletes leave the
             // bytes in place, so every location found here can be read.
             let in_candidates = tree
@@ -892,8 +954,8 @@ impl Store {
                 COMPACTION_BATCH_BYTES,
                 |moved| {
                     for ((key, old), new) in moved {
-                        // Lost only to a delete (uploads never rewrite a location): nothing
-                        // to move then.
+                        // Lost only to a delete or to features written anew (uploads never
+                        // rewrite a location): nothing to move then.
                         let _ =
                             tree.compare_and_swap(key, Some(old), Some(new.to_bytes().as_slice()))?;
                     }
@@ -917,7 +979,11 @@ impl Store {
     /// Live bytes per segment: the lengths of the values that a location points at.
     fn live_bytes(&self, segments: usize) -> Result<Vec<u64>, StoreError> {
         let mut live = vec![0u64; segments];
-        for tree in [&self.frame_locations, &self.blob_locations] {
+        for tree in [
+            &self.frame_locations,
+            &self.blob_locations,
+            &self.feature_locations,
+        ] {
             for location in tree.iter().values() {
                 let location = Location::from_bytes(&location?)?;
                 if let Some(bytes) = live.get_mut(location.segment as usize) {
@@ -1337,6 +1403,7 @@ impl Store {
 
     /// Counts of every tree and the size on disk.
     pub fn stats(&self) -> Result<StoreStats, StoreError> {
+        let (feature_templates, feature_bytes) = self.local_feature_bytes()?;
         Ok(StoreStats {
             places: self.places.len(),
             scenes: self.scenes.len(),
@@ -1347,6 +1414,9 @@ impl Store {
             jobs: self.jobs.len(),
             keys: self.keys.len(),
             rerank_models: self.rerank.len(),
+            local_feature_templates: feature_templates,
+            local_feature_bytes: feature_bytes,
+            local_feature_bytes_per_template: feature_bytes / (feature_templates.max(1) as u64),
             bytes_on_disk: self.db.size_on_disk()? + self.segments.bytes_on_disk()?,
         })
     }
@@ -1502,6 +1572,7 @@ mod tests {
             cancel_requested: false,
             resumed: 0,
             rerank: None,
+            features: None,
         }
     }
 
@@ -1927,6 +1998,55 @@ mod tests {
         let again = store.compact_segments(0.0)?;
         assert_eq!((again.blobs_dropped, again.bytes_moved), (0, 0));
         Ok(())
+    }
+
+    #[test]
+    fn local_features_survive_compaction_and_reopening_and_go_with_their_place(
+    ) -> Result<(), StoreError> {
+        let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let open = |dir: &Path| -> Result<Store, StoreError> {
+            let db = sled::Config::new().path(dir).open()?;
+            Store::from_db(
+                db,
+                SegmentLog::open_with_segment_bytes(&segment_dir(dir), 2048)?,
+                None,
+            )
+        };
+        let store = open(dir.path())?;
+        let keep = store.create_place("keep", &[])?.id;
+        let gone = store.create_place("gone", &[])?.id;
+        let features = |i: u64| vec![i as u8; 300];
+        for i in 0..8 {
+            store.put_local_features(&[((keep, i), features(i)), ((gone, i), features(i + 50))])?;
+        }
+        // Written anew: the new bytes replace the old.
+        store.put_local_features(&[((keep, 3), features(99))])?;
+        assert!(store.has_local_features(keep, 3)? && !store.has_local_features(keep, 8)?);
+        assert_eq!(store.local_features(keep, 3)?, Some(features(99)));
+        assert_eq!(store.local_features(keep, 8)?, None);
+        store.delete_place(gone)?;
+        assert_eq!(store.local_features(gone, 0)?, None);
+        let stats = store.stats()?;
+        assert_eq!(
+            (stats.local_feature_templates, stats.local_feature_bytes),
+            (8, 8 * 300)
+        );
+        let report = store.compact_segments(0.7)?;
+        assert!(report.segments_retired >= 1, "{report:?}");
+        let check = |store: &Store| -> Result<(), StoreError> {
+            for i in 0..8 {
+                let expected = if i == 3 { features(99) } else { features(i) };
+                assert_eq!(
+                    store.local_features(keep, i)?,
+                    Some(expected),
+                    "template {i}"
+                );
+            }
+            Ok(())
+        };
+        check(&store)?;
+        drop(store);
+        check(&open(dir.path())?)
     }
 
     #[test]

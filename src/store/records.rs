@@ -274,6 +274,24 @@ pub struct JobRecord {
     /// The re-rank phase, once the job's places are trained (absent when no re-ranker is set).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rerank: Option<RerankProgress>,
+    /// The feature phase, once the job's places are trained (absent while verification is off).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<FeatureProgress>,
+}
+
+/// Progress of a job's feature phase: local features of its places' kept templates, for
+/// geometric verification.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq, utoipa::ToSchema)]
+pub struct FeatureProgress {
+    /// Templates extracted by this job, found already extracted, and left without features (no
+    /// raw frame kept, a frame too small or featureless). Counted when the phase ends.
+    pub templates_extracted: usize,
+    pub templates_already: usize,
+    pub templates_without: usize,
+    pub started_at_ms: i64,
+    /// When the phase ended (absent while it runs).
+    #[serde(default)]
+    pub finished_at_ms: Option<i64>,
 }
 
 /// Progress of a job's re-rank phase: the second stage's models of its places.
