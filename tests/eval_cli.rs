@@ -12,6 +12,10 @@ fn placerec(args: &[&str]) -> Output {
 }
 
 fn synth(dir: &Path, places: &str, conditions: &str) {
+    synth_sized(dir, places, conditions, "64x48");
+}
+
+fn synth_sized(dir: &Path, places: &str, conditions: &str, size: &str) {
     let out = placerec(&[
         "synth",
         "--out",
@@ -21,7 +25,7 @@ fn synth(dir: &Path, places: &str, conditions: &str) {
         "--conditions",
         conditions,
         "--size",
-        "64x48",
+        size,
         "--seed",
         "3",
     ]);
@@ -489,4 +493,86 @@ fn eval_rerank_rows_come_from_the_dataset_annotations() {
     ]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("known: halge, hierarchical"));
+}
+
+#[test]
+fn eval_verified_rows_verify_day_queries_and_say_when_frames_are_too_small() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |size: &str| -> serde_json::Value {
+        let data = tmp.path().join(format!("data-{size}"));
+        let results = tmp.path().join(format!("results-{size}"));
+        synth_sized(&data, "12", "summer,winter,autumn", size);
+        let out = placerec(&[
+            "eval",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--train",
+            "summer,winter",
+            "--query",
+            "autumn",
+            "--gamma",
+            "1.0",
+            "--no-study",
+            "--seqslam-reference",
+            "none",
+            "--verify",
+            "--verify-top-n",
+            "3",
+            "--out",
+            results.to_str().unwrap(),
+        ]);
+        assert!(
+            out.status.success(),
+            "eval failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_str(&std::fs::read_to_string(results.join("results.json")).unwrap())
+            .unwrap()
+    };
+    let notes = |json: &serde_json::Value| -> Vec<String> {
+        json["notes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|n| n.as_str().map(String::from))
+            .collect()
+    };
+    let json = run("160x120");
+    let rows = json["methods"].as_array().unwrap();
+    let verified: Vec<_> = rows.iter().filter(|m| m["family"] == "verified").collect();
+    assert_eq!(verified.len(), 1);
+    assert_eq!(verified[0]["name"], "all templates + verified top 3");
+    let baseline = method_named(rows, "all templates");
+    let r1 = |row: &serde_json::Value| row["metrics"]["recall_at_1"].as_f64().unwrap();
+    // Verified places only move ahead of unverified ones, and a day frame of the same place
+    // verifies: the best place can only be right more often.
+    assert!(
+        r1(verified[0]) >= r1(baseline),
+        "{verified:?} vs {baseline}"
+    );
+    let notes_160 = notes(&json);
+    assert!(
+        notes_160
+            .iter()
+            .any(|n| n.contains("24 of 24 template frames and 12 of 12 query frames have features")),
+        "{notes_160:?}"
+    );
+    let counted = notes_160
+        .iter()
+        .find_map(|n| {
+            n.strip_prefix("verified: ")
+                .and_then(|n| n.split(" of 12 queries").next())
+                .and_then(|n| n.parse::<usize>().ok())
+        })
+        .expect("a count of verified queries");
+    assert!(counted >= 6, "{notes_160:?}");
+    // 64x48 frames are below the detector's 64-pixel minimum: nothing verifies, and the rows
+    // say so rather than pretend.
+    let small = notes(&run("64x48"));
+    assert!(
+        small
+            .iter()
+            .any(|n| n.contains("0 of 24 template frames and 0 of 12 query frames have features")),
+        "{small:?}"
+    );
 }

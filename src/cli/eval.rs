@@ -14,6 +14,7 @@ use crate::eval::protocol::{run_eval, EvalOptions, SeqSlamOptions, SeqSlamRefere
 use crate::eval::report::{markdown, write_outputs};
 use crate::eval::rerank_rows::RerankOptions;
 use crate::eval::two_stage::{StageOneSpec, TwoStageOptions};
+use crate::eval::verified_rows::VerifyOptions;
 use crate::features::panorama::ViewModality;
 use crate::features::{DescriptorConfig, DescriptorKind, Prenormalise};
 use crate::recognize::CompactConfig;
@@ -120,6 +121,17 @@ pub struct EvalArgs {
     /// Places of the first stage that --rerank re-scores.
     #[arg(long, default_value_t = 10)]
     pub rerank_shortlist: usize,
+    /// Rows of family "verified": geometric verification (local features and RANSAC, as the
+    /// service's `matching.verify = rerank`) of the "all templates" shortlist.
+    #[arg(long)]
+    pub verify: bool,
+    /// Places --verify verifies per query.
+    #[arg(long, default_value_t = 5)]
+    pub verify_top_n: usize,
+    /// Frames whose short side is below this many pixels are enlarged to it before --verify
+    /// detects features (0: as they are).
+    #[arg(long, default_value_t = 0)]
+    pub verify_min_side: u32,
     /// Requested dimension r of the HALGE projections [default: the solver's].
     #[arg(long)]
     pub halge_rank: Option<usize>,
@@ -322,6 +334,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             .collect::<anyhow::Result<_>>()?,
         rerank,
         fomp,
+        verify: VerifyOptions {
+            enabled: args.verify,
+            top_n: args.verify_top_n,
+            min_side: args.verify_min_side,
+        },
         exact_rows: args.exact_rows,
         gray_decode: args.gray_decode,
     };

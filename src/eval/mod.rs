@@ -18,6 +18,7 @@ pub mod study;
 pub mod synthetic;
 pub mod synthetic_panorama;
 pub mod two_stage;
+pub mod verified_rows;
 
 pub use protocol::{
     run_eval, EvalError, EvalOptions, EvalReport, MethodResult, SeqSlamOptions, SeqSlamReference,

@@ -30,6 +30,7 @@ use super::study::{run_study, StudyData, StudyReport, Weighting};
 use super::two_stage::{
     run_scored, two_stage_rows, Queries, TwoStageOptions, TwoStageReport, SINGLE_FRAME_SUFFIX,
 };
+use super::verified_rows::{verified_rows, VerifyInput, VerifyOptions};
 use crate::features::{self, DecodeLimits, DescriptorConfig, FeatureError, Frame, FrameTransform};
 use crate::jobs::modality::{learn_modality_weights, DEFAULT_SRAL_SAMPLES};
 use crate::recognize::index::stored_form;
@@ -122,6 +123,9 @@ pub struct EvalOptions {
     /// FOMP rows on a panorama dataset.
     #[serde(default)]
     pub fomp: FompOptions,
+    /// Geometric verification rows on the "all templates" ranking.
+    #[serde(default)]
+    pub verify: VerifyOptions,
     /// Precision of the template methods' index rows: `int8` scores every template method (and
     /// its two-stage and re-rank rows) on its rows as int8 storage would give them back, to
     /// measure what the leaner rows cost in recall. The `service` row and the study keep f32.
@@ -777,7 +781,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
 
     // 4b. Second-stage rows on the "all templates" ranking.
     let mut rerank_notes = Vec::new();
-    if opts.rerank.halge || opts.rerank.hierarchical {
+    if opts.rerank.halge || opts.rerank.hierarchical || opts.verify.enabled {
         let index = build_index(
             dim,
             (0..places).flat_map(|p| (0..s).map(move |c| (p, c))),
@@ -815,6 +819,29 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             rerank_notes.extend(notes);
         }
         bar.finish_and_clear();
+        if opts.verify.enabled {
+            let baseline = methods
+                .iter()
+                .find(|m| m.family == "all")
+                .cloned()
+                .ok_or_else(|| EvalError::Invalid("no \"all templates\" row".into()))?;
+            let bar = progress(places * (s + 2), "verify");
+            let (rows, notes) = verified_rows(&VerifyInput {
+                options: &opts.verify,
+                folders: &used[..s],
+                query_folder: used[s],
+                first_stage: &first_stage,
+                baseline: &baseline,
+                places,
+                stride: opts.stride,
+                seq_len: f,
+                tolerance,
+                bar: &bar,
+            })?;
+            bar.finish_and_clear();
+            methods.extend(rows);
+            rerank_notes.extend(notes);
+        }
     }
 
     // 4c. FOMP rows on panoramas.
