@@ -81,6 +81,7 @@ fn place_with(s: usize, noise: f32, seed: u64) -> (Store, u64) {
                 projection: placerec::store::Projection::Perspective,
                 depth_maps: Vec::new(),
                 panorama_views: None,
+                location: None,
             })
             .expect("scene");
     }

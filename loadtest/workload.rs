@@ -201,6 +201,7 @@ pub fn seed_direct(
                     projection: placerec::store::Projection::Perspective,
                     depth_maps: Vec::new(),
                     panorama_views: None,
+                    location: None,
                 })
                 .context("add scene")?;
         }
@@ -300,6 +301,7 @@ pub fn seed_panoramas(
                     projection: placerec::store::Projection::Equirectangular,
                     depth_maps: Vec::new(),
                     panorama_views: Some(views.to_bytes()),
+                    location: None,
                 })
                 .context("add scene")?;
         }

@@ -21,6 +21,7 @@ use crate::jobs::{
     EngineConfig, RerankTraining, RuntimeSettings, ScenePolicy, DEFAULT_COMPACT_MIN_TEMPLATES,
     DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE,
 };
+use crate::recognize::geo::GeoParams;
 use crate::recognize::rerank::{RerankMode, DEFAULT_RERANK_SHORTLIST};
 use crate::recognize::verification::{VerifyMode, DEFAULT_VERIFY_TOP_N};
 use crate::recognize::{
@@ -74,6 +75,9 @@ pub struct Settings {
     pub index: IndexSettings,
     pub log: LogSettings,
     pub labels: LabelSettings,
+    /// What a query's position does (`geo.mode` off, prior or filter; `geo.filter_k`,
+    /// `geo.prior_temperature`; see `placerec::recognize::geo`); an admin changes it at runtime.
+    pub geo: GeoParams,
 }
 
 /// The classes of uploaded label maps (a map setting): a label map's pixel value `k` is class
@@ -336,6 +340,7 @@ impl Default for Settings {
             index: IndexSettings::default(),
             log: LogSettings::default(),
             labels: LabelSettings::default(),
+            geo: GeoParams::default(),
         }
     }
 }
@@ -571,6 +576,7 @@ impl Settings {
         check_target_precision(self.matching.target_precision).map_err(SettingsError::Invalid)?;
         check_rerank_shortlist(self.matching.rerank_shortlist).map_err(SettingsError::Invalid)?;
         check_verify_top_n(self.matching.verify_top_n).map_err(SettingsError::Invalid)?;
+        self.geo.check().map_err(SettingsError::Invalid)?;
         if !(16..=2000).contains(&self.matching.verify_max_keypoints) {
             return invalid(format!(
                 "matching.verify_max_keypoints {} must be in 16..=2000",
@@ -756,6 +762,7 @@ impl Settings {
                 rerank_shortlist: self.matching.rerank_shortlist,
                 verify: self.matching.verify,
                 verify_top_n: self.matching.verify_top_n,
+                geo: self.geo,
             },
         )
     }

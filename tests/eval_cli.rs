@@ -576,3 +576,74 @@ fn eval_verified_rows_verify_day_queries_and_say_when_frames_are_too_small() {
         "{small:?}"
     );
 }
+
+#[test]
+fn eval_geo_rows_use_the_synthetic_positions_and_a_tight_fix_helps() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let results = tmp.path().join("results");
+    synth(&data, "30", "summer,fog");
+    let positions: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("positions.json")).unwrap())
+            .unwrap();
+    assert_eq!(positions["positions"].as_array().map(Vec::len), Some(30));
+    assert_eq!(positions["metres_between_places"], 10.0);
+    let out = placerec(&[
+        "eval",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--train",
+        "summer",
+        "--query",
+        "fog",
+        "--gamma",
+        "1.0",
+        "--no-study",
+        "--seqslam-reference",
+        "none",
+        "--gps-noise-m",
+        "2,500",
+        "--out",
+        results.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "eval failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("results.json")).unwrap())
+            .unwrap();
+    let rows = json["methods"].as_array().unwrap();
+    assert_eq!(rows.iter().filter(|m| m["family"] == "geo").count(), 4);
+    let r1 = |name: &str| {
+        method_named(rows, name)["metrics"]["recall_at_1"]
+            .as_f64()
+            .unwrap()
+    };
+    // A 2 m fix among places 10 m apart all but names the place; 500 m says next to nothing
+    // about 300 m of route (the filter drops only the few queries whose fix is off by more than
+    // 3 sigma, and the prior barely moves the ranking).
+    assert!(r1("all templates + geo filter, GPS sigma 2 m") >= 0.9);
+    assert!(r1("all templates + geo prior, GPS sigma 2 m") >= 0.9);
+    for mode in ["filter", "prior"] {
+        let loose = r1(&format!("all templates + geo {mode}, GPS sigma 500 m"));
+        assert!(
+            (loose - r1("all templates")).abs() <= 0.1,
+            "{mode}: {loose}"
+        );
+    }
+    let bad = placerec(&[
+        "eval",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--train",
+        "summer",
+        "--query",
+        "fog",
+        "--gps-noise-m",
+        "0",
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("must be > 0"));
+}

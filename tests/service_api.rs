@@ -634,6 +634,7 @@ async fn job_left_running_by_a_crash_resumes() -> TestResult {
                 projection: placerec::store::Projection::Perspective,
                 depth_maps: Vec::new(),
                 panorama_views: None,
+                location: None,
             })?;
             places.push(record.id);
         }
@@ -2787,5 +2788,190 @@ async fn verification_places_annotation_regions_in_a_warped_query_of_another_con
     assert_eq!(accepted["place"]["id"], target, "{accepted}");
     assert_eq!(accepted["verification"]["checked_places"], 2, "{accepted}");
     assert_eq!(accepted["alternatives"].as_array().map(Vec::len), Some(0));
+    ts.stop().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_query_position_filters_and_breaks_ties_between_look_alike_places() -> TestResult {
+    const SIZE: (u32, u32) = (160, 120);
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    // A corridor of places 100 m apart; the first and the last look the same (a repeated
+    // hallway), the others are unique.
+    let origin = json!({"lat": 63.4305, "lon": 10.3951, "accuracy_m": 2.0});
+    let step_lat = 100.0 / 111_195.0;
+    let mut places = Vec::new();
+    for i in 0..4u64 {
+        let texture = if i == 3 { 1 } else { i + 1 };
+        let location = json!({
+            "lat": origin["lat"].as_f64().ok_or("lat")? + step_lat * i as f64,
+            "lon": origin["lon"],
+            "accuracy_m": 2.0,
+        });
+        // Two places get their location from the place, two from their scenes.
+        let body = if i % 2 == 0 {
+            json!({"name": format!("hall {i}"), "location": location})
+        } else {
+            json!({"name": format!("hall {i}")})
+        };
+        let (status, place) = ts
+            .json(Method::POST, "/v1/places", &keys.robot, body)
+            .await?;
+        assert_eq!(status, StatusCode::CREATED, "{place}");
+        let id = place["id"].as_u64().ok_or("id")?;
+        let frame = corner_texture(texture, SIZE.0, SIZE.1);
+        for (condition, frame) in [("day", frame.clone()), ("dusk", at_dusk(&frame))] {
+            let mut meta = json!({ "condition": condition });
+            if i % 2 == 1 {
+                meta["location"] = location.clone();
+            }
+            let response = ts
+                .req(
+                    Method::POST,
+                    &format!("/v1/places/{id}/scenes"),
+                    Some(&keys.robot),
+                )
+                .multipart(scene_form(&meta.to_string(), vec![gray_png(&frame)?])?)
+                .send_checked()
+                .await?;
+            assert_eq!(response.status(), StatusCode::CREATED);
+            let scene: Value = serde_json::from_str(&response.text().await?)?;
+            assert_eq!(scene["location"].is_object(), i % 2 == 1, "{scene}");
+        }
+        places.push((id, location));
+    }
+    ts.wait_trained(&keys.admin).await?;
+    let look_alike = gray_png(&corner_texture(1, SIZE.0, SIZE.1))?;
+    let at = |i: usize, accuracy: f64| -> Result<String, AnyError> {
+        let l = &places[i].1;
+        Ok(format!(
+            "top_k=3&lat={}&lon={}&accuracy_m={accuracy}",
+            l["lat"].as_f64().ok_or("lat")?,
+            l["lon"].as_f64().ok_or("lon")?
+        ))
+    };
+
+    // Off: the position is accepted and reported, and changes nothing.
+    let (status, off) = query_png(&ts, &keys.query, &at(3, 10.0)?, look_alike.clone()).await?;
+    assert_eq!(status, StatusCode::OK, "{off}");
+    assert_eq!(off["geo"]["mode"], "off", "{off}");
+    assert_eq!(off["geo"]["places"], Value::Null, "{off}");
+    assert_eq!(off["timing"]["scan"], "exact", "{off}");
+    let tie: Vec<u64> = std::iter::once(&off["closest"])
+        .chain(off["alternatives"].as_array().ok_or("alternatives")?)
+        .filter_map(|p| p["id"].as_u64())
+        .take(2)
+        .collect();
+    assert_eq!(
+        BTreeSet::from_iter(tie),
+        BTreeSet::from([places[0].0, places[3].0]),
+        "{off}"
+    );
+
+    // Prior: the look-alike nearer the position wins, at either end.
+    let (status, _) = put_settings(&ts, &keys.admin, json!({"geo": {"mode": "prior"}})).await?;
+    assert_eq!(status, StatusCode::OK);
+    for (end, other) in [(0usize, 3usize), (3, 0)] {
+        let (_, prior) = query_png(&ts, &keys.query, &at(end, 10.0)?, look_alike.clone()).await?;
+        assert_eq!(prior["status"], "match", "{prior}");
+        assert_eq!(prior["place"]["id"], places[end].0, "{prior}");
+        assert!(
+            prior["geo"]["best_distance_m"].as_f64() < Some(1.0),
+            "{prior}"
+        );
+        assert_ne!(prior["place"]["id"], places[other].0);
+    }
+
+    // Filter: only places within 3 x 10 m are scanned; nothing nearby is its own answer.
+    let (status, _) = put_settings(&ts, &keys.admin, json!({"geo": {"mode": "filter"}})).await?;
+    assert_eq!(status, StatusCode::OK);
+    let (_, filtered) = query_png(&ts, &keys.query, &at(1, 10.0)?, look_alike.clone()).await?;
+    assert_eq!(filtered["timing"]["scan"], "geo_filtered", "{filtered}");
+    assert_eq!(filtered["geo"]["places"], 1, "{filtered}");
+    assert_eq!(filtered["closest"]["id"], places[1].0, "{filtered}");
+    assert_eq!(filtered["alternatives"], json!([]), "{filtered}");
+    let (_, wide) = query_png(&ts, &keys.query, &at(1, 60.0)?, look_alike.clone()).await?;
+    assert_eq!(wide["geo"]["places"], 3, "within 180 m of place 1: {wide}");
+    assert_eq!(wide["place"]["id"], places[0].0, "{wide}");
+    let far = "top_k=3&lat=10.0&lon=10.0&accuracy_m=50";
+    let (_, nowhere) = query_png(&ts, &keys.query, far, look_alike.clone()).await?;
+    assert_eq!(nowhere["status"], "unknown", "{nowhere}");
+    assert_eq!(nowhere["reason"], "no_place_nearby", "{nowhere}");
+    // The position as a multipart part.
+    let form = Form::new()
+        .part("frame", image_part(look_alike.clone(), "image/png")?)
+        .part(
+            "location",
+            Part::text(places[3].1.to_string()).mime_str("application/json")?,
+        );
+    let response = ts
+        .req(Method::POST, "/v1/query?top_k=3", Some(&keys.query))
+        .multipart(form)
+        .send_checked()
+        .await?;
+    let part: Value = serde_json::from_str(&response.text().await?)?;
+    assert_eq!(part["place"]["id"], places[3].0, "{part}");
+
+    // Bad positions are 422s, and nothing is stored from a refused place.
+    for params in [
+        "lat=91&lon=0",
+        "lat=0&lon=-180.5",
+        "lat=NaN&lon=0",
+        "lat=0&lon=inf",
+        "lat=10",
+        "accuracy_m=5",
+        "lat=0&lon=0&accuracy_m=0",
+        "lat=0&lon=0&accuracy_m=-3",
+    ] {
+        let (status, body) = query_png(&ts, &keys.query, params, look_alike.clone()).await?;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{params}: {body}");
+    }
+    for bad in [
+        "{\"lat\": 0}",
+        "{\"lat\": 0, \"lon\": 0, \"alt\": 3}",
+        "not json",
+    ] {
+        let form = Form::new()
+            .part("frame", image_part(look_alike.clone(), "image/png")?)
+            .part("location", Part::text(bad.to_string()));
+        let response = ts
+            .req(Method::POST, "/v1/query", Some(&keys.query))
+            .multipart(form)
+            .send_checked()
+            .await?;
+        assert_eq!(response.status(), StatusCode::UNPROCESSABLE_ENTITY, "{bad}");
+    }
+    let (status, body) = ts
+        .json(
+            Method::POST,
+            "/v1/places",
+            &keys.robot,
+            json!({"name": "off the map", "location": {"lat": 200.0, "lon": 0.0}}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+    let (status, body) = ts
+        .json(
+            Method::PATCH,
+            &format!("/v1/places/{}", places[1].0),
+            &keys.robot,
+            json!({"location": {"lat": 0.0, "lon": 0.0, "accuracy_m": 0.0}}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+    // A location moved by PATCH is what the next query filters by.
+    let (status, moved) = ts
+        .json(
+            Method::PATCH,
+            &format!("/v1/places/{}", places[0].0),
+            &keys.robot,
+            json!({"location": places[3].1}),
+        )
+        .await?;
+    assert_eq!(status, StatusCode::OK, "{moved}");
+    assert_eq!(moved["location"], places[3].1);
+    let (_, both) = query_png(&ts, &keys.query, &at(3, 10.0)?, look_alike).await?;
+    assert_eq!(both["geo"]["places"], 2, "{both}");
     ts.stop().await
 }

@@ -12,6 +12,7 @@ use crate::jobs::fusion::{FusionInUse, FusionSettings};
 use crate::jobs::panorama::{FompInUse, FompSettings};
 use crate::jobs::rerank::mode_byte;
 use crate::jobs::{Engine, JobCounts, RuntimeSettings};
+use crate::recognize::geo::GeoParams;
 use crate::recognize::rerank::RerankMode;
 use crate::recognize::verification::VerifyMode;
 use crate::recognize::Acceptance;
@@ -125,6 +126,9 @@ pub struct SettingsUpdate {
     pub verify: Option<VerifyMode>,
     /// Places verified, best first, 1 to 20.
     pub verify_top_n: Option<usize>,
+    /// What a query's position does: replaces the whole setting (`mode` off, prior or filter;
+    /// `filter_k`, `prior_temperature`; absent fields take their defaults).
+    pub geo: Option<GeoParams>,
     /// Modality fusion: `mode` off (default), learned (SRAL at every retrain) or pinned (these
     /// `weights`, one per `descriptor.kinds` modality, >= 0, summing to 1). Replaces the whole
     /// fusion setting; checked before anything is changed.
@@ -373,6 +377,7 @@ pub async fn put_settings(
                 rerank_shortlist: body.rerank_shortlist.unwrap_or(old.rerank_shortlist),
                 verify: body.verify.unwrap_or(old.verify),
                 verify_top_n: body.verify_top_n.unwrap_or(old.verify_top_n),
+                geo: body.geo.unwrap_or(old.geo),
             };
             let change = engine.set_runtime(new)?;
             if let Some(fusion) = body.fusion {

@@ -10,7 +10,7 @@ use super::checks::{check_box, check_frame, check_text};
 use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppState, Problem};
 use crate::jobs::Engine;
 use crate::recognize::{CheckOutcome, PlaceCheck};
-use crate::store::{AnnotationChange, AnnotationRecord, PlaceRecord, Region};
+use crate::store::{AnnotationChange, AnnotationRecord, GeoPoint, PlaceRecord, Region};
 
 /// An annotation as returned.
 #[derive(Serialize, Debug, Clone, utoipa::ToSchema)]
@@ -122,6 +122,8 @@ pub struct Place {
     pub model: Option<ModelSummary>,
     pub created_at_ms: i64,
     pub updated_at_ms: i64,
+    /// Where the place is (`lat`, `lon` in degrees, `accuracy_m`), if set.
+    pub location: Option<GeoPoint>,
 }
 
 /// A page of places.
@@ -163,6 +165,11 @@ pub struct NewPlace {
     #[serde(default)]
     #[schema(max_items = 64)]
     pub annotations: Vec<NewAnnotation>,
+    /// Where the place is: `lat` in [-90, 90], `lon` in [-180, 180], `accuracy_m` in
+    /// (0, 100000] (default 20). The geo prior and filter read it; a place without one is
+    /// placed at the mean of its scenes' locations, if they have any.
+    #[serde(default)]
+    pub location: Option<GeoPoint>,
 }
 
 /// Changes to a place (absent fields stay).
@@ -175,6 +182,10 @@ pub struct PlaceUpdate {
     /// Replaces every label: at most 64 of 1 to `limits.max_text_bytes` bytes each.
     #[schema(max_items = 64)]
     pub labels: Option<Vec<String>>,
+    /// A new location, or `null` to remove it; absent keeps the stored one.
+    #[serde(default, deserialize_with = "present_or_null")]
+    #[schema(value_type = Option<GeoPoint>)]
+    pub location: Option<Option<GeoPoint>>,
 }
 
 /// Paging parameters.
@@ -221,6 +232,13 @@ fn check_payload(
         )));
     }
     Ok(())
+}
+
+/// A location's ranges: 422 naming `field` otherwise.
+pub(super) fn check_location(field: &str, location: &GeoPoint) -> Result<(), ApiError> {
+    location
+        .check()
+        .map_err(|e| ApiError::InvalidBody(format!("{field}: {e}")))
 }
 
 fn region_box(region: &Region) -> (u32, u32, u32, u32) {
@@ -291,6 +309,7 @@ pub fn place_view(engine: &Engine, record: PlaceRecord) -> Result<Place, ApiErro
     });
     Ok(Place {
         id: record.id,
+        location: record.location,
         name: record.name,
         labels: record.labels,
         annotations,
@@ -322,6 +341,9 @@ pub async fn create_place(
     body.annotations
         .iter()
         .try_for_each(|a| check_annotation(a, max))?;
+    if let Some(location) = &body.location {
+        check_location("location", location)?;
+    }
     // A new place has no scenes yet, so only regions that name none can be valid.
     let frames_per_scene = state.settings().frames_per_scene;
     for (i, a) in body.annotations.iter().enumerate() {
@@ -341,7 +363,17 @@ pub async fn create_place(
     let place = state
         .blocking(move |engine| {
             let store = engine.store();
-            let record = store.create_place(&body.name, &body.labels)?;
+            let mut record = store.create_place(&body.name, &body.labels)?;
+            if body.location.is_some() {
+                record = store.set_place_location(record.id, body.location)?.ok_or(
+                    ApiError::NotFound {
+                        what: "place",
+                        id: record.id,
+                    },
+                )?;
+            }
+            // Located or not, the geo filter must know the place.
+            engine.note_locations_changed();
             for a in body.annotations {
                 let payload = serde_json::Value::Object(a.payload);
                 store.add_annotation(record.id, &a.text, payload, a.region)?;
@@ -455,12 +487,22 @@ pub async fn update_place(
     if let Some(labels) = &body.labels {
         check_labels(labels, max)?;
     }
+    if let Some(Some(location)) = &body.location {
+        check_location("location", location)?;
+    }
     let place = state
         .blocking(move |engine| {
-            let record = engine
+            let mut record = engine
                 .store()
                 .update_place(id, body.name.as_deref(), body.labels.as_deref())?
                 .ok_or(ApiError::NotFound { what: "place", id })?;
+            if let Some(location) = body.location {
+                record = engine
+                    .store()
+                    .set_place_location(id, location)?
+                    .ok_or(ApiError::NotFound { what: "place", id })?;
+                engine.note_locations_changed();
+            }
             place_view(engine, record)
         })
         .await?;

@@ -10,15 +10,23 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 
 use super::auth::QueryRole;
+use super::places::check_location;
 use super::places::Annotation;
 use super::scenes::{check_depth_header, check_image_type, decode_frame, describe_keeping};
 use super::{ApiError, ApiQuery, AppState, Problem};
 use crate::features::panorama::check_panorama_size;
 use crate::jobs::panorama::distance_ratio_decision;
+use crate::recognize::geo::{
+    prior_penalty, prior_reach_sigmas, GeoMode, GeoPoint, DEFAULT_ACCURACY_M,
+};
 use crate::recognize::verification::{self, VerifyMode};
 use crate::recognize::{
-    answer_burst, reads_query_frame, CheckOutcome, Decision, PlaceCheck, PlaceScore, UnknownReason,
+    answer_burst_among, reads_query_frame, CheckOutcome, Decision, GeoConstraint, PlaceCheck,
+    PlaceScore, UnknownReason,
 };
+
+/// The prior's penalty of a place.
+type PenaltyFn = dyn Fn(u64) -> f32 + Sync + Send;
 use crate::store::Projection;
 
 /// Query parameters.
@@ -40,6 +48,48 @@ pub struct QueryParams {
     /// frame is taken as a pinhole image, from 180 on as a strip already on the cylinder.
     #[param(minimum = 0, maximum = 360)]
     pub fov_deg: Option<f32>,
+    /// The device's position: latitude in [-90, 90] (with `lon`), for the geo prior or filter
+    /// (`geo.mode`); a multipart query may send it as a `location` JSON part instead.
+    pub lat: Option<f64>,
+    /// Longitude in [-180, 180] (with `lat`).
+    pub lon: Option<f64>,
+    /// Accuracy of the position, metres (1 sigma), in (0, 100000]; default 20.
+    pub accuracy_m: Option<f64>,
+}
+
+impl QueryParams {
+    /// The position the parameters give, checked (422 for half a position or a bad value).
+    fn location(&self) -> Result<Option<GeoPoint>, ApiError> {
+        let point = match (self.lat, self.lon, self.accuracy_m) {
+            (None, None, None) => return Ok(None),
+            (Some(lat), Some(lon), accuracy) => GeoPoint {
+                lat,
+                lon,
+                accuracy_m: accuracy.unwrap_or(DEFAULT_ACCURACY_M),
+            },
+            _ => {
+                return Err(ApiError::InvalidBody(
+                    "location: lat and lon go together (accuracy_m with them)".into(),
+                ))
+            }
+        };
+        check_location("location", &point)?;
+        Ok(Some(point))
+    }
+}
+
+/// What the query's position did (present when the query carried one).
+#[derive(Serialize, Debug, utoipa::ToSchema)]
+pub struct GeoAnswer {
+    /// `off`, `prior` or `filter` (`geo.mode`).
+    pub mode: String,
+    /// Places the filter let through (located within `filter_k * accuracy_m`, and the
+    /// unlocated ones), or that the prior re-scored beside the shortlist (those its penalty has
+    /// not capped: within 7 sigma); absent when off.
+    pub places: Option<usize>,
+    /// Distance from the position to the answer's best place, metres (absent when that place
+    /// has no location).
+    pub best_distance_m: Option<f64>,
 }
 
 /// Default horizontal field of view of a perspective query frame, degrees.
@@ -56,6 +106,9 @@ pub struct QueryForm {
     /// millimetres, 0 = no reading); the query then ranks with every modality, depth included.
     #[schema(content_media_type = "image/png")]
     depth: Option<Vec<u8>>,
+    /// The device's position as JSON `{"lat": .., "lon": .., "accuracy_m": ..}` (instead of the
+    /// query parameters).
+    location: Option<GeoPoint>,
 }
 
 /// The template that matched best.
@@ -180,6 +233,9 @@ pub struct QueryAnswer {
     /// queries).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub verification: Option<VerificationAnswer>,
+    /// What the query's position did (absent when it sent none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub geo: Option<GeoAnswer>,
     pub timing: Timing,
 }
 
@@ -213,6 +269,7 @@ fn answer_panorama(
         alternatives: Vec::new(),
         frames: 1,
         verification: None,
+        geo: None,
         timing: Timing {
             scan: "panorama".into(),
             rerank: "none".into(),
@@ -473,6 +530,7 @@ fn reason_name(reason: UnknownReason) -> &'static str {
         UnknownReason::EmptyIndex => "empty_index",
         UnknownReason::BelowConfidence => "below_confidence",
         UnknownReason::NotVerified => "not_verified",
+        UnknownReason::NoPlaceNearby => "no_place_nearby",
     }
 }
 
@@ -484,6 +542,7 @@ fn ms(since: Instant) -> f64 {
 struct QueryParts {
     frames: Vec<bytes::Bytes>,
     depth: Option<bytes::Bytes>,
+    location: Option<GeoPoint>,
 }
 
 async fn read_frames(state: &AppState, request: Request) -> Result<QueryParts, ApiError> {
@@ -506,14 +565,29 @@ async fn read_frames(state: &AppState, request: Request) -> Result<QueryParts, A
             Ok(QueryParts {
                 frames: vec![body],
                 depth: None,
+                location: None,
             })
         }
         "multipart/form-data" => {
             let mut multipart = Multipart::from_request(request, state).await?;
             let mut frames = Vec::new();
             let mut depth = None;
+            let mut location = None;
             while let Some(field) = multipart.next_field().await? {
                 let name = field.name().unwrap_or("").to_string();
+                if name == "location" {
+                    if location.is_some() {
+                        return Err(ApiError::InvalidBody(
+                            "location: one location part per query".into(),
+                        ));
+                    }
+                    let bytes = field.bytes().await?;
+                    let point: GeoPoint = serde_json::from_slice(&bytes)
+                        .map_err(|e| ApiError::InvalidBody(format!("location: {e}")))?;
+                    check_location("location", &point)?;
+                    location = Some(point);
+                    continue;
+                }
                 if name == "depth" {
                     if depth.is_some() {
                         return Err(ApiError::InvalidBody(
@@ -525,7 +599,7 @@ async fn read_frames(state: &AppState, request: Request) -> Result<QueryParts, A
                 }
                 if !name.starts_with("frame") {
                     return Err(ApiError::BadRequest(format!(
-                        "unexpected multipart part {name:?} (expected frame or depth)"
+                        "unexpected multipart part {name:?} (expected frame, depth or location)"
                     )));
                 }
                 check_image_type(field.content_type())?;
@@ -540,7 +614,11 @@ async fn read_frames(state: &AppState, request: Request) -> Result<QueryParts, A
             if frames.is_empty() {
                 return Err(ApiError::InvalidBody("no frame part".into()));
             }
-            Ok(QueryParts { frames, depth })
+            Ok(QueryParts {
+                frames,
+                depth,
+                location,
+            })
         }
         "" => Err(ApiError::UnsupportedMediaType(
             "send image/jpeg, image/png or multipart/form-data".into(),
@@ -598,7 +676,20 @@ pub async fn query(
         .clone()
         .try_acquire_owned()
         .map_err(|_| ApiError::Overloaded)?;
-    let QueryParts { frames, depth } = read_frames(&state, request).await?;
+    let from_params = params.location()?;
+    let QueryParts {
+        frames,
+        depth,
+        location,
+    } = read_frames(&state, request).await?;
+    let location = match (from_params, location) {
+        (Some(_), Some(_)) => {
+            return Err(ApiError::InvalidBody(
+                "location: given both as parameters and as a part; send one".into(),
+            ))
+        }
+        (a, b) => a.or(b),
+    };
     if depth.is_some() && projection != Projection::Equirectangular {
         return Err(ApiError::InvalidBody(
             "depth: a depth part goes with projection=equirectangular".into(),
@@ -639,14 +730,49 @@ pub async fn query(
             } else {
                 top_k
             };
-            let mut answered = answer_burst(
+            let geo = runtime.geo;
+            let geo_places = match (geo.mode, location) {
+                (GeoMode::Off, _) | (_, None) => None,
+                (_, Some(_)) => Some(engine.geo_places()?),
+            };
+            let (constraint_places, penalty_of): (Vec<u64>, Option<Box<PenaltyFn>>) =
+                match (&geo_places, location) {
+                    (Some(places), Some(at)) if geo.mode == GeoMode::Filter => {
+                        let mut among = places.cells.within(&at, geo.filter_k * at.accuracy_m);
+                        among.extend(&places.unlocated);
+                        (among, None)
+                    }
+                    (Some(places), Some(at)) => {
+                        // Every place the penalty has not capped yet.
+                        let reach =
+                            prior_reach_sigmas() * (at.accuracy_m + places.cells.max_accuracy_m());
+                        let near = places.cells.within(&at, reach);
+                        let located = places.clone();
+                        let penalty = move |place: u64| {
+                            located.locations.get(&place).map_or(0.0, |p| {
+                                prior_penalty(&at, p, geo.prior_temperature) as f32
+                            })
+                        };
+                        (near, Some(Box::new(penalty)))
+                    }
+                    _ => (Vec::new(), None),
+                };
+            let constraint = match (&geo_places, &penalty_of) {
+                (None, _) => None,
+                (Some(_), None) => Some(GeoConstraint::Among(&constraint_places)),
+                (Some(_), Some(penalty)) => Some(GeoConstraint::Prior {
+                    near: &constraint_places,
+                    penalty: penalty.as_ref(),
+                }),
+            };
+            let mut answered = answer_burst_among(
                 &index,
                 &descriptors,
                 kept_frame.as_ref(),
-                engine.frame_len(),
-                engine.frames_per_scene(),
+                (engine.frame_len(), engine.frames_per_scene()),
                 ranks,
                 &policy,
+                constraint.as_ref(),
             )
             .map_err(|e| ApiError::InvalidBody(format!("query: {e}")))?;
             let match_ms = ms(match_started);
@@ -688,6 +814,16 @@ pub async fn query(
                 alternatives: others,
                 frames: descriptors.len(),
                 verification,
+                geo: location.map(|at| GeoAnswer {
+                    mode: geo.mode.as_str().into(),
+                    places: constraint.as_ref().map(|_| constraint_places.len()),
+                    best_distance_m: best.and_then(|b| {
+                        geo_places
+                            .as_ref()
+                            .and_then(|p| p.locations.get(&b.place))
+                            .map(|p| at.distance_m(p))
+                    }),
+                }),
                 timing: Timing {
                     decode_ms,
                     match_ms,

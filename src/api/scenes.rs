@@ -14,7 +14,7 @@ use crate::features::{
     decode_gray_at, decode_image, describe_frame, DecodeError, DecodeLimits, DescriptorConfig,
     Frame,
 };
-use crate::store::{FrameSize, Landmark, NewScene, Projection, SceneRecord};
+use crate::store::{FrameSize, GeoPoint, Landmark, NewScene, Projection, SceneRecord};
 
 /// Longest `captured_at` accepted: an RFC 3339 time with nanoseconds and an offset is 35 bytes.
 pub const MAX_CAPTURED_AT_BYTES: usize = 64;
@@ -42,6 +42,9 @@ pub struct SceneMeta {
     /// as wide as it is high and 8 pixels high; 2:1 is the full sphere, wider a cylindrical band).
     #[serde(default)]
     pub projection: Projection,
+    /// Where the scene was taken: `lat`, `lon` (degrees), `accuracy_m` (default 20).
+    #[serde(default)]
+    pub location: Option<GeoPoint>,
 }
 
 /// A landmark box of an upload: `box` as `[x, y, w, h]` in pixels of its frame (left, top, width,
@@ -160,6 +163,8 @@ pub struct Scene {
     pub projection: Projection,
     /// sha256 of each frame's depth map (empty when the upload had none).
     pub depth_maps: Vec<String>,
+    /// Where the scene was taken, if the upload said.
+    pub location: Option<GeoPoint>,
     pub descriptor_len: u32,
     pub created_at_ms: i64,
 }
@@ -178,6 +183,7 @@ impl From<SceneRecord> for Scene {
             label_maps: s.label_maps,
             projection: s.projection,
             depth_maps: s.depth_maps,
+            location: s.location,
             descriptor_len: s.descriptor_len,
             created_at_ms: s.created_at_ms,
         }
@@ -544,6 +550,9 @@ pub async fn upload_scene(
     }
     let meta = meta.ok_or_else(|| ApiError::InvalidBody("missing the JSON meta part".into()))?;
     check_meta_text(&meta, limits.max_text_bytes)?;
+    if let Some(location) = &meta.location {
+        super::places::check_location("meta.location", location)?;
+    }
     if frames.is_empty() {
         return Err(ApiError::InvalidBody(
             "at least one frame part is needed".into(),
@@ -597,7 +606,11 @@ pub async fn upload_scene(
                 projection: meta.projection,
                 depth_maps: depth_maps.iter().map(|b| b.to_vec()).collect(),
                 panorama_views,
+                location: meta.location,
             })?;
+            if meta.location.is_some() {
+                engine.note_locations_changed();
+            }
             engine.note_upload();
             Ok(record)
         })

@@ -10,6 +10,7 @@ use anyhow::{bail, Context};
 
 use crate::cli::synth::parse_size;
 use crate::eval::fomp_rows::{FitTargets, FompOptions};
+use crate::eval::geo_rows::GeoOptions;
 use crate::eval::protocol::{run_eval, EvalOptions, SeqSlamOptions, SeqSlamReference};
 use crate::eval::report::{markdown, write_outputs};
 use crate::eval::rerank_rows::RerankOptions;
@@ -132,6 +133,11 @@ pub struct EvalArgs {
     /// detects features (0: as they are).
     #[arg(long, default_value_t = 0)]
     pub verify_min_side: u32,
+    /// Rows of family "geo": the geo prior and filter with query positions drawn this many metres
+    /// (sigma, comma-separated) around the truth. Needs the dataset's positions.json (placerec
+    /// synth writes one).
+    #[arg(long = "gps-noise-m", value_delimiter = ',')]
+    pub gps_noise_m: Vec<f64>,
     /// Requested dimension r of the HALGE projections [default: the solver's].
     #[arg(long)]
     pub halge_rank: Option<usize>,
@@ -338,6 +344,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             enabled: args.verify,
             top_n: args.verify_top_n,
             min_side: args.verify_min_side,
+        },
+        geo: GeoOptions {
+            noise_m: args.gps_noise_m.clone(),
         },
         exact_rows: args.exact_rows,
         gray_decode: args.gray_decode,

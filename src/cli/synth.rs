@@ -128,6 +128,16 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
     let manifest_path = args.out.join("synth.json");
     std::fs::write(&manifest_path, serde_json::to_string_pretty(&manifest)?)
         .with_context(|| format!("cannot write {}", manifest_path.display()))?;
+    let positions = serde_json::json!({
+        "frame": "frame i of every condition folder is at positions[i]",
+        "metres_between_places": f64::from(synthetic::PLACE_SPACING) * synthetic::METRES_PER_UNIT,
+        "positions": (0..args.places as usize)
+            .map(synthetic::route_position)
+            .collect::<Vec<_>>(),
+    });
+    let positions_path = args.out.join(synthetic::POSITIONS_FILE);
+    std::fs::write(&positions_path, serde_json::to_string(&positions)?)
+        .with_context(|| format!("cannot write {}", positions_path.display()))?;
     eprintln!(
         "wrote {total} frames ({} places x {} conditions, {width}x{height}) to {} in {:.2} s",
         args.places,

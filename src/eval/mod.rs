@@ -6,6 +6,7 @@
 pub mod annotations;
 pub mod dataset;
 pub mod fomp_rows;
+pub mod geo_rows;
 pub mod metrics;
 pub mod plots;
 pub mod protocol;

@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use super::dataset::{ConditionFolder, DatasetError, FolderDataset};
 use super::fomp_rows::{fomp_rows, fomp_steps, FompInput, FompOptions, FompReport};
+use super::geo_rows::{geo_rows, read_positions, GeoInput, GeoOptions};
 use super::metrics::{evaluate, LatencyStats, Metrics, QueryOutcome, Tolerance};
 use super::rerank_rows::{halge_rows, hierarchical_rows, RerankInput, RerankOptions};
 use super::seqslam::{difference_column, enhance_column, sequence_costs};
@@ -126,6 +127,9 @@ pub struct EvalOptions {
     /// Geometric verification rows on the "all templates" ranking.
     #[serde(default)]
     pub verify: VerifyOptions,
+    /// Geo prior and filter rows on the "all templates" ranking (simulated GPS noise).
+    #[serde(default)]
+    pub geo: GeoOptions,
     /// Precision of the template methods' index rows: `int8` scores every template method (and
     /// its two-stage and re-rank rows) on its rows as int8 storage would give them back, to
     /// measure what the leaner rows cost in recall. The `service` row and the study keep f32.
@@ -781,7 +785,11 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
 
     // 4b. Second-stage rows on the "all templates" ranking.
     let mut rerank_notes = Vec::new();
-    if opts.rerank.halge || opts.rerank.hierarchical || opts.verify.enabled {
+    if opts.rerank.halge
+        || opts.rerank.hierarchical
+        || opts.verify.enabled
+        || !opts.geo.noise_m.is_empty()
+    {
         let index = build_index(
             dim,
             (0..places).flat_map(|p| (0..s).map(move |c| (p, c))),
@@ -839,6 +847,28 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
                 bar: &bar,
             })?;
             bar.finish_and_clear();
+            methods.extend(rows);
+            rerank_notes.extend(notes);
+        }
+        if !opts.geo.noise_m.is_empty() {
+            let baseline = methods
+                .iter()
+                .find(|m| m.family == "all")
+                .cloned()
+                .ok_or_else(|| EvalError::Invalid("no \"all templates\" row".into()))?;
+            let positions = read_positions(&opts.dataset)?;
+            let (rows, notes) = geo_rows(&GeoInput {
+                options: &opts.geo,
+                positions: &positions,
+                index: &index,
+                queries: &scenes[s],
+                first_stage: &first_stage,
+                baseline: &baseline,
+                places,
+                stride: opts.stride,
+                seq_len: f,
+                tolerance,
+            })?;
             methods.extend(rows);
             rerank_notes.extend(notes);
         }

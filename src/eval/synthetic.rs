@@ -20,6 +20,29 @@ use crate::features::LandmarkBox;
 
 /// Route distance between consecutive places, in world units (the view spans 2 units at depth 1).
 pub const PLACE_SPACING: f32 = 2.0;
+/// The fake geodetic frame of the route, for the geo prior: world units are this many metres,
+/// and the route runs straight from [`ROUTE_ORIGIN`] along [`ROUTE_BEARING_DEG`].
+pub const METRES_PER_UNIT: f64 = 5.0;
+/// Where the route starts (lat, lon): a made-up point in Trondheim.
+pub const ROUTE_ORIGIN: (f64, f64) = (63.4305, 10.3951);
+pub const ROUTE_BEARING_DEG: f64 = 30.0;
+/// The file of a synthetic dataset that gives each frame's position.
+pub const POSITIONS_FILE: &str = "positions.json";
+
+/// The fake position of frame `index` of every condition folder (places are frames 0, 1, ...
+/// along the route, [`PLACE_SPACING`] apart).
+pub fn route_position(index: usize) -> crate::recognize::geo::GeoPoint {
+    let origin = crate::recognize::geo::GeoPoint {
+        lat: ROUTE_ORIGIN.0,
+        lon: ROUTE_ORIGIN.1,
+        accuracy_m: 1.0,
+    };
+    origin.moved(
+        index as f64 * f64::from(PLACE_SPACING) * METRES_PER_UNIT,
+        ROUTE_BEARING_DEG,
+    )
+}
+
 /// Route distance the camera moves between consecutive frames of one place.
 pub const FRAME_STEP: f32 = 0.06;
 

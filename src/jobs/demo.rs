@@ -130,6 +130,7 @@ pub fn seed(engine: &Engine, places: u64, frames: u32, keep_raw: bool) -> Result
                 projection: crate::store::Projection::Perspective,
                 depth_maps: Vec::new(),
                 panorama_views: None,
+                location: None,
             })?;
         }
     }

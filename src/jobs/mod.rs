@@ -31,6 +31,7 @@
 
 pub mod demo;
 pub mod fusion;
+pub mod geo;
 pub mod index;
 pub mod modality;
 pub mod panorama;
@@ -49,6 +50,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::panorama::PanoramaConfig;
 use crate::features::{DescriptorConfig, FrameTransform, Prenormalise};
+use crate::recognize::geo::GeoParams;
 use crate::recognize::rerank::{
     RerankMode, RerankModels, DEFAULT_RERANK_SHORTLIST, MAX_RERANK_SHORTLIST,
 };
@@ -212,6 +214,10 @@ pub struct RuntimeSettings {
     /// Places verified, best first: 1 to 20 (default 5).
     #[serde(default = "default_verify_top_n")]
     pub verify_top_n: usize,
+    /// What a query's position (`lat`, `lon`, `accuracy_m`) does: `mode` off (default), prior or
+    /// filter (`recognize::geo`).
+    #[serde(default)]
+    pub geo: GeoParams,
 }
 
 fn default_verify_top_n() -> usize {
@@ -359,6 +365,9 @@ pub struct Engine {
     panorama: RwLock<Option<Arc<PanoramaIndex>>>,
     /// FOMP weight setting, the weights last learned and why the last learning failed.
     fomp: RwLock<FompState>,
+    /// Where the places are, for geo queries: loaded by the first one after a location changed
+    /// (`None`: stale or never loaded).
+    geo_places: RwLock<Option<Arc<geo::GeoPlaces>>>,
     pool: rayon::ThreadPool,
     /// The wider pool training uses while no query arrives (`None` when it would be no wider).
     idle_pool: Option<rayon::ThreadPool>,
@@ -707,6 +716,7 @@ impl Engine {
         let engine = Engine {
             panorama: RwLock::new(None),
             fomp: RwLock::new(fomp),
+            geo_places: RwLock::new(None),
             rerank: RwLock::new(None),
             fusion: RwLock::new(fusion),
             transform: RwLock::new(transform),
@@ -1358,6 +1368,21 @@ impl Engine {
     }
 
     /// The descriptor configuration.
+    /// A place or scene location was set, or a place created: the next geo query reloads them.
+    pub fn note_locations_changed(&self) {
+        *write_lock(&self.geo_places) = None;
+    }
+
+    /// Where the places are (loaded from the store if a location changed since the last load).
+    pub fn geo_places(&self) -> Result<Arc<geo::GeoPlaces>, EngineError> {
+        if let Some(places) = read_lock(&self.geo_places).clone() {
+            return Ok(places);
+        }
+        let loaded = Arc::new(geo::GeoPlaces::load(&self.store)?);
+        *write_lock(&self.geo_places) = Some(loaded.clone());
+        Ok(loaded)
+    }
+
     /// How local features are extracted and shortlists verified.
     pub fn verify_config(&self) -> &verify::VerifyConfig {
         &self.config.verify
@@ -1414,6 +1439,7 @@ impl Engine {
             .and_then(|()| check_target_precision(new.target_precision))
             .and_then(|()| check_rerank_shortlist(new.rerank_shortlist))
             .and_then(|()| check_verify_top_n(new.verify_top_n))
+            .and_then(|()| new.geo.check())
             .map_err(EngineError::Invalid)?;
         let old = self.runtime();
         self.store.put_meta_json(RUNTIME_KEY, &new)?;
@@ -2112,6 +2138,7 @@ mod tests {
             rerank_shortlist: DEFAULT_RERANK_SHORTLIST,
             verify: VerifyMode::Off,
             verify_top_n: DEFAULT_VERIFY_TOP_N,
+            geo: GeoParams::default(),
         };
         Engine::open(store, config, runtime)
     }
@@ -2189,6 +2216,7 @@ mod tests {
             rerank_shortlist: DEFAULT_RERANK_SHORTLIST,
             verify: VerifyMode::Off,
             verify_top_n: DEFAULT_VERIFY_TOP_N,
+            geo: GeoParams::default(),
         };
         (config, runtime)
     }
@@ -2226,6 +2254,7 @@ mod tests {
                     projection: crate::store::Projection::Perspective,
                     depth_maps: Vec::new(),
                     panorama_views: None,
+                    location: None,
                 })?;
             }
             ids.push(id);
@@ -2411,6 +2440,7 @@ mod tests {
             projection: crate::store::Projection::Perspective,
             depth_maps: Vec::new(),
             panorama_views: None,
+            location: None,
         }
     }
 
@@ -2931,6 +2961,7 @@ mod tests {
                 projection: crate::store::Projection::Perspective,
                 depth_maps: Vec::new(),
                 panorama_views: None,
+                location: None,
             })?;
         }
         Ok(place)

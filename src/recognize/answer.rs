@@ -129,6 +129,8 @@ pub enum Scan {
     None,
     Exact,
     TwoStage,
+    /// Exact, over the places a geo filter let through only.
+    GeoFiltered,
 }
 
 impl Scan {
@@ -137,6 +139,7 @@ impl Scan {
             Scan::None => "none",
             Scan::Exact => "exact",
             Scan::TwoStage => "two_stage",
+            Scan::GeoFiltered => "geo_filtered",
         }
     }
 }
@@ -214,6 +217,46 @@ pub fn answer_burst(
     top_k: usize,
     policy: &AnswerPolicy,
 ) -> Result<Answer, IndexError> {
+    answer_burst_among(
+        index,
+        descriptors,
+        query_frame,
+        (frame_len, frames_per_template),
+        top_k,
+        policy,
+        None,
+    )
+}
+
+/// What a query's position does to the search ([`crate::recognize::geo`]).
+pub enum GeoConstraint<'a> {
+    /// Only these places are scanned (a geo filter).
+    Among(&'a [u64]),
+    /// The appearance ranking's first [`PRIOR_SHORTLIST`] places, with every place in `near` (those
+    /// the prior's penalty has not capped), are re-scored by `score - penalty(place)`.
+    Prior {
+        near: &'a [u64],
+        penalty: &'a (dyn Fn(u64) -> f32 + Sync),
+    },
+}
+
+/// Places of the appearance ranking the prior re-orders (beside the places near the fix): a
+/// place further down trails the best by more than most penalties.
+pub const PRIOR_SHORTLIST: usize = 50;
+
+/// [`answer_burst`] with a query position: a filter scans only the places it lets through, the
+/// prior re-scores the shortlist. Either answer is decided by threshold and margin on the new
+/// order with the heuristic confidence, as a re-ranked one is: the map's calibration was fitted
+/// on unconstrained rankings.
+pub fn answer_burst_among(
+    index: &TemplateIndex,
+    descriptors: &[Vec<f32>],
+    query_frame: Option<&Frame>,
+    (frame_len, frames_per_template): (usize, usize),
+    top_k: usize,
+    policy: &AnswerPolicy,
+    geo: Option<&GeoConstraint<'_>>,
+) -> Result<Answer, IndexError> {
     let featureless = descriptors.iter().all(|d| d.iter().all(|&v| v == 0.0));
     if index.is_empty() || featureless {
         let reason = if index.is_empty() {
@@ -259,19 +302,58 @@ pub fn answer_burst(
     } else {
         0
     };
-    let ranks = top_k.max(LEAD_SHARE_RANKS).max(shortlist);
-    let (mut recognition, scan) =
-        if uses_two_stage(index, descriptors, frame_len, frames_per_template) {
-            (
-                index.recognize_frames_two_stage(&refs, frame_len, ranks, &policy.threshold)?,
-                Scan::TwoStage,
-            )
-        } else {
-            (
-                index.recognize_frames(&refs, frame_len, ranks, &policy.threshold)?,
-                Scan::Exact,
-            )
+    let mut ranks = top_k.max(LEAD_SHARE_RANKS).max(shortlist);
+    if matches!(geo, Some(GeoConstraint::Prior { .. })) {
+        ranks = ranks.max(PRIOR_SHORTLIST);
+    }
+    let (mut recognition, scan) = if let Some(GeoConstraint::Among(among)) = geo {
+        (
+            index.recognize_frames_among(&refs, frame_len, ranks, &policy.threshold, among)?,
+            Scan::GeoFiltered,
+        )
+    } else if uses_two_stage(index, descriptors, frame_len, frames_per_template) {
+        (
+            index.recognize_frames_two_stage(&refs, frame_len, ranks, &policy.threshold)?,
+            Scan::TwoStage,
+        )
+    } else {
+        (
+            index.recognize_frames(&refs, frame_len, ranks, &policy.threshold)?,
+            Scan::Exact,
+        )
+    };
+    if matches!(geo, Some(GeoConstraint::Among(_))) && recognition.best.is_none() {
+        recognition.decision = Decision::Unknown {
+            reason: UnknownReason::NoPlaceNearby,
         };
+    }
+    if let Some(GeoConstraint::Prior { near, penalty }) = geo {
+        let mut ranked = recognition.ranked.clone();
+        if !near.is_empty() {
+            let nearby = index.recognize_frames_among(
+                &refs,
+                frame_len,
+                near.len(),
+                &policy.threshold,
+                near,
+            )?;
+            for s in nearby.ranked {
+                if !ranked.iter().any(|r| r.place == s.place) {
+                    ranked.push(s);
+                }
+            }
+        }
+        for s in &mut ranked {
+            s.score -= penalty(s.place);
+        }
+        ranked.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.place.cmp(&b.place)));
+        recognition.best = ranked.first().copied();
+        recognition.decision = policy.threshold.decide_scores(
+            recognition.best.map(|b| (b.cosine, b.score)),
+            ranked.get(1).map(|r| r.score),
+        );
+        recognition.ranked = ranked;
+    }
     let mut run = RerankRun::default();
     if let Some(models) = second {
         let started = std::time::Instant::now();
@@ -312,7 +394,7 @@ pub fn answer_burst(
         (None, None) => 0.0,
     };
     let calibrated = match (policy.acceptance, index.calibration()) {
-        (Acceptance::Calibrated, Some(map)) if run.rescored == 0 => {
+        (Acceptance::Calibrated, Some(map)) if run.rescored == 0 && geo.is_none() => {
             map.for_frames(descriptors.len())
         }
         _ => None,

@@ -571,6 +571,59 @@ impl TemplateIndex {
         Ok(self.conclude(&bests, None, top_k, policy))
     }
 
+    /// [`TemplateIndex::recognize_frames`] over the places `among` only (ids; those not in the
+    /// index are skipped): no other place's rows are read, which is what makes a geo filter
+    /// cheaper than the full scan. With none of them in the index the recognition is empty.
+    pub fn recognize_frames_among(
+        &self,
+        frames: &[&[f32]],
+        frame_len: usize,
+        top_k: usize,
+        policy: &MatchPolicy,
+        among: &[u64],
+    ) -> Result<Recognition, IndexError> {
+        let burst = self.burst(frames, frame_len)?;
+        let indices = self.place_indices(among);
+        let bests: Vec<PlaceBest> = indices
+            .iter()
+            .map(|&p| {
+                self.place_best(p, |row| {
+                    self.row_unchecked(row).best_alignment(&burst, frame_len)
+                })
+            })
+            .collect();
+        Ok(self.conclude(&bests, Some(&indices), top_k, policy))
+    }
+
+    /// [`TemplateIndex::score_places`] over the places `among` only (the geo filter of one
+    /// sequence-feature query), the best `top` sorted descending.
+    pub fn score_places_among(
+        &self,
+        query: &[f32],
+        among: &[u64],
+        top: usize,
+    ) -> Result<Vec<PlaceScore>, IndexError> {
+        let query = normalised_query(query, self.dim)?;
+        let query = query.as_ref();
+        let indices = self.place_indices(among);
+        let bests: Vec<PlaceBest> = indices
+            .iter()
+            .map(|&p| self.place_best(p, |row| self.row_unchecked(row).dot(query)))
+            .collect();
+        Ok(self.rank(&bests, Some(&indices), top))
+    }
+
+    /// Positions in [`TemplateIndex::place_ids`] of the ids `among` that the index holds, sorted.
+    fn place_indices(&self, among: &[u64]) -> Vec<usize> {
+        let mut indices: Vec<usize> = among
+            .iter()
+            .filter_map(|id| self.place_ids.binary_search(id).ok())
+            .collect();
+        indices.sort_unstable();
+        indices.dedup();
+        indices
+    }
+
     /// Per-place best-alignment scores of a frame burst for all places, sorted descending.
     pub fn score_places_frames(
         &self,

@@ -11,6 +11,7 @@ pub mod answer;
 pub mod calibration;
 pub mod compact;
 pub mod fomp;
+pub mod geo;
 pub mod hubness;
 pub mod index;
 pub(crate) mod inverted;
@@ -23,8 +24,8 @@ pub mod rows;
 pub mod verification;
 
 pub use answer::{
-    answer_burst, reads_query_frame, uses_two_stage, Acceptance, Answer, AnswerPolicy,
-    FrameCalibration, MapCalibration, Scan, DEFAULT_TARGET_PRECISION,
+    answer_burst, answer_burst_among, reads_query_frame, uses_two_stage, Acceptance, Answer,
+    AnswerPolicy, FrameCalibration, GeoConstraint, MapCalibration, Scan, DEFAULT_TARGET_PRECISION,
 };
 pub use calibration::{
     expected_calibration_error, fit_calibration, reliability_bins, AcceptanceRule, Calibration,

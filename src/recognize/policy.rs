@@ -56,6 +56,8 @@ pub enum UnknownReason {
     BelowConfidence,
     /// `verify = accept-only-verified` and the best place's template did not verify.
     NotVerified,
+    /// A geo filter let no indexed place through.
+    NoPlaceNearby,
 }
 
 /// Outcome of a query.

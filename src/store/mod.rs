@@ -194,6 +194,8 @@ pub struct NewScene {
     /// A panorama scene's view-by-view descriptor of its middle frame, encoded by the caller
     /// (`features::panorama::ViewDescriptor::to_bytes`); stored in the same transaction.
     pub panorama_views: Option<Vec<u8>>,
+    /// Where the scene was taken, if the robot knew.
+    pub location: Option<GeoPoint>,
 }
 
 /// Values copied per batch by [`Store::compact_segments`]: bounds what one batch holds in memory.
@@ -363,6 +365,7 @@ impl Store {
             labels: labels.to_vec(),
             created_at_ms: now,
             updated_at_ms: now,
+            location: None,
         };
         self.places.insert(be_u64(record.id), to_json(&record)?)?;
         self.flush()?;
@@ -436,6 +439,23 @@ impl Store {
         if let Some(labels) = labels {
             record.labels = labels.to_vec();
         }
+        record.updated_at_ms = now_ms();
+        self.places.insert(be_u64(id), to_json(&record)?)?;
+        self.flush()?;
+        Ok(Some(record))
+    }
+
+    /// Sets (or with `None` removes) a place's location. `None` if the place does not exist.
+    pub fn set_place_location(
+        &self,
+        id: u64,
+        location: Option<GeoPoint>,
+    ) -> Result<Option<PlaceRecord>, StoreError> {
+        let _guard = self.lock()?;
+        let Some(mut record) = self.get_place(id)? else {
+            return Ok(None);
+        };
+        record.location = location;
         record.updated_at_ms = now_ms();
         self.places.insert(be_u64(id), to_json(&record)?)?;
         self.flush()?;
@@ -674,6 +694,7 @@ impl Store {
             label_maps: label_hashes.iter().map(hex::encode).collect(),
             projection: scene.projection,
             depth_maps: depth_hashes.iter().map(hex::encode).collect(),
+            location: scene.location,
             descriptor_len: u32::try_from(descriptor_len)
                 .map_err(|_| StoreError::Invalid("descriptor too long".into()))?,
             created_at_ms: now_ms(),
@@ -1439,6 +1460,7 @@ mod tests {
             projection: Projection::Perspective,
             depth_maps: Vec::new(),
             panorama_views: None,
+            location: None,
         }
     }
 
@@ -1816,6 +1838,7 @@ mod tests {
                 labels: vec![],
                 created_at_ms: 0,
                 updated_at_ms: 0,
+                location: None,
             };
             db.open_tree("places")?
                 .insert(be_u64(7), to_json(&place)?)?;
@@ -1848,6 +1871,7 @@ mod tests {
             label_maps: vec![],
             projection: Projection::Perspective,
             depth_maps: vec![],
+            location: None,
             descriptor_len: 3,
             created_at_ms: 0,
         };

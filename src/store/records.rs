@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::recognize::geo::GeoPoint;
+
 /// Milliseconds since the Unix epoch (0 if the clock is before 1970).
 pub fn now_ms() -> i64 {
     std::time::SystemTime::now()
@@ -20,6 +22,9 @@ pub struct PlaceRecord {
     pub labels: Vec<String>,
     pub created_at_ms: i64,
     pub updated_at_ms: i64,
+    /// Where the place is, if known (the geo prior's; else its scenes' locations stand in).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub location: Option<GeoPoint>,
 }
 
 /// A rectangle in one frame of one scene (pixels of the uploaded frame).
@@ -142,6 +147,9 @@ pub struct SceneRecord {
     /// the `blobs` tree; empty when the upload had none (schema 8).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub depth_maps: Vec<String>,
+    /// Where the scene was taken, if the robot knew.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub location: Option<GeoPoint>,
     pub descriptor_len: u32,
     pub created_at_ms: i64,
 }
