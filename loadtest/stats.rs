@@ -266,7 +266,8 @@ mod tests {
         let Some(before) = MemorySample::now("start") else {
             return; // no /proc: not Linux
         };
-        let ballast = vec![1u8; 64 << 20];
+        // black_box: an optimised build would otherwise never allocate what it never reads.
+        let ballast = std::hint::black_box(vec![1u8; 64 << 20]);
         let after = MemorySample::now("ballast").expect("read once already");
         assert!(before.resident_kb > 0 && before.resident_kb <= before.peak_kb);
         assert!(

@@ -435,6 +435,15 @@ fn build_index(
     Ok(builder.build())
 }
 
+/// The "all templates" row, which the verified and geo rows re-order.
+fn all_templates_row(methods: &[MethodResult]) -> Result<MethodResult, EvalError> {
+    methods
+        .iter()
+        .find(|m| m.family == "all")
+        .cloned()
+        .ok_or_else(|| EvalError::Invalid("no \"all templates\" row".into()))
+}
+
 fn run_queries(
     index: &TemplateIndex,
     queries: &[Vec<f32>],
@@ -828,11 +837,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
         }
         bar.finish_and_clear();
         if opts.verify.enabled {
-            let baseline = methods
-                .iter()
-                .find(|m| m.family == "all")
-                .cloned()
-                .ok_or_else(|| EvalError::Invalid("no \"all templates\" row".into()))?;
+            let baseline = all_templates_row(&methods)?;
             let bar = progress(places * (s + 2), "verify");
             let (rows, notes) = verified_rows(&VerifyInput {
                 options: &opts.verify,
@@ -851,11 +856,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             rerank_notes.extend(notes);
         }
         if !opts.geo.noise_m.is_empty() {
-            let baseline = methods
-                .iter()
-                .find(|m| m.family == "all")
-                .cloned()
-                .ok_or_else(|| EvalError::Invalid("no \"all templates\" row".into()))?;
+            let baseline = all_templates_row(&methods)?;
             let positions = read_positions(&opts.dataset)?;
             let (rows, notes) = geo_rows(&GeoInput {
                 options: &opts.geo,

@@ -1950,17 +1950,20 @@ mod tests {
         Ok(())
     }
 
+    /// A store whose segments hold 2 KiB, so that a few values fill several.
+    fn open_with_small_segments(dir: &Path) -> Result<Store, StoreError> {
+        let db = sled::Config::new().path(dir).open()?;
+        Store::from_db(
+            db,
+            SegmentLog::open_with_segment_bytes(&segment_dir(dir), 2048)?,
+            None,
+        )
+    }
+
     #[test]
     fn compaction_gives_back_deleted_scenes_while_uploads_go_on() -> Result<(), StoreError> {
         let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
-        let open = |dir: &Path| -> Result<Store, StoreError> {
-            let db = sled::Config::new().path(dir).open()?;
-            Store::from_db(
-                db,
-                SegmentLog::open_with_segment_bytes(&segment_dir(dir), 2048)?,
-                None,
-            )
-        };
+        let open = open_with_small_segments;
         let store = open(dir.path())?;
         let keep = store.create_place("keep", &[])?.id;
         let gone = store.create_place("gone", &[])?.id;
@@ -2028,14 +2031,7 @@ mod tests {
     fn local_features_survive_compaction_and_reopening_and_go_with_their_place(
     ) -> Result<(), StoreError> {
         let dir = tempfile::tempdir().map_err(|e| StoreError::Invalid(e.to_string()))?;
-        let open = |dir: &Path| -> Result<Store, StoreError> {
-            let db = sled::Config::new().path(dir).open()?;
-            Store::from_db(
-                db,
-                SegmentLog::open_with_segment_bytes(&segment_dir(dir), 2048)?,
-                None,
-            )
-        };
+        let open = open_with_small_segments;
         let store = open(dir.path())?;
         let keep = store.create_place("keep", &[])?.id;
         let gone = store.create_place("gone", &[])?.id;
