@@ -1551,6 +1551,7 @@ function savedMessage(change, answer) {
   if ('gamma' in change) parts.push(`${plural(answer.reselected_places, 'place')} re-selected ${answer.reselected_places === 1 ? 'its' : 'their'} templates.`);
   if (answer.retrain_needed) parts.push('Retrain (Jobs page) to apply the change to every model now.');
   if (answer.rerank_job != null) parts.push(`Retrain job #${answer.rerank_job} queued to fit the re-rank models.`);
+  if (answer.verify_job != null && answer.verify_job !== answer.rerank_job) parts.push(`Retrain job #${answer.verify_job} queued to extract local features for verification.`);
   return parts.join(' ');
 }
 
