@@ -131,7 +131,7 @@ pub fn geo_rows(input: &GeoInput<'_>) -> Result<(Vec<MethodResult>, Vec<String>)
                 DEFAULT_PRIOR_TEMPERATURE,
             );
             prior_micros.push(started.elapsed().as_secs_f64() * 1e6);
-            prior_outcomes.push(outcome(truth, &ranked));
+            prior_outcomes.push(QueryOutcome::of_ranking(truth, &ranked));
 
             let started = Instant::now();
             let among = cells.within(fix, DEFAULT_FILTER_K * fix.accuracy_m);
@@ -140,7 +140,7 @@ pub fn geo_rows(input: &GeoInput<'_>) -> Result<(Vec<MethodResult>, Vec<String>)
                 .score_places_among(&input.queries[truth], &among, 5)?;
             filter_micros.push(started.elapsed().as_secs_f64() * 1e6);
             filtered_places += among.len();
-            filter_outcomes.push(outcome(truth, &ranked));
+            filter_outcomes.push(QueryOutcome::of_ranking(truth, &ranked));
         }
         let base = input.baseline;
         let row = |name: String, outcomes: &[QueryOutcome], micros: &[f64], measures: &str| {
@@ -172,15 +172,4 @@ pub fn geo_rows(input: &GeoInput<'_>) -> Result<(Vec<MethodResult>, Vec<String>)
         ));
     }
     Ok((rows, notes))
-}
-
-fn outcome(truth: usize, ranked: &[PlaceScore]) -> QueryOutcome {
-    QueryOutcome {
-        truth,
-        ranked: ranked
-            .iter()
-            .take(5)
-            .map(|p| (p.place as usize, p.score))
-            .collect(),
-    }
 }

@@ -13,6 +13,20 @@ pub struct QueryOutcome {
     pub ranked: Vec<(usize, f32)>,
 }
 
+impl QueryOutcome {
+    /// The outcome of a query at place `truth` ranked as `ranked` (best first): its first 5.
+    pub fn of_ranking(truth: usize, ranked: &[crate::recognize::PlaceScore]) -> Self {
+        QueryOutcome {
+            truth,
+            ranked: ranked
+                .iter()
+                .take(5)
+                .map(|p| (p.place as usize, p.score))
+                .collect(),
+        }
+    }
+}
+
 /// Ground truth with a tolerance: places are `stride` frames apart and a match is correct when it
 /// lies within `tolerance` frames of the truth.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

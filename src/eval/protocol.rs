@@ -459,12 +459,7 @@ fn run_queries(
         let started = Instant::now();
         let scores = index.score_places(query)?;
         micros.push(started.elapsed().as_secs_f64() * 1e6);
-        let ranked = scores
-            .iter()
-            .take(5)
-            .map(|s| (s.place as usize, s.score))
-            .collect();
-        outcomes.push(QueryOutcome { truth, ranked });
+        outcomes.push(QueryOutcome::of_ranking(truth, &scores));
         bar.inc(1);
     }
     Ok((outcomes, LatencyStats::from_micros(&micros)))

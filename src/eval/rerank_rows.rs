@@ -292,14 +292,7 @@ pub fn halge_rows(input: &RerankInput<'_>) -> Result<(Vec<MethodResult>, Vec<Str
                 })
             });
             micros.push(t.elapsed().as_secs_f64() * 1e6);
-            outcomes.push(QueryOutcome {
-                truth,
-                ranked: reranked
-                    .iter()
-                    .take(5)
-                    .map(|p| (p.place as usize, p.score))
-                    .collect(),
-            });
+            outcomes.push(QueryOutcome::of_ranking(truth, &reranked));
         }
         let total = input.places * s;
         rows.push(MethodResult {
@@ -639,15 +632,7 @@ pub fn hierarchical_rows(
                     let t = Instant::now();
                     let ranked = plan(truth);
                     let micros = t.elapsed().as_secs_f64() * 1e6;
-                    let outcome = QueryOutcome {
-                        truth,
-                        ranked: ranked
-                            .iter()
-                            .take(5)
-                            .map(|p| (p.place as usize, p.score))
-                            .collect(),
-                    };
-                    (outcome, micros)
+                    (QueryOutcome::of_ranking(truth, &ranked), micros)
                 })
                 .collect();
             let (outcomes, micros): (Vec<QueryOutcome>, Vec<f64>) = results.into_iter().unzip();

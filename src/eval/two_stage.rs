@@ -265,12 +265,7 @@ where
                 .iter()
                 .any(|s| tolerance.is_correct(truth, s.place as usize)),
         );
-        let ranked = scores
-            .iter()
-            .take(5)
-            .map(|s| (s.place as usize, s.score))
-            .collect();
-        outcomes.push(QueryOutcome { truth, ranked });
+        outcomes.push(QueryOutcome::of_ranking(truth, &scores));
         bar.inc(1);
     }
     Ok(Scored {

@@ -224,19 +224,7 @@ pub fn verified_rows(
     let (outcomes, micros): (Vec<QueryOutcome>, Vec<f64>) = results
         .into_iter()
         .enumerate()
-        .map(|(truth, ((order, _), micros))| {
-            (
-                QueryOutcome {
-                    truth,
-                    ranked: order
-                        .iter()
-                        .take(5)
-                        .map(|p| (p.place as usize, p.score))
-                        .collect(),
-                },
-                micros,
-            )
-        })
+        .map(|(truth, ((order, _), micros))| (QueryOutcome::of_ranking(truth, &order), micros))
         .unzip();
     let base = input.baseline;
     let row = MethodResult {
