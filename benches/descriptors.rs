@@ -320,6 +320,62 @@ fn bench_cpu_verify(c: &mut Criterion<ThreadCpuTime>) {
                 .count()
         })
     });
+    // The whole query with `matching.verify` on, from JPEG bytes: the kept middle frame decoded at
+    // its own size, the descriptor, the frame's features and the 5 verifications. Against
+    // `cpu_query_jpeg_640x480_working_gray_then_describe` (the same query with verification off)
+    // in the same run, the difference is what verification adds.
+    let jpeg = jpeg_bytes(&procedural_rgb(640, 480));
+    let limits = DecodeLimits::default();
+    let service = DescriptorConfig::default();
+    // The stored templates are views of the decoded query, as the service would hold them.
+    let gray = decode_gray(&jpeg, &limits).expect("decode").to_gray8();
+    let templates: Vec<_> = (1..=5)
+        .map(|i| {
+            let t = i as f32;
+            let h = [
+                1.0 - 0.02 * t,
+                0.01 * t,
+                6.0 * t, //
+                -0.01 * t,
+                1.0 + 0.01 * t,
+                -4.0 * t, //
+                0.00002 * t,
+                0.0,
+                1.0,
+            ];
+            let projection = Projection::from_matrix(h).expect("invertible");
+            let view = warp(
+                &gray,
+                &projection,
+                Interpolation::Bilinear,
+                image::Luma([0]),
+            );
+            detect(&view, &features).expect("features")
+        })
+        .collect();
+    let verify_query = |frame: Frame| {
+        let descriptor = describe_frame(&frame, &service);
+        let query = detect(&frame.to_gray8(), &features).expect("features");
+        let verified = templates
+            .iter()
+            .filter(|t| {
+                verify(t, &query, &matching, &ransac)
+                    .expect("valid")
+                    .is_some()
+            })
+            .count();
+        (descriptor, verified)
+    };
+    // What the service pays (a gray-only descriptor): the luma plane at the frame's own size.
+    c.bench_function(
+        "cpu_query_jpeg_640x480_verify_on_against_5_templates",
+        |b| b.iter(|| verify_query(decode_gray(black_box(&jpeg), &limits).expect("decode"))),
+    );
+    // The same with the frame decoded in colour, as a colour descriptor or a second stage needs.
+    c.bench_function(
+        "cpu_query_jpeg_640x480_verify_on_colour_decode_against_5_templates",
+        |b| b.iter(|| verify_query(decode_image(black_box(&jpeg), &limits).expect("decode"))),
+    );
 }
 
 criterion_group!(benches, bench_decode, bench_hog, bench_descriptors);

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::auth::QueryRole;
 use super::places::check_location;
 use super::places::Annotation;
-use super::scenes::{check_depth_header, check_image_type, decode_frame, describe_keeping};
+use super::scenes::{check_depth_header, check_image_type, decode_frame, describe_keeping, Keep};
 use super::{ApiError, ApiQuery, AppState, Problem};
 use crate::features::panorama::check_panorama_size;
 use crate::jobs::panorama::distance_ratio_decision;
@@ -715,11 +715,14 @@ pub async fn query(
             let runtime = engine.runtime();
             let policy = runtime.answer_policy();
             let panoramas = engine.panorama_snapshot();
-            // The hierarchical stage reads the burst's middle frame itself, and so does the
-            // heading against a panorama place.
+            // The hierarchical stage reads the burst's middle frame itself (in colour), and so do
+            // the heading against a panorama place and the verification (in gray).
             let verifying = runtime.verify != VerifyMode::Off;
-            let keep = (reads_query_frame(&index, &policy) || panoramas.is_some() || verifying)
-                .then_some(frames.len() / 2);
+            let colour = reads_query_frame(&index, &policy) || panoramas.is_some();
+            let keep = (colour || verifying).then_some(Keep {
+                frame: frames.len() / 2,
+                colour,
+            });
             let (descriptors, kept_frame) =
                 describe_keeping(&frames, &limits, engine.descriptor(), keep)?;
             let decode_ms = ms(decode_started);

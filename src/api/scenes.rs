@@ -214,28 +214,43 @@ pub fn check_image_type(content_type: Option<&str>) -> Result<(), ApiError> {
     }
 }
 
+/// Which decoded frame a query keeps, and whether in colour.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Keep {
+    pub frame: usize,
+    /// A second stage or the heading reads colour; verification reads gray only.
+    pub colour: bool,
+}
+
 /// Decodes and describes frames (CPU work: call from a blocking thread), also returning the decoded
-/// frame number `keep` (for a second stage that reads pixels).
+/// frame `keep` names at its own size (for a second stage or a verification that reads pixels).
 pub fn describe_keeping(
     frames: &[bytes::Bytes],
     limits: &DecodeLimits,
     cfg: &DescriptorConfig,
-    keep: Option<usize>,
+    keep: Option<Keep>,
 ) -> Result<(Vec<Vec<f32>>, Option<Frame>), ApiError> {
     let mut kept = None;
+    let keep_index = keep.map(|k| k.frame);
     let descriptors = frames
         .iter()
         .enumerate()
         .map(|(i, bytes)| {
-            // A frame a second stage reads keeps its colour and size; the others need only
-            // what the descriptor reads.
-            let frame = if keep == Some(i) {
-                decode_frame(i, bytes, limits)?
-            } else {
-                decode_frame_for(i, bytes, limits, cfg, cfg.shared_gray_size())?
+            // A frame a second stage reads keeps its colour and size, one that only verification
+            // reads its size (in gray when the descriptor allows); the others need only what the
+            // descriptor reads.
+            let frame = match keep {
+                Some(Keep { frame, colour }) if frame == i => {
+                    if colour {
+                        decode_frame(i, bytes, limits)?
+                    } else {
+                        decode_frame_for(i, bytes, limits, cfg, None)?
+                    }
+                }
+                _ => decode_frame_for(i, bytes, limits, cfg, cfg.shared_gray_size())?,
             };
             let descriptor = describe_frame(&frame, cfg);
-            if keep == Some(i) {
+            if keep_index == Some(i) {
                 kept = Some(frame);
             }
             Ok(descriptor)
