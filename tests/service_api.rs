@@ -2749,6 +2749,8 @@ async fn verification_places_annotation_regions_in_a_warped_query_of_another_con
         );
         error += (px - tx).hypot(py - ty) / 4.0;
     }
+    // Printed for the README's figure (`-- --nocapture`).
+    eprintln!("valve polygon: mean corner error {error:.3} px");
     // The stated bound: a mean corner error of at most 2 query pixels.
     assert!(error <= 2.0, "mean corner error {error:.2} px: {valve}");
     let note = find("hall note").ok_or("note")?;
