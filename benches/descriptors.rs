@@ -255,16 +255,15 @@ fn bench_cpu_time(c: &mut Criterion<ThreadCpuTime>) {
     });
 }
 
-/// Geometric verification as a query would pay it (issue 14): local features of the 640x480 gray
-/// query, then matching and RANSAC against a shortlist of 5 templates whose features are stored.
-/// The templates are the query under 5 mild homographies, so every one verifies (the costly case:
-/// an unrelated template is rejected after fewer rounds).
-fn bench_cpu_verify(c: &mut Criterion<ThreadCpuTime>) {
+/// The stored features of `frame` seen under mild homographies, one per step `i` of `steps`
+/// (step 0 is the frame itself): templates that all verify against it.
+fn warped_views(
+    frame: &image::GrayImage,
+    steps: impl Iterator<Item = i32>,
+    features: &placerec::geometry::FeatureConfig,
+) -> Vec<placerec::geometry::LocalFeatures> {
     use imageproc::geometric_transformations::{warp, Interpolation, Projection};
-    use placerec::geometry::{detect, verify, FeatureConfig, MatchConfig, RansacConfig};
-    let gray = image::DynamicImage::ImageRgb8(procedural_rgb(640, 480)).to_luma8();
-    let features = FeatureConfig::default();
-    let templates: Vec<_> = (0..5)
+    steps
         .map(|i| {
             let t = i as f32;
             let h = [
@@ -280,14 +279,25 @@ fn bench_cpu_verify(c: &mut Criterion<ThreadCpuTime>) {
             ];
             let projection = Projection::from_matrix(h).expect("invertible");
             let view = warp(
-                &gray,
+                frame,
                 &projection,
                 Interpolation::Bilinear,
                 image::Luma([0]),
             );
-            detect(&view, &features).expect("features")
+            placerec::geometry::detect(&view, features).expect("features")
         })
-        .collect();
+        .collect()
+}
+
+/// Geometric verification as a query would pay it (issue 14): local features of the 640x480 gray
+/// query, then matching and RANSAC against a shortlist of 5 templates whose features are stored.
+/// The templates are the query under 5 mild homographies, so every one verifies (the costly case:
+/// an unrelated template is rejected after fewer rounds).
+fn bench_cpu_verify(c: &mut Criterion<ThreadCpuTime>) {
+    use placerec::geometry::{detect, verify, FeatureConfig, MatchConfig, RansacConfig};
+    let gray = image::DynamicImage::ImageRgb8(procedural_rgb(640, 480)).to_luma8();
+    let features = FeatureConfig::default();
+    let templates = warped_views(&gray, 0..5, &features);
     let (matching, ransac) = (MatchConfig::default(), RansacConfig::default());
     let stored: usize = templates.iter().map(|t| t.to_bytes().len()).sum();
     eprintln!(
@@ -329,30 +339,7 @@ fn bench_cpu_verify(c: &mut Criterion<ThreadCpuTime>) {
     let service = DescriptorConfig::default();
     // The stored templates are views of the decoded query, as the service would hold them.
     let gray = decode_gray(&jpeg, &limits).expect("decode").to_gray8();
-    let templates: Vec<_> = (1..=5)
-        .map(|i| {
-            let t = i as f32;
-            let h = [
-                1.0 - 0.02 * t,
-                0.01 * t,
-                6.0 * t, //
-                -0.01 * t,
-                1.0 + 0.01 * t,
-                -4.0 * t, //
-                0.00002 * t,
-                0.0,
-                1.0,
-            ];
-            let projection = Projection::from_matrix(h).expect("invertible");
-            let view = warp(
-                &gray,
-                &projection,
-                Interpolation::Bilinear,
-                image::Luma([0]),
-            );
-            detect(&view, &features).expect("features")
-        })
-        .collect();
+    let templates = warped_views(&gray, 1..=5, &features);
     let verify_query = |frame: Frame| {
         let descriptor = describe_frame(&frame, &service);
         let query = detect(&frame.to_gray8(), &features).expect("features");

@@ -359,7 +359,7 @@ fn accept(
     (score, cosine): (f32, f32),
     confidence: f32,
     kind: &str,
-    placement: Option<&Placement>,
+    placement: Option<&Placement<'_>>,
 ) -> Result<MatchedPlace, ApiError> {
     let condition = store.get_scene(place, scene)?.map(|s| s.condition);
     answer.status = "match".into();
@@ -411,12 +411,12 @@ fn check_query_depth(
 
 /// Verifies the shortlist of `answered` against the query `frame` and applies the mode to it.
 /// Returns the summary and the best place's check when it verified.
-fn verify_answer(
-    engine: &crate::jobs::Engine,
+fn verify_answer<'e>(
+    engine: &'e crate::jobs::Engine,
     answered: &mut crate::recognize::Answer,
     frame: &crate::features::Frame,
     runtime: &crate::jobs::RuntimeSettings,
-) -> Result<(VerificationAnswer, Placement), ApiError> {
+) -> Result<(VerificationAnswer, Placement<'e>), ApiError> {
     let config = engine.verify_config();
     let query = crate::jobs::verify::query_features(frame, config).ok();
     let checks = match &query {
@@ -429,7 +429,6 @@ fn verify_answer(
         )?,
         None => Vec::new(),
     };
-    let query_has_features = !checks.is_empty() || answered.ranked.is_empty();
     let best = verification::apply(
         answered,
         &checks,
@@ -440,7 +439,7 @@ fn verify_answer(
     let verified = best.as_ref().filter(|c| c.inliers().is_some()).cloned();
     let reason = match (&best, answered.best) {
         (_, None) => Some("no_place"),
-        _ if !query_has_features => Some("query_features"),
+        _ if query.is_none() => Some("query_features"),
         (Some(c), _) => match c.outcome {
             CheckOutcome::Verified { .. } => None,
             CheckOutcome::Rejected => Some("rejected"),
@@ -471,20 +470,20 @@ fn verify_answer(
         Placement {
             verified,
             query,
-            config: config.clone(),
+            config,
         },
     ))
 }
 
 /// What placing annotation regions in the query frame needs: the best place's verified check
 /// and the query's local features, to verify a region's own template when it is another one.
-struct Placement {
+struct Placement<'a> {
     verified: Option<PlaceCheck>,
     query: Option<crate::geometry::LocalFeatures>,
-    config: crate::jobs::verify::VerifyConfig,
+    config: &'a crate::jobs::verify::VerifyConfig,
 }
 
-impl Placement {
+impl Placement<'_> {
     /// The check to place a region of `scene` (of `place`) through: the verified best template
     /// when it is that scene (or the region names none), else that scene's own template verified
     /// now if it has stored features; or why there is none.
@@ -508,17 +507,9 @@ impl Placement {
         let Some(query) = &self.query else {
             return Ok(Err(unplaced));
         };
-        let candidate = PlaceScore {
-            place,
-            score: 0.0,
-            cosine: 0.0,
-            template: own,
-        };
-        let checks =
-            crate::jobs::verify::check_shortlist(store, &[candidate], 1, query, &self.config)?;
-        Ok(checks
-            .into_iter()
-            .find(|c| c.inliers().is_some())
+        let check = crate::jobs::verify::check_template(store, place, own, query, self.config)?;
+        Ok(Some(check)
+            .filter(|c| c.inliers().is_some())
             .ok_or(unplaced))
     }
 }

@@ -119,7 +119,7 @@ pub struct FitContext<'a> {
 
 /// The middle frame of a template: its slot in the f-frame template and the scene's frame there
 /// (short scenes are padded cyclically).
-fn middle_frame(scene: &SceneRecord, frames_per_template: usize) -> (usize, usize) {
+pub(super) fn middle_frame(scene: &SceneRecord, frames_per_template: usize) -> (usize, usize) {
     let slot = frames_per_template / 2;
     (slot, slot % (scene.frames.max(1) as usize))
 }

@@ -10,7 +10,7 @@
 
 use rayon::prelude::*;
 
-use super::rerank::decode_blob;
+use super::rerank::{decode_blob, middle_frame};
 use super::EngineError;
 use crate::features::DecodeLimits;
 use crate::geometry::{
@@ -18,7 +18,7 @@ use crate::geometry::{
 };
 use crate::recognize::verification::{CheckOutcome, PlaceCheck};
 use crate::recognize::{PlaceScore, TemplateIndex};
-use crate::store::{SceneRecord, Store, StoreError};
+use crate::store::{Store, StoreError};
 
 /// How features are extracted and shortlists verified.
 #[derive(Clone, Debug, PartialEq, Default)]
@@ -27,13 +27,6 @@ pub struct VerifyConfig {
     pub matching: MatchConfig,
     pub ransac: RansacConfig,
     pub decode: DecodeLimits,
-}
-
-/// The frame of a template whose features are stored: its middle one (short scenes are padded
-/// cyclically, as the templates are), as the second-stage re-rankers read.
-pub fn verified_frame(scene: &SceneRecord, frames_per_template: usize) -> u32 {
-    let slot = frames_per_template / 2;
-    (slot % (scene.frames.max(1) as usize)) as u32
 }
 
 /// A template's stored value: its frame number, then the features.
@@ -126,15 +119,16 @@ fn place_features(
             extraction.without += 1;
             continue;
         };
-        let frame = verified_frame(&scene, frames_per_template);
-        let decoded = match scene.blobs.get(frame as usize) {
+        // The middle frame, as the second-stage re-rankers read it.
+        let (_, frame) = middle_frame(&scene, frames_per_template);
+        let decoded = match scene.blobs.get(frame) {
             Some(hash) => decode_blob(store, hash, &config.decode)?,
             None => None,
         };
         match decoded.map(|f| geometry::detect(&f.to_gray8(), &config.features)) {
             Some(Ok(features)) => {
                 extraction.extracted += 1;
-                values.push(((place, template), encode(frame, &features)));
+                values.push(((place, template), encode(frame as u32, &features)));
             }
             Some(Err(_)) | None => extraction.without += 1,
         }
@@ -154,33 +148,40 @@ pub fn check_shortlist(
     ranked
         .iter()
         .take(top_n)
-        .map(|candidate| {
-            let (frame, outcome) =
-                match store.local_features(candidate.place, candidate.template)? {
-                    None => (0, CheckOutcome::NoFeatures),
-                    Some(bytes) => {
-                        let (frame, template) = decode(&bytes)?;
-                        let verdict =
-                            geometry::verify(&template, query, &config.matching, &config.ransac)?;
-                        let outcome = match verdict {
-                            Some(v) => CheckOutcome::Verified {
-                                model: v.model,
-                                inliers: v.inliers.len(),
-                                mean_error_px: v.mean_error_px,
-                            },
-                            None => CheckOutcome::Rejected,
-                        };
-                        (frame, outcome)
-                    }
-                };
-            Ok(PlaceCheck {
-                place: candidate.place,
-                template: candidate.template,
-                frame,
-                outcome,
-            })
-        })
+        .map(|candidate| check_template(store, candidate.place, candidate.template, query, config))
         .collect()
+}
+
+/// Verifies one template (scene) of `place` against the query's `features`.
+pub fn check_template(
+    store: &Store,
+    place: u64,
+    template: u64,
+    query: &LocalFeatures,
+    config: &VerifyConfig,
+) -> Result<PlaceCheck, EngineError> {
+    let (frame, outcome) = match store.local_features(place, template)? {
+        None => (0, CheckOutcome::NoFeatures),
+        Some(bytes) => {
+            let (frame, stored) = decode(&bytes)?;
+            let outcome = match geometry::verify(&stored, query, &config.matching, &config.ransac)?
+            {
+                Some(v) => CheckOutcome::Verified {
+                    model: v.model,
+                    inliers: v.inliers.len(),
+                    mean_error_px: v.mean_error_px,
+                },
+                None => CheckOutcome::Rejected,
+            };
+            (frame, outcome)
+        }
+    };
+    Ok(PlaceCheck {
+        place,
+        template,
+        frame,
+        outcome,
+    })
 }
 
 /// The query frame's features, or why it has none (too small, too large, featureless).

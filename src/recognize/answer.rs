@@ -11,7 +11,7 @@ use super::calibration::{
 };
 use super::index::{IndexError, TemplateIndex};
 use super::leave_one_out::{leave_one_out_samples, LeaveOneOutConfig};
-use super::policy::{Decision, MatchPolicy, PlaceScore, UnknownReason};
+use super::policy::{Decision, MatchPolicy, PlaceScore, Recognition, UnknownReason};
 use super::rerank::{self, halge_rescore, hierarchical, RerankMode, RerankModels};
 use crate::features::Frame;
 
@@ -347,12 +347,7 @@ pub fn answer_burst_among(
             s.score -= penalty(s.place);
         }
         ranked.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.place.cmp(&b.place)));
-        recognition.best = ranked.first().copied();
-        recognition.decision = policy.threshold.decide_scores(
-            recognition.best.map(|b| (b.cosine, b.score)),
-            ranked.get(1).map(|r| r.score),
-        );
-        recognition.ranked = ranked;
+        adopt(&mut recognition, ranked, &policy.threshold);
     }
     let mut run = RerankRun::default();
     if let Some(models) = second {
@@ -372,12 +367,7 @@ pub fn answer_burst_among(
             ms: started.elapsed().as_secs_f64() * 1e3,
         };
         if rescored > 0 {
-            recognition.best = ranked.first().copied();
-            recognition.decision = policy.threshold.decide_scores(
-                recognition.best.map(|b| (b.cosine, b.score)),
-                ranked.get(1).map(|r| r.score),
-            );
-            recognition.ranked = ranked;
+            adopt(&mut recognition, ranked, &policy.threshold);
         }
     }
     let ranked_scores: Vec<f32> = recognition.ranked.iter().map(|r| r.score).collect();
@@ -430,6 +420,17 @@ pub fn answer_burst_among(
         calibrated: calibrated.is_some() && best.is_some(),
         rerank: run,
     })
+}
+
+/// Replaces `recognition`'s ranking with `ranked` (best first), decided anew by threshold (on
+/// the best place's cosine) and margin (on the new scores).
+fn adopt(recognition: &mut Recognition, ranked: Vec<PlaceScore>, threshold: &MatchPolicy) {
+    recognition.best = ranked.first().copied();
+    recognition.decision = threshold.decide_scores(
+        recognition.best.map(|b| (b.cosine, b.score)),
+        ranked.get(1).map(|r| r.score),
+    );
+    recognition.ranked = ranked;
 }
 
 /// The models of the second stage `policy` asks for, if `index` carries them.
