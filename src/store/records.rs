@@ -1,5 +1,5 @@
-//! Values stored in the sled trees (serialised as JSON, except descriptor vectors; see the module doc of
-//! [`crate::store`]).
+//! The records both backends store (as JSON: sled values, PostgreSQL `jsonb` columns; descriptor
+//! vectors as raw f32 bytes).
 
 use serde::{Deserialize, Serialize};
 
@@ -49,6 +49,21 @@ pub struct AnnotationChange {
     pub text: Option<String>,
     pub payload: Option<serde_json::Value>,
     pub region: Option<Option<Region>>,
+}
+
+impl AnnotationChange {
+    /// Applies the change to `record`.
+    pub fn apply(&self, record: &mut AnnotationRecord) {
+        if let Some(text) = &self.text {
+            record.text.clone_from(text);
+        }
+        if let Some(payload) = &self.payload {
+            record.payload = payload.clone();
+        }
+        if let Some(region) = &self.region {
+            record.region.clone_from(region);
+        }
+    }
 }
 
 /// Information attached to a place, returned with every match of it.
