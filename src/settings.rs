@@ -28,6 +28,7 @@ use crate::recognize::{
     Acceptance, CompactConfig, HubConfig, LeaveOneOutConfig, RowPrecision, DEFAULT_LOO_SAMPLES,
     DEFAULT_TARGET_PRECISION,
 };
+use crate::store::PostgresConfig;
 
 /// Prefix of the environment variables read by [`Settings::load`].
 pub const ENV_PREFIX: &str = "PLACEREC_";
@@ -59,8 +60,10 @@ pub enum SettingsError {
 pub struct Settings {
     /// Address to listen on (loopback by default).
     pub listen: SocketAddr,
-    /// Directory of the sled database.
+    /// Directory of the sled database (the default backend).
     pub data_dir: PathBuf,
+    /// Where the data lives: sled in `data_dir` (the default) or a PostgreSQL database.
+    pub storage: StorageSettings,
     /// Keep uploaded frames (content-addressed) so that descriptors can be recomputed later.
     pub keep_raw_frames: bool,
     /// Frames per scene template (f). Uploads carry 1..=f frames; shorter scenes are padded by repeating
@@ -78,6 +81,70 @@ pub struct Settings {
     /// What a query's position does (`geo.mode` off, prior or filter; `geo.filter_k`,
     /// `geo.prior_temperature`; see `placerec::recognize::geo`); an admin changes it at runtime.
     pub geo: GeoParams,
+}
+
+/// Which storage backend holds the data.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum StorageBackend {
+    /// Embedded sled in `data_dir`: one process per database.
+    #[default]
+    Sled,
+    /// A PostgreSQL database at `storage.postgres_url`, which several nodes may share.
+    Postgres,
+}
+
+/// `[storage]`: the backend and how to reach PostgreSQL when it is the one.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct StorageSettings {
+    pub backend: StorageBackend,
+    /// A libpq connection string: a URL (`postgres://user:password@host:5432/placerec`) or
+    /// `key=value` pairs.
+    pub postgres_url: String,
+    /// Connections this node keeps open at most.
+    pub postgres_pool_size: u32,
+    /// How long a connection attempt, or a wait for a free connection, may take.
+    pub postgres_connect_timeout_ms: u64,
+}
+
+impl Default for StorageSettings {
+    fn default() -> Self {
+        let postgres = PostgresConfig::default();
+        StorageSettings {
+            backend: StorageBackend::Sled,
+            postgres_url: postgres.url,
+            postgres_pool_size: postgres.pool_size,
+            postgres_connect_timeout_ms: postgres.connect_timeout_ms,
+        }
+    }
+}
+
+impl StorageSettings {
+    /// The PostgreSQL connection these settings describe.
+    pub fn postgres(&self) -> PostgresConfig {
+        PostgresConfig {
+            url: self.postgres_url.clone(),
+            pool_size: self.postgres_pool_size,
+            connect_timeout_ms: self.postgres_connect_timeout_ms,
+        }
+    }
+
+    fn check(&self) -> Result<(), String> {
+        if self.backend == StorageBackend::Postgres && self.postgres_url.trim().is_empty() {
+            return Err("storage.backend = \"postgres\" needs storage.postgres_url".into());
+        }
+        if !(1..=1000).contains(&self.postgres_pool_size) {
+            return Err(format!(
+                "storage.postgres_pool_size {} must be in 1..=1000",
+                self.postgres_pool_size
+            ));
+        }
+        if self.postgres_connect_timeout_ms == 0 {
+            return Err("storage.postgres_connect_timeout_ms must be at least 1".into());
+        }
+        Ok(())
+    }
 }
 
 /// The classes of uploaded label maps (a map setting): a label map's pixel value `k` is class
@@ -330,6 +397,7 @@ impl Default for Settings {
         Settings {
             listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
             data_dir: PathBuf::from("./placerec-data"),
+            storage: StorageSettings::default(),
             keep_raw_frames: true,
             frames_per_scene: 3,
             descriptor: DescriptorConfig::default(),
@@ -577,6 +645,7 @@ impl Settings {
         check_rerank_shortlist(self.matching.rerank_shortlist).map_err(SettingsError::Invalid)?;
         check_verify_top_n(self.matching.verify_top_n).map_err(SettingsError::Invalid)?;
         self.geo.check().map_err(SettingsError::Invalid)?;
+        self.storage.check().map_err(SettingsError::Invalid)?;
         if !(16..=2000).contains(&self.matching.verify_max_keypoints) {
             return invalid(format!(
                 "matching.verify_max_keypoints {} must be in 16..=2000",
@@ -826,7 +895,10 @@ fn set_path(table: &mut toml::Table, path: &str, raw: &str) -> Result<(), Settin
         };
     }
     // Paths and addresses must stay strings even if they look like something else.
-    let value = if matches!(*last, "data_dir" | "listen" | "format" | "level") {
+    let value = if matches!(
+        *last,
+        "data_dir" | "listen" | "format" | "level" | "backend" | "postgres_url"
+    ) {
         toml::Value::String(raw.to_string())
     } else {
         parse_value(raw)

@@ -32,6 +32,23 @@ const PROBLEM: &str = "https://placerec.dev/problems/";
 mod test_support_settings;
 use test_support_settings::test_settings;
 
+#[path = "support/postgres.rs"]
+mod test_support_postgres;
+use test_support_postgres::{postgres_server, TestDatabase};
+
+/// The test server's settings on PostgreSQL: a fresh database (kept while the value lives);
+/// `None` when no PostgreSQL server is configured (the test then checks sled only).
+fn postgres_settings(dir: &Path) -> Result<Option<(Settings, TestDatabase)>, AnyError> {
+    let Some(server) = postgres_server() else {
+        return Ok(None);
+    };
+    let database = TestDatabase::create(&server)?;
+    let mut settings = test_settings(dir);
+    settings.storage.backend = placerec::api::settings::StorageBackend::Postgres;
+    settings.storage.postgres_url = database.conninfo();
+    Ok(Some((settings, database)))
+}
+
 struct Keys {
     admin: String,
     robot: String,
@@ -725,7 +742,20 @@ fn jpeg_bomb(width: u16, height: u16) -> Vec<u8> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hostile_requests_get_problems_and_the_server_stays_up() -> TestResult {
     let dir = tempfile::tempdir()?;
-    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    hostile_requests_on(test_settings(dir.path())).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_requests_get_problems_on_postgres_too() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    match postgres_settings(dir.path())? {
+        Some((settings, _database)) => hostile_requests_on(settings).await,
+        None => Ok(()),
+    }
+}
+
+async fn hostile_requests_on(settings: Settings) -> TestResult {
+    let (ts, keys) = TestServer::start(settings).await?;
     let keys = keys.ok_or("keys")?;
     let id = create_place(&ts, &keys.robot, "target").await?;
     let summer = conditions().into_iter().next().ok_or("summer")?;
@@ -2056,7 +2086,20 @@ const ROUTES: &[(&str, &str, Need)] = &[
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn role_matrix_and_openapi_cover_every_route() -> TestResult {
     let dir = tempfile::tempdir()?;
-    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    role_matrix_on(test_settings(dir.path())).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn role_matrix_holds_on_postgres_too() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    match postgres_settings(dir.path())? {
+        Some((settings, _database)) => role_matrix_on(settings).await,
+        None => Ok(()),
+    }
+}
+
+async fn role_matrix_on(settings: Settings) -> TestResult {
+    let (ts, keys) = TestServer::start(settings).await?;
     let keys = keys.ok_or("keys")?;
     let summer = conditions().into_iter().next().ok_or("summer")?;
     let png = png_frame(1, &summer, 0)?;

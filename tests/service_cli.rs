@@ -443,3 +443,323 @@ async fn kill_nine_loses_no_acknowledged_scene() -> TestResult {
     );
     terminate(child.take().ok_or("child")?)
 }
+
+#[path = "support/postgres.rs"]
+mod test_support_postgres;
+
+/// Runs `placerec keys ARGS --postgres-url URL` and returns its stdout.
+fn keys_on_postgres(url: &str, args: &[&str]) -> Result<String, AnyError> {
+    let out = Command::new(BIN)
+        .arg("keys")
+        .args(args)
+        .args(["--postgres-url", url])
+        .output()?;
+    if !out.status.success() {
+        return Err(format!("keys {args:?}: {}", String::from_utf8_lossy(&out.stderr)).into());
+    }
+    Ok(String::from_utf8(out.stdout)?)
+}
+
+fn serve_on_postgres(dir: &Path, url: &str) -> Result<Child, AnyError> {
+    Ok(Command::new(BIN)
+        .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
+        .arg(dir)
+        .env("PLACEREC_STORAGE__BACKEND", "postgres")
+        .env("PLACEREC_STORAGE__POSTGRES_URL", url)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()?)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serve_on_postgres_follows_keys_revoked_elsewhere_and_refuses_a_second_node() -> TestResult
+{
+    let Some(server) = test_support_postgres::postgres_server() else {
+        return Ok(());
+    };
+    let database = test_support_postgres::TestDatabase::create(&server)?;
+    let url = database.conninfo();
+    let dir = tempfile::tempdir()?;
+    let key = keys_on_postgres(&url, &["create", "--role", "admin", "--label", "ops"])?
+        .trim()
+        .to_string();
+    let mut child = serve_on_postgres(dir.path(), &url)?;
+    let stderr = lines_of(child.stderr.take().ok_or("stderr")?);
+    let mut seen = Vec::new();
+    let addr = wait_for(&stderr, &mut seen, listening_addr)?;
+    let http = reqwest::Client::new();
+    let stats = |key: String| {
+        let http = http.clone();
+        let url = format!("http://{addr}/v1/admin/stats");
+        async move { http.get(url).bearer_auth(key).send_checked().await }
+    };
+    let response = stats(key.clone()).await?;
+    assert_eq!(response.status(), reqwest::StatusCode::OK);
+    let body: Value = serde_json::from_slice(response.bytes())?;
+    assert_eq!(body["store"]["backend"], "postgres", "{body}");
+
+    // A second node on the same database is refused, plainly, instead of racing the first.
+    let second = serve_on_postgres(dir.path(), &url)?.wait_with_output()?;
+    assert!(!second.status.success());
+    let said = String::from_utf8_lossy(&second.stderr);
+    assert!(said.contains("another placerec node is serving"), "{said}");
+
+    // A key created and then revoked by another process takes effect on the node within 1 s.
+    let later = keys_on_postgres(&url, &["create", "--role", "admin"])?
+        .trim()
+        .to_string();
+    let within = |deadline: std::time::Instant| std::time::Instant::now() < deadline;
+    let deadline = std::time::Instant::now() + Duration::from_secs(1);
+    while stats(later.clone()).await?.status() != reqwest::StatusCode::OK {
+        assert!(
+            within(deadline),
+            "a key created elsewhere was not honoured within 1 s"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let listed = keys_on_postgres(&url, &["list"])?;
+    let id = listed
+        .lines()
+        .find(|line| line.ends_with("\tops"))
+        .and_then(|line| line.split('\t').next())
+        .ok_or(format!("no ops key in {listed}"))?
+        .to_string();
+    keys_on_postgres(&url, &["revoke", &id])?;
+    let deadline = std::time::Instant::now() + Duration::from_secs(1);
+    while stats(key.clone()).await?.status() != reqwest::StatusCode::UNAUTHORIZED {
+        assert!(
+            within(deadline),
+            "a key revoked elsewhere was still honoured after 1 s"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    terminate(child)?;
+    Ok(())
+}
+
+/// A PostgreSQL cluster of the test's own (so that it may stop and start it), through
+/// `.ci/postgres-cluster`; stopped and removed with the value.
+struct OwnCluster {
+    dir: tempfile::TempDir,
+    port: u16,
+}
+
+impl OwnCluster {
+    fn script() -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join(".ci/postgres-cluster")
+    }
+
+    fn run(args: &[&str]) -> TestResult {
+        let out = Command::new("bash")
+            .arg(Self::script())
+            .args(args)
+            .output()?;
+        if !out.status.success() {
+            return Err(format!(
+                "postgres-cluster {args:?}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            )
+            .into());
+        }
+        Ok(())
+    }
+
+    fn new() -> Result<Self, AnyError> {
+        let dir = tempfile::Builder::new()
+            .prefix("placerec-pg-own")
+            .tempdir()?;
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port();
+        let path = dir.path().to_string_lossy().to_string();
+        Self::run(&["init", &path])?;
+        let cluster = OwnCluster { dir, port };
+        cluster.start()?;
+        Ok(cluster)
+    }
+
+    fn path(&self) -> String {
+        self.dir.path().to_string_lossy().to_string()
+    }
+
+    fn start(&self) -> TestResult {
+        Self::run(&["start", &self.path(), &self.port.to_string()])
+    }
+
+    fn stop(&self) -> TestResult {
+        Self::run(&["stop", &self.path()])
+    }
+
+    fn conninfo(&self) -> String {
+        format!(
+            "host=127.0.0.1 port={} user=postgres dbname=postgres",
+            self.port
+        )
+    }
+}
+
+impl Drop for OwnCluster {
+    fn drop(&mut self) {
+        let _ = self.stop();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serve_on_postgres_answers_queries_and_refuses_writes_while_the_database_is_down(
+) -> TestResult {
+    // Needs the server's binaries, to run a cluster it may stop; .ci/with-postgres names them.
+    if std::env::var_os("POSTGRES_TEST_BIN").is_none() {
+        assert!(
+            std::env::var_os("POSTGRES_TEST_REQUIRED").is_none(),
+            "POSTGRES_TEST_REQUIRED is set but POSTGRES_TEST_BIN is not"
+        );
+        eprintln!("POSTGRES_TEST_BIN is not set: the database outage test is skipped");
+        return Ok(());
+    }
+    let cluster = OwnCluster::new()?;
+    let dir = tempfile::tempdir()?;
+    let mut node = Command::new(BIN)
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--demo",
+            "--demo-places",
+            "8",
+        ])
+        .arg("--data-dir")
+        .arg(dir.path())
+        .env("PLACEREC_STORAGE__BACKEND", "postgres")
+        .env("PLACEREC_STORAGE__POSTGRES_URL", cluster.conninfo())
+        .env("PLACEREC_STORAGE__POSTGRES_CONNECT_TIMEOUT_MS", "1000")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()?;
+    let stdout = lines_of(node.stdout.take().ok_or("stdout")?);
+    let _stderr = lines_of(node.stderr.take().ok_or("stderr")?);
+    let mut seen = Vec::new();
+    let base = wait_for(&stdout, &mut seen, |l| {
+        l.strip_prefix("placerec demo is up on ")
+            .map(str::to_string)
+    })?;
+    let key = wait_for(&stdout, &mut seen, |l| {
+        l.strip_prefix("admin key (shown once): ")
+            .map(str::to_string)
+    })?;
+    let image = std::fs::read(dir.path().join("demo-query.jpg"))?;
+    let http = reqwest::Client::builder()
+        .timeout(Duration::from_secs(20))
+        .build()?;
+    let query = || {
+        http.post(format!("{base}/v1/query"))
+            .bearer_auth(&key)
+            .header("content-type", "image/jpeg")
+            .body(image.clone())
+    };
+    let create = |name: &str| {
+        http.post(format!("{base}/v1/places"))
+            .bearer_auth(&key)
+            .json(&serde_json::json!({ "name": name }))
+    };
+    let answered = query().send_checked().await?;
+    assert_eq!(answered.status(), reqwest::StatusCode::OK);
+    let before: Value = serde_json::from_slice(answered.bytes())?;
+    assert_eq!(before["place"]["name"], "Demo place 5", "{before}");
+    let acknowledged = create("acknowledged").send_checked().await?;
+    assert_eq!(acknowledged.status(), reqwest::StatusCode::CREATED);
+
+    cluster.stop()?;
+    // Queries go on from the index (and what they last read), with the same answer.
+    for _ in 0..3 {
+        let during = query().send_checked().await?;
+        assert_eq!(during.status(), reqwest::StatusCode::OK);
+        let during: Value = serde_json::from_slice(during.bytes())?;
+        assert_eq!(during["place"], before["place"], "{during}");
+        assert_eq!(during["annotations"], before["annotations"], "{during}");
+    }
+    // Writes are refused, saying when to try again.
+    let refused = create("while down").send_checked().await?;
+    assert_eq!(refused.status(), reqwest::StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(
+        refused
+            .headers()
+            .get("retry-after")
+            .and_then(|v| v.to_str().ok()),
+        Some("1")
+    );
+    let problem: Value = serde_json::from_slice(refused.bytes())?;
+    assert_eq!(
+        problem["type"], "https://placerec.dev/problems/unavailable",
+        "{problem}"
+    );
+    // The process stays up, /readyz says it is not ready, and /metrics says why.
+    let alive = http.get(format!("{base}/healthz")).send_checked().await?;
+    assert_eq!(alive.status(), reqwest::StatusCode::OK);
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while http
+        .get(format!("{base}/readyz"))
+        .send_checked()
+        .await?
+        .status()
+        != reqwest::StatusCode::SERVICE_UNAVAILABLE
+    {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "/readyz stayed ready with the database down"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let metrics = http.get(format!("{base}/metrics")).send_checked().await?;
+    assert_eq!(metrics.status(), reqwest::StatusCode::OK);
+    let text = String::from_utf8_lossy(metrics.bytes()).to_string();
+    assert!(text.contains("placerec_storage_available 0"), "{text}");
+
+    cluster.start()?;
+    let deadline = std::time::Instant::now() + Duration::from_secs(15);
+    loop {
+        let again = create("after").send_checked().await?;
+        if again.status() == reqwest::StatusCode::CREATED {
+            break;
+        }
+        assert_eq!(again.status(), reqwest::StatusCode::SERVICE_UNAVAILABLE);
+        assert!(
+            std::time::Instant::now() < deadline,
+            "writes did not come back within 15 s"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let listed = http
+        .get(format!("{base}/v1/places?limit=100"))
+        .bearer_auth(&key)
+        .send_checked()
+        .await?;
+    assert_eq!(listed.status(), reqwest::StatusCode::OK);
+    let listed: Value = serde_json::from_slice(listed.bytes())?;
+    let names: Vec<&str> = listed["items"]
+        .as_array()
+        .ok_or(format!("no items in {listed}"))?
+        .iter()
+        .filter_map(|p| p["name"].as_str())
+        .filter(|name| !name.starts_with("Demo place"))
+        .collect();
+    assert_eq!(names, ["acknowledged", "after"], "{listed}");
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while http
+        .get(format!("{base}/readyz"))
+        .send_checked()
+        .await?
+        .status()
+        != reqwest::StatusCode::OK
+    {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "/readyz did not come back"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let metrics = http.get(format!("{base}/metrics")).send_checked().await?;
+    let text = String::from_utf8_lossy(metrics.bytes()).to_string();
+    assert!(text.contains("placerec_storage_available 1"), "{text}");
+    terminate(node)
+}

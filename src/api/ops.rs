@@ -23,14 +23,19 @@ pub async fn healthz() -> Json<Health> {
     Json(Health { status: "ok" })
 }
 
-/// The service answers queries (503 while draining for shutdown).
+/// The service answers queries (503 while draining for shutdown, or while its database cannot be
+/// reached).
 #[utoipa::path(get, path = "/readyz", tag = "ops",
     responses((status = 200, body = Health), (status = 503, body = Problem, content_type = "application/problem+json")))]
 pub async fn readyz(state: axum::extract::State<AppState>) -> Result<Json<Health>, ApiError> {
-    if state.is_ready() {
-        Ok(Json(Health { status: "ready" }))
-    } else {
+    if !state.is_ready() {
         Err(ApiError::Unavailable("shutting down".into()))
+    } else if !state.engine().store().reachable() {
+        Err(ApiError::Unavailable(
+            "the database cannot be reached".into(),
+        ))
+    } else {
+        Ok(Json(Health { status: "ready" }))
     }
 }
 
@@ -38,14 +43,27 @@ pub async fn readyz(state: axum::extract::State<AppState>) -> Result<Json<Health
 #[utoipa::path(get, path = "/metrics", tag = "ops",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 pub async fn metrics(state: axum::extract::State<AppState>) -> Result<Response, ApiError> {
-    let counts = state.blocking(|engine| Ok(engine.job_counts()?)).await?;
-    for (label, value) in [
-        ("queued", counts.queued),
-        ("running", counts.running),
-        ("succeeded", counts.succeeded),
-        ("failed", counts.failed),
-        ("cancelled", counts.cancelled),
-    ] {
+    let available = state.engine().store().reachable();
+    metrics::gauge!("placerec_storage_available").set(if available { 1.0 } else { 0.0 });
+    // The job counts live in the database: while it is away they keep their last values (no
+    // scrape waits for a connection), and the rest (the index, the request histograms) is served.
+    let counts = match available {
+        true => match state.blocking(|engine| Ok(engine.job_counts()?)).await {
+            Ok(counts) => Some(counts),
+            Err(ApiError::Unavailable(_)) => None,
+            Err(other) => return Err(other),
+        },
+        false => None,
+    };
+    for (label, value) in counts.iter().flat_map(|counts| {
+        [
+            ("queued", counts.queued),
+            ("running", counts.running),
+            ("succeeded", counts.succeeded),
+            ("failed", counts.failed),
+            ("cancelled", counts.cancelled),
+        ]
+    }) {
         metrics::gauge!("placerec_jobs", "state" => label).set(value as f64);
     }
     let index = state.engine().snapshot();

@@ -361,7 +361,7 @@ fn accept(
     kind: &str,
     placement: Option<&Placement<'_>>,
 ) -> Result<MatchedPlace, ApiError> {
-    let condition = store.get_scene(place, scene)?.map(|s| s.condition);
+    let condition = store.scene_condition(place, scene)?;
     answer.status = "match".into();
     answer.annotations = store
         .annotations_of(place)?

@@ -16,7 +16,7 @@ use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetReques
 use tower_http::trace::TraceLayer;
 
 use super::conn::{self, ConnLimits};
-use super::settings::Settings;
+use super::settings::{Settings, StorageBackend};
 use super::{handle_layer_error, request_timeout, routes, ApiError, AppState};
 use crate::jobs::{Engine, EngineConfig, EngineError, RuntimeSettings};
 use crate::store::{Store, StoreError};
@@ -67,13 +67,10 @@ pub fn engine_config(settings: &Settings) -> (EngineConfig, RuntimeSettings) {
     settings.engine_config()
 }
 
-/// Opens the store in `settings.data_dir` and the engine over it (blocking; threads not started).
+/// Opens the store (sled in `settings.data_dir`, or PostgreSQL) and the engine over it (blocking;
+/// threads not started).
 pub fn open_engine(settings: &Settings) -> Result<Arc<Engine>, ServerError> {
-    std::fs::create_dir_all(&settings.data_dir)?;
-    let store = Store::open(&settings.data_dir).map_err(|source| ServerError::Store {
-        dir: settings.data_dir.display().to_string(),
-        source,
-    })?;
+    let store = open_store(settings)?;
     let (config, runtime) = engine_config(settings);
     Ok(Engine::open_with_compact(
         Arc::new(store),
@@ -81,6 +78,25 @@ pub fn open_engine(settings: &Settings) -> Result<Arc<Engine>, ServerError> {
         runtime,
         settings.index.compact_policy(),
     )?)
+}
+
+/// Opens the store that `settings.storage` names.
+pub fn open_store(settings: &Settings) -> Result<Store, ServerError> {
+    match settings.storage.backend {
+        StorageBackend::Sled => {
+            std::fs::create_dir_all(&settings.data_dir)?;
+            Store::open(&settings.data_dir).map_err(|source| ServerError::Store {
+                dir: settings.data_dir.display().to_string(),
+                source,
+            })
+        }
+        StorageBackend::Postgres => Store::open_postgres(&settings.storage.postgres())
+            .and_then(|store| store.claim_serving().map(|()| store))
+            .map_err(|source| ServerError::Store {
+                dir: "PostgreSQL (storage.postgres_url)".into(),
+                source,
+            }),
+    }
 }
 
 fn panic_response(_: Box<dyn std::any::Any + Send + 'static>) -> Response<axum::body::Body> {

@@ -1,11 +1,24 @@
-//! `placerec keys`: manage API keys directly in the data directory (while the server is stopped: sled
-//! allows one process per database; with the server running use `POST /v1/admin/keys`).
+//! `placerec keys`: manage API keys directly in the database. On sled, while the server is stopped
+//! (sled allows one process per database; with the server running use `POST /v1/admin/keys`); on
+//! PostgreSQL (`--postgres-url`), at any time.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::store::{Role, Store};
+use crate::store::{PostgresConfig, Role, Store};
+
+/// Which database the keys live in.
+#[derive(Debug, clap::Args)]
+pub struct KeyStore {
+    /// The sled data directory (the embedded default).
+    #[arg(long, default_value = "./placerec-data")]
+    data_dir: PathBuf,
+    /// A PostgreSQL connection string (`storage.postgres_url`); when given, the keys are kept
+    /// there and `--data-dir` is not used.
+    #[arg(long)]
+    postgres_url: Option<String>,
+}
 
 /// Arguments of `placerec keys`.
 #[derive(Debug, clap::Args)]
@@ -24,23 +37,31 @@ pub enum KeysCommand {
         role: Role,
         #[arg(long, default_value = "")]
         label: String,
-        #[arg(long, default_value = "./placerec-data")]
-        data_dir: PathBuf,
+        #[command(flatten)]
+        store: KeyStore,
     },
     /// List keys (ids, roles, labels; never the keys).
     List {
-        #[arg(long, default_value = "./placerec-data")]
-        data_dir: PathBuf,
+        #[command(flatten)]
+        store: KeyStore,
     },
     /// Revoke a key by id.
     Revoke {
         id: u64,
-        #[arg(long, default_value = "./placerec-data")]
-        data_dir: PathBuf,
+        #[command(flatten)]
+        store: KeyStore,
     },
 }
 
-fn open(dir: &PathBuf) -> anyhow::Result<Store> {
+fn open(at: &KeyStore) -> anyhow::Result<Store> {
+    if let Some(url) = &at.postgres_url {
+        let config = PostgresConfig {
+            url: url.clone(),
+            ..PostgresConfig::default()
+        };
+        return Store::open_postgres(&config).context("cannot open the PostgreSQL database");
+    }
+    let dir = &at.data_dir;
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     Store::open(dir).with_context(|| {
         format!(
@@ -52,12 +73,8 @@ fn open(dir: &PathBuf) -> anyhow::Result<Store> {
 
 pub fn run(args: KeysArgs) -> anyhow::Result<()> {
     match args.command {
-        KeysCommand::Create {
-            role,
-            label,
-            data_dir,
-        } => {
-            let store = open(&data_dir)?;
+        KeysCommand::Create { role, label, store } => {
+            let store = open(&store)?;
             let (key, record) = store.create_key(role, &label)?;
             eprintln!(
                 "created {} key {} (store it now; it is not shown again)",
@@ -65,8 +82,8 @@ pub fn run(args: KeysArgs) -> anyhow::Result<()> {
             );
             println!("{key}");
         }
-        KeysCommand::List { data_dir } => {
-            let store = open(&data_dir)?;
+        KeysCommand::List { store } => {
+            let store = open(&store)?;
             let mut keys: Vec<_> = store.keys()?.into_iter().map(|(_, r)| r).collect();
             keys.sort_by_key(|r| r.id);
             for r in keys {
@@ -79,8 +96,8 @@ pub fn run(args: KeysArgs) -> anyhow::Result<()> {
                 );
             }
         }
-        KeysCommand::Revoke { id, data_dir } => {
-            let store = open(&data_dir)?;
+        KeysCommand::Revoke { id, store } => {
+            let store = open(&store)?;
             if !store.revoke_key(id)? {
                 anyhow::bail!("no key with id {id}");
             }
