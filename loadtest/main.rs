@@ -113,6 +113,15 @@ struct Args {
     /// Write the results as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Storage of the in-process server: `sled` (a temporary directory) or `postgres` (the empty
+    /// database `--postgres-url` names; give each run a fresh one).
+    #[arg(long, default_value = "sled")]
+    backend: String,
+    /// The PostgreSQL connection string for `--backend postgres` (left out of the JSON report:
+    /// it may hold a password).
+    #[arg(long)]
+    #[serde(skip)]
+    postgres_url: Option<String>,
     /// A setting of the in-process server, as `placerec serve --set` takes it (`path=value`,
     /// e.g. `index.compact_shortlist=20`); repeatable. Applied after the flags above.
     #[arg(long = "set", value_name = "PATH=VALUE", value_parser = parse_setting)]
@@ -193,6 +202,8 @@ struct MixedReport {
     retrain_outlasted_phase: bool,
     uploads_ok: usize,
     uploads_failed: usize,
+    /// Latency of the robot uploads of the phase (one uploader, while queries and a retrain run).
+    upload_latency_ms: stats::Latency,
     /// p99 during the retrain / idle p99.
     p99_ratio: f64,
 }
@@ -283,6 +294,9 @@ fn main() -> anyhow::Result<()> {
     }
     if args.panorama_depth && !args.panorama {
         bail!("--panorama-depth goes with --panorama");
+    }
+    if args.addr.is_some() && (args.backend != "sled" || args.postgres_url.is_some()) {
+        bail!("--backend and --postgres-url choose the storage of the in-process server: a server at --addr has its own");
     }
     if args.panorama && (args.seed_http || args.addr.is_some() || !args.no_mixed) {
         bail!("--panorama seeds through the library of an in-process server: use it with --no-mixed and without --addr or --seed-http");
@@ -554,7 +568,11 @@ async fn start_in_process(args: &Args) -> anyhow::Result<Service> {
             args.server_query_concurrency.to_string(),
         ),
         ("jobs.train_threads".into(), args.train_threads.to_string()),
+        ("storage.backend".into(), args.backend.clone()),
     ];
+    if let Some(url) = &args.postgres_url {
+        overrides.push(("storage.postgres_url".into(), url.clone()));
+    }
     overrides.extend(args.settings.iter().cloned());
     // No environment: a stray PLACEREC_* variable must not change what a run measures.
     let settings = Settings::load(None, std::iter::empty(), &overrides)?;
@@ -762,21 +780,26 @@ async fn mixed_phase(
         let interval = Duration::from_millis(args.upload_interval_ms);
         tokio::spawn(async move {
             let (mut ok, mut failed) = (0usize, 0usize);
+            let mut latencies_ms = Vec::new();
             let mut i = 0usize;
             while !stop.load(Ordering::Relaxed) {
                 let (p, frames) = &upload_scenes[i % upload_scenes.len()];
                 i += 1;
                 let id = ids.get(*p as usize).copied().unwrap_or(0);
+                let started = Instant::now();
                 match api
                     .upload_scene(&robot, id, "loadtest upload", frames.clone())
                     .await
                 {
-                    Ok(201) => ok += 1,
+                    Ok(201) => {
+                        ok += 1;
+                        latencies_ms.push(started.elapsed().as_secs_f64() * 1e3);
+                    }
                     _ => failed += 1,
                 }
                 tokio::time::sleep(interval).await;
             }
-            (ok, failed)
+            (ok, failed, stats::Latency::of(&mut latencies_ms))
         })
     };
     let bounds = Bounds {
@@ -795,7 +818,8 @@ async fn mixed_phase(
     .await;
     phase_over.store(true, Ordering::Relaxed);
     uploads_stop.store(true, Ordering::Relaxed);
-    let (uploads_ok, uploads_failed) = uploader.await.unwrap_or((0, 0));
+    let (uploads_ok, uploads_failed, upload_latency_ms) =
+        uploader.await.unwrap_or((0, 0, stats::Latency::default()));
     let (last_job, finished) = poller.await.unwrap_or((job, Vec::new()));
     let job_now = api.job(&target.admin, last_job).await?;
     let outlasted = matches!(job_now["state"].as_str(), Some("queued" | "running"));
@@ -826,10 +850,11 @@ async fn mixed_phase(
         retrain_outlasted_phase: outlasted,
         uploads_ok,
         uploads_failed,
+        upload_latency_ms,
         p99_ratio: ratio,
     };
     println!(
-        "  during the phase: {} retrain(s) of all places finished, {} places trained, last job {} {} ({}/{}); {} uploads ok, {} failed; p99 {:.1} ms vs idle {:.1} ms = {:.2}x",
+        "  during the phase: {} retrain(s) of all places finished, {} places trained, last job {} {} ({}/{}); {} uploads ok (p50 {:.1} ms, p99 {:.1} ms), {} failed; p99 {:.1} ms vs idle {:.1} ms = {:.2}x",
         mixed.retrain_jobs_finished,
         mixed.places_trained_in_phase,
         last_job,
@@ -837,6 +862,8 @@ async fn mixed_phase(
         mixed.retrain_done_places,
         mixed.retrain_total_places,
         uploads_ok,
+        mixed.upload_latency_ms.p50,
+        mixed.upload_latency_ms.p99,
         uploads_failed,
         phase.latency_ms.p99,
         idle_p99,
