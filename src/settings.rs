@@ -17,9 +17,9 @@ use crate::features::{DecodeLimits, DescriptorConfig};
 use crate::geometry::{FeatureConfig, RansacConfig};
 use crate::jobs::verify::VerifyConfig;
 use crate::jobs::{
-    check_rerank_shortlist, check_target_precision, check_verify_top_n, CompactPolicy,
-    EngineConfig, RerankTraining, RuntimeSettings, ScenePolicy, DEFAULT_COMPACT_MIN_TEMPLATES,
-    DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE,
+    check_rerank_shortlist, check_target_precision, check_verify_top_n, ClusterConfig,
+    CompactPolicy, EngineConfig, RerankTraining, RuntimeSettings, ScenePolicy,
+    DEFAULT_COMPACT_MIN_TEMPLATES, DEFAULT_MAX_SOLVE_SCENES, DEFAULT_MERGE_COSINE,
 };
 use crate::recognize::geo::GeoParams;
 use crate::recognize::rerank::{RerankMode, DEFAULT_RERANK_SHORTLIST};
@@ -106,16 +106,29 @@ pub struct StorageSettings {
     pub postgres_pool_size: u32,
     /// How long a connection attempt, or a wait for a free connection, may take.
     pub postgres_connect_timeout_ms: u64,
+    /// This node's name in job leases (empty: `hostname:pid`); nodes sharing a database must
+    /// not share one.
+    pub node_id: String,
+    /// How long a job a node claimed stays its without a heartbeat (the heartbeat runs every
+    /// third of it): how soon another node resumes the job of a node that died.
+    pub job_lease_ms: u64,
+    /// The longest a node goes without checking whether other nodes changed the map (it also
+    /// hears of changes at once, by notification, while that connection holds).
+    pub follow_poll_ms: u64,
 }
 
 impl Default for StorageSettings {
     fn default() -> Self {
         let postgres = PostgresConfig::default();
+        let cluster = ClusterConfig::default();
         StorageSettings {
             backend: StorageBackend::Sled,
             postgres_url: postgres.url,
             postgres_pool_size: postgres.pool_size,
             postgres_connect_timeout_ms: postgres.connect_timeout_ms,
+            node_id: postgres.node,
+            job_lease_ms: u64::try_from(cluster.lease.as_millis()).unwrap_or(u64::MAX),
+            follow_poll_ms: u64::try_from(cluster.follow_poll.as_millis()).unwrap_or(u64::MAX),
         }
     }
 }
@@ -127,6 +140,15 @@ impl StorageSettings {
             url: self.postgres_url.clone(),
             pool_size: self.postgres_pool_size,
             connect_timeout_ms: self.postgres_connect_timeout_ms,
+            node: self.node_id.clone(),
+        }
+    }
+
+    /// The lease and follow timing these settings describe.
+    pub fn cluster(&self) -> ClusterConfig {
+        ClusterConfig {
+            lease: Duration::from_millis(self.job_lease_ms),
+            follow_poll: Duration::from_millis(self.follow_poll_ms),
         }
     }
 
@@ -142,6 +164,18 @@ impl StorageSettings {
         }
         if self.postgres_connect_timeout_ms == 0 {
             return Err("storage.postgres_connect_timeout_ms must be at least 1".into());
+        }
+        if !(300..=3_600_000).contains(&self.job_lease_ms) {
+            return Err(format!(
+                "storage.job_lease_ms {} must be in 300..=3600000",
+                self.job_lease_ms
+            ));
+        }
+        if !(10..=600_000).contains(&self.follow_poll_ms) {
+            return Err(format!(
+                "storage.follow_poll_ms {} must be in 10..=600000",
+                self.follow_poll_ms
+            ));
         }
         Ok(())
     }
@@ -819,6 +853,7 @@ impl Settings {
                     decode: self.decode_limits(),
                     ..VerifyConfig::default()
                 },
+                cluster: self.storage.cluster(),
             },
             RuntimeSettings {
                 gamma: self.lors.gamma,

@@ -1,6 +1,5 @@
 //! The real binary: `placerec keys create`, `placerec serve` (graceful SIGTERM) and `placerec serve --demo`.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
@@ -14,63 +13,9 @@ use serde_json::Value;
 mod conformance;
 use conformance::SendChecked;
 
-type TestResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
-type AnyError = Box<dyn std::error::Error + Send + Sync>;
-
-const BIN: &str = env!("CARGO_BIN_EXE_placerec");
-
-/// Forwards every line of a child's pipe to a channel (so reads can time out).
-fn lines_of(pipe: impl std::io::Read + Send + 'static) -> mpsc::Receiver<String> {
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(pipe).lines() {
-            let Ok(line) = line else { break };
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    rx
-}
-
-/// Waits for the first line for which `pick` returns something.
-fn wait_for<T>(
-    rx: &mpsc::Receiver<String>,
-    seen: &mut Vec<String>,
-    pick: impl Fn(&str) -> Option<T>,
-) -> Result<T, AnyError> {
-    loop {
-        let line = rx
-            .recv_timeout(Duration::from_secs(120))
-            .map_err(|e| format!("{e}; output so far:\n{}", seen.join("\n")))?;
-        if let Some(found) = pick(&line) {
-            return Ok(found);
-        }
-        seen.push(line);
-    }
-}
-
-fn listening_addr(line: &str) -> Option<String> {
-    let v: Value = serde_json::from_str(line).ok()?;
-    (v["message"] == "listening").then(|| v["addr"].as_str().map(str::to_string))?
-}
-
-/// SIGTERM through kill(1) (no libc dependency); waits for a clean exit.
-fn terminate(mut child: Child) -> TestResult {
-    let status = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()?;
-    assert!(status.success());
-    for _ in 0..200 {
-        if let Some(exit) = child.try_wait()? {
-            assert!(exit.success(), "serve exited with {exit}");
-            return Ok(());
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    child.kill()?;
-    Err("serve did not stop within 10 s of SIGTERM".into())
-}
+#[path = "support/process.rs"]
+mod process;
+use process::{lines_of, listening_addr, terminate, wait_for, AnyError, TestResult, BIN};
 
 fn serve(dir: &Path, extra: &[&str]) -> Result<Child, AnyError> {
     Ok(Command::new(BIN)
@@ -473,8 +418,7 @@ fn serve_on_postgres(dir: &Path, url: &str) -> Result<Child, AnyError> {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn serve_on_postgres_follows_keys_revoked_elsewhere_and_refuses_a_second_node() -> TestResult
-{
+async fn serve_on_postgres_follows_keys_created_and_revoked_by_another_process() -> TestResult {
     let Some(server) = test_support_postgres::postgres_server() else {
         return Ok(());
     };
@@ -498,12 +442,6 @@ async fn serve_on_postgres_follows_keys_revoked_elsewhere_and_refuses_a_second_n
     assert_eq!(response.status(), reqwest::StatusCode::OK);
     let body: Value = serde_json::from_slice(response.bytes())?;
     assert_eq!(body["store"]["backend"], "postgres", "{body}");
-
-    // A second node on the same database is refused, plainly, instead of racing the first.
-    let second = serve_on_postgres(dir.path(), &url)?.wait_with_output()?;
-    assert!(!second.status.success());
-    let said = String::from_utf8_lossy(&second.stderr);
-    assert!(said.contains("another placerec node is serving"), "{said}");
 
     // A key created and then revoked by another process takes effect on the node within 1 s.
     let later = keys_on_postgres(&url, &["create", "--role", "admin"])?

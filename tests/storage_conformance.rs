@@ -5,8 +5,8 @@
 //! `POSTGRES_TEST_REQUIRED` is set (as `.ci/with-postgres` sets it), when it fails.
 
 use placerec::store::{
-    sha256, AnnotationChange, JobKind, JobRecord, JobState, ModelRecord, NewScene, PostgresConfig,
-    Projection, Region, Role, Store, StoreError,
+    sha256, AnnotationChange, ClusterLock, JobKind, JobRecord, JobState, ModelRecord, NewScene,
+    PostgresConfig, Projection, Region, Role, Store, StoreError,
 };
 
 type TestResult = Result<(), Box<dyn std::error::Error>>;
@@ -649,5 +649,220 @@ fn a_pg_dump_restores_into_a_database_placerec_opens_whole() -> TestResult {
         fresh.id,
         key_record.id
     );
+    Ok(())
+}
+
+#[test]
+fn cancels_and_the_active_jobs_agree_on_both_backends() -> TestResult {
+    on_both(|db| {
+        let store = db.open()?;
+        let mut queued = job(store.new_job_id()?, vec![1, 2]);
+        queued.state = JobState::Queued;
+        store.put_job(&queued)?;
+        let running = job(store.new_job_id()?, vec![3]);
+        store.put_job(&running)?;
+        let mut done = job(store.new_job_id()?, vec![4]);
+        done.state = JobState::Succeeded;
+        store.put_job(&done)?;
+        let active: Vec<u64> = store.active_jobs()?.iter().map(|j| j.id).collect();
+        assert_eq!(active, vec![queued.id, running.id]);
+
+        let cancelled = store.request_cancel(queued.id)?.ok_or("queued job")?;
+        assert_eq!(cancelled.state, JobState::Cancelled);
+        assert!(cancelled.cancel_requested && cancelled.finished_at_ms.is_some());
+        let asked = store.request_cancel(running.id)?.ok_or("running job")?;
+        assert_eq!(
+            asked.state,
+            JobState::Running,
+            "a running job stops on its node"
+        );
+        assert!(asked.cancel_requested);
+        let finished = store.request_cancel(done.id)?.ok_or("finished job")?;
+        assert_eq!(finished.state, JobState::Succeeded);
+        assert!(
+            !finished.cancel_requested,
+            "a finished job is left as it was"
+        );
+        assert!(store.request_cancel(999_999)?.is_none());
+        // One node: nothing to claim or follow, and a cluster lock just runs its work.
+        if let Reopen::Sled(_) = db {
+            assert!(!store.is_shared() && store.node().is_none());
+            assert!(store.map_version()?.is_none());
+            assert!(matches!(
+                store.claim_job(std::time::Duration::from_secs(1)),
+                Err(StoreError::Invalid(_))
+            ));
+            assert_eq!(store.exclusive(ClusterLock::DirtyQueue, || 7)?, 7);
+        }
+        drop(store);
+        let reopened = db.open()?;
+        assert_eq!(
+            reopened.get_job(running.id)?.map(|j| j.cancel_requested),
+            Some(true)
+        );
+        let active: Vec<u64> = reopened.active_jobs()?.iter().map(|j| j.id).collect();
+        assert_eq!(active, vec![running.id]);
+        Ok(())
+    })
+}
+
+/// A store of `db` that names itself `node` in leases and model rows.
+fn node_store(db: &TestDatabase, node: &str) -> Result<Store, StoreError> {
+    Store::open_postgres(&PostgresConfig {
+        node: node.to_string(),
+        ..db.config()
+    })
+}
+
+#[test]
+fn postgres_jobs_are_claimed_once_under_a_lease_and_resumed_when_it_runs_out() -> TestResult {
+    let Some(server) = postgres_server() else {
+        return Ok(());
+    };
+    let db = TestDatabase::create(&server)?;
+    let (one, two) = (node_store(&db, "node-1")?, node_store(&db, "node-2")?);
+    assert!(one.is_shared());
+    assert_eq!(one.node(), Some("node-1"));
+    let long = std::time::Duration::from_secs(60);
+    let mut ids = Vec::new();
+    for _ in 0..6 {
+        let mut queued = job(one.new_job_id()?, vec![1]);
+        queued.state = JobState::Queued;
+        one.put_job(&queued)?;
+        ids.push(queued.id);
+    }
+    // Eight claimers on two nodes at once: every job is claimed by exactly one of them.
+    let claimed: Vec<u64> = std::thread::scope(|scope| {
+        let claimers: Vec<_> = (0..8)
+            .map(|i| {
+                let store = if i % 2 == 0 { &one } else { &two };
+                scope.spawn(move || {
+                    let mut mine = Vec::new();
+                    while let Ok(Some(id)) = store.claim_job(long) {
+                        mine.push(id);
+                    }
+                    mine
+                })
+            })
+            .collect();
+        claimers
+            .into_iter()
+            .flat_map(|c| c.join().unwrap_or_default())
+            .collect()
+    });
+    let mut sorted = claimed.clone();
+    sorted.sort_unstable();
+    assert_eq!(sorted, ids, "each job claimed once");
+    assert_eq!(
+        one.claim_job(long)?,
+        None,
+        "held jobs are not claimed again"
+    );
+
+    // The holder extends its lease; the other node cannot; a cancel shows in the extension.
+    let first = ids[0];
+    let (holder, other) = match one.job_lease(first)? {
+        Some((owner, true)) if owner == "node-1" => (&one, &two),
+        Some((owner, true)) if owner == "node-2" => (&two, &one),
+        lease => return Err(format!("unexpected lease {lease:?}").into()),
+    };
+    assert_eq!(other.renew_lease(first, long)?, None);
+    assert_eq!(holder.renew_lease(first, long)?, Some(false));
+    let mut running = holder.get_job(first)?.ok_or("job")?;
+    running.state = JobState::Running;
+    holder.put_job(&running)?;
+    other.request_cancel(first)?;
+    assert_eq!(holder.renew_lease(first, long)?, Some(true));
+
+    // A running job whose lease ran out is claimed again, queued to resume, counted as resumed.
+    let mut orphan = job(one.new_job_id()?, vec![2]);
+    orphan.state = JobState::Queued;
+    one.put_job(&orphan)?;
+    let short = std::time::Duration::from_millis(200);
+    assert_eq!(one.claim_job(short)?, Some(orphan.id));
+    orphan.state = JobState::Running;
+    one.put_job(&orphan)?;
+    assert_eq!(two.claim_job(long)?, None, "the lease still runs");
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    assert_eq!(two.claim_job(long)?, Some(orphan.id));
+    let resumed = two.get_job(orphan.id)?.ok_or("job")?;
+    assert_eq!((resumed.state, resumed.resumed), (JobState::Queued, 1));
+    assert_eq!(
+        one.renew_lease(orphan.id, long)?,
+        None,
+        "the first node lost it"
+    );
+    assert_eq!(
+        one.job_lease(orphan.id)?,
+        Some(("node-2".to_string(), true))
+    );
+    // Released, it is nobody's, and a queued job nobody holds is claimable at once.
+    two.release_job(orphan.id)?;
+    assert_eq!(two.job_lease(orphan.id)?, None);
+    assert_eq!(one.claim_job(long)?, Some(orphan.id));
+    Ok(())
+}
+
+#[test]
+fn postgres_map_version_grows_with_each_change_and_is_notified() -> TestResult {
+    let Some(server) = postgres_server() else {
+        return Ok(());
+    };
+    let db = TestDatabase::create(&server)?;
+    let (a, b) = (node_store(&db, "node-a")?, node_store(&db, "node-b")?);
+    let mut listener = b.listen_map()?.ok_or("a listener on PostgreSQL")?;
+    let quiet = std::time::Duration::from_millis(100);
+    let heard = std::time::Duration::from_secs(5);
+    while listener.wait(quiet)? {}
+    let start = a.map_version()?.ok_or("a map version")?;
+    let place = a.create_place("p", &[])?;
+    let scene_id = a.add_scene(scene(place.id, "day", 1, b"raw"))?.id;
+    // Places and scenes are inputs, not what queries are answered from.
+    assert_eq!(a.map_version()?, Some(start));
+    a.put_model(&model(place.id, vec![scene_id]), None)?;
+    let after_model = a.map_version()?.ok_or("version")?;
+    assert!(after_model > start);
+    assert!(listener.wait(heard)?, "a model write is notified");
+    // b reads what a wrote; a does not read back its own write.
+    let (changed, places) = b.models_written_since(start)?;
+    assert_eq!(
+        changed.iter().map(|m| m.place).collect::<Vec<_>>(),
+        vec![place.id]
+    );
+    assert_eq!(places, vec![place.id]);
+    let (own, _) = a.models_written_since(start)?;
+    assert!(own.is_empty(), "{own:?}");
+    assert!(b.models_written_since(after_model)?.0.is_empty());
+
+    b.put_meta_json("runtime_settings_test", &serde_json::json!({"gamma": 0.5}))?;
+    let after_meta = b.map_version()?.ok_or("version")?;
+    assert!(after_meta > after_model);
+    assert!(listener.wait(heard)?, "a setting write is notified");
+    a.delete_place(place.id)?;
+    let after_delete = a.map_version()?.ok_or("version")?;
+    assert!(after_delete > after_meta);
+    assert!(listener.wait(heard)?, "a delete is notified");
+    let (changed, places) = b.models_written_since(after_meta)?;
+    assert!(changed.is_empty() && places.is_empty());
+    assert!(!listener.wait(quiet)?, "nothing else was notified");
+
+    // The cluster lock keeps two nodes' work apart.
+    let inside = std::sync::atomic::AtomicBool::new(false);
+    let overlapped = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        for store in [&a, &b, &a, &b] {
+            let (inside, overlapped) = (&inside, &overlapped);
+            scope.spawn(move || {
+                store.exclusive(ClusterLock::DirtyQueue, || {
+                    if inside.swap(true, std::sync::atomic::Ordering::SeqCst) {
+                        overlapped.store(true, std::sync::atomic::Ordering::SeqCst);
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(30));
+                    inside.store(false, std::sync::atomic::Ordering::SeqCst);
+                })
+            });
+        }
+    });
+    assert!(!overlapped.load(std::sync::atomic::Ordering::SeqCst));
     Ok(())
 }

@@ -11,7 +11,7 @@ use super::{page_limit, parse_cursor, ApiError, ApiJson, ApiPath, ApiQuery, AppS
 use crate::jobs::fusion::{FusionInUse, FusionSettings};
 use crate::jobs::panorama::{FompInUse, FompSettings};
 use crate::jobs::rerank::mode_byte;
-use crate::jobs::{Engine, JobCounts, RuntimeSettings};
+use crate::jobs::{Engine, FollowStatus, JobCounts, RuntimeSettings};
 use crate::recognize::geo::GeoParams;
 use crate::recognize::rerank::RerankMode;
 use crate::recognize::verification::VerifyMode;
@@ -234,6 +234,8 @@ pub struct Stats {
     pub rerank: Vec<RerankStats>,
     /// The panorama index and its learned view (w_A) and modality (w_M) weights.
     pub panorama: PanoramaStats,
+    /// This node, and how far its index follows the map other nodes change (PostgreSQL).
+    pub follow: FollowStatus,
 }
 
 /// What one re-rank mode's models cost.
@@ -778,6 +780,7 @@ pub async fn stats(
                 .as_ref()
                 .map_or((0, 0, 0), |p| (p.len(), p.templates(), p.bytes()));
             Ok(Stats {
+                follow: engine.follow_status(),
                 panorama: PanoramaStats {
                     places,
                     templates,

@@ -23,8 +23,9 @@ pub async fn healthz() -> Json<Health> {
     Json(Health { status: "ok" })
 }
 
-/// The service answers queries (503 while draining for shutdown, or while its database cannot be
-/// reached).
+/// The service answers queries (503 while draining for shutdown, while its database cannot be
+/// reached, and, on a database several nodes share, until the node has loaded every change
+/// committed before its first check).
 #[utoipa::path(get, path = "/readyz", tag = "ops",
     responses((status = 200, body = Health), (status = 503, body = Problem, content_type = "application/problem+json")))]
 pub async fn readyz(state: axum::extract::State<AppState>) -> Result<Json<Health>, ApiError> {
@@ -33,6 +34,10 @@ pub async fn readyz(state: axum::extract::State<AppState>) -> Result<Json<Health
     } else if !state.engine().store().reachable() {
         Err(ApiError::Unavailable(
             "the database cannot be reached".into(),
+        ))
+    } else if !state.engine().follow_status().caught_up {
+        Err(ApiError::Unavailable(
+            "the index is catching up with the map".into(),
         ))
     } else {
         Ok(Json(Health { status: "ready" }))
@@ -70,6 +75,10 @@ pub async fn metrics(state: axum::extract::State<AppState>) -> Result<Response, 
     metrics::gauge!("placerec_index_templates").set(index.len() as f64);
     metrics::gauge!("placerec_index_places").set(index.places() as f64);
     metrics::gauge!("placerec_index_bytes").set(index.bytes() as f64);
+    let follow = state.engine().follow_status();
+    metrics::gauge!("placerec_map_version_loaded").set(follow.loaded_version as f64);
+    metrics::gauge!("placerec_map_version_observed").set(follow.observed_version as f64);
+    metrics::gauge!("placerec_map_follow_refreshes").set(follow.refreshes as f64);
     let body = match &state.inner.metrics {
         Some(handle) => {
             handle.run_upkeep();

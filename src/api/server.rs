@@ -90,12 +90,14 @@ pub fn open_store(settings: &Settings) -> Result<Store, ServerError> {
                 source,
             })
         }
-        StorageBackend::Postgres => Store::open_postgres(&settings.storage.postgres())
-            .and_then(|store| store.claim_serving().map(|()| store))
-            .map_err(|source| ServerError::Store {
-                dir: "PostgreSQL (storage.postgres_url)".into(),
-                source,
-            }),
+        StorageBackend::Postgres => {
+            Store::open_postgres(&settings.storage.postgres()).map_err(|source| {
+                ServerError::Store {
+                    dir: "PostgreSQL (storage.postgres_url)".into(),
+                    source,
+                }
+            })
+        }
     }
 }
 

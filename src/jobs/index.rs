@@ -334,6 +334,11 @@ impl TemplateCache {
             .collect()
     }
 
+    /// The places held, by id.
+    pub fn place_ids(&self) -> Vec<u64> {
+        self.lock().keys().copied().collect()
+    }
+
     /// Removes a place.
     pub fn remove(&self, place: u64) {
         self.lock().remove(&place);

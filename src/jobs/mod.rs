@@ -9,8 +9,11 @@
 //!   that many places at once; the choice is made again for every small batch of places and every build;
 //! - the **debouncer** turns uploads into a `dirty` job once no upload has arrived for `debounce`.
 //!
-//! Jobs are persisted in the store. A job found `running` at start (the process died while it ran) is put
-//! back in the queue and resumes, skipping the places it had finished. Cancellation and shutdown are
+//! Jobs are persisted in the store. On sled, a job found `running` at start (the process died while it ran)
+//! is put back in the queue and resumes, skipping the places it had finished. On PostgreSQL, where several
+//! nodes share the jobs, the worker claims each job under a lease instead, and a job whose node died is
+//! resumed by whichever node claims it once the lease ran out; each node also follows the models the others
+//! train (see [`cluster`]). Cancellation and shutdown are
 //! checked between places and, through a stop check the solver polls, between the steps of a place's
 //! solve and its scene reads, so they wait for one solver step (a cancelled place writes nothing); a
 //! place's cost itself is bounded by the scene policy of [`plan`]. After each job (and every few seconds
@@ -29,6 +32,7 @@
 //! happen at most every [`PUBLISH_EVERY`] and never sooner than [`PUBLISH_BUILD_FACTOR`] times the last
 //! build's duration after it, so a large index's rebuild cannot dominate a long job.
 
+pub mod cluster;
 pub mod demo;
 pub mod fusion;
 pub mod geo;
@@ -61,12 +65,13 @@ use crate::recognize::{
 };
 use crate::store::migrate::PRENORMALISE_KEY;
 use crate::store::{
-    now_ms, FeatureProgress, JobKind, JobRecord, JobState, ModelRecord, RerankProgress, Store,
-    StoreError,
+    now_ms, ClusterLock, FeatureProgress, JobKind, JobRecord, JobState, MapListener, ModelRecord,
+    RerankProgress, Store, StoreError,
 };
 use fusion::{FusionInUse, FusionMode, FusionSettings, LearnedWeights};
 use panorama::{FompInUse, FompMode, FompSettings, PanoramaIndex, StoredLearnedFomp};
 
+pub use cluster::{ClusterConfig, FollowStatus};
 pub use index::{
     build_calibrated, CompactPolicy, IndexSlot, PlaceTemplates, PreparedPlace, Template,
     TemplateCache, DEFAULT_COMPACT_MIN_TEMPLATES,
@@ -311,6 +316,8 @@ pub struct EngineConfig {
     pub exact_rows: RowPrecision,
     /// Local features and the verification of shortlists.
     pub verify: verify::VerifyConfig,
+    /// Leases and map following when several nodes share a PostgreSQL database.
+    pub cluster: ClusterConfig,
 }
 
 /// Job counts by state.
@@ -375,6 +382,12 @@ pub struct Engine {
     last_query_ms: AtomicU64,
     started: Instant,
     threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
+    /// The job the worker runs now (its lease is what the heartbeat extends).
+    running: Mutex<Option<u64>>,
+    /// Jobs whose lease this node lost to another node while running them.
+    lost_leases: Mutex<HashSet<u64>>,
+    /// How far the index follows the map other nodes change.
+    follow: cluster::FollowState,
 }
 
 /// The FOMP part of the engine's state.
@@ -713,7 +726,12 @@ impl Engine {
                 }),
             learn_error: None,
         };
+        // Read before the models are: whatever commits later is newer and is followed.
+        let follow = cluster::FollowState::starting_at(store.map_version()?);
         let engine = Engine {
+            running: Mutex::new(None),
+            lost_leases: Mutex::new(HashSet::new()),
+            follow,
             panorama: RwLock::new(None),
             fomp: RwLock::new(fomp),
             geo_places: RwLock::new(None),
@@ -750,6 +768,10 @@ impl Engine {
     }
 
     fn recover_jobs(&self) -> Result<(), EngineError> {
+        // Shared jobs are resumed through their leases: a running one may be another node's.
+        if self.store.is_shared() {
+            return Ok(());
+        }
         let mut queue = lock(&self.queue);
         for mut job in self.store.jobs()? {
             match job.state {
@@ -1297,6 +1319,22 @@ impl Engine {
                 .spawn(move || debouncer.debounce_loop())
                 .map_err(|e| EngineError::Pool(e.to_string()))?,
         );
+        if self.store.is_shared() {
+            let follower = Arc::clone(self);
+            threads.push(
+                std::thread::Builder::new()
+                    .name("placerec-follow".into())
+                    .spawn(move || follower.follow_loop())
+                    .map_err(|e| EngineError::Pool(e.to_string()))?,
+            );
+            let heart = Arc::clone(self);
+            threads.push(
+                std::thread::Builder::new()
+                    .name("placerec-lease".into())
+                    .spawn(move || heart.heartbeat_loop())
+                    .map_err(|e| EngineError::Pool(e.to_string()))?,
+            );
+        }
         Ok(())
     }
 
@@ -1633,7 +1671,10 @@ impl Engine {
             features: None,
         };
         self.store.put_job(&job)?;
-        lock(&self.queue).queued.push_back(job.id);
+        // Shared jobs are claimed from the database (by this node or another).
+        if !self.store.is_shared() {
+            lock(&self.queue).queued.push_back(job.id);
+        }
         self.wake.notify_all();
         Ok(job)
     }
@@ -1642,21 +1683,14 @@ impl Engine {
     pub fn cancel_job(&self, id: u64) -> Result<Option<JobRecord>, EngineError> {
         let mut queue = lock(&self.queue);
         let _records = lock(&self.job_records);
-        let Some(mut job) = self.store.get_job(id)? else {
+        // A running job on another node sees the mark with its next lease extension.
+        let Some(job) = self.store.request_cancel(id)? else {
             return Ok(None);
         };
         match job.state {
-            JobState::Queued => {
-                queue.queued.retain(|&j| j != id);
-                job.state = JobState::Cancelled;
-                job.cancel_requested = true;
-                job.finished_at_ms = Some(now_ms());
-                self.store.put_job(&job)?;
-            }
+            JobState::Cancelled => queue.queued.retain(|&j| j != id),
             JobState::Running => {
                 lock(&self.cancel).insert(id);
-                job.cancel_requested = true;
-                self.store.put_job(&job)?;
             }
             _ => {}
         }
@@ -1732,27 +1766,54 @@ impl Engine {
         }
     }
 
-    /// Queues a dirty job for the dirty places not already waiting in a queued job.
+    /// Queues a dirty job for the dirty places no queued or running job will train: a queued job
+    /// trains each of its places later, so with every upload so far; a running one only those
+    /// uploads older than the job (ids and generations come from one sequence). Decided under a
+    /// lock across nodes, so the debouncers of two nodes that took one upload each queue one job.
     fn enqueue_dirty(&self) -> Result<(), EngineError> {
-        let dirty: Vec<u64> = self
-            .store
-            .dirty_places()?
-            .into_iter()
-            .map(|(p, _)| p)
-            .collect();
+        self.store
+            .exclusive(ClusterLock::DirtyQueue, || self.enqueue_dirty_locked())?
+    }
+
+    fn enqueue_dirty_locked(&self) -> Result<(), EngineError> {
+        let dirty = self.store.dirty_places()?;
         if dirty.is_empty() {
             return Ok(());
         }
-        let queued: Vec<u64> = lock(&self.queue).queued.iter().copied().collect();
-        let mut waiting = HashSet::new();
-        for id in queued {
-            if let Some(job) = self.store.get_job(id)? {
-                if job.state == JobState::Queued {
-                    waiting.extend(job.places);
+        let active = if self.store.is_shared() {
+            self.store.active_jobs()?
+        } else {
+            let mut ids: Vec<u64> = lock(&self.queue).queued.iter().copied().collect();
+            ids.extend(*lock(&self.running));
+            let mut jobs = Vec::new();
+            for id in ids {
+                jobs.extend(self.store.get_job(id)?);
+            }
+            jobs
+        };
+        let generations: HashMap<u64, u64> = dirty.iter().copied().collect();
+        let mut covered = HashSet::new();
+        for job in active {
+            let live = match job.state {
+                JobState::Queued => true,
+                JobState::Running => !job.cancel_requested,
+                _ => false,
+            };
+            if !live {
+                continue;
+            }
+            for place in job.places {
+                let newer = generations.get(&place).is_some_and(|&g| job.id > g);
+                if job.state == JobState::Queued || newer {
+                    covered.insert(place);
                 }
             }
         }
-        let places: Vec<u64> = dirty.into_iter().filter(|p| !waiting.contains(p)).collect();
+        let places: Vec<u64> = dirty
+            .into_iter()
+            .map(|(p, _)| p)
+            .filter(|p| !covered.contains(p))
+            .collect();
         if !places.is_empty() {
             let job = self.enqueue(JobKind::Dirty, places, None)?;
             tracing::info!(
@@ -1766,13 +1827,19 @@ impl Engine {
 
     fn worker_loop(&self) {
         loop {
-            let next = {
+            let next = if self.store.is_shared() {
+                match self.next_claimed_job() {
+                    Some(id) => id,
+                    None => return,
+                }
+            } else {
                 let mut queue = lock(&self.queue);
                 loop {
                     if queue.shutdown {
                         return;
                     }
                     if let Some(id) = queue.queued.pop_front() {
+                        *lock(&self.running) = Some(id);
                         break id;
                     }
                     queue = match self.wake.wait_timeout(queue, Duration::from_secs(3600)) {
@@ -1781,7 +1848,24 @@ impl Engine {
                     };
                 }
             };
-            if let Err(e) = self.run_job(next) {
+            let ran = self.run_job(next);
+            *lock(&self.running) = None;
+            let lost = lock(&self.lost_leases).remove(&next);
+            if !lost {
+                if let Err(e) = self.store.release_job(next) {
+                    tracing::warn!(job = next, error = %e, "cannot release the job's lease");
+                }
+            }
+            if let Err(e) = ran {
+                if lost {
+                    tracing::warn!(job = next, error = %e, "job stopped after its lease was lost");
+                    continue;
+                }
+                // An outage is not the job's fault: its lease runs out and a node resumes it.
+                if matches!(e, EngineError::Store(StoreError::Unavailable(_))) {
+                    tracing::warn!(job = next, error = %e, "job interrupted by a database outage");
+                    continue;
+                }
                 tracing::error!(job = next, error = %e, "job failed");
                 let _records = lock(&self.job_records);
                 if let Ok(Some(mut job)) = self.store.get_job(next) {
@@ -1798,6 +1882,11 @@ impl Engine {
 
     fn is_shutting_down(&self) -> bool {
         lock(&self.queue).shutdown
+    }
+
+    /// Whether the worker must leave job `id` now: at shutdown, or when another node took it.
+    fn must_leave(&self, id: u64) -> bool {
+        self.is_shutting_down() || self.lease_lost(id)
     }
 
     fn run_job(&self, id: u64) -> Result<(), EngineError> {
@@ -1842,7 +1931,7 @@ impl Engine {
                 *lock(&flush_failed) = Some(e);
                 return true;
             }
-            self.is_shutting_down() || lock(&self.cancel).contains(&id)
+            self.must_leave(id) || lock(&self.cancel).contains(&id)
         };
         let mut profile = JobProfile::default();
         let mut next = 0;
@@ -1851,7 +1940,7 @@ impl Engine {
                 cancelled = true;
                 break;
             }
-            if self.is_shutting_down() {
+            if self.must_leave(id) {
                 return self.requeue_at_shutdown(id);
             }
             let params = self.train_params(job.lambda);
@@ -1956,7 +2045,7 @@ impl Engine {
                 if let Some(e) = lock(&flush_failed).take() {
                     return Err(e.into());
                 }
-                if self.is_shutting_down() {
+                if self.must_leave(id) {
                     return self.requeue_at_shutdown(id);
                 }
                 cancelled = true;
@@ -1993,7 +2082,7 @@ impl Engine {
         let panorama_at = Instant::now();
         let mode = self.runtime().rerank;
         if mode != RerankMode::None && !cancelled && !self.rerank_phase(id, mode, &job.places)? {
-            if self.is_shutting_down() {
+            if self.must_leave(id) {
                 return self.requeue_at_shutdown(id);
             }
             cancelled = true;
@@ -2002,13 +2091,16 @@ impl Engine {
             && !cancelled
             && !self.feature_phase(id, &job.places)?
         {
-            if self.is_shutting_down() {
+            if self.must_leave(id) {
                 return self.requeue_at_shutdown(id);
             }
             cancelled = true;
         }
         // A cancel that arrived after the last place has nothing left to stop.
         lock(&self.cancel).remove(&id);
+        if self.lease_lost(id) {
+            return Ok(());
+        }
         let _records = lock(&self.job_records);
         let mut job = self.store.get_job(id)?.unwrap_or(job);
         let mut outcome = if cancelled {
@@ -2053,7 +2145,10 @@ impl Engine {
     /// Leaves a running job for the next start: queued again, its finished places recorded
     /// (`put_job` flushes them), the index published with what it trained so far.
     fn requeue_at_shutdown(&self, id: u64) -> Result<(), EngineError> {
-        self.update_job(id, |job| job.state = JobState::Queued)?;
+        // A job another node claimed is that node's to record.
+        if !self.lease_lost(id) {
+            self.update_job(id, |job| job.state = JobState::Queued)?;
+        }
         self.rebuild_index()?;
         Ok(())
     }
@@ -2123,6 +2218,7 @@ mod tests {
             panorama: crate::features::panorama::PanoramaConfig::default(),
             exact_rows: RowPrecision::F32,
             verify: verify::VerifyConfig::default(),
+            cluster: ClusterConfig::default(),
         }
     }
 
@@ -2204,6 +2300,7 @@ mod tests {
             panorama: crate::features::panorama::PanoramaConfig::default(),
             exact_rows: RowPrecision::F32,
             verify: verify::VerifyConfig::default(),
+            cluster: ClusterConfig::default(),
         };
         let runtime = RuntimeSettings {
             gamma: 1.0,

@@ -21,12 +21,13 @@ pub mod sled_store;
 use std::collections::HashSet;
 use std::path::Path;
 use std::sync::Arc;
+use std::time::Duration;
 
 use sha2::{Digest, Sha256};
 
 pub use records::*;
 
-pub use postgres_store::{PostgresConfig, PostgresStore};
+pub use postgres_store::{ClusterLock, MapListener, PostgresConfig, PostgresStore};
 pub use sled_store::SledStore;
 
 /// Storage errors.
@@ -51,9 +52,6 @@ pub enum StoreError {
     Io(String),
     #[error("PostgreSQL error: {0}")]
     Postgres(postgres::Error),
-    /// The database is already served by another process.
-    #[error("{0}")]
-    InUse(String),
     /// No connection to PostgreSQL could be had in time (the database is down or unreachable).
     #[error("PostgreSQL is unavailable: {0}")]
     Unavailable(String),
@@ -350,6 +348,12 @@ impl KeyCache {
     }
 }
 
+fn single_node(what: &str) -> StoreError {
+    StoreError::Invalid(format!(
+        "the sled backend has one node: there is nothing to {what} (use storage.backend = \"postgres\")"
+    ))
+}
+
 /// Which engine holds the data.
 // One per process, behind an `Arc`: the variants' sizes do not matter.
 #[allow(clippy::large_enum_variant)]
@@ -400,13 +404,17 @@ impl Store {
         PostgresStore::open(config).map(Self::from)
     }
 
-    /// Makes this process the one that serves the database (`placerec serve` calls it; tools
-    /// need not). sled's own file lock already allows one process per database; on PostgreSQL
-    /// a second serving node is refused until the job queue is shared between nodes.
-    pub fn claim_serving(&self) -> Result<(), StoreError> {
+    /// Whether other nodes may share this database (PostgreSQL): the engine then claims jobs
+    /// under leases and follows the map version instead of owning both.
+    pub fn is_shared(&self) -> bool {
+        matches!(self.backend, Backend::Postgres(_))
+    }
+
+    /// This node's name in job leases and model rows (`None` on sled, which has one node).
+    pub fn node(&self) -> Option<&str> {
         match &self.backend {
-            Backend::Sled(_) => Ok(()),
-            Backend::Postgres(store) => postgres_store::outside_async(|| store.claim_serving()),
+            Backend::Sled(_) => None,
+            Backend::Postgres(store) => Some(store.node()),
         }
     }
 
@@ -787,6 +795,133 @@ impl Store {
     /// Every job, oldest first, progress rows merged in.
     pub fn jobs(&self) -> Result<Vec<JobRecord>, StoreError> {
         on_backend!(self, s => s.jobs())
+    }
+
+    /// Queued and running jobs, oldest first, progress rows merged in.
+    pub fn active_jobs(&self) -> Result<Vec<JobRecord>, StoreError> {
+        match &self.backend {
+            Backend::Sled(store) => {
+                let mut active = Vec::new();
+                for (id, state) in store.job_states()? {
+                    if !state.is_final() {
+                        active.extend(store.get_job(id)?);
+                    }
+                }
+                Ok(active)
+            }
+            Backend::Postgres(store) => postgres_store::outside_async(|| store.active_jobs()),
+        }
+    }
+
+    /// Asks job `id` to stop: a queued job is cancelled at once, a running one is marked
+    /// `cancel_requested` for whoever runs it. Returns the record as written (`None`: no such
+    /// job). On PostgreSQL the record is locked meanwhile, so no other node's write is lost.
+    pub fn request_cancel(&self, id: u64) -> Result<Option<JobRecord>, StoreError> {
+        match &self.backend {
+            Backend::Sled(store) => {
+                let Some(mut job) = store.get_job(id)? else {
+                    return Ok(None);
+                };
+                match job.state {
+                    JobState::Queued => {
+                        job.state = JobState::Cancelled;
+                        job.cancel_requested = true;
+                        job.finished_at_ms = Some(now_ms());
+                    }
+                    JobState::Running => job.cancel_requested = true,
+                    _ => return Ok(Some(job)),
+                }
+                store.put_job(&job)?;
+                Ok(Some(job))
+            }
+            Backend::Postgres(store) => postgres_store::outside_async(|| store.request_cancel(id)),
+        }
+    }
+
+    // ---- several nodes (PostgreSQL only; see `migrations/postgres/0002_nodes.sql`) ---------------
+
+    /// The map version (`None` on sled: no other node changes the map).
+    pub fn map_version(&self) -> Result<Option<u64>, StoreError> {
+        match &self.backend {
+            Backend::Sled(_) => Ok(None),
+            Backend::Postgres(store) => {
+                postgres_store::outside_async(|| store.map_version().map(Some))
+            }
+        }
+    }
+
+    /// The models other nodes wrote after map version `since`, and every trained place.
+    pub fn models_written_since(
+        &self,
+        since: u64,
+    ) -> Result<(Vec<ModelRecord>, Vec<u64>), StoreError> {
+        match &self.backend {
+            Backend::Sled(_) => Err(single_node("follow other nodes' models")),
+            Backend::Postgres(store) => {
+                postgres_store::outside_async(|| store.models_written_since(since))
+            }
+        }
+    }
+
+    /// A connection that waits for map changes (`None` on sled).
+    pub fn listen_map(&self) -> Result<Option<MapListener>, StoreError> {
+        match &self.backend {
+            Backend::Sled(_) => Ok(None),
+            Backend::Postgres(store) => {
+                postgres_store::outside_async(|| store.listen_map().map(Some))
+            }
+        }
+    }
+
+    /// Claims the oldest job no live node holds, for `lease` (see [`PostgresStore::claim_job`]).
+    pub fn claim_job(&self, lease: Duration) -> Result<Option<u64>, StoreError> {
+        match &self.backend {
+            Backend::Sled(_) => Err(single_node("claim jobs")),
+            Backend::Postgres(store) => postgres_store::outside_async(|| store.claim_job(lease)),
+        }
+    }
+
+    /// Extends this node's lease on job `id`: `Some(cancel_requested)` while it holds it, `None`
+    /// once it lost it.
+    pub fn renew_lease(&self, id: u64, lease: Duration) -> Result<Option<bool>, StoreError> {
+        match &self.backend {
+            Backend::Sled(_) => Err(single_node("lease jobs")),
+            Backend::Postgres(store) => {
+                postgres_store::outside_async(|| store.renew_lease(id, lease))
+            }
+        }
+    }
+
+    /// Gives up this node's lease on job `id` (nothing to do on sled).
+    pub fn release_job(&self, id: u64) -> Result<(), StoreError> {
+        match &self.backend {
+            Backend::Sled(_) => Ok(()),
+            Backend::Postgres(store) => postgres_store::outside_async(|| store.release_job(id)),
+        }
+    }
+
+    /// The node holding job `id`'s lease and whether it still runs (`None`: nobody holds it, or
+    /// sled).
+    pub fn job_lease(&self, id: u64) -> Result<Option<(String, bool)>, StoreError> {
+        match &self.backend {
+            Backend::Sled(_) => Ok(None),
+            Backend::Postgres(store) => postgres_store::outside_async(|| store.job_lease(id)),
+        }
+    }
+
+    /// Runs `work` holding `lock` across every node of the database (on sled, one process has
+    /// the database, and `work` just runs).
+    pub fn exclusive<R: Send>(
+        &self,
+        lock: ClusterLock,
+        work: impl FnOnce() -> R + Send,
+    ) -> Result<R, StoreError> {
+        match &self.backend {
+            Backend::Sled(_) => Ok(work()),
+            Backend::Postgres(store) => {
+                postgres_store::outside_async(|| store.exclusive(lock, work))
+            }
+        }
     }
 
     // ---- API keys -----------------------------------------------------------------------------

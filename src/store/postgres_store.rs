@@ -30,11 +30,13 @@ type Pool = r2d2::Pool<PostgresConnectionManager<NoTls>>;
 type Connection = r2d2::PooledConnection<PostgresConnectionManager<NoTls>>;
 
 /// The schema migrations, in order: (version, SQL).
-const MIGRATIONS: &[(i32, &str)] =
-    &[(1, include_str!("../../migrations/postgres/0001_schema.sql"))];
+const MIGRATIONS: &[(i32, &str)] = &[
+    (1, include_str!("../../migrations/postgres/0001_schema.sql")),
+    (2, include_str!("../../migrations/postgres/0002_nodes.sql")),
+];
 
 /// The newest schema version this placerec knows.
-pub const LATEST_VERSION: u32 = 1;
+pub const LATEST_VERSION: u32 = 2;
 
 /// Advisory lock held while migrating ("placerec" in ASCII).
 const MIGRATION_LOCK: i64 = 0x706c_6163_6572_6563;
@@ -42,9 +44,23 @@ const MIGRATION_LOCK: i64 = 0x706c_6163_6572_6563;
 /// Advisory lock between uploads (shared) and the sweep of unnamed blobs (exclusive).
 const BLOB_LOCK: i64 = MIGRATION_LOCK + 1;
 
-/// Advisory lock held, for its whole life, by the node serving the database (see
-/// [`PostgresStore::claim_serving`]).
-const SERVING_LOCK: i64 = MIGRATION_LOCK + 2;
+/// Advisory locks that [`PostgresStore::exclusive`] takes, by what they serialise between nodes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ClusterLock {
+    /// Deciding which dirty places a new job must train (so two nodes' debouncers queue one job).
+    DirtyQueue,
+}
+
+impl ClusterLock {
+    fn key(self) -> i64 {
+        match self {
+            ClusterLock::DirtyQueue => MIGRATION_LOCK + 3,
+        }
+    }
+}
+
+/// The channel the map-version triggers notify (see `migrations/postgres/0002_nodes.sql`).
+const MAP_CHANNEL: &str = "placerec_map";
 
 /// How often the keys are read again, so that a key created or revoked elsewhere (by
 /// `placerec keys --postgres-url`, or in another process) takes effect within this bound plus
@@ -64,6 +80,9 @@ pub struct PostgresConfig {
     pub pool_size: u32,
     /// How long a connection attempt, or a wait for a free connection, may take.
     pub connect_timeout_ms: u64,
+    /// This node's name in job leases and model rows (empty: `hostname:pid`). Two nodes on one
+    /// database must not share one.
+    pub node: String,
 }
 
 impl Default for PostgresConfig {
@@ -72,6 +91,7 @@ impl Default for PostgresConfig {
             url: String::new(),
             pool_size: 8,
             connect_timeout_ms: 5_000,
+            node: String::new(),
         }
     }
 }
@@ -85,8 +105,8 @@ pub struct PostgresStore {
     /// Stops the thread that rereads the keys, when dropped.
     stop_key_refresh: Option<mpsc::Sender<()>>,
     key_refresh: Option<std::thread::JoinHandle<()>>,
-    /// The connection that holds [`SERVING_LOCK`], once this node serves the database.
-    serving: Mutex<Option<postgres::Client>>,
+    /// This node's name (see [`PostgresConfig::node`]).
+    node: String,
 }
 
 /// The keys in memory, shared with the thread that rereads them.
@@ -273,7 +293,7 @@ impl PostgresStore {
             keys: Arc::clone(&keys),
             stop_key_refresh: None,
             key_refresh: None,
-            serving: Mutex::new(None),
+            node: node_name(&config.node),
         };
         store.migrate()?;
         store.reload_key_cache()?;
@@ -285,30 +305,6 @@ impl PostgresStore {
         store.stop_key_refresh = Some(stop);
         store.key_refresh = Some(refresh);
         Ok(store)
-    }
-
-    /// Makes this the one node serving the database, until it is dropped: placerec does not yet
-    /// share job queues between nodes (each node's worker would run the same queued jobs), so
-    /// a second `placerec serve` on the same database is refused here rather than let it race.
-    /// Tools (`placerec keys`) open the database without this.
-    pub fn claim_serving(&self) -> Result<(), StoreError> {
-        let mut serving = self.serving.lock().map_err(|_| StoreError::Poisoned)?;
-        if serving.is_some() {
-            return Ok(());
-        }
-        let mut client = self.connection.connect(NoTls)?;
-        let claimed: bool = client
-            .query_one("SELECT pg_try_advisory_lock($1)", &[&SERVING_LOCK])?
-            .try_get(0)?;
-        if !claimed {
-            return Err(StoreError::InUse(
-                "another placerec node is serving this PostgreSQL database; one node per \
-                 database is supported so far (the job queue is not shared between nodes yet)"
-                    .into(),
-            ));
-        }
-        *serving = Some(client);
-        Ok(())
     }
 
     fn conn(&self) -> Result<Connection, StoreError> {
@@ -827,9 +823,10 @@ impl PostgresStore {
         let mut tx = conn.transaction()?;
         hold_place(&mut tx, model.place)?;
         tx.execute(
-            "INSERT INTO models (place_id, record) VALUES ($1, $2)
-             ON CONFLICT (place_id) DO UPDATE SET record = EXCLUDED.record",
-            &[&db_id(model.place)?, &Json(model)],
+            "INSERT INTO models (place_id, record, written_by) VALUES ($1, $2, $3)
+             ON CONFLICT (place_id)
+             DO UPDATE SET record = EXCLUDED.record, written_by = EXCLUDED.written_by",
+            &[&db_id(model.place)?, &Json(model), &self.node],
         )?;
         finish_place(&mut tx, model.place, generation, job)?;
         tx.commit()?;
@@ -887,9 +884,10 @@ impl PostgresStore {
     pub fn update_model_selections(&self, models: &[ModelRecord]) -> Result<(), StoreError> {
         let mut conn = self.conn()?;
         let mut tx = conn.transaction()?;
-        let update = tx.prepare("UPDATE models SET record = $2 WHERE place_id = $1")?;
+        let update =
+            tx.prepare("UPDATE models SET record = $2, written_by = $3 WHERE place_id = $1")?;
         for model in models {
-            tx.execute(&update, &[&db_id(model.place)?, &Json(model)])?;
+            tx.execute(&update, &[&db_id(model.place)?, &Json(model), &self.node])?;
         }
         tx.commit()?;
         Ok(())
@@ -1001,6 +999,187 @@ impl PostgresStore {
         let mut conn = self.conn()?;
         let rows = conn.query("SELECT record FROM jobs ORDER BY id", &[])?;
         self.merged_jobs(&mut conn, &rows)
+    }
+
+    /// Queued and running jobs, with their progress merged in.
+    pub fn active_jobs(&self) -> Result<Vec<JobRecord>, StoreError> {
+        let mut conn = self.conn()?;
+        let rows = conn.query(
+            "SELECT record FROM jobs WHERE record->>'state' IN ('queued', 'running') ORDER BY id",
+            &[],
+        )?;
+        self.merged_jobs(&mut conn, &rows)
+    }
+
+    /// Asks for job `id` to stop, in one transaction with its record locked: a queued job is
+    /// cancelled at once, a running one is marked so that the node running it stops after its
+    /// current step (it reads the mark with its lease). `None` if there is no such job.
+    pub fn request_cancel(&self, id: u64) -> Result<Option<JobRecord>, StoreError> {
+        let mut conn = self.conn()?;
+        let mut tx = conn.transaction()?;
+        let Some(row) = tx.query_opt(
+            "SELECT record FROM jobs WHERE id = $1 FOR UPDATE",
+            &[&db_id(id)?],
+        )?
+        else {
+            return Ok(None);
+        };
+        let mut job = row.try_get::<_, Json<JobRecord>>(0)?.0;
+        match job.state {
+            JobState::Queued => {
+                job.state = JobState::Cancelled;
+                job.cancel_requested = true;
+                job.finished_at_ms = Some(now_ms());
+            }
+            JobState::Running => job.cancel_requested = true,
+            _ => {}
+        }
+        tx.execute(
+            "UPDATE jobs SET record = $2 WHERE id = $1",
+            &[&db_id(id)?, &Json(&job)],
+        )?;
+        let progress = progress_of(&mut tx, id)?;
+        tx.commit()?;
+        Ok(Some(merge_progress(job, progress)))
+    }
+
+    // ---- several nodes: the map version, job leases, cluster locks ----------------------------
+
+    /// This node's name in leases and model rows.
+    pub fn node(&self) -> &str {
+        &self.node
+    }
+
+    /// The map version: it grows with every committed change to what queries are answered from
+    /// (see `migrations/postgres/0002_nodes.sql`).
+    pub fn map_version(&self) -> Result<u64, StoreError> {
+        let row = self
+            .conn()?
+            .query_one("SELECT version FROM map_version", &[])?;
+        stored_id(row.try_get(0)?)
+    }
+
+    /// The models other nodes wrote after map version `since`, and every trained place, read in
+    /// one snapshot.
+    pub fn models_written_since(
+        &self,
+        since: u64,
+    ) -> Result<(Vec<ModelRecord>, Vec<u64>), StoreError> {
+        let mut conn = self.conn()?;
+        let mut tx = conn
+            .build_transaction()
+            .isolation_level(postgres::IsolationLevel::RepeatableRead)
+            .read_only(true)
+            .start()?;
+        let changed = tx.query(
+            "SELECT record FROM models
+             WHERE version > $1 AND written_by IS DISTINCT FROM $2 ORDER BY place_id",
+            &[&db_cursor(since), &self.node],
+        )?;
+        let changed = changed
+            .iter()
+            .map(|row| Ok(row.try_get::<_, Json<ModelRecord>>(0)?.0))
+            .collect::<Result<Vec<_>, StoreError>>()?;
+        let places = tx
+            .query("SELECT place_id FROM models ORDER BY place_id", &[])?
+            .iter()
+            .map(|row| stored_id(row.try_get(0)?))
+            .collect::<Result<Vec<_>, StoreError>>()?;
+        tx.commit()?;
+        Ok((changed, places))
+    }
+
+    /// A connection of its own that listens for map changes.
+    pub fn listen_map(&self) -> Result<MapListener, StoreError> {
+        let mut client = self.connection.connect(NoTls)?;
+        client.batch_execute(&format!("LISTEN {MAP_CHANNEL}"))?;
+        Ok(MapListener { client })
+    }
+
+    /// Claims the oldest job no live node holds (queued, or running under a lease that ran out)
+    /// for `lease`, skipping rows another node is claiming at this moment. A running job whose
+    /// holder died is queued again (counted as resumed), to run from its recorded progress.
+    pub fn claim_job(&self, lease: Duration) -> Result<Option<u64>, StoreError> {
+        let row = self.conn()?.query_opt(
+            "WITH next AS (
+                 SELECT id FROM jobs
+                 WHERE record->>'state' IN ('queued', 'running')
+                   AND (lease_until IS NULL OR lease_until < now())
+                 ORDER BY id
+                 LIMIT 1
+                 FOR UPDATE SKIP LOCKED
+             )
+             UPDATE jobs SET
+                 lease_owner = $1,
+                 lease_until = now() + make_interval(secs => $2),
+                 record = CASE WHEN jobs.record->>'state' = 'running'
+                     THEN jsonb_set(
+                         jsonb_set(jobs.record, '{state}', '\"queued\"'),
+                         '{resumed}',
+                         to_jsonb(COALESCE((jobs.record->>'resumed')::BIGINT, 0) + 1))
+                     ELSE jobs.record END
+             FROM next
+             WHERE jobs.id = next.id
+             RETURNING jobs.id",
+            &[&self.node, &lease.as_secs_f64()],
+        )?;
+        row.map(|row| stored_id(row.try_get(0)?)).transpose()
+    }
+
+    /// Extends this node's lease on job `id`: `Some(cancel_requested)` while it holds it,
+    /// `None` once it does not (it ran out and another node claimed the job).
+    pub fn renew_lease(&self, id: u64, lease: Duration) -> Result<Option<bool>, StoreError> {
+        let row = self.conn()?.query_opt(
+            "UPDATE jobs SET lease_until = now() + make_interval(secs => $3)
+             WHERE id = $1 AND lease_owner = $2
+             RETURNING COALESCE((record->>'cancel_requested')::BOOLEAN, FALSE)",
+            &[&db_id(id)?, &self.node, &lease.as_secs_f64()],
+        )?;
+        row.map(|row| row.try_get(0))
+            .transpose()
+            .map_err(Into::into)
+    }
+
+    /// Gives up this node's lease on job `id` (after it finished, or was queued again at
+    /// shutdown), so that another node may claim it at once.
+    pub fn release_job(&self, id: u64) -> Result<(), StoreError> {
+        self.conn()?.execute(
+            "UPDATE jobs SET lease_owner = NULL, lease_until = NULL
+             WHERE id = $1 AND lease_owner = $2",
+            &[&db_id(id)?, &self.node],
+        )?;
+        Ok(())
+    }
+
+    /// The node holding job `id`'s lease and whether the lease still runs.
+    pub fn job_lease(&self, id: u64) -> Result<Option<(String, bool)>, StoreError> {
+        let row = self.conn()?.query_opt(
+            "SELECT lease_owner, lease_until > now() FROM jobs
+             WHERE id = $1 AND lease_owner IS NOT NULL",
+            &[&db_id(id)?],
+        )?;
+        row.map(|row| {
+            Ok((
+                row.try_get(0)?,
+                row.try_get::<_, Option<bool>>(1)?.unwrap_or(false),
+            ))
+        })
+        .transpose()
+    }
+
+    /// Runs `work` holding `lock` across every node of the database (a session advisory lock on
+    /// a connection of its own, released when `work` returns, or by PostgreSQL if the connection
+    /// is lost).
+    pub fn exclusive<R>(
+        &self,
+        lock: ClusterLock,
+        work: impl FnOnce() -> R,
+    ) -> Result<R, StoreError> {
+        let mut conn = self.conn()?;
+        conn.execute("SELECT pg_advisory_lock($1)", &[&lock.key()])?;
+        let done = work();
+        conn.execute("SELECT pg_advisory_unlock($1)", &[&lock.key()])?;
+        Ok(done)
     }
 
     // ---- API keys -----------------------------------------------------------------------------
@@ -1143,6 +1322,50 @@ impl PostgresStore {
     }
 }
 
+/// A connection listening on the map channel (see [`PostgresStore::listen_map`]).
+pub struct MapListener {
+    client: postgres::Client,
+}
+
+impl MapListener {
+    /// Waits up to `timeout` for a map change to be notified; `true` if one was (every pending
+    /// one is consumed). A lost connection is an error, so the caller listens anew.
+    pub fn wait(&mut self, timeout: Duration) -> Result<bool, StoreError> {
+        use postgres::fallible_iterator::FallibleIterator;
+        let mut notified = false;
+        {
+            let mut notifications = self.client.notifications();
+            notified |= notifications.timeout_iter(timeout).next()?.is_some();
+            while notifications.iter().next()?.is_some() {
+                notified = true;
+            }
+        }
+        if self.client.is_closed() {
+            return Err(StoreError::Unavailable(
+                "the connection listening for map changes was lost".into(),
+            ));
+        }
+        Ok(notified)
+    }
+}
+
+/// This node's name: the configured one, else `hostname:pid`.
+fn node_name(configured: &str) -> String {
+    let configured = configured.trim();
+    if !configured.is_empty() {
+        return configured.to_owned();
+    }
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_owned())
+        .unwrap_or_default();
+    let host = if host.is_empty() {
+        "placerec".to_owned()
+    } else {
+        host
+    };
+    format!("{host}:{}", std::process::id())
+}
+
 /// The model side of a finished place: clears its dirty mark if the generation is still the one
 /// training read, and records it as finished for `job`.
 fn finish_place(
@@ -1215,13 +1438,11 @@ impl Drop for PostgresStore {
         // The refresh thread ends at its next wake-up once the sender is gone.
         drop(self.stop_key_refresh.take());
         let refresh = self.key_refresh.take();
-        let serving = self.serving.get_mut().ok().and_then(|client| client.take());
         let pool = self.pool.take();
         outside_async(move || {
             if let Some(refresh) = refresh {
                 let _ = refresh.join();
             }
-            drop(serving);
             drop(pool);
         });
     }
