@@ -12,7 +12,9 @@ use serde_json::{json, Value};
 
 #[path = "support/process.rs"]
 mod process;
-use process::{lines_of, listening_addr, terminate, wait_for, AnyError, TestResult, BIN};
+use process::{
+    demo_base_and_key, lines_of, listening_addr, terminate, wait_for, AnyError, TestResult, BIN,
+};
 
 #[path = "support/postgres.rs"]
 mod test_support_postgres;
@@ -104,11 +106,7 @@ fn start_demo_node(url: &str, dir: &Path, places: u64) -> Result<(Node, String),
         dir,
         &["--demo", "--demo-places", &places.to_string()],
     )?;
-    let mut seen = Vec::new();
-    let key = wait_for(&node.stdout, &mut seen, |l| {
-        l.strip_prefix("admin key (shown once): ")
-            .map(str::to_string)
-    })?;
+    let (_, key) = demo_base_and_key(&node.stdout, &mut Vec::new())?;
     Ok((node, key))
 }
 
@@ -295,6 +293,22 @@ impl Drop for Db {
     }
 }
 
+/// A fresh database and a data directory for each of three nodes (`None`: no PostgreSQL server,
+/// so the test is skipped).
+fn three_node_site(
+) -> Result<Option<(test_support_postgres::TestDatabase, [tempfile::TempDir; 3])>, AnyError> {
+    let Some(server) = test_support_postgres::postgres_server() else {
+        return Ok(None);
+    };
+    let database = test_support_postgres::TestDatabase::create(&server)?;
+    let dirs = [
+        tempfile::tempdir()?,
+        tempfile::tempdir()?,
+        tempfile::tempdir()?,
+    ];
+    Ok(Some((database, dirs)))
+}
+
 fn now_ms() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -306,16 +320,10 @@ fn now_ms() -> i64 {
 /// revoked on A is honoured and refused on B within 1 s.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_nodes_serve_one_map_and_follow_each_other() -> TestResult {
-    let Some(server) = test_support_postgres::postgres_server() else {
+    let Some((database, dirs)) = three_node_site()? else {
         return Ok(());
     };
-    let database = test_support_postgres::TestDatabase::create(&server)?;
     let url = database.conninfo();
-    let dirs = [
-        tempfile::tempdir()?,
-        tempfile::tempdir()?,
-        tempfile::tempdir()?,
-    ];
     let (a, key) = start_demo_node(&url, dirs[0].path(), 8)?;
     let b = Node::start(&url, "node-b", dirs[1].path(), &[])?;
     let c = Node::start(&url, "node-c", dirs[2].path(), &[])?;
@@ -450,16 +458,10 @@ async fn three_nodes_serve_one_map_and_follow_each_other() -> TestResult {
 /// its recorded progress, and no place recorded before the kill is trained again.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_retrain_survives_the_death_of_the_node_running_it() -> TestResult {
-    let Some(server) = test_support_postgres::postgres_server() else {
+    let Some((database, dirs)) = three_node_site()? else {
         return Ok(());
     };
-    let database = test_support_postgres::TestDatabase::create(&server)?;
     let url = database.conninfo();
-    let dirs = [
-        tempfile::tempdir()?,
-        tempfile::tempdir()?,
-        tempfile::tempdir()?,
-    ];
     let (a, key) = start_demo_node(&url, dirs[0].path(), PLACES)?;
     let http = reqwest::Client::new();
     until_idle(&http, &a, &key, Duration::from_secs(240)).await?;

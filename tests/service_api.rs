@@ -658,21 +658,10 @@ async fn job_left_running_by_a_crash_resumes() -> TestResult {
         job_id = store.new_job_id()?;
         place = places[1];
         store.put_job(&JobRecord {
-            id: job_id,
-            kind: JobKind::Retrain,
             state: JobState::Running,
-            places: places.clone(),
             done_places: vec![places[0]],
-            failures: Vec::new(),
-            lambda: None,
-            created_at_ms: 0,
             started_at_ms: Some(0),
-            finished_at_ms: None,
-            error: None,
-            cancel_requested: false,
-            resumed: 0,
-            rerank: None,
-            features: None,
+            ..JobRecord::queued(job_id, JobKind::Retrain, places.clone(), None)
         })?;
     }
     let (ts, keys) = TestServer::start(settings).await?;

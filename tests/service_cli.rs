@@ -15,7 +15,9 @@ use conformance::SendChecked;
 
 #[path = "support/process.rs"]
 mod process;
-use process::{lines_of, listening_addr, terminate, wait_for, AnyError, TestResult, BIN};
+use process::{
+    demo_base_and_key, lines_of, listening_addr, terminate, wait_for, AnyError, TestResult, BIN,
+};
 
 fn serve(dir: &Path, extra: &[&str]) -> Result<Child, AnyError> {
     Ok(Command::new(BIN)
@@ -96,14 +98,7 @@ async fn demo_prints_a_key_and_a_query_that_matches() -> TestResult {
     let stdout = lines_of(child.stdout.take().ok_or("stdout")?);
     let _stderr = lines_of(child.stderr.take().ok_or("stderr")?);
     let mut seen = Vec::new();
-    let base = wait_for(&stdout, &mut seen, |l| {
-        l.strip_prefix("placerec demo is up on ")
-            .map(str::to_string)
-    })?;
-    let key = wait_for(&stdout, &mut seen, |l| {
-        l.strip_prefix("admin key (shown once): ")
-            .map(str::to_string)
-    })?;
+    let (base, key) = demo_base_and_key(&stdout, &mut seen)?;
     let curl = wait_for(&stdout, &mut seen, |l| {
         l.contains("demo-query.jpg").then(|| l.to_string())
     })?;
@@ -476,6 +471,27 @@ async fn serve_on_postgres_follows_keys_created_and_revoked_by_another_process()
     Ok(())
 }
 
+/// Polls `/readyz` until it answers `status`, failing with `what` after 5 s.
+async fn until_readyz(
+    http: &reqwest::Client,
+    base: &str,
+    status: reqwest::StatusCode,
+    what: &str,
+) -> TestResult {
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while http
+        .get(format!("{base}/readyz"))
+        .send_checked()
+        .await?
+        .status()
+        != status
+    {
+        assert!(std::time::Instant::now() < deadline, "/readyz {what}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    Ok(())
+}
+
 /// A PostgreSQL cluster of the test's own (so that it may stop and start it), through
 /// `.ci/postgres-cluster`; stopped and removed with the value.
 struct OwnCluster {
@@ -577,14 +593,7 @@ async fn serve_on_postgres_answers_queries_and_refuses_writes_while_the_database
     let stdout = lines_of(node.stdout.take().ok_or("stdout")?);
     let _stderr = lines_of(node.stderr.take().ok_or("stderr")?);
     let mut seen = Vec::new();
-    let base = wait_for(&stdout, &mut seen, |l| {
-        l.strip_prefix("placerec demo is up on ")
-            .map(str::to_string)
-    })?;
-    let key = wait_for(&stdout, &mut seen, |l| {
-        l.strip_prefix("admin key (shown once): ")
-            .map(str::to_string)
-    })?;
+    let (base, key) = demo_base_and_key(&stdout, &mut seen)?;
     let image = std::fs::read(dir.path().join("demo-query.jpg"))?;
     let http = reqwest::Client::builder()
         .timeout(Duration::from_secs(20))
@@ -634,20 +643,13 @@ async fn serve_on_postgres_answers_queries_and_refuses_writes_while_the_database
     // The process stays up, /readyz says it is not ready, and /metrics says why.
     let alive = http.get(format!("{base}/healthz")).send_checked().await?;
     assert_eq!(alive.status(), reqwest::StatusCode::OK);
-    let deadline = std::time::Instant::now() + Duration::from_secs(5);
-    while http
-        .get(format!("{base}/readyz"))
-        .send_checked()
-        .await?
-        .status()
-        != reqwest::StatusCode::SERVICE_UNAVAILABLE
-    {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "/readyz stayed ready with the database down"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    until_readyz(
+        &http,
+        &base,
+        reqwest::StatusCode::SERVICE_UNAVAILABLE,
+        "stayed ready with the database down",
+    )
+    .await?;
     let metrics = http.get(format!("{base}/metrics")).send_checked().await?;
     assert_eq!(metrics.status(), reqwest::StatusCode::OK);
     let text = String::from_utf8_lossy(metrics.bytes()).to_string();
@@ -682,20 +684,7 @@ async fn serve_on_postgres_answers_queries_and_refuses_writes_while_the_database
         .filter(|name| !name.starts_with("Demo place"))
         .collect();
     assert_eq!(names, ["acknowledged", "after"], "{listed}");
-    let deadline = std::time::Instant::now() + Duration::from_secs(5);
-    while http
-        .get(format!("{base}/readyz"))
-        .send_checked()
-        .await?
-        .status()
-        != reqwest::StatusCode::OK
-    {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "/readyz did not come back"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    until_readyz(&http, &base, reqwest::StatusCode::OK, "did not come back").await?;
     let metrics = http.get(format!("{base}/metrics")).send_checked().await?;
     let text = String::from_utf8_lossy(metrics.bytes()).to_string();
     assert!(text.contains("placerec_storage_available 1"), "{text}");

@@ -83,21 +83,9 @@ fn model(place: u64, scene_ids: Vec<u64>) -> ModelRecord {
 
 fn job(id: u64, places: Vec<u64>) -> JobRecord {
     JobRecord {
-        id,
-        kind: JobKind::Retrain,
         state: JobState::Running,
-        places,
-        done_places: Vec::new(),
-        failures: Vec::new(),
-        lambda: None,
         created_at_ms: 1,
-        started_at_ms: None,
-        finished_at_ms: None,
-        error: None,
-        cancel_requested: false,
-        resumed: 0,
-        rerank: None,
-        features: None,
+        ..JobRecord::queued(id, JobKind::Retrain, places, None)
     }
 }
 

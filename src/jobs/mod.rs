@@ -1653,23 +1653,7 @@ impl Engine {
         // disagree for good; the first mention keeps its position.
         let mut seen = HashSet::new();
         places.retain(|p| seen.insert(*p));
-        let job = JobRecord {
-            id: self.store.new_job_id()?,
-            kind,
-            state: JobState::Queued,
-            places,
-            done_places: Vec::new(),
-            failures: Vec::new(),
-            lambda,
-            created_at_ms: now_ms(),
-            started_at_ms: None,
-            finished_at_ms: None,
-            error: None,
-            cancel_requested: false,
-            resumed: 0,
-            rerank: None,
-            features: None,
-        };
+        let job = JobRecord::queued(self.store.new_job_id()?, kind, places, lambda);
         self.store.put_job(&job)?;
         // Shared jobs are claimed from the database (by this node or another).
         if !self.store.is_shared() {
@@ -2810,21 +2794,14 @@ mod tests {
         // The state a kill leaves: the job `running`, its first 4 places recorded (with their models, by
         // lambda 0.25 here to tell them apart), the rest not.
         let job = JobRecord {
-            id: store.new_job_id()?,
-            kind: JobKind::Retrain,
             state: JobState::Running,
-            places: ids.clone(),
-            done_places: Vec::new(),
-            failures: Vec::new(),
-            lambda: Some(0.5),
-            created_at_ms: now_ms(),
             started_at_ms: Some(now_ms()),
-            finished_at_ms: None,
-            error: None,
-            cancel_requested: false,
-            resumed: 0,
-            rerank: None,
-            features: None,
+            ..JobRecord::queued(
+                store.new_job_id()?,
+                JobKind::Retrain,
+                ids.clone(),
+                Some(0.5),
+            )
         };
         store.put_job(&job)?;
         let earlier = TrainParams {

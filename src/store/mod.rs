@@ -822,16 +822,9 @@ impl Store {
                 let Some(mut job) = store.get_job(id)? else {
                     return Ok(None);
                 };
-                match job.state {
-                    JobState::Queued => {
-                        job.state = JobState::Cancelled;
-                        job.cancel_requested = true;
-                        job.finished_at_ms = Some(now_ms());
-                    }
-                    JobState::Running => job.cancel_requested = true,
-                    _ => return Ok(Some(job)),
+                if job.ask_to_cancel() {
+                    store.put_job(&job)?;
                 }
-                store.put_job(&job)?;
                 Ok(Some(job))
             }
             Backend::Postgres(store) => postgres_store::outside_async(|| store.request_cancel(id)),

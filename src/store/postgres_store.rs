@@ -1025,14 +1025,9 @@ impl PostgresStore {
             return Ok(None);
         };
         let mut job = row.try_get::<_, Json<JobRecord>>(0)?.0;
-        match job.state {
-            JobState::Queued => {
-                job.state = JobState::Cancelled;
-                job.cancel_requested = true;
-                job.finished_at_ms = Some(now_ms());
-            }
-            JobState::Running => job.cancel_requested = true,
-            _ => {}
+        if !job.ask_to_cancel() {
+            let progress = progress_of(&mut tx, id)?;
+            return Ok(Some(merge_progress(job, progress)));
         }
         tx.execute(
             "UPDATE jobs SET record = $2 WHERE id = $1",

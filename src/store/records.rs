@@ -302,6 +302,47 @@ pub struct JobRecord {
     pub features: Option<FeatureProgress>,
 }
 
+impl JobRecord {
+    /// A new queued job of `kind` over `places`, created now.
+    pub fn queued(id: u64, kind: JobKind, places: Vec<u64>, lambda: Option<f64>) -> JobRecord {
+        JobRecord {
+            id,
+            kind,
+            state: JobState::Queued,
+            places,
+            done_places: Vec::new(),
+            failures: Vec::new(),
+            lambda,
+            created_at_ms: now_ms(),
+            started_at_ms: None,
+            finished_at_ms: None,
+            error: None,
+            cancel_requested: false,
+            resumed: 0,
+            rerank: None,
+            features: None,
+        }
+    }
+
+    /// Asks the job to stop: a queued job is cancelled at once, a running one is marked for the
+    /// node running it. `false` (nothing changed) for a job that has ended.
+    pub fn ask_to_cancel(&mut self) -> bool {
+        match self.state {
+            JobState::Queued => {
+                self.state = JobState::Cancelled;
+                self.cancel_requested = true;
+                self.finished_at_ms = Some(now_ms());
+                true
+            }
+            JobState::Running => {
+                self.cancel_requested = true;
+                true
+            }
+            _ => false,
+        }
+    }
+}
+
 /// Progress of a job's feature phase: local features of its places' kept templates, for
 /// geometric verification.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq, utoipa::ToSchema)]

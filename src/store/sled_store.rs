@@ -1254,23 +1254,7 @@ mod tests {
         let generation = store.dirty_generation(place)?;
         assert!(generation.is_some());
         store.add_scene(scene(place, "winter", 1))?;
-        let model = ModelRecord {
-            place,
-            scene_ids: vec![s.id],
-            w: vec![vec![1.0]],
-            rho: vec![1.0],
-            kept: vec![0],
-            lambda: 1.0,
-            gamma: 0.9,
-            gram_row_sums: vec![1.0],
-            objective: vec![],
-            iterations: 1,
-            converged: true,
-            trained_at_ms: 0,
-            train_ms: 0,
-            merged: Vec::new(),
-            over_cap: Vec::new(),
-        };
+        let model = model_of(place, s.id);
         // Trained on the first generation only: a newer upload keeps the place dirty.
         store.put_model(&model, generation)?;
         assert!(store.dirty_generation(place)?.is_some());
@@ -1345,21 +1329,9 @@ mod tests {
 
     fn job_of(id: u64, places: &[u64], done: &[u64]) -> JobRecord {
         JobRecord {
-            id,
-            kind: JobKind::Retrain,
             state: JobState::Running,
-            places: places.to_vec(),
             done_places: done.to_vec(),
-            failures: Vec::new(),
-            lambda: None,
-            created_at_ms: 0,
-            started_at_ms: None,
-            finished_at_ms: None,
-            error: None,
-            cancel_requested: false,
-            resumed: 0,
-            rerank: None,
-            features: None,
+            ..JobRecord::queued(id, JobKind::Retrain, places.to_vec(), None)
         }
     }
 

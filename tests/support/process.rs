@@ -44,6 +44,22 @@ pub fn wait_for<T>(
     }
 }
 
+/// The address and the admin key that `placerec serve --demo` prints on stdout, in that order.
+pub fn demo_base_and_key(
+    stdout: &mpsc::Receiver<String>,
+    seen: &mut Vec<String>,
+) -> Result<(String, String), AnyError> {
+    let base = wait_for(stdout, seen, |l| {
+        l.strip_prefix("placerec demo is up on ")
+            .map(str::to_string)
+    })?;
+    let key = wait_for(stdout, seen, |l| {
+        l.strip_prefix("admin key (shown once): ")
+            .map(str::to_string)
+    })?;
+    Ok((base, key))
+}
+
 pub fn listening_addr(line: &str) -> Option<String> {
     let v: Value = serde_json::from_str(line).ok()?;
     (v["message"] == "listening").then(|| v["addr"].as_str().map(str::to_string))?
