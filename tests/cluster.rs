@@ -385,6 +385,32 @@ async fn three_nodes_serve_one_map_and_follow_each_other() -> TestResult {
     trained.sort_unstable();
     assert_eq!(trained, vec![north, south], "{job}");
 
+    // Every node's index holds exactly the templates the stored models keep (a follower must
+    // neither miss another node's model nor drop one its own job cached meanwhile).
+    let mut db = Db::connect(&url)?;
+    let rows = db.query(
+        "SELECT COALESCE(sum(jsonb_array_length(record->'kept')), 0)::BIGINT FROM models",
+        &[],
+    )?;
+    let kept: i64 = rows.first().ok_or("no row")?.get(0);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    for node in [&a, &b, &c] {
+        loop {
+            let stats = get_json(&http, node, &key, "/v1/admin/stats").await?;
+            if stats["templates_kept"].as_i64() == Some(kept) {
+                break;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{} holds {} templates, the models keep {kept}",
+                node.name,
+                stats["templates_kept"]
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+    drop(db);
+
     // Every node answers with the new models within the stated bound of the job's end.
     let finished = job["finished_at_ms"].as_i64().ok_or("finished_at_ms")?;
     let bound = FOLLOW_POLL + Duration::from_secs(2);

@@ -5,7 +5,9 @@
 //! and notifies (see `migrations/postgres/0002_nodes.sql`). A node re-reads what changed since the
 //! version it loaded when notified, and at least every [`ClusterConfig::follow_poll`] in case a
 //! notification was missed (a dropped connection, a restart of PostgreSQL), so a committed change
-//! reaches every node's index within `follow_poll` plus one refresh.
+//! reaches every node's index within `follow_poll` plus one refresh (plus up to
+//! [`PUBLISH_BUILD_FACTOR`] index builds while another node's job keeps changing the map: reloads
+//! are paced like that job's own publishing).
 //!
 //! Jobs: a node claims a job under a lease of [`ClusterConfig::lease`] and a heartbeat extends it
 //! every third of that (at most every second, which is also how soon a cancel asked on another
@@ -16,6 +18,9 @@
 use std::sync::atomic::AtomicBool;
 
 use super::*;
+
+/// The shortest gap between two rounds of following (a job notifies with every model it writes).
+const FOLLOW_GAP: Duration = Duration::from_millis(200);
 
 /// Timing of the multi-node protocol (`storage.*` settings).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -117,9 +122,19 @@ impl Engine {
             if self.is_shutting_down() {
                 return;
             }
-            if let Err(e) = self.follow_once() {
-                tracing::warn!(error = %e, "cannot follow the map; trying again");
+            let started = Instant::now();
+            match self.follow_once() {
+                // While another node's job keeps changing the map, reloading is paced like that
+                // job's own publishing: the gap is a few times the last index build, so following
+                // takes at most a fifth of this node's cores however fast the changes come.
+                Ok(true) => {
+                    self.sleep_unless_shutdown(self.last_build_time() * PUBLISH_BUILD_FACTOR);
+                }
+                Ok(false) => {}
+                Err(e) => tracing::warn!(error = %e, "cannot follow the map; trying again"),
             }
+            // Notifications come with every write of a job: one round at most every FOLLOW_GAP.
+            self.sleep_unless_shutdown(FOLLOW_GAP.saturating_sub(started.elapsed()));
             if listener.is_none() {
                 listener = self.store.listen_map().unwrap_or_else(|e| {
                     tracing::debug!(error = %e, "cannot listen for map changes");
@@ -147,16 +162,16 @@ impl Engine {
 
     /// Loads every change other nodes committed since the loaded version: the settings, fusion
     /// and FOMP weights and the calibration as stored, the models they wrote, the places whose
-    /// models are gone; then republishes the index if anything changed.
-    pub(super) fn follow_once(&self) -> Result<(), EngineError> {
+    /// models are gone; then republishes the index if anything changed (`true` if it did).
+    pub(super) fn follow_once(&self) -> Result<bool, EngineError> {
         let Some(version) = self.store.map_version()? else {
-            return Ok(());
+            return Ok(false);
         };
         self.follow.observed.fetch_max(version, Ordering::Relaxed);
         let since = self.follow.loaded.load(Ordering::Relaxed);
         if version <= since {
             self.follow.caught_up.store(true, Ordering::Relaxed);
-            return Ok(());
+            return Ok(false);
         }
         let mut changed = false;
         let runtime: Option<RuntimeSettings> = self.store.meta_json(RUNTIME_KEY)?;
@@ -209,6 +224,10 @@ impl Engine {
         }
         // New fusion weights: every cached template is fused anew from the stored models.
         let refused = self.refuse_cache()?;
+        // Listed before the store is read: a place is cached only after its model is stored, so
+        // one cached now and missing from the snapshot below was deleted, whereas one cached
+        // after the snapshot (by this node's own job) must not be taken for deleted.
+        let cached = self.cache.place_ids();
         let (models, trained) = self.store.models_written_since(since)?;
         if !refused {
             let params = self.train_params(None);
@@ -219,14 +238,15 @@ impl Engine {
         }
         let trained: HashSet<u64> = trained.into_iter().collect();
         let mut removed = 0usize;
-        for place in self.cache.place_ids() {
+        for place in cached {
             if !trained.contains(&place) {
                 self.cache.remove(place);
                 removed += 1;
             }
         }
         changed |= refused || !models.is_empty() || removed > 0;
-        if changed || fomp_changed {
+        let republish = changed || fomp_changed;
+        if republish {
             if !models.is_empty() || removed > 0 {
                 self.load_rerank()?;
             }
@@ -245,7 +265,7 @@ impl Engine {
         }
         self.follow.loaded.fetch_max(version, Ordering::Relaxed);
         self.follow.caught_up.store(true, Ordering::Relaxed);
-        Ok(())
+        Ok(republish)
     }
 
     /// Extends the lease of the job this node runs until shutdown, noting a cancel asked on
