@@ -616,6 +616,33 @@ async fn serve_on_postgres_answers_queries_and_refuses_writes_while_the_database
     let acknowledged = create("acknowledged").send_checked().await?;
     assert_eq!(acknowledged.status(), reqwest::StatusCode::CREATED);
 
+    // Query load from here until the database is back: not one of its answers may be a 5xx.
+    let load_stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let load = {
+        let (http, url, key, image) = (
+            http.clone(),
+            format!("{base}/v1/query"),
+            key.clone(),
+            image.clone(),
+        );
+        let stop = std::sync::Arc::clone(&load_stop);
+        tokio::spawn(async move {
+            let mut statuses = Vec::new();
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let started = std::time::Instant::now();
+                let sent = http
+                    .post(&url)
+                    .bearer_auth(&key)
+                    .header("content-type", "image/jpeg")
+                    .body(image.clone())
+                    .send()
+                    .await;
+                statuses.push((sent.map_or(0, |r| r.status().as_u16()), started.elapsed()));
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            statuses
+        })
+    };
     cluster.stop()?;
     // Queries go on from the index (and what they last read), with the same answer.
     for _ in 0..3 {
@@ -685,6 +712,27 @@ async fn serve_on_postgres_answers_queries_and_refuses_writes_while_the_database
         .collect();
     assert_eq!(names, ["acknowledged", "after"], "{listed}");
     until_readyz(&http, &base, reqwest::StatusCode::OK, "did not come back").await?;
+    load_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let statuses = load.await?;
+    let slowest = statuses
+        .iter()
+        .map(|&(_, took)| took)
+        .max()
+        .unwrap_or_default();
+    let not_ok: Vec<u16> = statuses
+        .iter()
+        .map(|&(status, _)| status)
+        .filter(|&status| status != 200)
+        .collect();
+    assert!(
+        not_ok.is_empty() && statuses.len() >= 10,
+        "queries under load through the outage: {} sent, not 200: {not_ok:?}",
+        statuses.len()
+    );
+    eprintln!(
+        "{} queries under load through the database's stop and restart, all 200, slowest {slowest:?}",
+        statuses.len()
+    );
     let metrics = http.get(format!("{base}/metrics")).send_checked().await?;
     let text = String::from_utf8_lossy(metrics.bytes()).to_string();
     assert!(text.contains("placerec_storage_available 1"), "{text}");

@@ -2,12 +2,12 @@
 //! the matched scene's condition), as last read, so that a node on PostgreSQL goes on answering
 //! queries from its in-memory index while the database is away.
 //!
-//! Only a read that fails with [`StoreError::Unavailable`] falls back to this copy; every other
-//! read goes to the database and refreshes it. Writes through the same [`Store`] evict what they
-//! change, so the copy is never older than this node's own writes. The node is the only writer
-//! of these records (one serving node per database; `placerec keys` writes only keys), so that
-//! is every write. The copy holds the places this node has answered or served since it started,
-//! not the whole map: a query for a place first seen during an outage still gets the 503.
+//! Only a read that fails with [`StoreError::Unavailable`] (or is not tried, because the database
+//! did not answer its last check) falls back to this copy; every other read goes to the database
+//! and refreshes it. Writes through the same [`Store`] evict what they change, so the copy is never
+//! older than this node's own writes; another node's edit reaches it with the next read after the
+//! outage. The copy holds the places this node has answered or served since it started, not the
+//! whole map: a query for a place first seen during an outage still gets the 503.
 
 use std::collections::HashMap;
 use std::sync::{Mutex, MutexGuard};
@@ -94,6 +94,20 @@ impl LastRead {
                     .and_then(|scenes| scenes.get(&scene).cloned())
             },
         )
+    }
+
+    pub fn knows_place(&self, id: u64) -> bool {
+        lock(&self.places).contains_key(&id)
+    }
+
+    pub fn knows_annotations(&self, place: u64) -> bool {
+        lock(&self.annotations).contains_key(&place)
+    }
+
+    pub fn knows_condition(&self, place: u64, scene: u64) -> bool {
+        lock(&self.conditions)
+            .get(&place)
+            .is_some_and(|scenes| scenes.contains_key(&scene))
     }
 
     /// The place record changed (or is gone).

@@ -446,11 +446,30 @@ impl Store {
 
     /// A place by id (while PostgreSQL is away, as last read, if it was).
     pub fn get_place(&self, id: u64) -> Result<Option<PlaceRecord>, StoreError> {
-        let read = on_backend!(self, s => s.get_place(id));
+        let known = |last: &last_read::LastRead| last.knows_place(id);
+        let read = self.unless_away(known, || on_backend!(self, s => s.get_place(id)));
         match &self.last_read {
             Some(last) => last.place(id, read),
             None => read,
         }
+    }
+
+    /// `read`, unless the database did not answer its last check (at most
+    /// `postgres_store::KEY_REFRESH` ago) and the last-read copy `knows` the answer: then
+    /// `Unavailable` at once, for the copy to answer without first waiting out a connection
+    /// timeout. What the copy does not know (e.g. a record this node just wrote, which the write
+    /// evicted) is always read.
+    fn unless_away<T>(
+        &self,
+        knows: impl FnOnce(&last_read::LastRead) -> bool,
+        read: impl FnOnce() -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
+        if self.last_read.as_ref().is_some_and(knows) && !self.reachable() {
+            return Err(StoreError::Unavailable(
+                "PostgreSQL did not answer its last check".into(),
+            ));
+        }
+        read()
     }
 
     /// Evicts from the last-read copy what a successful write changed.
@@ -551,7 +570,8 @@ impl Store {
 
     /// A place's annotations, oldest first (while PostgreSQL is away, as last read, if they were).
     pub fn annotations_of(&self, place: u64) -> Result<Vec<AnnotationRecord>, StoreError> {
-        let read = on_backend!(self, s => s.annotations_of(place));
+        let known = |last: &last_read::LastRead| last.knows_annotations(place);
+        let read = self.unless_away(known, || on_backend!(self, s => s.annotations_of(place)));
         match &self.last_read {
             Some(last) => last.annotations(place, read),
             None => read,
@@ -601,9 +621,11 @@ impl Store {
     /// The condition of one scene of a place, `None` if there is no such scene (while
     /// PostgreSQL is away, as last read, if it was): what a query's answer names.
     pub fn scene_condition(&self, place: u64, scene: u64) -> Result<Option<String>, StoreError> {
-        let read = self
-            .get_scene(place, scene)
-            .map(|found| found.map(|s| s.condition));
+        let known = |last: &last_read::LastRead| last.knows_condition(place, scene);
+        let read = self.unless_away(known, || {
+            self.get_scene(place, scene)
+                .map(|found| found.map(|s| s.condition))
+        });
         match &self.last_read {
             Some(last) => last.condition(place, scene, read),
             None => read,
