@@ -12,10 +12,12 @@ use serde_json::{json, Value};
 use crate::stats::{Outcome, Sample};
 use crate::workload::QueryImage;
 
-/// A client bound to one loopback server.
+/// A client bound to one loopback server (or, for the query workers, to one of several nodes).
 #[derive(Clone)]
 pub struct Api {
     base: String,
+    /// Every node's base URL (the first is `base`): query worker `i` posts to node `i mod n`.
+    nodes: Arc<Vec<String>>,
     http: reqwest::Client,
     /// Path and query string the query workers post to.
     query_path: String,
@@ -39,6 +41,7 @@ impl Api {
             .context("http client")?;
         Ok(Api {
             base: format!("http://{addr}"),
+            nodes: Arc::new(vec![format!("http://{addr}")]),
             http,
             query_path: "/v1/query".into(),
         })
@@ -48,6 +51,29 @@ impl Api {
     pub fn with_query_path(mut self, path: &str) -> Api {
         self.query_path = path.to_string();
         self
+    }
+
+    /// The same client, with queries spread over `more` nodes besides its own.
+    pub fn with_nodes(mut self, more: &[SocketAddr]) -> anyhow::Result<Api> {
+        let mut nodes = vec![self.base.clone()];
+        for &addr in more {
+            check_loopback(addr)?;
+            nodes.push(format!("http://{addr}"));
+        }
+        self.nodes = Arc::new(nodes);
+        Ok(self)
+    }
+
+    /// The client of query worker `worker`: bound to its node.
+    fn for_worker(&self, worker: usize) -> Api {
+        let mut api = self.clone();
+        api.base = self.nodes[worker % self.nodes.len()].clone();
+        api
+    }
+
+    /// Queues a retraining of `places` and returns the job id.
+    pub async fn retrain_places(&self, admin: &str, places: &[u64]) -> anyhow::Result<u64> {
+        self.retrain(admin, json!({ "places": places })).await
     }
 
     fn url(&self, path: &str) -> String {
@@ -142,12 +168,16 @@ impl Api {
 
     /// Queues a retraining of every place; returns the job id.
     pub async fn retrain_all(&self, admin: &str) -> anyhow::Result<u64> {
+        self.retrain(admin, json!({})).await
+    }
+
+    async fn retrain(&self, admin: &str, request: Value) -> anyhow::Result<u64> {
         let (status, body) = self
             .json(
                 reqwest::Method::POST,
                 "/v1/admin/retrain",
                 admin,
-                Some(json!({})),
+                Some(request),
             )
             .await?;
         if status != 202 {
@@ -304,8 +334,8 @@ pub async fn run_queries(
     let started = Instant::now();
     let deadline = started + bounds.duration;
     let mut workers = Vec::new();
-    for _ in 0..concurrency.max(1) {
-        let api = api.clone();
+    for worker in 0..concurrency.max(1) {
+        let api = api.for_worker(worker);
         let key = key.to_string();
         let images = Arc::clone(&images);
         let place_ids = Arc::clone(&place_ids);

@@ -122,6 +122,15 @@ struct Args {
     #[arg(long)]
     #[serde(skip)]
     postgres_url: Option<String>,
+    /// In-process nodes on the one `--backend postgres` database (each with its own index and
+    /// port); query worker `i` asks node `i mod nodes`, and the model propagation to every node is
+    /// measured after each training job.
+    #[arg(long, default_value_t = 1)]
+    nodes: usize,
+    /// Single-place retrains after the idle phase whose propagation to every node is measured
+    /// (with `--nodes` above 1).
+    #[arg(long, default_value_t = 5)]
+    propagation_rounds: usize,
     /// A setting of the in-process server, as `placerec serve --set` takes it (`path=value`,
     /// e.g. `index.compact_shortlist=20`); repeatable. Applied after the flags above.
     #[arg(long = "set", value_name = "PATH=VALUE", value_parser = parse_setting)]
@@ -183,7 +192,20 @@ struct Report {
     memory: Vec<stats::MemorySample>,
     phases: Vec<PhaseReport>,
     mixed: Option<MixedReport>,
+    /// With `--nodes` above 1: from a job's end to each node's index holding its changes.
+    propagation: Option<Propagation>,
     targets: Vec<Target>,
+}
+
+/// Model propagation between nodes: for each measured job and node, the time from the job's end
+/// (its `finished_at_ms`) until the node's index holds the map version the job left.
+#[derive(Serialize, Debug, Default)]
+struct Propagation {
+    nodes: usize,
+    jobs: usize,
+    samples_ms: Vec<f64>,
+    p50_ms: f64,
+    max_ms: f64,
 }
 
 /// What happened besides the queries during the mixed phase.
@@ -295,6 +317,9 @@ fn main() -> anyhow::Result<()> {
     if args.panorama_depth && !args.panorama {
         bail!("--panorama-depth goes with --panorama");
     }
+    if args.nodes == 0 || (args.nodes > 1 && (args.backend != "postgres" || args.addr.is_some())) {
+        bail!("--nodes above 1 needs --backend postgres and an in-process server (no --addr)");
+    }
     if args.addr.is_some() && (args.backend != "sled" || args.postgres_url.is_some()) {
         bail!("--backend and --postgres-url choose the storage of the in-process server: a server at --addr has its own");
     }
@@ -311,6 +336,8 @@ fn main() -> anyhow::Result<()> {
 /// The server under load (in-process or external) and the keys to use.
 struct Service {
     server: Option<Server>,
+    /// The other in-process nodes on the same database (`--nodes`).
+    more_nodes: Vec<Server>,
     /// The in-process server's temporary data directory (removed when dropped, after shutdown).
     data_dir: Option<tempfile::TempDir>,
     api: Api,
@@ -429,6 +456,10 @@ async fn run(args: Args) -> anyhow::Result<()> {
             phase["mode"], report.rerank_phase_s, report.rerank_without_model
         );
     }
+    let mut propagation = Vec::new();
+    if !target.more_nodes.is_empty() {
+        propagation.extend(propagated(&target, &finished).await?);
+    }
     let stats = api.wait_trained(&target.admin, train_timeout).await?;
     report.templates_kept = stats["templates_kept"].as_u64().unwrap_or(0);
     report.templates_total = stats["templates_total"].as_u64().unwrap_or(0);
@@ -505,6 +536,31 @@ async fn run(args: Args) -> anyhow::Result<()> {
     idle.print();
     report.phases.push(idle);
     report.memory.extend(stats::MemorySample::now("idle phase"));
+    if !target.more_nodes.is_empty() {
+        let mut jobs = 1;
+        for round in 0..args.propagation_rounds {
+            let place = target.place_ids[(round * 7919) % target.place_ids.len()];
+            let job = api.retrain_places(&target.admin, &[place]).await?;
+            let finished = wait_job(&api, &target.admin, job, train_timeout).await?;
+            propagation.extend(propagated(&target, &finished).await?);
+            jobs += 1;
+        }
+        let mut sorted = propagation.clone();
+        sorted.sort_by(f64::total_cmp);
+        let p50 = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
+        let max = sorted.last().copied().unwrap_or(0.0);
+        println!(
+            "model propagation over {} nodes, {jobs} jobs: p50 {p50:.0} ms, max {max:.0} ms (job end to each node's index)",
+            target.more_nodes.len() + 1
+        );
+        report.propagation = Some(Propagation {
+            nodes: target.more_nodes.len() + 1,
+            jobs,
+            samples_ms: propagation,
+            p50_ms: p50,
+            max_ms: max,
+        });
+    }
 
     if !args.no_mixed {
         let mixed = mixed_phase(&args, &target, &train, &images, &place_ids, &mut report).await?;
@@ -545,11 +601,46 @@ async fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| format!("cannot write {}", path.display()))?;
         eprintln!("wrote {}", path.display());
     }
+    for node in target.more_nodes.drain(..) {
+        node.shutdown().await?;
+    }
     if let Some(server) = target.server.take() {
         server.shutdown().await?;
     }
     drop(target.data_dir.take());
     Ok(())
+}
+
+/// For each node, the time from `job`'s end until its index holds the map version the job left
+/// (read once the job is seen finished, so it covers every write of the job).
+async fn propagated(target: &Service, job: &Value) -> anyhow::Result<Vec<f64>> {
+    let finished_ms = job["finished_at_ms"]
+        .as_i64()
+        .ok_or_else(|| anyhow::anyhow!("job without finished_at_ms: {job}"))?;
+    let engines: Vec<Arc<placerec::jobs::Engine>> = target
+        .server
+        .iter()
+        .chain(&target.more_nodes)
+        .map(|s| Arc::clone(s.engine()))
+        .collect();
+    let first = Arc::clone(&engines[0]);
+    let version = tokio::task::spawn_blocking(move || first.store().map_version())
+        .await??
+        .unwrap_or(0);
+    let mut delays: Vec<Option<f64>> = vec![None; engines.len()];
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while delays.iter().any(Option::is_none) {
+        for (delay, engine) in delays.iter_mut().zip(&engines) {
+            if delay.is_none() && engine.follow_status().loaded_version >= version {
+                *delay = Some((placerec::store::now_ms() - finished_ms).max(0) as f64);
+            }
+        }
+        if Instant::now() > deadline {
+            bail!("a node did not follow map version {version} within 120 s");
+        }
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    Ok(delays.into_iter().flatten().collect())
 }
 
 async fn start_in_process(args: &Args) -> anyhow::Result<Service> {
@@ -570,6 +661,9 @@ async fn start_in_process(args: &Args) -> anyhow::Result<Service> {
         ("jobs.train_threads".into(), args.train_threads.to_string()),
         ("storage.backend".into(), args.backend.clone()),
     ];
+    if args.nodes > 1 {
+        overrides.push(("storage.node_id".into(), "loadtest-0".into()));
+    }
     if let Some(url) = &args.postgres_url {
         overrides.push(("storage.postgres_url".into(), url.clone()));
     }
@@ -605,9 +699,20 @@ async fn start_in_process(args: &Args) -> anyhow::Result<Service> {
         seed_s = t.elapsed().as_secs_f64();
     }
     let server = Server::start_with(engine, settings).await?;
-    let api = Api::new(server.addr(), Duration::from_secs(60))?;
+    let mut more_nodes = Vec::new();
+    for node in 1..args.nodes {
+        let mut node_overrides = overrides.clone();
+        node_overrides.push(("storage.node_id".into(), format!("loadtest-{node}")));
+        let settings = Settings::load(None, std::iter::empty(), &node_overrides)?;
+        let opened = settings.clone();
+        let engine = tokio::task::spawn_blocking(move || open_engine(&opened)).await??;
+        more_nodes.push(Server::start_with(engine, settings).await?);
+    }
+    let addrs: Vec<SocketAddr> = more_nodes.iter().map(Server::addr).collect();
+    let api = Api::new(server.addr(), Duration::from_secs(60))?.with_nodes(&addrs)?;
     Ok(Service {
         server: Some(server),
+        more_nodes,
         data_dir: Some(dir),
         api,
         admin,
@@ -627,6 +732,7 @@ async fn connect(args: &Args, addr: SocketAddr) -> anyhow::Result<Service> {
     let query = api.create_key(&admin, "query").await?;
     Ok(Service {
         server: None,
+        more_nodes: Vec::new(),
         data_dir: None,
         api,
         admin,
