@@ -18,6 +18,7 @@
 use std::sync::atomic::AtomicBool;
 
 use super::*;
+use crate::store::Projection;
 
 /// The shortest gap between two rounds of following (a job notifies with every model it writes).
 const FOLLOW_GAP: Duration = Duration::from_millis(200);
@@ -173,6 +174,7 @@ impl Engine {
             self.follow.caught_up.store(true, Ordering::Relaxed);
             return Ok(false);
         }
+        let started = Instant::now();
         let mut changed = false;
         let runtime: Option<RuntimeSettings> = self.store.meta_json(RUNTIME_KEY)?;
         if let Some(stored) = runtime {
@@ -246,11 +248,27 @@ impl Engine {
         }
         changed |= refused || !models.is_empty() || removed > 0;
         let republish = changed || fomp_changed;
+        let loaded_at = Instant::now();
         if republish {
             if !models.is_empty() || removed > 0 {
                 self.load_rerank()?;
             }
-            self.refresh_panorama(false)?;
+            // Rebuilding the panorama index reads every place's scenes: only when it can change.
+            let mut panoramas = fomp_changed || self.panorama_snapshot().is_some();
+            for model in &models {
+                if panoramas {
+                    break;
+                }
+                panoramas = self
+                    .store
+                    .scenes_of(model.place)?
+                    .iter()
+                    .any(|scene| scene.projection == Projection::Equirectangular);
+            }
+            if panoramas {
+                self.refresh_panorama(false)?;
+            }
+            let built_at = Instant::now();
             self.rebuild(Build::Measured)?;
             self.note_locations_changed();
             self.follow.refreshes.fetch_add(1, Ordering::Relaxed);
@@ -260,6 +278,9 @@ impl Engine {
                 models = models.len(),
                 removed,
                 refused,
+                load_ms = loaded_at.duration_since(started).as_millis(),
+                panorama = panoramas,
+                build_ms = built_at.elapsed().as_millis(),
                 "followed the map"
             );
         }
