@@ -6,8 +6,9 @@
 //! version it loaded when notified, and at least every [`ClusterConfig::follow_poll`] in case a
 //! notification was missed (a dropped connection, a restart of PostgreSQL), so a committed change
 //! reaches every node's index within `follow_poll` plus one refresh (plus up to
-//! [`PUBLISH_BUILD_FACTOR`] index builds while another node's job keeps changing the map: reloads
-//! are paced like that job's own publishing).
+//! [`PUBLISH_BUILD_FACTOR`] index builds for a change of models while another node's job keeps
+//! changing them: rebuilds are paced like that job's own publishing; a new calibration or setting
+//! on the same templates is applied at once, without a rebuild).
 //!
 //! Jobs: a node claims a job under a lease of [`ClusterConfig::lease`] and a heartbeat extends it
 //! every third of that (at most every second, which is also how soon a cancel asked on another
@@ -81,6 +82,19 @@ impl FollowState {
     }
 }
 
+/// What one round of following did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Round {
+    /// Nothing new for this node (or only its own writes).
+    Current,
+    /// New settings or calibration, on the same templates.
+    Republished,
+    /// Other nodes' models loaded and the index rebuilt.
+    Rebuilt,
+    /// A rebuild was due but not yet allowed; nothing was changed.
+    Deferred,
+}
+
 /// How far a node has followed the map, for `/readyz` and `/metrics`.
 #[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct FollowStatus {
@@ -119,19 +133,27 @@ impl Engine {
     pub(super) fn follow_loop(self: Arc<Self>) {
         let poll = self.config.cluster.follow_poll;
         let mut listener: Option<MapListener> = None;
+        // While another node's job keeps changing the map, index rebuilds are paced like that
+        // job's own publishing: after one, the next waits a few times its duration, so following
+        // takes at most about a fifth of this node's cores however fast the changes come. What
+        // needs no rebuild (the calibration a job stores at its end, settings) is applied at once.
+        let mut rebuild_after = Instant::now();
         loop {
             if self.is_shutting_down() {
                 return;
             }
             let started = Instant::now();
-            match self.follow_once() {
-                // While another node's job keeps changing the map, reloading is paced like that
-                // job's own publishing: the gap is a few times the last index build, so following
-                // takes at most a fifth of this node's cores however fast the changes come.
-                Ok(true) => {
-                    self.sleep_unless_shutdown(self.last_build_time() * PUBLISH_BUILD_FACTOR);
+            match self.follow_once(Instant::now() >= rebuild_after) {
+                Ok(Round::Rebuilt) => {
+                    rebuild_after = Instant::now() + self.last_build_time() * PUBLISH_BUILD_FACTOR;
                 }
-                Ok(false) => {}
+                Ok(Round::Deferred) => {
+                    self.sleep_unless_shutdown(
+                        rebuild_after.saturating_duration_since(Instant::now()),
+                    );
+                    continue;
+                }
+                Ok(Round::Current | Round::Republished) => {}
                 Err(e) => tracing::warn!(error = %e, "cannot follow the map; trying again"),
             }
             // Notifications come with every write of a job: one round at most every FOLLOW_GAP.
@@ -163,19 +185,40 @@ impl Engine {
 
     /// Loads every change other nodes committed since the loaded version: the settings, fusion
     /// and FOMP weights and the calibration as stored, the models they wrote, the places whose
-    /// models are gone; then republishes the index if anything changed (`true` if it did).
-    pub(super) fn follow_once(&self) -> Result<bool, EngineError> {
+    /// models are gone; then republishes the index. A round that would rebuild the index while
+    /// `rebuild_allowed` is false changes nothing and says so ([`Round::Deferred`]).
+    pub(super) fn follow_once(&self, rebuild_allowed: bool) -> Result<Round, EngineError> {
         let Some(version) = self.store.map_version()? else {
-            return Ok(false);
+            return Ok(Round::Current);
         };
         self.follow.observed.fetch_max(version, Ordering::Relaxed);
         let since = self.follow.loaded.load(Ordering::Relaxed);
         if version <= since {
             self.follow.caught_up.store(true, Ordering::Relaxed);
-            return Ok(false);
+            return Ok(Round::Current);
         }
         let started = Instant::now();
-        let mut changed = false;
+        // Listed before the store is read: a place is cached only after its model is stored, so
+        // one cached now and missing from the snapshot below was deleted, whereas one cached
+        // after the snapshot (by this node's own job) must not be taken for deleted.
+        let cached = self.cache.place_ids();
+        let (models, trained) = self.store.models_written_since(since)?;
+        let trained: HashSet<u64> = trained.into_iter().collect();
+        let gone: Vec<u64> = cached
+            .into_iter()
+            .filter(|place| !trained.contains(place))
+            .collect();
+        let settings: FusionSettings = self.store.meta_json(FUSION_KEY)?.unwrap_or_default();
+        let learned: Option<LearnedWeights> = self.store.meta_json(LEARNED_FUSION_KEY)?;
+        let fusion_changed = {
+            let fusion = read_lock(&self.fusion);
+            !same(&Some(&settings), &Some(&fusion.settings)) || !same(&learned, &fusion.learned)
+        };
+        let rebuild = !models.is_empty() || !gone.is_empty() || fusion_changed;
+        if rebuild && !rebuild_allowed {
+            return Ok(Round::Deferred);
+        }
+        let mut republish = false;
         let runtime: Option<RuntimeSettings> = self.store.meta_json(RUNTIME_KEY)?;
         if let Some(stored) = runtime {
             let held = self.runtime();
@@ -184,21 +227,15 @@ impl Engine {
                 *write_lock(&self.runtime) = stored;
                 if rerank_changed {
                     self.load_rerank()?;
+                    republish = true;
                 }
-                changed = true;
             }
         }
-        let settings: FusionSettings = self.store.meta_json(FUSION_KEY)?.unwrap_or_default();
-        let learned: Option<LearnedWeights> = self.store.meta_json(LEARNED_FUSION_KEY)?;
-        {
+        if fusion_changed {
             let mut fusion = write_lock(&self.fusion);
-            if !same(&Some(&settings), &Some(&fusion.settings)) || !same(&learned, &fusion.learned)
-            {
-                fusion.settings = settings;
-                fusion.learned = learned;
-                fusion.learn_error = None;
-                changed = true;
-            }
+            fusion.settings = settings;
+            fusion.learned = learned;
+            fusion.learn_error = None;
         }
         let fomp_settings: FompSettings = self
             .store
@@ -219,42 +256,35 @@ impl Engine {
         };
         let calibration: Option<MapCalibration> =
             self.store.meta_json(CALIBRATION_KEY).unwrap_or(None);
-        let held = self.calibration_snapshot();
-        if calibration.is_some() && !same(&calibration.as_ref(), &held.as_deref()) {
+        if calibration.is_some()
+            && !same(
+                &calibration.as_ref(),
+                &self.calibration_snapshot().as_deref(),
+            )
+        {
             *write_lock(&self.calibration) = calibration.map(Arc::new);
-            changed = true;
+            republish = true;
         }
-        // New fusion weights: every cached template is fused anew from the stored models.
-        let refused = self.refuse_cache()?;
-        // Listed before the store is read: a place is cached only after its model is stored, so
-        // one cached now and missing from the snapshot below was deleted, whereas one cached
-        // after the snapshot (by this node's own job) must not be taken for deleted.
-        let cached = self.cache.place_ids();
-        let (models, trained) = self.store.models_written_since(since)?;
-        if !refused {
-            let params = self.train_params(None);
-            for model in &models {
-                let templates = train::model_templates(&self.store, model, &params)?;
-                self.set_templates(model.place, templates);
-            }
-        }
-        let trained: HashSet<u64> = trained.into_iter().collect();
-        let mut removed = 0usize;
-        for place in cached {
-            if !trained.contains(&place) {
-                self.cache.remove(place);
-                removed += 1;
-            }
-        }
-        changed |= refused || !models.is_empty() || removed > 0;
-        let republish = changed || fomp_changed;
         let loaded_at = Instant::now();
-        if republish {
-            if !models.is_empty() || removed > 0 {
+        let mut panoramas = fomp_changed;
+        if rebuild {
+            // New fusion weights: every cached template is fused anew from the stored models.
+            let refused = self.refuse_cache()?;
+            if !refused {
+                let params = self.train_params(None);
+                for model in &models {
+                    let templates = train::model_templates(&self.store, model, &params)?;
+                    self.set_templates(model.place, templates);
+                }
+            }
+            for &place in &gone {
+                self.cache.remove(place);
+            }
+            if !models.is_empty() || !gone.is_empty() {
                 self.load_rerank()?;
             }
             // Rebuilding the panorama index reads every place's scenes: only when it can change.
-            let mut panoramas = fomp_changed || self.panorama_snapshot().is_some();
+            panoramas |= self.panorama_snapshot().is_some();
             for model in &models {
                 if panoramas {
                     break;
@@ -265,28 +295,46 @@ impl Engine {
                     .iter()
                     .any(|scene| scene.projection == Projection::Equirectangular);
             }
-            if panoramas {
-                self.refresh_panorama(false)?;
-            }
-            let built_at = Instant::now();
+        }
+        if panoramas {
+            self.refresh_panorama(false)?;
+        }
+        let built_at = Instant::now();
+        if rebuild {
             self.rebuild(Build::Measured)?;
             self.note_locations_changed();
+        } else if republish {
+            // The same templates with the calibration (or second stage) now stored: a copy of
+            // the published index, not a rebuild.
+            let index = (*self.snapshot())
+                .clone()
+                .with_calibration(self.calibration_snapshot())
+                .with_rerank(read_lock(&self.rerank).clone());
+            self.index.publish(index);
+        }
+        if rebuild || republish || panoramas {
             self.follow.refreshes.fetch_add(1, Ordering::Relaxed);
             tracing::info!(
                 from = since,
                 to = version,
                 models = models.len(),
-                removed,
-                refused,
-                load_ms = loaded_at.duration_since(started).as_millis(),
+                removed = gone.len(),
+                rebuilt = rebuild,
                 panorama = panoramas,
+                load_ms = loaded_at.duration_since(started).as_millis(),
                 build_ms = built_at.elapsed().as_millis(),
                 "followed the map"
             );
         }
         self.follow.loaded.fetch_max(version, Ordering::Relaxed);
         self.follow.caught_up.store(true, Ordering::Relaxed);
-        Ok(republish)
+        Ok(if rebuild {
+            Round::Rebuilt
+        } else if republish || panoramas {
+            Round::Republished
+        } else {
+            Round::Current
+        })
     }
 
     /// Extends the lease of the job this node runs until shutdown, noting a cancel asked on
