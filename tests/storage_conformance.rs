@@ -854,3 +854,29 @@ fn postgres_map_version_grows_with_each_change_and_is_notified() -> TestResult {
     assert!(!overlapped.load(std::sync::atomic::Ordering::SeqCst));
     Ok(())
 }
+
+#[test]
+fn postgres_refuses_a_second_node_under_a_name_already_connected() -> TestResult {
+    let Some(server) = postgres_server() else {
+        return Ok(());
+    };
+    let db = TestDatabase::create(&server)?;
+    let first = node_store(&db, "node-1")?;
+    match node_store(&db, "node-1") {
+        Err(StoreError::Invalid(why)) => assert!(why.contains("node-1"), "{why}"),
+        other => panic!(
+            "a second node named node-1 must be refused, got {:?}",
+            other.map(|_| ())
+        ),
+    }
+    // Another name, and the default names of stores opened side by side, are fine.
+    let other = node_store(&db, "node-2")?;
+    let (a, b) = (db.open()?, db.open()?);
+    assert_ne!(a.node(), b.node());
+    // The name is free again once its node is gone.
+    drop(first);
+    let again = node_store(&db, "node-1")?;
+    assert_eq!(again.node(), Some("node-1"));
+    drop((other, a, b));
+    Ok(())
+}

@@ -59,6 +59,10 @@ impl ClusterLock {
     }
 }
 
+/// The first key of the two-key advisory locks on node names (a key space apart from the
+/// one-key locks above).
+const NAME_LOCK_CLASS: i32 = 0x706c_6163;
+
 /// The channel the map-version triggers notify (see `migrations/postgres/0002_nodes.sql`).
 const MAP_CHANNEL: &str = "placerec_map";
 
@@ -107,6 +111,9 @@ pub struct PostgresStore {
     key_refresh: Option<std::thread::JoinHandle<()>>,
     /// This node's name (see [`PostgresConfig::node`]).
     node: String,
+    /// The connection holding this node's name lock (see [`PostgresStore::claim_name`]).
+    /// (A client is `Send` but not `Sync`: the mutex makes the store shareable.)
+    name_lock: Mutex<Option<postgres::Client>>,
 }
 
 /// The keys in memory, shared with the thread that rereads them.
@@ -294,8 +301,10 @@ impl PostgresStore {
             stop_key_refresh: None,
             key_refresh: None,
             node: node_name(&config.node),
+            name_lock: Mutex::new(None),
         };
         store.migrate()?;
+        store.claim_name()?;
         store.reload_key_cache()?;
         let (stop, stopped) = mpsc::channel();
         let refresh = std::thread::Builder::new()
@@ -305,6 +314,28 @@ impl PostgresStore {
         store.stop_key_refresh = Some(stop);
         store.key_refresh = Some(refresh);
         Ok(store)
+    }
+
+    /// Holds a session advisory lock on this node's name for the store's life, so that a
+    /// second node started under the same name is refused: a node skips the model rows written
+    /// under its own name, so two nodes sharing one would silently miss each other's models.
+    fn claim_name(&mut self) -> Result<(), StoreError> {
+        let mut client = self.connection.connect(NoTls)?;
+        let claimed: bool = client
+            .query_one(
+                "SELECT pg_try_advisory_lock($1, hashtext($2))",
+                &[&NAME_LOCK_CLASS, &self.node],
+            )?
+            .try_get(0)?;
+        if !claimed {
+            return Err(StoreError::Invalid(format!(
+                "another placerec node named {:?} is connected to this database; give each node \
+                 its own storage.node_id (or leave it unset: hostname:pid is unique)",
+                self.node
+            )));
+        }
+        *self.name_lock.get_mut().map_err(|_| StoreError::Poisoned)? = Some(client);
+        Ok(())
     }
 
     fn conn(&self) -> Result<Connection, StoreError> {
@@ -1358,7 +1389,12 @@ fn node_name(configured: &str) -> String {
     } else {
         host
     };
-    format!("{host}:{}", std::process::id())
+    // Stores opened side by side in one process (tools, tests) are nodes of their own.
+    static OPENED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    match OPENED.fetch_add(1, Ordering::Relaxed) {
+        0 => format!("{host}:{}", std::process::id()),
+        n => format!("{host}:{}-{n}", std::process::id()),
+    }
 }
 
 /// The model side of a finished place: clears its dirty mark if the generation is still the one
@@ -1434,7 +1470,13 @@ impl Drop for PostgresStore {
         drop(self.stop_key_refresh.take());
         let refresh = self.key_refresh.take();
         let pool = self.pool.take();
+        let name_lock = self
+            .name_lock
+            .get_mut()
+            .ok()
+            .and_then(|client| client.take());
         outside_async(move || {
+            drop(name_lock);
             if let Some(refresh) = refresh {
                 let _ = refresh.join();
             }
