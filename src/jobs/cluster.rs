@@ -112,7 +112,7 @@ pub struct FollowStatus {
 
 /// Whether `stored` (read back from the database) is what this node holds: compared in the
 /// node's own types, so that a float's trip through JSON text does not count as a change.
-fn same<T: Serialize>(stored: &Option<T>, held: &Option<T>) -> bool {
+fn same<T: Serialize + ?Sized>(stored: &T, held: &T) -> bool {
     serde_json::to_value(stored).ok() == serde_json::to_value(held).ok()
 }
 
@@ -212,7 +212,7 @@ impl Engine {
         let learned: Option<LearnedWeights> = self.store.meta_json(LEARNED_FUSION_KEY)?;
         let fusion_changed = {
             let fusion = read_lock(&self.fusion);
-            !same(&Some(&settings), &Some(&fusion.settings)) || !same(&learned, &fusion.learned)
+            !same(&settings, &fusion.settings) || !same(&learned, &fusion.learned)
         };
         let rebuild = !models.is_empty() || !gone.is_empty() || fusion_changed;
         if rebuild && !rebuild_allowed {
@@ -222,7 +222,7 @@ impl Engine {
         let runtime: Option<RuntimeSettings> = self.store.meta_json(RUNTIME_KEY)?;
         if let Some(stored) = runtime {
             let held = self.runtime();
-            if !same(&Some(&stored), &Some(&held)) {
+            if !same(&stored, &held) {
                 let rerank_changed = held.rerank != stored.rerank;
                 *write_lock(&self.runtime) = stored;
                 if rerank_changed {
@@ -245,8 +245,8 @@ impl Engine {
             self.store.meta_json(panorama::LEARNED_FOMP_KEY)?;
         let fomp_changed = {
             let mut fomp = write_lock(&self.fomp);
-            let differs = !same(&Some(&fomp_settings), &Some(&fomp.settings))
-                || !same(&fomp_learned, &fomp.learned);
+            let differs =
+                !same(&fomp_settings, &fomp.settings) || !same(&fomp_learned, &fomp.learned);
             if differs {
                 fomp.settings = fomp_settings;
                 fomp.learned = fomp_learned;
