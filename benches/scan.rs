@@ -11,9 +11,11 @@
 //! frames (3780 values each), 4 templates per place -- scanned exactly (`recognize_frames`, the
 //! baseline) and two-stage with per-frame compact rows (`recognize_frames_two_stage`) at 512 and 256
 //! projected int8 dimensions; both again over int8 exact rows (`exact_aligned_scan_int8`,
-//! `two_stage_int8_512_int8_rows`).
+//! `two_stage_int8_512_int8_rows`), and with the service's coarse 128-dimension prefix stage in front
+//! (`two_stage_int8_512_coarse_128`, shortlists 1000 then 50).
 //! Group `int8_dot_512`: the general int8 kernel against the symmetric-code kernel the compact scan
-//! uses.
+//! uses; groups `int8_rows_*`: that kernel called once a stored row against the rows kernel that
+//! keeps the query in registers.
 //! Data are random non-negative unit vectors (descriptor-like); scan speed does not depend on their
 //! values.
 
@@ -360,9 +362,16 @@ fn bench_frames_two_stage(c: &mut Criterion) {
         exact.bytes() / 1_000_000,
         queries.len()
     );
-    for (projection, rows) in [(512usize, &exact), (256, &exact), (512, &lean)] {
+    // `None`: one compact stage; `Some(128)`: the service's default coarse prefix in front of it.
+    for (projection, coarse, rows) in [
+        (512usize, None, &exact),
+        (256, None, &exact),
+        (512, None, &lean),
+        (512, Some(128usize), &exact),
+    ] {
         let cfg = CompactConfig {
             projection_dim: Some(projection),
+            coarse_dim: coarse,
             ..CompactConfig::default()
         };
         let started = Instant::now();
@@ -370,9 +379,10 @@ fn bench_frames_two_stage(c: &mut Criterion) {
             .clone()
             .with_compact_frames(cfg, FRAME)
             .expect("valid config");
-        let label = match rows.row_precision() {
-            RowPrecision::F32 => format!("two_stage_int8_{projection}"),
-            RowPrecision::Int8 => format!("two_stage_int8_{projection}_int8_rows"),
+        let label = match (rows.row_precision(), coarse) {
+            (RowPrecision::F32, None) => format!("two_stage_int8_{projection}"),
+            (RowPrecision::Int8, None) => format!("two_stage_int8_{projection}_int8_rows"),
+            (_, Some(c)) => format!("two_stage_int8_{projection}_coarse_{c}"),
         };
         let agree = queries
             .iter()
@@ -417,6 +427,35 @@ fn bench_int8_kernels(c: &mut Criterion) {
         bench.iter(|| black_box(kernels::dot_i8_symmetric(black_box(&a), black_box(&b))))
     });
     group.finish();
+    // One query segment against many stored ones, as the compact scans use it: a call a row
+    // against the rows kernel, at the coarse prefix's 128 codes and the full 512 (64 MB of rows,
+    // beyond the caches like a real map's).
+    for dim in [128usize, 512] {
+        let n = (64 << 20) / dim;
+        let rows: Vec<i8> = (0..n * dim)
+            .map(|i| (i * 37 % 255) as i32 as i8)
+            .map(|c| c.max(-127))
+            .collect();
+        let query: Vec<i8> = b[..dim].to_vec();
+        let mut out = vec![0i32; n];
+        let mut group = c.benchmark_group(format!("int8_rows_{n}x{dim}"));
+        group.throughput(Throughput::Bytes((n * dim) as u64));
+        group.bench_function("dot_i8_symmetric_per_row", |bench| {
+            bench.iter(|| {
+                for (o, row) in out.iter_mut().zip(rows.chunks_exact(dim)) {
+                    *o = kernels::dot_i8_symmetric(row, &query);
+                }
+                black_box(out[n / 2])
+            })
+        });
+        group.bench_function("dot_i8_symmetric_rows", |bench| {
+            bench.iter(|| {
+                kernels::dot_i8_symmetric_rows(&rows, &query, &mut out);
+                black_box(out[n / 2])
+            })
+        });
+        group.finish();
+    }
 }
 
 criterion_group!(

@@ -16,14 +16,15 @@
 //! recomputed whenever an index snapshot is built.
 
 use std::borrow::Cow;
+use std::ops::Range;
 use std::sync::Arc;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::index::{IndexError, PlaceBest, ScanMode, TemplateIndex};
+use super::index::{IndexError, PlaceBest, RowScratch, ScanMode, TemplateIndex};
 use super::inverted::InvertedLists;
-use super::kernels::{dot, dot_i8_symmetric};
+use super::kernels::{dot, dot_i8_symmetric, dot_i8_symmetric_rows};
 use super::rows::PlaceRows;
 
 /// Configuration of the compact first stage.
@@ -372,6 +373,22 @@ pub(crate) struct CompactIndex {
     inverted: Option<InvertedLists>,
 }
 
+/// Int8 codes a scan stage scores: `dim` codes a stored segment (all of a segment's codes, or the
+/// coarse prefix), against the first `dim` codes of each query segment.
+#[derive(Clone, Copy)]
+struct I8Stage<'a> {
+    codes: &'a [i8],
+    dim: usize,
+    /// Per stored segment.
+    scales: &'a [f32],
+    query: &'a [i8],
+    /// Distance between two query segments' codes in `query`.
+    query_stride: usize,
+    query_scales: &'a [f32],
+    /// What the prefix's inner product is multiplied by to estimate the whole one (1 for all).
+    widen: f32,
+}
+
 /// The segments of a query in the compact space, with the weight that turns their summed
 /// estimates into the score being approximated.
 struct CompactQuery {
@@ -658,6 +675,66 @@ impl CompactIndex {
         best
     }
 
+    /// Every row of `rows` scored as [`Self::estimate_kept_row`] scores it on the int8 codes of
+    /// `stage`, bit for bit, with each query segment's dots against all the rows' segments taken
+    /// in one kernel call (`dots` is scratch; `out` gets one score a row).
+    fn estimate_rows_i8<H: Fn(usize) -> bool>(
+        &self,
+        q: &CompactQuery,
+        rows: Range<usize>,
+        held_out: &H,
+        stage: &I8Stage<'_>,
+        dots: &mut Vec<i32>,
+        out: &mut Vec<f32>,
+    ) {
+        let spr = self.segments_per_row;
+        let (first, last) = (rows.start * spr, rows.end * spr);
+        let n = last - first;
+        let dim = stage.dim;
+        dots.clear();
+        dots.resize(q.segments * n, 0);
+        for (j, dots) in dots.chunks_exact_mut(n.max(1)).enumerate().take(q.segments) {
+            let query = &stage.query[j * stage.query_stride..j * stage.query_stride + dim];
+            dot_i8_symmetric_rows(&stage.codes[first * dim..last * dim], query, dots);
+        }
+        out.clear();
+        if q.segments == 1 {
+            // The one-frame query of every AR request: `estimate_row`'s sum over one segment,
+            // written over slices so the loop carries no index checks.
+            let (query_scale, constant) = (stage.query_scales[0], q.constants[0]);
+            let per_row = dots[..n]
+                .chunks_exact(spr)
+                .zip(stage.scales[first..last].chunks_exact(spr))
+                .zip(self.segment_offsets[first..last].chunks_exact(spr));
+            out.extend(rows.zip(per_row).map(|(row, ((dots, scales), offsets))| {
+                if held_out(row) {
+                    return f32::NEG_INFINITY;
+                }
+                let mut best = f32::NEG_INFINITY;
+                for ((&d, &scale), &offset) in dots.iter().zip(scales).zip(offsets) {
+                    let raw = d as f32 * scale * query_scale * stage.widen;
+                    let total = 0.0f32 + (raw + offset + constant);
+                    best = best.max(total * q.weight);
+                }
+                best
+            }));
+            return;
+        }
+        out.extend(rows.map(|row| {
+            if held_out(row) {
+                return f32::NEG_INFINITY;
+            }
+            // The arithmetic of `estimate_row` with `raw` as the coarse and full closures had it.
+            let raw = |j: usize, s: usize| {
+                dots[j * n + s - first] as f32
+                    * stage.scales[s]
+                    * stage.query_scales[j]
+                    * stage.widen
+            };
+            self.estimate_row(q, row, raw)
+        }));
+    }
+
     /// Shortlist for a full-length (unit) query: its segments at offset 0 estimate
     /// `<query, row> = sum_j <q_j, s_j> = (1/f) sum_j <sqrt(f) q_j, sqrt(f) s_j>`.
     pub(crate) fn shortlist<H: Fn(usize) -> bool + Sync>(
@@ -710,43 +787,55 @@ impl CompactIndex {
                     scales: qs,
                 },
             ) => {
-                let full = |j: usize, s: usize| {
-                    let d = dot_i8_symmetric(
-                        &codes[s * cdim..(s + 1) * cdim],
-                        &qc[j * cdim..(j + 1) * cdim],
-                    );
-                    d as f32 * scales[s] * qs[j]
+                let full = I8Stage {
+                    codes,
+                    dim: cdim,
+                    scales,
+                    query: qc,
+                    query_stride: cdim,
+                    query_scales: qs,
+                    widen: 1.0,
+                };
+                let score_full = |rows: Range<usize>, dots: &mut Vec<i32>, out: &mut Vec<f32>| {
+                    self.estimate_rows_i8(q, rows, &held_out, &full, dots, out)
                 };
                 match self.cfg.coarse_dim {
                     Some(c) if index.places() > self.cfg.coarse_shortlist => {
                         // A prefix of c of the cdim projected dimensions estimates c/cdim of the
                         // inner product.
                         let widen = cdim as f32 / c as f32;
-                        let coarse = |j: usize, s: usize| {
-                            let d = dot_i8_symmetric(
-                                &self.coarse_codes[s * c..(s + 1) * c],
-                                &qc[j * cdim..j * cdim + c],
-                            );
-                            d as f32 * scales[s] * qs[j] * widen
-                        };
                         let candidates = match &self.inverted {
                             Some(lists) if q.segments == 1 => {
+                                let coarse = |j: usize, s: usize| {
+                                    let d = dot_i8_symmetric(
+                                        &self.coarse_codes[s * c..(s + 1) * c],
+                                        &qc[j * cdim..j * cdim + c],
+                                    );
+                                    d as f32 * scales[s] * qs[j] * widen
+                                };
                                 self.probed_places(index, lists, q, &held_out, &coarse, &qc[..c])
                             }
                             _ => {
-                                let coarse_bests = index.best_per_place(mode, c + 8, |r| {
-                                    self.estimate_kept_row(q, r, &held_out, &coarse)
-                                });
+                                let coarse = I8Stage {
+                                    codes: &self.coarse_codes,
+                                    dim: c,
+                                    widen,
+                                    ..full
+                                };
+                                let coarse_bests =
+                                    index.best_per_place_batched(mode, c + 8, |rows, dots, out| {
+                                        self.estimate_rows_i8(
+                                            q, rows, &held_out, &coarse, dots, out,
+                                        )
+                                    });
                                 top_places(&coarse_bests, self.cfg.coarse_shortlist)
                             }
                         };
                         let fine: Vec<PlaceBest> = candidates
                             .par_iter()
                             .with_min_len(64)
-                            .map(|&p| {
-                                index.place_best(p, |r| {
-                                    self.estimate_kept_row(q, r, &held_out, &full)
-                                })
+                            .map_init(RowScratch::default, |scratch, &p| {
+                                index.place_best_of_rows(p, scratch, &score_full)
                             })
                             .collect();
                         return top_places(&fine, self.cfg.shortlist)
@@ -754,9 +843,7 @@ impl CompactIndex {
                             .map(|i| candidates[i])
                             .collect();
                     }
-                    _ => index.best_per_place(mode, cdim + 8, |r| {
-                        self.estimate_kept_row(q, r, &held_out, &full)
-                    }),
+                    _ => index.best_per_place_batched(mode, cdim + 8, score_full),
                 }
             }
             (CompactRows::F32(rows), QueryCodes::F32(qv)) => {
@@ -870,4 +957,142 @@ pub(crate) fn quantise_into(v: &[f32], codes: &mut [i8]) -> f32 {
         *c = (x * inv).round().clamp(-127.0, 127.0) as i8;
     }
     scale
+}
+
+#[cfg(test)]
+mod batched_scan_tests {
+    use super::*;
+    use crate::recognize::{IndexBuilder, TemplateMeta};
+
+    /// A map of places with 1 to 4 templates of three 96-value frames, some of them hub-like
+    /// near-copies, so the estimates cover every alignment offset and a spread of scales.
+    fn map(seed: u64) -> TemplateIndex {
+        let mut rng = SplitMix64::new(seed);
+        let frame_len = 96;
+        let mut builder = IndexBuilder::new(frame_len * 3);
+        let shared: Vec<f32> = (0..frame_len * 3).map(|_| rng.unit_f32()).collect();
+        for place in 0..70u64 {
+            for template in 0..1 + rng.below(4) as u64 {
+                let row: Vec<f32> = shared
+                    .iter()
+                    .map(|s| s * (place % 3) as f32 + rng.normal())
+                    .collect();
+                builder.add(TemplateMeta { place, template }, &row).unwrap();
+            }
+        }
+        builder.build()
+    }
+
+    /// The per-row estimate through the closures the scan used before it was batched.
+    fn per_row(
+        compact: &CompactIndex,
+        q: &CompactQuery,
+        row: usize,
+        held_out: &impl Fn(usize) -> bool,
+        prefix: usize,
+    ) -> f32 {
+        let (
+            CompactRows::I8 { codes, scales },
+            QueryCodes::I8 {
+                codes: qc,
+                scales: qs,
+            },
+        ) = (&compact.rows, &q.codes)
+        else {
+            panic!("int8 configuration");
+        };
+        let cdim = compact.cdim;
+        if prefix == cdim {
+            let raw = |j: usize, s: usize| {
+                dot_i8_symmetric(
+                    &codes[s * cdim..(s + 1) * cdim],
+                    &qc[j * cdim..(j + 1) * cdim],
+                ) as f32
+                    * scales[s]
+                    * qs[j]
+            };
+            compact.estimate_kept_row(q, row, held_out, &raw)
+        } else {
+            let widen = cdim as f32 / prefix as f32;
+            let raw = |j: usize, s: usize| {
+                dot_i8_symmetric(
+                    &compact.coarse_codes[s * prefix..(s + 1) * prefix],
+                    &qc[j * cdim..j * cdim + prefix],
+                ) as f32
+                    * scales[s]
+                    * qs[j]
+                    * widen
+            };
+            compact.estimate_kept_row(q, row, held_out, &raw)
+        }
+    }
+
+    #[test]
+    fn batched_estimates_equal_the_per_row_estimates_bit_for_bit() {
+        let index = map(11);
+        let frame_len = 96;
+        // A prefix on the kernel's 32-code fast path and one off it.
+        for (projection, prefix) in [(256usize, 64usize), (160, 40)] {
+            let cfg = CompactConfig {
+                projection_dim: Some(projection),
+                coarse_dim: Some(prefix),
+                coarse_shortlist: 60,
+                ..CompactConfig::default()
+            };
+            let compact = CompactIndex::build(&index, cfg, frame_len, None).unwrap();
+            let (CompactRows::I8 { codes, scales }, cdim) = (&compact.rows, compact.cdim) else {
+                panic!("int8 configuration");
+            };
+            let mut rng = SplitMix64::new(projection as u64);
+            for k in 1..=3usize {
+                let burst: Vec<f32> = (0..frame_len * k).map(|_| rng.normal()).collect();
+                let q = compact.compress_query(&burst, 1.0, 1.0 / k as f32);
+                let QueryCodes::I8 {
+                    codes: qc,
+                    scales: qs,
+                } = &q.codes
+                else {
+                    panic!("int8 configuration");
+                };
+                let held_out = |row: usize| row % 7 == 3;
+                let full = I8Stage {
+                    codes,
+                    dim: cdim,
+                    scales,
+                    query: qc,
+                    query_stride: cdim,
+                    query_scales: qs,
+                    widen: 1.0,
+                };
+                let coarse = I8Stage {
+                    codes: &compact.coarse_codes,
+                    dim: prefix,
+                    widen: cdim as f32 / prefix as f32,
+                    ..full
+                };
+                let (mut dots, mut out) = (Vec::new(), Vec::new());
+                for (stage, dim) in [(&full, cdim), (&coarse, prefix)] {
+                    for p in 0..index.places() {
+                        let rows = index.place_rows(p);
+                        compact.estimate_rows_i8(
+                            &q,
+                            rows.clone(),
+                            &held_out,
+                            stage,
+                            &mut dots,
+                            &mut out,
+                        );
+                        let expected: Vec<u32> = rows
+                            .map(|r| per_row(&compact, &q, r, &held_out, dim).to_bits())
+                            .collect();
+                        let got: Vec<u32> = out.iter().map(|x| x.to_bits()).collect();
+                        assert_eq!(
+                            got, expected,
+                            "projection {projection}, dim {dim}, {k} frames, place {p}"
+                        );
+                    }
+                }
+            }
+        }
+    }
 }

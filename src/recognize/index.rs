@@ -3,6 +3,7 @@
 
 use std::borrow::Cow;
 use std::collections::HashSet;
+use std::ops::Range;
 use std::sync::Arc;
 
 use rayon::prelude::*;
@@ -236,6 +237,14 @@ impl std::fmt::Debug for TemplateIndex {
 
 /// Best score of a place and the row that attained it.
 pub(super) type PlaceBest = (f32, usize);
+
+/// Per-task buffers of [`TemplateIndex::best_per_place_batched`]: the scorer's own state and the
+/// scores of one place's rows, reused from place to place.
+#[derive(Default)]
+pub(super) struct RowScratch<S> {
+    state: S,
+    scores: Vec<f32>,
+}
 
 impl TemplateIndex {
     /// An index without templates (every query answers `Unknown(EmptyIndex)`).
@@ -1014,6 +1023,71 @@ impl TemplateIndex {
     where
         F: Fn(usize) -> f32 + Sync,
     {
+        match self.parallel_min_places(mode, bytes_per_row) {
+            None => (0..self.places())
+                .map(|p| self.place_best(p, &score_row))
+                .collect(),
+            Some(min_places) => (0..self.places())
+                .into_par_iter()
+                .with_min_len(min_places)
+                .map(|p| self.place_best(p, &score_row))
+                .collect(),
+        }
+    }
+
+    /// [`Self::best_per_place`] for scorers that score the rows of a place together:
+    /// `score_rows(rows, scratch, scores)` sets `scores` to one score a row of `rows`. The hub
+    /// correction, the tie rule and the parallel split are those of `best_per_place`.
+    pub(super) fn best_per_place_batched<S, F>(
+        &self,
+        mode: ScanMode,
+        bytes_per_row: usize,
+        score_rows: F,
+    ) -> Vec<PlaceBest>
+    where
+        S: Default + Send,
+        F: Fn(Range<usize>, &mut S, &mut Vec<f32>) + Sync,
+    {
+        match self.parallel_min_places(mode, bytes_per_row) {
+            None => {
+                let mut scratch = RowScratch::default();
+                (0..self.places())
+                    .map(|p| self.place_best_of_rows(p, &mut scratch, &score_rows))
+                    .collect()
+            }
+            Some(min_places) => (0..self.places())
+                .into_par_iter()
+                .with_min_len(min_places)
+                .map_init(RowScratch::default, |scratch, p| {
+                    self.place_best_of_rows(p, scratch, &score_rows)
+                })
+                .collect(),
+        }
+    }
+
+    /// [`Self::place_best`] of a place whose rows `score_rows` scores in one call (see
+    /// [`Self::best_per_place_batched`]).
+    pub(super) fn place_best_of_rows<S, F>(
+        &self,
+        p: usize,
+        scratch: &mut RowScratch<S>,
+        score_rows: &F,
+    ) -> PlaceBest
+    where
+        F: Fn(Range<usize>, &mut S, &mut Vec<f32>),
+    {
+        let start = self.place_starts[p];
+        score_rows(
+            start..self.place_starts[p + 1],
+            &mut scratch.state,
+            &mut scratch.scores,
+        );
+        let scores = &scratch.scores;
+        self.place_best(p, |row| scores[row - start])
+    }
+
+    /// `None`: scan sequentially; `Some(n)`: in parallel, at least `n` places a task.
+    fn parallel_min_places(&self, mode: ScanMode, bytes_per_row: usize) -> Option<usize> {
         let places = self.places();
         let scanned_bytes = self.len().saturating_mul(bytes_per_row);
         let parallel = match mode {
@@ -1024,22 +1098,15 @@ impl TemplateIndex {
             }
         };
         if !parallel || places == 0 {
-            return (0..places)
-                .map(|p| self.place_best(p, &score_row))
-                .collect();
+            return None;
         }
-        let min_places = match mode {
+        Some(match mode {
             ScanMode::Parallel => 1,
             _ => {
                 let bytes_per_place = (scanned_bytes / places).max(1);
                 (PARALLEL_CHUNK_BYTES / bytes_per_place).max(1)
             }
-        };
-        (0..places)
-            .into_par_iter()
-            .with_min_len(min_places)
-            .map(|p| self.place_best(p, &score_row))
-            .collect()
+        })
     }
 
     /// Ranks places (`places[i]` = place index of `bests[i]`, or `i` when `None`) by score

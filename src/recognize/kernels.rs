@@ -125,6 +125,109 @@ unsafe fn dot_i8_symmetric_avx2(a: &[i8], b: &[i8]) -> i32 {
     _mm_cvtsi128_si32(lane) + tail
 }
 
+/// [`dot_i8_symmetric`] of `query` with each `query.len()`-long row of `rows`, into `out` (one
+/// value a row; `rows` holds `out.len()` rows back to back). Same codes, same results.
+///
+/// The compact scans score every stored segment against one short query segment, where a call a
+/// segment spends more on the call, the dispatch and the horizontal sum than on the 128 bytes
+/// themselves. Here each query block is loaded once for four rows, which share one reduction.
+pub fn dot_i8_symmetric_rows(rows: &[i8], query: &[i8], out: &mut [i32]) {
+    let dim = query.len();
+    assert_eq!(
+        rows.len(),
+        dim * out.len(),
+        "rows must hold out.len() rows of query.len()"
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        if dim % 32 == 0 && dim > 0 && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 support was checked just above; lengths were checked by the assert.
+            unsafe { dot_i8_symmetric_rows_avx2(rows, query, out) };
+            return;
+        }
+    }
+    for (row, o) in rows.chunks_exact(dim.max(1)).zip(out.iter_mut()) {
+        *o = dot_i8_symmetric(row, query);
+    }
+    if dim == 0 {
+        out.fill(0);
+    }
+}
+
+/// `dim` (a multiple of 32) per row; four rows per step, their sums reduced together.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn dot_i8_symmetric_rows_avx2(rows: &[i8], query: &[i8], out: &mut [i32]) {
+    use std::arch::x86_64::{
+        __m128i, __m256i, _mm256_add_epi32, _mm256_castsi256_si128, _mm256_extracti128_si256,
+        _mm256_hadd_epi32, _mm256_loadu_si256, _mm256_madd_epi16, _mm256_maddubs_epi16,
+        _mm256_set1_epi16, _mm256_setzero_si256, _mm256_sign_epi8, _mm_add_epi32,
+        _mm_cvtsi128_si32, _mm_storeu_si128,
+    };
+    const STEP: usize = 32;
+    let dim = query.len();
+    let blocks = dim / STEP;
+    let ones = _mm256_set1_epi16(1);
+    // a * b = |q| * (r * sign(q)): the query gives the unsigned side once for every row.
+    // a * b = |q| * (r * sign(q)): the query block gives the unsigned side for four rows at once.
+    // SAFETY (both): block `i < blocks` lies within `query` (`blocks * STEP == dim`).
+    let query_block =
+        |i: usize| unsafe { _mm256_loadu_si256(query.as_ptr().add(i * STEP).cast::<__m256i>()) };
+    // Four rows per step, in one loop so their chains run side by side (a closure would not
+    // inherit AVX2 and would be called, not inlined).
+    // Long rows take one at a time: four rows' blocks side by side would be four streams through
+    // memory instead of one, and the reduction is a small part of a long row.
+    let quads = if dim <= 128 { out.len() / 4 } else { 0 };
+    for k in 0..quads {
+        let base = 4 * k * dim;
+        let mut acc = [_mm256_setzero_si256(); 4];
+        for i in 0..blocks {
+            let sign = query_block(i);
+            let magnitude = _mm256_sign_epi8(sign, sign);
+            for (lane, acc) in acc.iter_mut().enumerate() {
+                // SAFETY: row `4k + lane < out.len()` spans `dim` bytes from
+                // `base + lane * dim` of `rows`, whose length was asserted.
+                let v = unsafe {
+                    _mm256_loadu_si256(
+                        rows.as_ptr()
+                            .add(base + lane * dim + i * STEP)
+                            .cast::<__m256i>(),
+                    )
+                };
+                let pairs = _mm256_maddubs_epi16(magnitude, _mm256_sign_epi8(v, sign));
+                *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(pairs, ones));
+            }
+        }
+        // Per 128-bit half: [a0+a1, a2+a3, b0+b1, b2+b3], then the four rows' partial sums.
+        let ab = _mm256_hadd_epi32(acc[0], acc[1]);
+        let cd = _mm256_hadd_epi32(acc[2], acc[3]);
+        let abcd = _mm256_hadd_epi32(ab, cd);
+        let sums: __m128i = _mm_add_epi32(
+            _mm256_castsi256_si128(abcd),
+            _mm256_extracti128_si256::<1>(abcd),
+        );
+        // SAFETY: `out[4k..4k + 4]` is in bounds (`4k + 4 <= quads * 4 <= out.len()`).
+        unsafe { _mm_storeu_si128(out.as_mut_ptr().add(4 * k).cast::<__m128i>(), sums) };
+    }
+    for (r, out) in out.iter_mut().enumerate().skip(quads * 4) {
+        let mut acc = _mm256_setzero_si256();
+        for i in 0..blocks {
+            let sign = query_block(i);
+            let magnitude = _mm256_sign_epi8(sign, sign);
+            // SAFETY: row `r` (an index of `out`) spans `r * dim..(r + 1) * dim` of `rows`.
+            let v = unsafe {
+                _mm256_loadu_si256(rows.as_ptr().add(r * dim + i * STEP).cast::<__m256i>())
+            };
+            let pairs = _mm256_maddubs_epi16(magnitude, _mm256_sign_epi8(v, sign));
+            acc = _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, ones));
+        }
+        let z = _mm256_setzero_si256();
+        let h = _mm256_hadd_epi32(_mm256_hadd_epi32(acc, z), z);
+        let lane = _mm_add_epi32(_mm256_castsi256_si128(h), _mm256_extracti128_si256::<1>(h));
+        *out = _mm_cvtsi128_si32(lane);
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
@@ -288,6 +391,41 @@ mod tests {
             let b = vec![y; 96];
             assert_eq!(dot_i8_symmetric(&a, &b), 96 * i32::from(x) * i32::from(y));
         }
+    }
+
+    #[test]
+    fn symmetric_rows_kernel_equals_one_call_per_row() {
+        // Every row count around the four-row step, dims on and off the 32-byte fast path, and
+        // codes at both ends of the symmetric range.
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut code = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            match state % 11 {
+                0 => 127,
+                1 => -127,
+                _ => (((state >> 8) % 255) as i32 - 127) as i8,
+            }
+        };
+        for dim in [0usize, 1, 31, 32, 64, 96, 128, 130, 512] {
+            for n in 0..10 {
+                let query: Vec<i8> = (0..dim).map(|_| code()).collect();
+                let rows: Vec<i8> = (0..dim * n).map(|_| code()).collect();
+                let mut out = vec![i32::MIN; n];
+                dot_i8_symmetric_rows(&rows, &query, &mut out);
+                let expected: Vec<i32> = (0..n)
+                    .map(|r| dot_i8_portable(&rows[r * dim..(r + 1) * dim], &query))
+                    .collect();
+                assert_eq!(out, expected, "dim {dim}, {n} rows");
+            }
+        }
+        // The extreme case the range allows: every product 127 * 127, one sign.
+        let query = vec![127i8; 128];
+        let rows = vec![-127i8; 128 * 5];
+        let mut out = vec![0; 5];
+        dot_i8_symmetric_rows(&rows, &query, &mut out);
+        assert_eq!(out, vec![-127 * 127 * 128; 5]);
     }
 
     #[test]
