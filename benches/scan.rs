@@ -12,10 +12,11 @@
 //! baseline) and two-stage with per-frame compact rows (`recognize_frames_two_stage`) at 512 and 256
 //! projected int8 dimensions; both again over int8 exact rows (`exact_aligned_scan_int8`,
 //! `two_stage_int8_512_int8_rows`), and with the service's coarse 128-dimension prefix stage in front
-//! (`two_stage_int8_512_coarse_128`, shortlists 1000 then 50).
+//! (`two_stage_int8_512_coarse_128`, shortlists 1000 then 50), its codes also in 4 bits
+//! (`two_stage_int8_512_coarse_128_4bit`).
 //! Group `int8_dot_512`: the general int8 kernel against the symmetric-code kernel the compact scan
 //! uses; groups `int8_rows_*`: that kernel called once a stored row against the rows kernel that
-//! keeps the query in registers.
+//! keeps the query in registers, and the 4-bit rows kernel over the same rows at half the bytes.
 //! Data are random non-negative unit vectors (descriptor-like); scan speed does not depend on their
 //! values.
 
@@ -363,15 +364,17 @@ fn bench_frames_two_stage(c: &mut Criterion) {
         queries.len()
     );
     // `None`: one compact stage; `Some(128)`: the service's default coarse prefix in front of it.
-    for (projection, coarse, rows) in [
-        (512usize, None, &exact),
-        (256, None, &exact),
-        (512, None, &lean),
-        (512, Some(128usize), &exact),
+    for (projection, coarse, coarse_bits, rows) in [
+        (512usize, None, 8u8, &exact),
+        (256, None, 8, &exact),
+        (512, None, 8, &lean),
+        (512, Some(128usize), 8, &exact),
+        (512, Some(128), 4, &exact),
     ] {
         let cfg = CompactConfig {
             projection_dim: Some(projection),
             coarse_dim: coarse,
+            coarse_bits,
             ..CompactConfig::default()
         };
         let started = Instant::now();
@@ -382,7 +385,8 @@ fn bench_frames_two_stage(c: &mut Criterion) {
         let label = match (rows.row_precision(), coarse) {
             (RowPrecision::F32, None) => format!("two_stage_int8_{projection}"),
             (RowPrecision::Int8, None) => format!("two_stage_int8_{projection}_int8_rows"),
-            (_, Some(c)) => format!("two_stage_int8_{projection}_coarse_{c}"),
+            (_, Some(c)) if coarse_bits == 8 => format!("two_stage_int8_{projection}_coarse_{c}"),
+            (_, Some(c)) => format!("two_stage_int8_{projection}_coarse_{c}_{coarse_bits}bit"),
         };
         let agree = queries
             .iter()
@@ -451,6 +455,16 @@ fn bench_int8_kernels(c: &mut Criterion) {
         group.bench_function("dot_i8_symmetric_rows", |bench| {
             bench.iter(|| {
                 kernels::dot_i8_symmetric_rows(&rows, &query, &mut out);
+                black_box(out[n / 2])
+            })
+        });
+        // The same rows as 4-bit codes (`index.compact_coarse_bits = 4`): half the bytes.
+        let nibbles: Vec<u8> = rows.iter().map(|&c| (c as u8) & 0x0f).collect();
+        let mut packed = vec![0u8; n * dim / 2];
+        kernels::pack_nibbles(&nibbles, &mut packed);
+        group.bench_function("dot_u4_i8_rows", |bench| {
+            bench.iter(|| {
+                kernels::dot_u4_i8_rows(&packed, &query, &mut out);
                 black_box(out[n / 2])
             })
         });

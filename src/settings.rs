@@ -403,6 +403,10 @@ pub struct IndexSettings {
     pub compact_coarse_dim: usize,
     /// Places the coarse scan passes on (at least `compact_shortlist`). Default 1000.
     pub compact_coarse_shortlist: usize,
+    /// Bits of a coarse code: 8 (the prefix of the int8 compact codes) or 4 (requantised, half
+    /// the bytes the coarse scan reads; needs a `compact_coarse_dim` that is a multiple of 64
+    /// and no `compact_ivf_lists`). Default 8.
+    pub compact_coarse_bits: u8,
     /// Inverted lists in front of the coarse scan: the stored frames are grouped into this many
     /// lists by spherical k-means at every index build, and a one-frame query reads only the
     /// frames of the `compact_ivf_probe` lists nearest to it, so the first step stops growing
@@ -530,6 +534,7 @@ impl Default for IndexSettings {
             compact_shortlist: compact.shortlist,
             compact_coarse_dim: DEFAULT_COMPACT_COARSE_DIM,
             compact_coarse_shortlist: compact.coarse_shortlist,
+            compact_coarse_bits: compact.coarse_bits,
             compact_ivf_lists: compact.ivf_lists,
             compact_ivf_probe: compact.ivf_probe,
             exact_rows: RowPrecision::F32,
@@ -558,6 +563,7 @@ impl IndexSettings {
                 shortlist: self.compact_shortlist,
                 coarse_dim: self.coarse_in_effect().then_some(self.compact_coarse_dim),
                 coarse_shortlist: self.compact_coarse_shortlist,
+                coarse_bits: self.compact_coarse_bits,
                 ivf_lists: if self.coarse_in_effect() {
                     self.compact_ivf_lists
                 } else {
@@ -734,6 +740,19 @@ impl Settings {
             return invalid(
                 "index.compact_coarse_shortlist must be at least index.compact_shortlist".into(),
             );
+        }
+        match self.index.compact_coarse_bits {
+            8 => {}
+            4 if !self.index.coarse_in_effect() => {}
+            4 if self.index.compact_coarse_dim % 64 == 0 && self.index.compact_ivf_lists == 0 => {}
+            4 => {
+                return invalid(
+                    "index.compact_coarse_bits = 4 needs an index.compact_coarse_dim that is a \
+                     multiple of 64 and index.compact_ivf_lists = 0"
+                        .into(),
+                )
+            }
+            _ => return invalid("index.compact_coarse_bits must be 8 or 4".into()),
         }
         if self.index.compact_ivf_lists > 0
             && !(1..=self.index.compact_ivf_lists).contains(&self.index.compact_ivf_probe)
@@ -1055,6 +1074,17 @@ mod tests {
             ("PLACEREC_INDEX__COMPACT_INT8", "false"),
         ]);
         assert!(Settings::load(None, exact_compact, &[]).is_err());
+        // 4-bit coarse codes come in 64-value blocks and have no inverted lists; 8 and 4 only.
+        let bits = |bits: &str, extra: &[(&str, &str)]| {
+            let mut vars = vec![("PLACEREC_INDEX__COMPACT_COARSE_BITS", bits)];
+            vars.extend_from_slice(extra);
+            Settings::load(None, env(&vars), &[]).map(|s| s.index.compact_policy().config)
+        };
+        assert!(bits("4", &[]).is_ok_and(|c| c.coarse_bits == 4 && c.coarse_dim == Some(128)));
+        assert!(bits("4", &[("PLACEREC_INDEX__COMPACT_COARSE_DIM", "96")]).is_err());
+        assert!(bits("4", &[("PLACEREC_INDEX__COMPACT_IVF_LISTS", "16")]).is_err());
+        assert!(bits("5", &[]).is_err());
+        assert!(bits("8", &[("PLACEREC_INDEX__COMPACT_COARSE_DIM", "96")]).is_ok());
         let kinds = env(&[("PLACEREC_DESCRIPTOR__KINDS", "[\"hog\", \"colour\"]")]);
         let s = Settings::load(None, kinds, &[]);
         assert!(s.is_ok_and(|s| s.descriptor.kinds.len() == 2));

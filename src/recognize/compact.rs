@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use super::index::{IndexError, PlaceBest, RowScratch, ScanMode, TemplateIndex};
 use super::inverted::InvertedLists;
-use super::kernels::{dot, dot_i8_symmetric, dot_i8_symmetric_rows};
+use super::kernels::{dot, dot_i8_symmetric, dot_i8_symmetric_rows, dot_u4_i8_rows, pack_nibbles};
 use super::rows::PlaceRows;
 
 /// Configuration of the compact first stage.
@@ -52,6 +52,10 @@ pub struct CompactConfig {
     pub coarse_dim: Option<usize>,
     /// Places the coarse scan passes on (at least `shortlist`).
     pub coarse_shortlist: usize,
+    /// Bits a coarse code keeps: 8 (the prefix of the int8 codes) or 4 (the prefix requantised
+    /// to -7..=7 with a scale of its own, half the bytes the coarse scan reads; needs a
+    /// `coarse_dim` that is a multiple of 64 and no inverted lists).
+    pub coarse_bits: u8,
     /// Inverted lists in front of the coarse scan (`super::inverted`): single-frame queries read
     /// only the frames of the `ivf_probe` lists nearest to them instead of every frame's coarse
     /// prefix. Needs `coarse_dim`; in effect where the coarse scan is. 0: off.
@@ -72,6 +76,7 @@ impl Default for CompactConfig {
             seed: 0x9e37_79b9_7f4a_7c15,
             coarse_dim: None,
             coarse_shortlist: 1000,
+            coarse_bits: 8,
             ivf_lists: 0,
             ivf_probe: 16,
         }
@@ -101,6 +106,17 @@ impl CompactConfig {
                     "coarse_shortlist {} must be at least shortlist {}",
                     self.coarse_shortlist, self.shortlist
                 )));
+            }
+            match self.coarse_bits {
+                8 => {}
+                4 if coarse % 64 == 0 && self.ivf_lists == 0 => {}
+                bits => {
+                    return Err(IndexError::InvalidCompact(format!(
+                        "coarse_bits {bits}: 8, or 4 with a coarse_dim that is a multiple of 64 \
+                         ({coarse}) and no inverted lists ({})",
+                        self.ivf_lists
+                    )))
+                }
             }
         }
         if self.ivf_lists > 0
@@ -369,15 +385,19 @@ pub(crate) struct CompactIndex {
     /// The first `coarse_dim` codes of every int8 segment, contiguous (see
     /// [`CompactConfig::coarse_dim`]); empty without a coarse stage.
     coarse_codes: Vec<i8>,
+    /// With 4-bit coarse codes ([`CompactConfig::coarse_bits`]) in place of `coarse_codes`: each
+    /// segment's prefix as values `code + 8` packed two a byte ([`pack_nibbles`]), and its scale.
+    coarse_nibbles: Vec<u8>,
+    coarse_scales: Vec<f32>,
     /// The coarse codes grouped into lists ([`CompactConfig::ivf_lists`]).
     inverted: Option<InvertedLists>,
 }
 
-/// Int8 codes a scan stage scores: `dim` codes a stored segment (all of a segment's codes, or the
+/// The codes a scan stage scores: `dim` codes a stored segment (all of a segment's codes, or the
 /// coarse prefix), against the first `dim` codes of each query segment.
 #[derive(Clone, Copy)]
-struct I8Stage<'a> {
-    codes: &'a [i8],
+struct ScanStage<'a> {
+    codes: StageCodes<'a>,
     dim: usize,
     /// Per stored segment.
     scales: &'a [f32],
@@ -387,6 +407,19 @@ struct I8Stage<'a> {
     query_scales: &'a [f32],
     /// What the prefix's inner product is multiplied by to estimate the whole one (1 for all).
     widen: f32,
+}
+
+/// How a stage stores its codes.
+#[derive(Clone, Copy)]
+enum StageCodes<'a> {
+    /// `dim` int8 codes a segment.
+    I8(&'a [i8]),
+    /// `dim` 4-bit values `code + 8` a segment, packed ([`pack_nibbles`]); `query_sums[j]` is the
+    /// sum of query segment `j`'s first `dim` codes, which the offset of 8 adds 8 times.
+    U4 {
+        packed: &'a [u8],
+        query_sums: &'a [i32],
+    },
 }
 
 /// The segments of a query in the compact space, with the weight that turns their summed
@@ -421,6 +454,8 @@ impl CompactIndex {
             }
         };
         rows + self.coarse_codes.len()
+            + self.coarse_nibbles.len()
+            + std::mem::size_of_val(self.coarse_scales.as_slice())
             + std::mem::size_of_val(self.segment_offsets.as_slice())
             + self.inverted.as_ref().map_or(0, InvertedLists::bytes)
     }
@@ -480,6 +515,8 @@ impl CompactIndex {
             projection,
             rows: CompactRows::F32(Vec::new()),
             coarse_codes: Vec::new(),
+            coarse_nibbles: Vec::new(),
+            coarse_scales: Vec::new(),
             inverted: None,
         };
         // Each segment's compressed values are made and quantised one at a time, so a build
@@ -560,7 +597,23 @@ impl CompactIndex {
                     },
                 )
                 .collect();
-            if let Some(coarse) = cfg.coarse_dim {
+            if let (Some(coarse), 4) = (cfg.coarse_dim, cfg.coarse_bits) {
+                let mut nibbles = vec![0u8; segments * coarse / 2];
+                compact.coarse_scales = nibbles
+                    .par_chunks_mut(coarse / 2)
+                    .zip(codes.par_chunks(cdim))
+                    .zip(scales.par_iter())
+                    .map_init(
+                        || vec![0u8; coarse],
+                        |values, ((packed, codes), &scale)| {
+                            let scale = requantise_to_4_bits(&codes[..coarse], scale, values);
+                            pack_nibbles(values, packed);
+                            scale
+                        },
+                    )
+                    .collect();
+                compact.coarse_nibbles = nibbles;
+            } else if let Some(coarse) = cfg.coarse_dim {
                 compact.coarse_codes = codes
                     .chunks_exact(cdim)
                     .flat_map(|c| c[..coarse].iter().copied())
@@ -675,15 +728,15 @@ impl CompactIndex {
         best
     }
 
-    /// Every row of `rows` scored as [`Self::estimate_kept_row`] scores it on the int8 codes of
-    /// `stage`, bit for bit, with each query segment's dots against all the rows' segments taken
-    /// in one kernel call (`dots` is scratch; `out` gets one score a row).
-    fn estimate_rows_i8<H: Fn(usize) -> bool>(
+    /// Every row of `rows` scored as [`Self::estimate_kept_row`] scores it on the int8 or 4-bit
+    /// codes of `stage`, bit for bit, with each query segment's dots against all the rows'
+    /// segments taken in one kernel call (`dots` is scratch; `out` gets one score a row).
+    fn estimate_rows_quantised<H: Fn(usize) -> bool>(
         &self,
         q: &CompactQuery,
         rows: Range<usize>,
         held_out: &H,
-        stage: &I8Stage<'_>,
+        stage: &ScanStage<'_>,
         dots: &mut Vec<i32>,
         out: &mut Vec<f32>,
     ) {
@@ -695,7 +748,16 @@ impl CompactIndex {
         dots.resize(q.segments * n, 0);
         for (j, dots) in dots.chunks_exact_mut(n.max(1)).enumerate().take(q.segments) {
             let query = &stage.query[j * stage.query_stride..j * stage.query_stride + dim];
-            dot_i8_symmetric_rows(&stage.codes[first * dim..last * dim], query, dots);
+            match stage.codes {
+                StageCodes::I8(codes) => {
+                    dot_i8_symmetric_rows(&codes[first * dim..last * dim], query, dots)
+                }
+                StageCodes::U4 { packed, query_sums } => {
+                    dot_u4_i8_rows(&packed[first * dim / 2..last * dim / 2], query, dots);
+                    let offset = 8 * query_sums[j];
+                    dots.iter_mut().for_each(|d| *d -= offset);
+                }
+            }
         }
         out.clear();
         if q.segments == 1 {
@@ -787,8 +849,8 @@ impl CompactIndex {
                     scales: qs,
                 },
             ) => {
-                let full = I8Stage {
-                    codes,
+                let full = ScanStage {
+                    codes: StageCodes::I8(codes),
                     dim: cdim,
                     scales,
                     query: qc,
@@ -797,7 +859,7 @@ impl CompactIndex {
                     widen: 1.0,
                 };
                 let score_full = |rows: Range<usize>, dots: &mut Vec<i32>, out: &mut Vec<f32>| {
-                    self.estimate_rows_i8(q, rows, &held_out, &full, dots, out)
+                    self.estimate_rows_quantised(q, rows, &held_out, &full, dots, out)
                 };
                 match self.cfg.coarse_dim {
                     Some(c) if index.places() > self.cfg.coarse_shortlist => {
@@ -816,15 +878,36 @@ impl CompactIndex {
                                 self.probed_places(index, lists, q, &held_out, &coarse, &qc[..c])
                             }
                             _ => {
-                                let coarse = I8Stage {
-                                    codes: &self.coarse_codes,
-                                    dim: c,
-                                    widen,
-                                    ..full
+                                let query_sums: Vec<i32> = (0..q.segments)
+                                    .map(|j| {
+                                        qc[j * cdim..j * cdim + c]
+                                            .iter()
+                                            .map(|&v| i32::from(v))
+                                            .sum()
+                                    })
+                                    .collect();
+                                let coarse = if self.coarse_nibbles.is_empty() {
+                                    ScanStage {
+                                        codes: StageCodes::I8(&self.coarse_codes),
+                                        dim: c,
+                                        widen,
+                                        ..full
+                                    }
+                                } else {
+                                    ScanStage {
+                                        codes: StageCodes::U4 {
+                                            packed: &self.coarse_nibbles,
+                                            query_sums: &query_sums,
+                                        },
+                                        dim: c,
+                                        scales: &self.coarse_scales,
+                                        widen,
+                                        ..full
+                                    }
                                 };
                                 let coarse_bests =
                                     index.best_per_place_batched(mode, c + 8, |rows, dots, out| {
-                                        self.estimate_rows_i8(
+                                        self.estimate_rows_quantised(
                                             q, rows, &held_out, &coarse, dots, out,
                                         )
                                     });
@@ -944,6 +1027,21 @@ fn mean_segment(index: &TemplateIndex, dim: usize, segments: usize) -> Vec<f32> 
         .collect()
 }
 
+/// Requantises int8 `codes` of scale `scale` to 4-bit codes on a scale of their own, written as
+/// `code + 8` (0..=15, what [`dot_u4_i8_rows`] reads); returns the new scale.
+fn requantise_to_4_bits(codes: &[i8], scale: f32, values: &mut [u8]) -> f32 {
+    let max_abs = codes.iter().map(|c| c.unsigned_abs()).max().unwrap_or(0);
+    if max_abs == 0 {
+        values.fill(8);
+        return 0.0;
+    }
+    let step = f32::from(max_abs) / 7.0;
+    for (v, &c) in values.iter_mut().zip(codes) {
+        *v = ((f32::from(c) / step).round().clamp(-7.0, 7.0) as i8 + 8) as u8;
+    }
+    scale * step
+}
+
 /// Symmetric int8 quantisation with a per-vector scale; returns the scale (`v ~ scale * codes`).
 pub(crate) fn quantise_into(v: &[f32], codes: &mut [i8]) -> f32 {
     let max_abs = v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
@@ -1055,8 +1153,8 @@ mod batched_scan_tests {
                     panic!("int8 configuration");
                 };
                 let held_out = |row: usize| row % 7 == 3;
-                let full = I8Stage {
-                    codes,
+                let full = ScanStage {
+                    codes: StageCodes::I8(codes),
                     dim: cdim,
                     scales,
                     query: qc,
@@ -1064,17 +1162,95 @@ mod batched_scan_tests {
                     query_scales: qs,
                     widen: 1.0,
                 };
-                let coarse = I8Stage {
-                    codes: &compact.coarse_codes,
+                let coarse = ScanStage {
+                    codes: StageCodes::I8(&compact.coarse_codes),
                     dim: prefix,
                     widen: cdim as f32 / prefix as f32,
                     ..full
                 };
                 let (mut dots, mut out) = (Vec::new(), Vec::new());
+                if prefix % 64 == 0 {
+                    // The same prefix in 4 bits, against a reference that unpacks each code.
+                    let four = CompactIndex::build(
+                        &index,
+                        CompactConfig {
+                            coarse_bits: 4,
+                            ..cfg
+                        },
+                        frame_len,
+                        None,
+                    )
+                    .unwrap();
+                    let q4 = four.compress_query(&burst, 1.0, 1.0 / k as f32);
+                    assert_eq!(q4.constants, q.constants);
+                    let query_sums: Vec<i32> = (0..k)
+                        .map(|j| {
+                            qc[j * cdim..j * cdim + prefix]
+                                .iter()
+                                .map(|&v| i32::from(v))
+                                .sum()
+                        })
+                        .collect();
+                    let stage = ScanStage {
+                        codes: StageCodes::U4 {
+                            packed: &four.coarse_nibbles,
+                            query_sums: &query_sums,
+                        },
+                        dim: prefix,
+                        scales: &four.coarse_scales,
+                        widen: cdim as f32 / prefix as f32,
+                        ..full
+                    };
+                    let code = |s: usize, i: usize| {
+                        let byte = four.coarse_nibbles[s * prefix / 2 + i / 64 * 32 + i % 32];
+                        let value = if i % 64 < 32 { byte & 0x0f } else { byte >> 4 };
+                        i32::from(value) - 8
+                    };
+                    for p in 0..index.places() {
+                        let rows = index.place_rows(p);
+                        four.estimate_rows_quantised(
+                            &q,
+                            rows.clone(),
+                            &held_out,
+                            &stage,
+                            &mut dots,
+                            &mut out,
+                        );
+                        let raw = |j: usize, s: usize| {
+                            let d: i32 = (0..prefix)
+                                .map(|i| code(s, i) * i32::from(qc[j * cdim + i]))
+                                .sum();
+                            d as f32 * four.coarse_scales[s] * qs[j] * (cdim as f32 / prefix as f32)
+                        };
+                        let expected: Vec<u32> = rows
+                            .map(|r| four.estimate_kept_row(&q, r, &held_out, &raw).to_bits())
+                            .collect();
+                        let got: Vec<u32> = out.iter().map(|x| x.to_bits()).collect();
+                        assert_eq!(got, expected, "4 bits, {k} frames, place {p}");
+                        // Each 4-bit code stays within half a step of its int8 original.
+                        for s in index.place_rows(p).start * 3..index.place_rows(p).end * 3 {
+                            let CompactRows::I8 {
+                                codes: c8,
+                                scales: s8,
+                            } = &four.rows
+                            else {
+                                unreachable!()
+                            };
+                            for i in 0..prefix {
+                                let original = f32::from(c8[s * cdim + i]) * s8[s];
+                                let four_bit = code(s, i) as f32 * four.coarse_scales[s];
+                                assert!(
+                                    (original - four_bit).abs()
+                                        <= 0.5 * four.coarse_scales[s] + 1e-6
+                                );
+                            }
+                        }
+                    }
+                }
                 for (stage, dim) in [(&full, cdim), (&coarse, prefix)] {
                     for p in 0..index.places() {
                         let rows = index.place_rows(p);
-                        compact.estimate_rows_i8(
+                        compact.estimate_rows_quantised(
                             &q,
                             rows.clone(),
                             &held_out,

@@ -154,6 +154,100 @@ pub fn dot_i8_symmetric_rows(rows: &[i8], query: &[i8], out: &mut [i32]) {
     }
 }
 
+/// `Σ u_i q_i` of each row of 4-bit values `u` (0..=15) in `rows` against the int8 `query`, into
+/// `out`. A row of `query.len()` values is `query.len() / 2` bytes (a multiple of 64 values, so
+/// a multiple of 32 bytes): in each 32-byte block, byte `b` holds value `b` of the block's 64 in
+/// its low nibble and value `32 + b` in its high nibble, so that one load and two masks give two
+/// 32-value halves in the order the query is stored. Exact in i32.
+///
+/// Half the bytes of [`dot_i8_symmetric_rows`] for a scan whose speed is the memory it reads;
+/// the packing is [`pack_nibbles`].
+pub fn dot_u4_i8_rows(rows: &[u8], query: &[i8], out: &mut [i32]) {
+    let dim = query.len();
+    assert!(dim % 64 == 0, "4-bit rows are whole 64-value blocks");
+    assert_eq!(
+        rows.len(),
+        dim / 2 * out.len(),
+        "rows must hold out.len() rows of query.len() values"
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        if dim > 0 && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 support was checked just above; lengths were checked by the asserts.
+            unsafe { dot_u4_i8_rows_avx2(rows, query, out) };
+            return;
+        }
+    }
+    let bytes = dim / 2;
+    for (r, o) in out.iter_mut().enumerate() {
+        let row = &rows[r * bytes..(r + 1) * bytes];
+        *o = row
+            .chunks_exact(32)
+            .zip(query.chunks_exact(64))
+            .map(|(packed, q)| {
+                packed
+                    .iter()
+                    .enumerate()
+                    .map(|(b, &v)| {
+                        i32::from(v & 0x0f) * i32::from(q[b])
+                            + i32::from(v >> 4) * i32::from(q[32 + b])
+                    })
+                    .sum::<i32>()
+            })
+            .sum();
+    }
+}
+
+/// Packs values `0..=15` (a multiple of 64 of them) in the layout [`dot_u4_i8_rows`] reads.
+pub fn pack_nibbles(values: &[u8], out: &mut [u8]) {
+    debug_assert!(values.len() % 64 == 0 && out.len() == values.len() / 2);
+    for (block, packed) in values.chunks_exact(64).zip(out.chunks_exact_mut(32)) {
+        for (b, p) in packed.iter_mut().enumerate() {
+            *p = (block[b] & 0x0f) | (block[32 + b] << 4);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn dot_u4_i8_rows_avx2(rows: &[u8], query: &[i8], out: &mut [i32]) {
+    use std::arch::x86_64::{
+        __m256i, _mm256_add_epi16, _mm256_add_epi32, _mm256_and_si256, _mm256_castsi256_si128,
+        _mm256_extracti128_si256, _mm256_hadd_epi32, _mm256_loadu_si256, _mm256_madd_epi16,
+        _mm256_maddubs_epi16, _mm256_set1_epi16, _mm256_set1_epi8, _mm256_setzero_si256,
+        _mm256_srli_epi16, _mm_add_epi32, _mm_cvtsi128_si32,
+    };
+    let dim = query.len();
+    let bytes = dim / 2;
+    let blocks = bytes / 32;
+    let ones = _mm256_set1_epi16(1);
+    let low = _mm256_set1_epi8(0x0f);
+    for (r, out) in out.iter_mut().enumerate() {
+        let mut acc = _mm256_setzero_si256();
+        for i in 0..blocks {
+            // SAFETY: row `r` (an index of `out`) spans `r * bytes..(r + 1) * bytes` of `rows`,
+            // and query block `i` spans `64 i..64 i + 64` of `query` (`blocks * 64 == dim`).
+            let (v, q0, q1) = unsafe {
+                (
+                    _mm256_loadu_si256(rows.as_ptr().add(r * bytes + i * 32).cast::<__m256i>()),
+                    _mm256_loadu_si256(query.as_ptr().add(i * 64).cast::<__m256i>()),
+                    _mm256_loadu_si256(query.as_ptr().add(i * 64 + 32).cast::<__m256i>()),
+                )
+            };
+            let lo = _mm256_and_si256(v, low);
+            let hi = _mm256_and_si256(_mm256_srli_epi16::<4>(v), low);
+            // Each pair sum is at most 2 * 15 * 127, so two of them fit in i16.
+            let pairs =
+                _mm256_add_epi16(_mm256_maddubs_epi16(lo, q0), _mm256_maddubs_epi16(hi, q1));
+            acc = _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, ones));
+        }
+        let z = _mm256_setzero_si256();
+        let h = _mm256_hadd_epi32(_mm256_hadd_epi32(acc, z), z);
+        let lane = _mm_add_epi32(_mm256_castsi256_si128(h), _mm256_extracti128_si256::<1>(h));
+        *out = _mm_cvtsi128_si32(lane);
+    }
+}
+
 /// `dim` (a multiple of 32) per row; four rows per step, their sums reduced together.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
@@ -426,6 +520,50 @@ mod tests {
         let mut out = vec![0; 5];
         dot_i8_symmetric_rows(&rows, &query, &mut out);
         assert_eq!(out, vec![-127 * 127 * 128; 5]);
+    }
+
+    #[test]
+    fn four_bit_rows_kernel_is_the_plain_sum_of_unpacked_products() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for dim in [64usize, 128, 192, 512] {
+            for n in 0..7 {
+                let query: Vec<i8> = (0..dim)
+                    .map(|_| ((next() % 255) as i32 - 127) as i8)
+                    .collect();
+                let values: Vec<u8> = (0..dim * n).map(|_| (next() % 16) as u8).collect();
+                let mut packed = vec![0u8; dim * n / 2];
+                for (v, p) in values
+                    .chunks_exact(dim)
+                    .zip(packed.chunks_exact_mut(dim / 2))
+                {
+                    pack_nibbles(v, p);
+                }
+                let mut out = vec![i32::MIN; n];
+                dot_u4_i8_rows(&packed, &query, &mut out);
+                let expected: Vec<i32> = values
+                    .chunks_exact(dim)
+                    .map(|v| {
+                        v.iter()
+                            .zip(&query)
+                            .map(|(&u, &q)| i32::from(u) * i32::from(q))
+                            .sum()
+                    })
+                    .collect();
+                assert_eq!(out, expected, "dim {dim}, {n} rows");
+            }
+        }
+        // The largest pair sums the i16 step allows: 15 against -127 everywhere.
+        let query = vec![-127i8; 128];
+        let packed = vec![0xffu8; 64 * 3];
+        let mut out = vec![0; 3];
+        dot_u4_i8_rows(&packed, &query, &mut out);
+        assert_eq!(out, vec![-15 * 127 * 128; 3]);
     }
 
     #[test]

@@ -1084,6 +1084,52 @@ fn coarse_prefix_stage_at_half_the_dimensions_keeps_most_of_the_recall() {
 }
 
 #[test]
+fn four_bit_coarse_codes_halve_the_prefix_and_keep_its_recall() {
+    let (places, frames, frame_len) = COARSE_MAP;
+    let (mut rng, data, idx, _, coarse) = coarse_stage_map(28);
+    let eight = idx.clone().with_compact_frames(coarse, frame_len).unwrap();
+    let four_bits = CompactConfig {
+        coarse_bits: 4,
+        ..coarse
+    };
+    let four = idx
+        .clone()
+        .with_compact_frames(four_bits, frame_len)
+        .unwrap();
+    // 2400 frames: the 64-code prefix becomes 32 bytes plus a scale of its own.
+    assert_eq!(four.compact_bytes(), 2400 * (128 + 32 + 4 + 8));
+    assert_eq!(eight.compact_bytes(), 2400 * (128 + 64 + 8));
+    let policy = accept_all();
+    let (mut eight_right, mut four_right, mut same) = (0, 0, 0);
+    for _ in 0..200 {
+        let place = rng.below(places);
+        let frame = rng.below(frames);
+        let q = data.sample(&mut rng, place * frames + frame, 1.5);
+        let best = |index: &TemplateIndex| {
+            index
+                .recognize_frames_two_stage(&[&q], frame_len, 1, &policy)
+                .unwrap()
+                .best
+                .map(|b| b.place)
+        };
+        let (a, b) = (best(&eight), best(&four));
+        eight_right += usize::from(a == Some(place as u64));
+        four_right += usize::from(b == Some(place as u64));
+        same += usize::from(a == b);
+    }
+    eprintln!("R@1 8-bit coarse {eight_right}, 4-bit {four_right}; same answer {same} of 200");
+    assert!(
+        eight_right >= 150,
+        "8-bit R@1 too low to judge: {eight_right}"
+    );
+    assert!(
+        four_right + 4 >= eight_right,
+        "{four_right} vs {eight_right}"
+    );
+    assert!(same >= 190, "{same} of 200 answers kept");
+}
+
+#[test]
 fn coarse_stage_configuration_is_checked_and_skipped_for_small_indexes() {
     let mut rng = SplitMix64::new(27);
     let data = ClusteredData::new(&mut rng, 60, 64);
