@@ -409,6 +409,27 @@ struct ScanStage<'a> {
     widen: f32,
 }
 
+impl<'a> ScanStage<'a> {
+    /// The full compact rows: every one of a segment's `cdim` int8 codes.
+    fn full_rows(
+        codes: &'a [i8],
+        scales: &'a [f32],
+        query: &'a [i8],
+        query_scales: &'a [f32],
+        cdim: usize,
+    ) -> Self {
+        ScanStage {
+            codes: StageCodes::I8(codes),
+            dim: cdim,
+            scales,
+            query,
+            query_stride: cdim,
+            query_scales,
+            widen: 1.0,
+        }
+    }
+}
+
 /// How a stage stores its codes.
 #[derive(Clone, Copy)]
 enum StageCodes<'a> {
@@ -849,15 +870,7 @@ impl CompactIndex {
                     scales: qs,
                 },
             ) => {
-                let full = ScanStage {
-                    codes: StageCodes::I8(codes),
-                    dim: cdim,
-                    scales,
-                    query: qc,
-                    query_stride: cdim,
-                    query_scales: qs,
-                    widen: 1.0,
-                };
+                let full = ScanStage::full_rows(codes, scales, qc, qs, cdim);
                 let score_full = |rows: Range<usize>, dots: &mut Vec<i32>, out: &mut Vec<f32>| {
                     self.estimate_rows_quantised(q, rows, &held_out, &full, dots, out)
                 };
@@ -1153,15 +1166,7 @@ mod batched_scan_tests {
                     panic!("int8 configuration");
                 };
                 let held_out = |row: usize| row % 7 == 3;
-                let full = ScanStage {
-                    codes: StageCodes::I8(codes),
-                    dim: cdim,
-                    scales,
-                    query: qc,
-                    query_stride: cdim,
-                    query_scales: qs,
-                    widen: 1.0,
-                };
+                let full = ScanStage::full_rows(codes, scales, qc, qs, cdim);
                 let coarse = ScanStage {
                     codes: StageCodes::I8(&compact.coarse_codes),
                     dim: prefix,

@@ -212,10 +212,9 @@ pub fn pack_nibbles(values: &[u8], out: &mut [u8]) {
 #[target_feature(enable = "avx2")]
 unsafe fn dot_u4_i8_rows_avx2(rows: &[u8], query: &[i8], out: &mut [i32]) {
     use std::arch::x86_64::{
-        __m256i, _mm256_add_epi16, _mm256_add_epi32, _mm256_and_si256, _mm256_castsi256_si128,
-        _mm256_extracti128_si256, _mm256_hadd_epi32, _mm256_loadu_si256, _mm256_madd_epi16,
-        _mm256_maddubs_epi16, _mm256_set1_epi16, _mm256_set1_epi8, _mm256_setzero_si256,
-        _mm256_srli_epi16, _mm_add_epi32, _mm_cvtsi128_si32,
+        __m256i, _mm256_add_epi16, _mm256_add_epi32, _mm256_and_si256, _mm256_loadu_si256,
+        _mm256_madd_epi16, _mm256_maddubs_epi16, _mm256_set1_epi16, _mm256_set1_epi8,
+        _mm256_setzero_si256, _mm256_srli_epi16,
     };
     let dim = query.len();
     let bytes = dim / 2;
@@ -241,11 +240,25 @@ unsafe fn dot_u4_i8_rows_avx2(rows: &[u8], query: &[i8], out: &mut [i32]) {
                 _mm256_add_epi16(_mm256_maddubs_epi16(lo, q0), _mm256_maddubs_epi16(hi, q1));
             acc = _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, ones));
         }
-        let z = _mm256_setzero_si256();
-        let h = _mm256_hadd_epi32(_mm256_hadd_epi32(acc, z), z);
-        let lane = _mm_add_epi32(_mm256_castsi256_si128(h), _mm256_extracti128_si256::<1>(h));
-        *out = _mm_cvtsi128_si32(lane);
+        *out = horizontal_sum_i32(acc);
     }
+}
+
+/// The sum of the eight i32 lanes of `acc`.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2")]
+fn horizontal_sum_i32(acc: std::arch::x86_64::__m256i) -> i32 {
+    use std::arch::x86_64::{
+        _mm256_castsi256_si128, _mm256_extracti128_si256, _mm256_hadd_epi32, _mm256_setzero_si256,
+        _mm_add_epi32, _mm_cvtsi128_si32,
+    };
+    let z = _mm256_setzero_si256();
+    let h = _mm256_hadd_epi32(_mm256_hadd_epi32(acc, z), z);
+    _mm_cvtsi128_si32(_mm_add_epi32(
+        _mm256_castsi256_si128(h),
+        _mm256_extracti128_si256::<1>(h),
+    ))
 }
 
 /// `dim` (a multiple of 32) per row; four rows per step, their sums reduced together.
@@ -255,8 +268,7 @@ unsafe fn dot_i8_symmetric_rows_avx2(rows: &[i8], query: &[i8], out: &mut [i32])
     use std::arch::x86_64::{
         __m128i, __m256i, _mm256_add_epi32, _mm256_castsi256_si128, _mm256_extracti128_si256,
         _mm256_hadd_epi32, _mm256_loadu_si256, _mm256_madd_epi16, _mm256_maddubs_epi16,
-        _mm256_set1_epi16, _mm256_setzero_si256, _mm256_sign_epi8, _mm_add_epi32,
-        _mm_cvtsi128_si32, _mm_storeu_si128,
+        _mm256_set1_epi16, _mm256_setzero_si256, _mm256_sign_epi8, _mm_add_epi32, _mm_storeu_si128,
     };
     const STEP: usize = 32;
     let dim = query.len();
@@ -315,10 +327,7 @@ unsafe fn dot_i8_symmetric_rows_avx2(rows: &[i8], query: &[i8], out: &mut [i32])
             let pairs = _mm256_maddubs_epi16(magnitude, _mm256_sign_epi8(v, sign));
             acc = _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, ones));
         }
-        let z = _mm256_setzero_si256();
-        let h = _mm256_hadd_epi32(_mm256_hadd_epi32(acc, z), z);
-        let lane = _mm_add_epi32(_mm256_castsi256_si128(h), _mm256_extracti128_si256::<1>(h));
-        *out = _mm_cvtsi128_si32(lane);
+        *out = horizontal_sum_i32(acc);
     }
 }
 
