@@ -891,14 +891,19 @@ impl CompactIndex {
                                 self.probed_places(index, lists, q, &held_out, &coarse, &qc[..c])
                             }
                             _ => {
-                                let query_sums: Vec<i32> = (0..q.segments)
-                                    .map(|j| {
-                                        qc[j * cdim..j * cdim + c]
-                                            .iter()
-                                            .map(|&v| i32::from(v))
-                                            .sum()
-                                    })
-                                    .collect();
+                                // Only 4-bit codes need the query's prefix sums (their offset).
+                                let query_sums: Vec<i32> = if self.coarse_nibbles.is_empty() {
+                                    Vec::new()
+                                } else {
+                                    (0..q.segments)
+                                        .map(|j| {
+                                            qc[j * cdim..j * cdim + c]
+                                                .iter()
+                                                .map(|&v| i32::from(v))
+                                                .sum()
+                                        })
+                                        .collect()
+                                };
                                 let coarse = if self.coarse_nibbles.is_empty() {
                                     ScanStage {
                                         codes: StageCodes::I8(&self.coarse_codes),

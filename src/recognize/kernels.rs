@@ -146,11 +146,12 @@ pub fn dot_i8_symmetric_rows(rows: &[i8], query: &[i8], out: &mut [i32]) {
             return;
         }
     }
-    for (row, o) in rows.chunks_exact(dim.max(1)).zip(out.iter_mut()) {
-        *o = dot_i8_symmetric(row, query);
-    }
     if dim == 0 {
         out.fill(0);
+        return;
+    }
+    for (row, o) in rows.chunks_exact(dim).zip(out.iter_mut()) {
+        *o = dot_i8_symmetric(row, query);
     }
 }
 
@@ -496,15 +497,21 @@ mod tests {
         }
     }
 
+    /// The next value of a xorshift64 generator: test codes without a dependency.
+    fn xorshift(state: &mut u64) -> u64 {
+        *state ^= *state << 13;
+        *state ^= *state >> 7;
+        *state ^= *state << 17;
+        *state
+    }
+
     #[test]
     fn symmetric_rows_kernel_equals_one_call_per_row() {
         // Every row count around the four-row step, dims on and off the 32-byte fast path, and
         // codes at both ends of the symmetric range.
         let mut state = 0x2545_f491_4f6c_dd1du64;
         let mut code = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
+            let state = xorshift(&mut state);
             match state % 11 {
                 0 => 127,
                 1 => -127,
@@ -534,12 +541,7 @@ mod tests {
     #[test]
     fn four_bit_rows_kernel_is_the_plain_sum_of_unpacked_products() {
         let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = || xorshift(&mut state);
         for dim in [64usize, 128, 192, 512] {
             for n in 0..7 {
                 let query: Vec<i8> = (0..dim)
