@@ -25,7 +25,21 @@ use serde::{Deserialize, Serialize};
 use super::index::{IndexError, PlaceBest, RowScratch, ScanMode, TemplateIndex};
 use super::inverted::InvertedLists;
 use super::kernels::{dot, dot_i8_symmetric, dot_i8_symmetric_rows, dot_u4_i8_rows, pack_nibbles};
+use super::principal::PrincipalBasis;
 use super::rows::PlaceRows;
+
+/// Which projection reduces a segment to `projection_dim` values.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ProjectionBasis {
+    /// The seeded very sparse random matrix of the module docs: data-independent, so a caller
+    /// can project each row once, ahead of every build ([`FrameProjector`]).
+    #[default]
+    Random,
+    /// The map's own leading principal directions ([`super::principal`]), refitted at every
+    /// build from a sample of the centred segments; every row is projected at every build.
+    Principal,
+}
 
 /// Configuration of the compact first stage.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
@@ -41,8 +55,10 @@ pub struct CompactConfig {
     /// Subtract the mean row before compressing (see the module docs); keeps rankings of
     /// non-negative descriptors intact.
     pub center: bool,
-    /// Seed of the random projection.
+    /// Seed of the random projection (and of the principal fit's random start).
     pub seed: u64,
+    /// The projection's directions: random (default) or the map's principal ones.
+    pub basis: ProjectionBasis,
     /// Coarse-to-fine: first scan only the first `coarse_dim` projected dimensions of every
     /// compact row (stored apart, so the scan streams `coarse_dim / projection_dim` of the bytes),
     /// keep the `coarse_shortlist` best places, and score only those on the full compact rows.
@@ -74,6 +90,7 @@ impl Default for CompactConfig {
             shortlist: 50,
             center: true,
             seed: 0x9e37_79b9_7f4a_7c15,
+            basis: ProjectionBasis::Random,
             coarse_dim: None,
             coarse_shortlist: 1000,
             coarse_bits: 8,
@@ -169,7 +186,6 @@ impl SplitMix64 {
     }
 
     /// Standard normal (Box-Muller).
-    #[cfg(test)]
     pub(crate) fn normal(&mut self) -> f32 {
         let u1 = ((self.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64;
         let u2 = (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
@@ -251,6 +267,10 @@ impl FrameProjector {
     /// The projector of `cfg` for frames of `frame_len`; `None` when `cfg` has no projection (or
     /// `frame_len` is 0).
     pub fn new(cfg: &CompactConfig, frame_len: usize) -> Option<Self> {
+        if cfg.basis == ProjectionBasis::Principal {
+            // Learned at each build from the rows themselves: nothing to project ahead of it.
+            return None;
+        }
         let projection_dim = cfg.projection_dim.filter(|&p| p > 0)?;
         (frame_len > 0).then(|| FrameProjector {
             projection_dim,
@@ -262,7 +282,8 @@ impl FrameProjector {
 
     /// Whether this projector is the one `cfg` uses for frames of `frame_len`.
     pub fn matches(&self, cfg: &CompactConfig, frame_len: usize) -> bool {
-        cfg.projection_dim == Some(self.projection_dim)
+        cfg.basis == ProjectionBasis::Random
+            && cfg.projection_dim == Some(self.projection_dim)
             && cfg.seed == self.seed
             && frame_len == self.frame_len
     }
@@ -329,6 +350,8 @@ enum SegmentSource<'a> {
     },
     /// The index rows themselves (no projection).
     Raw,
+    /// Projected a chunk of rows at a time by [`principal_segments_into`], not one by one.
+    Principal,
 }
 
 /// Uncentered projections of an index's rows: computed for the build, by row, or kept by the
@@ -359,6 +382,115 @@ fn project_row_into(
     }
 }
 
+/// The projection of a built compact form.
+#[derive(Clone, Debug)]
+enum Projection {
+    Random(SparseProjection),
+    Principal(PrincipalBasis),
+}
+
+impl Projection {
+    fn apply(&self, x: &[f32], out: &mut [f32]) {
+        match self {
+            Projection::Random(p) => p.apply(x, out),
+            Projection::Principal(p) => p.apply(x, out),
+        }
+    }
+}
+
+/// Segments a principal build samples to fit its basis: four times the default 512 directions,
+/// spread evenly over the index. The fit's cost grows with it (about a second at 2,048 HOG
+/// frames on two cores), its accuracy on the leading directions barely does beyond it.
+const PRINCIPAL_SAMPLE: usize = 2048;
+
+/// Rows a principal build projects in one matrix product.
+const PRINCIPAL_CHUNK_ROWS: usize = 64;
+
+/// The principal basis of `out_dim` directions for the unit-scale (and, with `mean`, centred)
+/// segments of `index`, fitted on [`PRINCIPAL_SAMPLE`] of them at most.
+fn fit_principal(
+    index: &TemplateIndex,
+    segment_len: usize,
+    segments_per_row: usize,
+    unit_scale: f32,
+    mean: Option<&[f32]>,
+    out_dim: usize,
+    seed: u64,
+) -> Result<PrincipalBasis, IndexError> {
+    let segments = index.len() * segments_per_row;
+    let n = segments.min(PRINCIPAL_SAMPLE);
+    let mut sample = vec![0.0f32; n * segment_len];
+    sample
+        .par_chunks_mut(segment_len)
+        .enumerate()
+        .for_each(|(i, out)| {
+            let s = i * segments / n;
+            let (r, j) = (s / segments_per_row, s % segments_per_row);
+            let row = index.row_unchecked(r).to_f32();
+            unit_centred_into(
+                &row[j * segment_len..(j + 1) * segment_len],
+                unit_scale,
+                mean,
+                out,
+            );
+        });
+    PrincipalBasis::fit(&sample, segment_len, out_dim, seed)
+        .map_err(|e| IndexError::InvalidCompact(format!("principal basis: {e}")))
+}
+
+/// `out = unit_scale * segment - mean` (no mean: just the scaling).
+fn unit_centred_into(segment: &[f32], unit_scale: f32, mean: Option<&[f32]>, out: &mut [f32]) {
+    match mean {
+        Some(m) => {
+            for ((o, v), m) in out.iter_mut().zip(segment).zip(m) {
+                *o = v * unit_scale - m;
+            }
+        }
+        None => {
+            for (o, v) in out.iter_mut().zip(segment) {
+                *o = v * unit_scale;
+            }
+        }
+    }
+}
+
+/// Projects every centred unit-scale segment of `index` through `basis`, one matrix product per
+/// [`PRINCIPAL_CHUNK_ROWS`] rows (chunks in parallel), and stores each segment's values in its
+/// `cdim`-long chunk of `out` with `store`, which returns the segment's scale.
+fn principal_segments_into<T: Send>(
+    index: &TemplateIndex,
+    basis: &PrincipalBasis,
+    unit_scale: f32,
+    mean: Option<&[f32]>,
+    segments_per_row: usize,
+    out: &mut [T],
+    store: impl Fn(&[f32], &mut [T]) -> f32 + Sync,
+) -> Vec<f32> {
+    let (segment_len, cdim) = (basis.in_dim(), basis.out_dim());
+    let per_chunk = PRINCIPAL_CHUNK_ROWS * segments_per_row;
+    out.par_chunks_mut(per_chunk * cdim)
+        .enumerate()
+        .map(|(c, out)| {
+            let first_row = c * PRINCIPAL_CHUNK_ROWS;
+            let n = out.len() / cdim;
+            let mut x = vec![0.0f32; n * segment_len];
+            for (k, segment) in x.chunks_exact_mut(segment_len).enumerate() {
+                let (r, j) = (first_row + k / segments_per_row, k % segments_per_row);
+                let row = index.row_unchecked(r).to_f32();
+                let values = &row[j * segment_len..(j + 1) * segment_len];
+                unit_centred_into(values, unit_scale, mean, segment);
+            }
+            let mut y = vec![0.0f32; n * cdim];
+            basis.apply_rows(&x, &mut y);
+            y.chunks_exact(cdim)
+                .zip(out.chunks_exact_mut(cdim))
+                .map(|(values, stored)| store(values, stored))
+                .collect::<Vec<f32>>()
+        })
+        .collect::<Vec<Vec<f32>>>()
+        .concat()
+}
+
 #[derive(Clone, Debug)]
 enum CompactRows {
     F32(Vec<f32>),
@@ -380,7 +512,7 @@ pub(crate) struct CompactIndex {
     mean: Option<Vec<f32>>,
     /// `<m, sqrt(f) * s>` per segment (zeros without centering).
     segment_offsets: Vec<f32>,
-    projection: Option<SparseProjection>,
+    projection: Option<Projection>,
     rows: CompactRows,
     /// The first `coarse_dim` codes of every int8 segment, contiguous (see
     /// [`CompactConfig::coarse_dim`]); empty without a coarse stage.
@@ -522,9 +654,23 @@ impl CompactIndex {
                 .collect(),
             None => vec![0.0; segments],
         };
-        let projection = cfg
-            .projection_dim
-            .map(|p| SparseProjection::new(segment_len, p, cfg.seed));
+        let projection = match (cfg.projection_dim, cfg.basis) {
+            (Some(p), ProjectionBasis::Random) => Some(Projection::Random(SparseProjection::new(
+                segment_len,
+                p,
+                cfg.seed,
+            ))),
+            (Some(p), ProjectionBasis::Principal) => Some(Projection::Principal(fit_principal(
+                index,
+                segment_len,
+                segments_per_row,
+                unit_scale,
+                mean.as_deref(),
+                p,
+                cfg.seed,
+            )?)),
+            (None, _) => None,
+        };
         let cdim = cfg.projection_dim.unwrap_or(segment_len);
         let mut compact = CompactIndex {
             cfg,
@@ -544,7 +690,8 @@ impl CompactIndex {
         // holds no f32 copy of every compressed segment (2.5 GB at 100,000 places).
         let computed;
         let source = match &compact.projection {
-            Some(projection) => {
+            Some(Projection::Principal(_)) => SegmentSource::Principal,
+            Some(Projection::Random(projection)) => {
                 let rows_projected = match projected {
                     Some(given) => {
                         let row_values = segments_per_row * cdim;
@@ -598,26 +745,43 @@ impl CompactIndex {
                         *o -= b;
                     }
                 }
-                SegmentSource::Raw => {
+                // The principal chunks below go around this one-segment path, which gives the
+                // same values at a matrix-vector product per segment.
+                SegmentSource::Raw | SegmentSource::Principal => {
                     let row = index.row_unchecked(r).to_f32();
                     let values = &row[j * segment_len..(j + 1) * segment_len];
                     compact.reduce_into(values, unit_scale, out);
                 }
             }
         };
+        let principal = match &compact.projection {
+            Some(Projection::Principal(basis)) => Some(basis),
+            _ => None,
+        };
         compact.rows = if cfg.int8 {
             let mut codes = vec![0i8; segments * cdim];
-            let scales: Vec<f32> = codes
-                .par_chunks_mut(cdim)
-                .enumerate()
-                .map_init(
-                    || vec![0.0f32; cdim],
-                    |values, (segment, c)| {
-                        fill(segment, values);
-                        quantise_into(values, c)
-                    },
-                )
-                .collect();
+            let scales: Vec<f32> = match principal {
+                Some(basis) => principal_segments_into(
+                    index,
+                    basis,
+                    unit_scale,
+                    compact.mean.as_deref(),
+                    segments_per_row,
+                    &mut codes,
+                    quantise_into,
+                ),
+                None => codes
+                    .par_chunks_mut(cdim)
+                    .enumerate()
+                    .map_init(
+                        || vec![0.0f32; cdim],
+                        |values, (segment, c)| {
+                            fill(segment, values);
+                            quantise_into(values, c)
+                        },
+                    )
+                    .collect(),
+            };
             if let (Some(coarse), 4) = (cfg.coarse_dim, cfg.coarse_bits) {
                 let mut nibbles = vec![0u8; segments * coarse / 2];
                 compact.coarse_scales = nibbles
@@ -651,10 +815,26 @@ impl CompactIndex {
             CompactRows::I8 { codes, scales }
         } else {
             let mut reduced = vec![0.0f32; segments * cdim];
-            reduced
-                .par_chunks_mut(cdim)
-                .enumerate()
-                .for_each(|(segment, out)| fill(segment, out));
+            match principal {
+                Some(basis) => {
+                    principal_segments_into(
+                        index,
+                        basis,
+                        unit_scale,
+                        compact.mean.as_deref(),
+                        segments_per_row,
+                        &mut reduced,
+                        |values, out| {
+                            out.copy_from_slice(values);
+                            1.0
+                        },
+                    );
+                }
+                None => reduced
+                    .par_chunks_mut(cdim)
+                    .enumerate()
+                    .for_each(|(segment, out)| fill(segment, out)),
+            }
             CompactRows::F32(reduced)
         };
         Ok(compact)
@@ -876,9 +1056,13 @@ impl CompactIndex {
                 };
                 match self.cfg.coarse_dim {
                     Some(c) if index.places() > self.cfg.coarse_shortlist => {
-                        // A prefix of c of the cdim projected dimensions estimates c/cdim of the
-                        // inner product.
-                        let widen = cdim as f32 / c as f32;
+                        // A prefix of c of the cdim random dimensions estimates c/cdim of the
+                        // inner product; the leading c principal ones estimate all of it, less
+                        // what the segments hold outside them.
+                        let widen = match &self.projection {
+                            Some(Projection::Principal(_)) => 1.0,
+                            _ => cdim as f32 / c as f32,
+                        };
                         let candidates = match &self.inverted {
                             Some(lists) if q.segments == 1 => {
                                 let coarse = |j: usize, s: usize| {
@@ -1280,5 +1464,171 @@ mod batched_scan_tests {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod principal_tests {
+    use super::*;
+    use crate::recognize::{IndexBuilder, TemplateMeta};
+
+    /// Places of 1 to 3 templates of three `frame_len`-value frames, each frame a positive
+    /// background plus a mix of `rank` directions (noise-free: the centred frames span at most
+    /// `rank` dimensions).
+    fn low_rank_map(seed: u64, frame_len: usize, rank: usize) -> TemplateIndex {
+        let mut rng = SplitMix64::new(seed);
+        let background: Vec<f32> = (0..frame_len).map(|_| 1.0 + rng.unit_f32()).collect();
+        let directions: Vec<Vec<f32>> = (0..rank)
+            .map(|_| (0..frame_len).map(|_| rng.normal()).collect())
+            .collect();
+        let mut builder = IndexBuilder::new(frame_len * 3);
+        for place in 0..60u64 {
+            for template in 0..1 + rng.below(3) as u64 {
+                let mut row = Vec::with_capacity(frame_len * 3);
+                for _ in 0..3 {
+                    let mut frame = background.clone();
+                    for d in &directions {
+                        let w = 0.2 * rng.normal();
+                        frame.iter_mut().zip(d).for_each(|(f, v)| *f += w * v);
+                    }
+                    row.extend(frame);
+                }
+                builder.add(TemplateMeta { place, template }, &row).unwrap();
+            }
+        }
+        builder.build()
+    }
+
+    /// Every row's estimate for `burst` from f32 compact rows, and the same estimate with the
+    /// centred inner products computed exactly from the index rows (no projection at all).
+    fn estimates_and_exact(
+        compact: &CompactIndex,
+        index: &TemplateIndex,
+        burst: &[f32],
+    ) -> (Vec<f32>, Vec<f32>) {
+        let k = burst.len() / compact.segment_len;
+        let q = compact.compress_query(burst, 1.0, 1.0 / k as f32);
+        let (CompactRows::F32(rows), QueryCodes::F32(qv)) = (&compact.rows, &q.codes) else {
+            panic!("f32 configuration");
+        };
+        let (cdim, len, spr) = (compact.cdim, compact.segment_len, compact.segments_per_row);
+        let mean = compact.mean.as_deref().expect("centred");
+        let unit_scale = (spr as f32).sqrt();
+        let projected = |j: usize, s: usize| {
+            dot(
+                &rows[s * cdim..(s + 1) * cdim],
+                &qv[j * cdim..(j + 1) * cdim],
+            )
+        };
+        let exact = |j: usize, s: usize| {
+            let row = index.row_unchecked(s / spr).to_f32();
+            let stored = &row[(s % spr) * len..(s % spr + 1) * len];
+            let query = &burst[j * len..(j + 1) * len];
+            (0..len)
+                .map(|i| (query[i] - mean[i]) * (stored[i] * unit_scale - mean[i]))
+                .sum::<f32>()
+        };
+        let none = |_: usize| false;
+        (0..index.len())
+            .map(|r| {
+                (
+                    compact.estimate_kept_row(&q, r, &none, &projected),
+                    compact.estimate_kept_row(&q, r, &none, &exact),
+                )
+            })
+            .unzip()
+    }
+
+    #[test]
+    fn principal_estimates_are_exact_when_the_basis_spans_the_map() {
+        // 12 directions in 96-value frames, a 16-direction basis: every centred stored frame lies
+        // in its span, so every estimate is the exact score, for bursts of 1 to 3 frames. A random
+        // projection of the same size is far off, which is what the principal basis is for.
+        let (frame_len, rank) = (96, 12);
+        let index = low_rank_map(5, frame_len, rank);
+        let principal = CompactConfig {
+            projection_dim: Some(16),
+            int8: false,
+            basis: ProjectionBasis::Principal,
+            ..CompactConfig::default()
+        };
+        let random = CompactConfig {
+            basis: ProjectionBasis::Random,
+            ..principal
+        };
+        let compact = CompactIndex::build(&index, principal, frame_len, None).unwrap();
+        let random = CompactIndex::build(&index, random, frame_len, None).unwrap();
+        let mut rng = SplitMix64::new(17);
+        let (mut worst_principal, mut worst_random) = (0.0f32, 0.0f32);
+        for k in 1..=3usize {
+            let burst: Vec<f32> = (0..frame_len * k).map(|_| 1.0 + rng.unit_f32()).collect();
+            let (got, exact) = estimates_and_exact(&compact, &index, &burst);
+            let (rough, _) = estimates_and_exact(&random, &index, &burst);
+            for ((g, r), e) in got.iter().zip(&rough).zip(&exact) {
+                worst_principal = worst_principal.max((g - e).abs() / e.abs().max(1.0));
+                worst_random = worst_random.max((r - e).abs() / e.abs().max(1.0));
+            }
+        }
+        assert!(worst_principal < 1e-4, "principal error {worst_principal}");
+        assert!(
+            worst_random > 100.0 * worst_principal,
+            "random error {worst_random}"
+        );
+    }
+
+    #[test]
+    fn the_chunked_principal_build_equals_one_segment_at_a_time() {
+        let frame_len = 64;
+        let index = low_rank_map(8, frame_len, 40);
+        for int8 in [false, true] {
+            let cfg = CompactConfig {
+                projection_dim: Some(24),
+                int8,
+                basis: ProjectionBasis::Principal,
+                ..CompactConfig::default()
+            };
+            let compact = CompactIndex::build(&index, cfg, frame_len, None).unwrap();
+            let spr = compact.segments_per_row;
+            let unit_scale = (spr as f32).sqrt();
+            let mut one = vec![0.0f32; compact.cdim];
+            for s in 0..index.len() * spr {
+                let row = index.row_unchecked(s / spr).to_f32();
+                compact.reduce_into(
+                    &row[(s % spr) * frame_len..(s % spr + 1) * frame_len],
+                    unit_scale,
+                    &mut one,
+                );
+                let stored: Vec<f32> = match &compact.rows {
+                    CompactRows::F32(rows) => rows[s * 24..(s + 1) * 24].to_vec(),
+                    CompactRows::I8 { codes, scales } => codes[s * 24..(s + 1) * 24]
+                        .iter()
+                        .map(|&c| f32::from(c) * scales[s])
+                        .collect(),
+                };
+                let step = if int8 {
+                    one.iter().fold(0.0f32, |m, v| m.max(v.abs())) / 127.0
+                } else {
+                    0.0
+                };
+                for (a, b) in stored.iter().zip(&one) {
+                    assert!(
+                        (a - b).abs() <= step * 0.51 + 1e-4,
+                        "segment {s}: {a} against {b}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_principal_basis_is_never_projected_ahead_of_a_build() {
+        let cfg = CompactConfig {
+            basis: ProjectionBasis::Principal,
+            ..CompactConfig::default()
+        };
+        assert!(FrameProjector::new(&cfg, 96).is_none());
+        let random = FrameProjector::new(&CompactConfig::default(), 96).unwrap();
+        assert!(!random.matches(&cfg, 96));
+        assert!(random.matches(&CompactConfig::default(), 96));
     }
 }

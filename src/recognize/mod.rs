@@ -18,6 +18,7 @@ pub(crate) mod inverted;
 pub mod kernels;
 pub mod leave_one_out;
 pub mod policy;
+pub(crate) mod principal;
 pub mod rerank;
 pub mod row_precision;
 pub mod rows;
@@ -32,7 +33,7 @@ pub use calibration::{
     CalibrationError, CalibrationParams, CalibrationSample, CalibrationSummary, IsotonicKnot,
     OperatingPoint, ReliabilityBin, ACCEPT_NOTHING,
 };
-pub use compact::{CompactConfig, FrameProjector};
+pub use compact::{CompactConfig, FrameProjector, ProjectionBasis};
 pub use hubness::{hub_levels, HubConfig, DEFAULT_HUB_K};
 pub use index::{
     IndexBuilder, IndexError, ScanMode, TemplateIndex, TemplateMeta, DEFAULT_PARALLEL_MIN_BYTES,

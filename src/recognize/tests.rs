@@ -663,6 +663,132 @@ fn two_stage_agreement_rate_on_random_data() {
     );
 }
 
+/// Places that differ along a few strong directions, as descriptor spectra decay: each centre is
+/// a positive background plus `rank` directions with weights falling as 1/sqrt(k); templates and
+/// queries add isotropic noise on top.
+struct DecayingSpectrum {
+    background: Vec<f32>,
+    centres: Vec<Vec<f32>>,
+}
+
+impl DecayingSpectrum {
+    fn new(rng: &mut SplitMix64, places: usize, dim: usize, rank: usize) -> Self {
+        let background: Vec<f32> = (0..dim).map(|_| 1.0 + rng.unit_f32()).collect();
+        let directions: Vec<Vec<f32>> = (0..rank)
+            .map(|_| (0..dim).map(|_| rng.normal()).collect())
+            .collect();
+        let centres = (0..places)
+            .map(|_| {
+                let mut c = vec![0.0f32; dim];
+                for (k, d) in directions.iter().enumerate() {
+                    let w = rng.normal() / ((k + 1) as f32).sqrt();
+                    c.iter_mut().zip(d).for_each(|(c, v)| *c += w * v);
+                }
+                c
+            })
+            .collect();
+        DecayingSpectrum {
+            background,
+            centres,
+        }
+    }
+
+    fn sample(&self, rng: &mut SplitMix64, place: usize, noise: f32) -> Vec<f32> {
+        let v: Vec<f32> = self.centres[place]
+            .iter()
+            .zip(&self.background)
+            .map(|(c, b)| b + 0.1 * c + noise * rng.normal())
+            .collect();
+        unit(&v)
+    }
+}
+
+#[test]
+fn principal_directions_keep_the_exact_answer_more_often_than_random_ones() {
+    // The same map and queries through the two-stage search with a coarse prefix (8 and 4 bits),
+    // once with random and once with principal directions of the same size.
+    let mut rng = SplitMix64::new(23);
+    let (places, dim) = (300, 768);
+    let data = DecayingSpectrum::new(&mut rng, places, dim, 96);
+    let mut builder = IndexBuilder::new(dim);
+    for p in 0..places {
+        for t in 0..3 {
+            builder
+                .add(meta(p as u64, t), &data.sample(&mut rng, p, 0.02))
+                .unwrap();
+        }
+    }
+    let idx = builder.build();
+    let queries: Vec<(usize, Vec<f32>)> = (0..200)
+        .map(|_| {
+            let place = rng.below(places);
+            (place, data.sample(&mut rng, place, 0.15))
+        })
+        .collect();
+    let policy = accept_all();
+    let exact: Vec<u64> = queries
+        .iter()
+        .map(|(_, q)| idx.recognize(q, 1, &policy).unwrap().best.unwrap().place)
+        .collect();
+    for bits in [8u8, 4] {
+        let agreement = |basis: ProjectionBasis| {
+            let cfg = CompactConfig {
+                projection_dim: Some(64),
+                shortlist: 5,
+                coarse_dim: Some(16),
+                coarse_shortlist: 12,
+                coarse_bits: bits,
+                basis,
+                ..CompactConfig::default()
+            };
+            let cfg = if bits == 4 {
+                // 4-bit codes come in blocks of 64.
+                CompactConfig {
+                    coarse_dim: Some(64),
+                    projection_dim: Some(96),
+                    ..cfg
+                }
+            } else {
+                cfg
+            };
+            let two = idx.clone().with_compact(cfg).unwrap();
+            let agree = queries
+                .iter()
+                .zip(&exact)
+                .filter(|((_, q), &e)| {
+                    two.recognize_two_stage(q, 1, &policy)
+                        .unwrap()
+                        .best
+                        .unwrap()
+                        .place
+                        == e
+                })
+                .count();
+            agree as f64 / queries.len() as f64
+        };
+        let random = agreement(ProjectionBasis::Random);
+        let principal = agreement(ProjectionBasis::Principal);
+        eprintln!("{bits}-bit coarse codes: agreement with the exact scan {random:.3} random, {principal:.3} principal");
+        assert!(
+            principal >= 0.97,
+            "{bits} bits: principal agreement {principal}"
+        );
+        // 16 random coarse dimensions drop the exact answer; 64 of them (the 4-bit case) keep
+        // it on this data, and the principal ones must keep up.
+        if bits == 8 {
+            assert!(
+                principal > random,
+                "{bits} bits: {principal} against random {random}"
+            );
+        } else {
+            assert!(
+                principal >= random,
+                "{bits} bits: {principal} against random {random}"
+            );
+        }
+    }
+}
+
 #[test]
 fn two_stage_errors_and_small_indexes() {
     let idx = small_index();
