@@ -25,8 +25,8 @@ use crate::recognize::geo::GeoParams;
 use crate::recognize::rerank::{RerankMode, DEFAULT_RERANK_SHORTLIST};
 use crate::recognize::verification::{VerifyMode, DEFAULT_VERIFY_TOP_N};
 use crate::recognize::{
-    Acceptance, CompactConfig, HubConfig, LeaveOneOutConfig, RowPrecision, DEFAULT_LOO_SAMPLES,
-    DEFAULT_TARGET_PRECISION,
+    Acceptance, CompactConfig, HubConfig, LeaveOneOutConfig, ProjectionBasis, RowPrecision,
+    DEFAULT_LOO_SAMPLES, DEFAULT_TARGET_PRECISION,
 };
 use crate::store::PostgresConfig;
 
@@ -414,6 +414,11 @@ pub struct IndexSettings {
     pub compact_ivf_lists: usize,
     /// Lists a one-frame query reads (1..=`compact_ivf_lists`). Default 16.
     pub compact_ivf_probe: usize,
+    /// The compact projection's directions: `random` (default; a seeded sparse matrix the
+    /// template cache applies once a row) or `principal` (the map's own leading principal
+    /// directions, refitted at every index build; measured in docs/eval, "Principal directions
+    /// for the compact stage").
+    pub compact_basis: ProjectionBasis,
     /// Precision of the exact rows every query is decided on: `f32` (default) or `int8`, one
     /// byte a value with a scale per frame, a quarter of the memory (issue 12; the recall cost
     /// is measured in docs/eval, "Exact rows in int8").
@@ -537,6 +542,7 @@ impl Default for IndexSettings {
             compact_coarse_bits: compact.coarse_bits,
             compact_ivf_lists: compact.ivf_lists,
             compact_ivf_probe: compact.ivf_probe,
+            compact_basis: compact.basis,
             exact_rows: RowPrecision::F32,
         }
     }
@@ -570,6 +576,7 @@ impl IndexSettings {
                     0
                 },
                 ivf_probe: self.compact_ivf_probe,
+                basis: self.compact_basis,
                 ..CompactConfig::default()
             },
         }
@@ -753,6 +760,15 @@ impl Settings {
                 )
             }
             _ => return invalid("index.compact_coarse_bits must be 8 or 4".into()),
+        }
+        if self.index.compact_basis == ProjectionBasis::Principal
+            && self.index.compact_projection_dim == 0
+        {
+            return invalid(
+                "index.compact_basis = \"principal\" needs an index.compact_projection_dim above 0 \
+                 (the number of directions it keeps)"
+                    .into(),
+            );
         }
         if self.index.compact_ivf_lists > 0
             && !(1..=self.index.compact_ivf_lists).contains(&self.index.compact_ivf_probe)
@@ -1195,6 +1211,23 @@ mod tests {
         assert_eq!(lean.engine_config().0.exact_rows, RowPrecision::Int8);
         let f16 = env(&[("PLACEREC_INDEX__EXACT_ROWS", "f16")]);
         assert!(Settings::load(None, f16, &[]).is_err(), "no f16 rows");
+        for (value, basis) in [
+            ("principal", ProjectionBasis::Principal),
+            ("random", ProjectionBasis::Random),
+        ] {
+            let set = Settings::load(None, env(&[("PLACEREC_INDEX__COMPACT_BASIS", value)]), &[])?;
+            assert_eq!(set.index.compact_policy().config.basis, basis);
+        }
+        let unknown = env(&[("PLACEREC_INDEX__COMPACT_BASIS", "pca")]);
+        assert!(Settings::load(None, unknown, &[]).is_err(), "unknown basis");
+        let nothing_to_keep = env(&[
+            ("PLACEREC_INDEX__COMPACT_BASIS", "principal"),
+            ("PLACEREC_INDEX__COMPACT_PROJECTION_DIM", "0"),
+        ]);
+        assert!(
+            Settings::load(None, nothing_to_keep, &[]).is_err(),
+            "principal basis without directions"
+        );
         Ok(())
     }
 }
