@@ -207,3 +207,33 @@ for mode in colour gray; do
     --out $OUT/gray-decode/synth-dusk-f1-$mode > /dev/null
 done
 (cd $OUT/gray-decode && python3 compare.py nordland-f1 nordland-f5 synth-fog-f1 synth-dusk-f1 > compare.md)
+
+# Principal directions for the compact stage (issue 12): the service row with index.compact_basis=principal,
+# against the exact scan and the random basis; on the synthetic set the coarse path is forced (100 of 500
+# places passed on). SYNTH10K: placerec synth --out /tmp/synth10k --places 10000
+#   --conditions summer,winter,dusk,fog --size 160x120 --seed 1 (each of its runs takes 10-16 minutes).
+PCA="--service-set index.compact_basis=principal"
+LEAN="--service-set index.exact_rows=int8 --service-set index.compact_coarse_bits=4"
+FORCE="--service-set index.compact_min_templates=100 --service-set index.compact_coarse_shortlist=100"
+EXACT="--service-set index.compact_min_templates=1000000000"
+for q in fog dusk; do
+  train=$(echo summer,winter,dusk,fog | tr , '\n' | grep -vx $q | paste -sd,)
+  for set in "exact:$EXACT" "random:" "principal:$PCA" "principal4:$PCA --service-set index.compact_coarse_bits=4" \
+      "principal-lean:$PCA $LEAN"; do
+    $B eval --dataset "$SYNTH" --train $train --query $q --seq-len 1 --descriptors hog --tolerance 1 --stride 1 \
+      --no-study $FORCE ${set#*:} --out /tmp/ev/pca-synth-$q-${set%%:*} > /dev/null
+  done
+done
+for f in 1 5; do
+  for set in "exact:$EXACT" "random:" "principal-lean:$PCA $LEAN"; do
+    $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len $f --lambda 1 --gamma 1.0 \
+      --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --no-study ${set#*:} \
+      --out /tmp/ev/pca-nordland-f$f-${set%%:*} > /dev/null
+  done
+done
+# Nordland-tiny, f = 1, 50 places passed on: add --service-set index.compact_coarse_shortlist=50.
+SYNTH10K=${SYNTH10K:-/tmp/synth10k}
+for set in "exact:$EXACT" "random:" "principal:$PCA"; do
+  $B eval --dataset "$SYNTH10K" --train summer,winter,dusk --query fog --seq-len 1 --gamma 1.0 --descriptors hog \
+    --tolerance 1 --stride 1 --no-study ${set#*:} --out /tmp/ev/pca-synth10k-fog-${set%%:*} > /dev/null
+done
