@@ -106,35 +106,17 @@ impl PrincipalBasis {
         let mut rng = SplitMix64::new(seed);
         let mut q = Mat::<f32>::from_fn(in_dim, width, |_, _| rng.normal());
         let mut xq = Mat::<f32>::zeros(n, width);
+        let product = |out: &mut Mat<f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>| {
+            matmul(out.as_mut(), Accum::Replace, a, b, 1.0, Par::rayon(0));
+        };
         for _ in 0..=power_steps {
             // q <- orth(X^T X q): one more step of the power iteration on the sample's scatter.
-            matmul(
-                xq.as_mut(),
-                Accum::Replace,
-                x,
-                q.as_ref(),
-                1.0,
-                Par::rayon(0),
-            );
+            product(&mut xq, x, q.as_ref());
             let mut y = Mat::<f32>::zeros(in_dim, width);
-            matmul(
-                y.as_mut(),
-                Accum::Replace,
-                x.transpose(),
-                xq.as_ref(),
-                1.0,
-                Par::rayon(0),
-            );
+            product(&mut y, x.transpose(), xq.as_ref());
             q = y.qr().compute_thin_Q();
         }
-        matmul(
-            xq.as_mut(),
-            Accum::Replace,
-            x,
-            q.as_ref(),
-            1.0,
-            Par::rayon(0),
-        );
+        product(&mut xq, x, q.as_ref());
         let xq = Mat::<f64>::from_fn(n, width, |r, c| f64::from(xq[(r, c)]));
         let mut small = Mat::<f64>::zeros(width, width);
         matmul(
