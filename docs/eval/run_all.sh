@@ -219,13 +219,14 @@ EXACT="--service-set index.compact_min_templates=1000000000"
 for q in fog dusk; do
   train=$(echo summer,winter,dusk,fog | tr , '\n' | grep -vx $q | paste -sd,)
   for set in "exact:$EXACT" "random:" "principal:$PCA" "principal4:$PCA --service-set index.compact_coarse_bits=4" \
-      "principal-lean:$PCA $LEAN"; do
+      "principal-lean:$PCA $LEAN" "principal256-lean:$PCA $LEAN --service-set index.compact_projection_dim=256"; do
     $B eval --dataset "$SYNTH" --train $train --query $q --seq-len 1 --descriptors hog --tolerance 1 --stride 1 \
       --no-study $FORCE ${set#*:} --out /tmp/ev/pca-synth-$q-${set%%:*} > /dev/null
   done
 done
 for f in 1 5; do
-  for set in "exact:$EXACT" "random:" "principal-lean:$PCA $LEAN"; do
+  for set in "exact:$EXACT" "random:" "principal-lean:$PCA $LEAN" \
+      "principal256-lean:$PCA $LEAN --service-set index.compact_projection_dim=256"; do
     $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len $f --lambda 1 --gamma 1.0 \
       --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --no-study ${set#*:} \
       --out /tmp/ev/pca-nordland-f$f-${set%%:*} > /dev/null
