@@ -348,10 +348,10 @@ enum SegmentSource<'a> {
         rows: Projections<'a>,
         mean: Vec<f32>,
     },
-    /// The index rows themselves (no projection).
+    /// The index rows, reduced one segment at a time by [`CompactIndex::reduce_into`] (no
+    /// projection; a principal build projects chunks of rows instead, see
+    /// [`principal_segments_into`]).
     Raw,
-    /// Projected a chunk of rows at a time by [`principal_segments_into`], not one by one.
-    Principal,
 }
 
 /// Uncentered projections of an index's rows: computed for the build, by row, or kept by the
@@ -399,8 +399,8 @@ impl Projection {
 }
 
 /// Segments a principal build samples to fit its basis: four times the default 512 directions,
-/// spread evenly over the index. The fit's cost grows with it (about a second at 2,048 HOG
-/// frames on two cores), its accuracy on the leading directions barely does beyond it.
+/// spread evenly over the index. The fit's cost grows linearly with it; it is the cap, so that
+/// fitting does not grow with the map (the measured recall, docs/eval, used this value).
 const PRINCIPAL_SAMPLE: usize = 2048;
 
 /// Rows a principal build projects in one matrix product.
@@ -474,11 +474,14 @@ fn principal_segments_into<T: Send>(
             let first_row = c * PRINCIPAL_CHUNK_ROWS;
             let n = out.len() / cdim;
             let mut x = vec![0.0f32; n * segment_len];
-            for (k, segment) in x.chunks_exact_mut(segment_len).enumerate() {
-                let (r, j) = (first_row + k / segments_per_row, k % segments_per_row);
-                let row = index.row_unchecked(r).to_f32();
-                let values = &row[j * segment_len..(j + 1) * segment_len];
-                unit_centred_into(values, unit_scale, mean, segment);
+            for (k, segments) in x.chunks_mut(segments_per_row * segment_len).enumerate() {
+                let row = index.row_unchecked(first_row + k).to_f32();
+                for (values, segment) in row
+                    .chunks_exact(segment_len)
+                    .zip(segments.chunks_exact_mut(segment_len))
+                {
+                    unit_centred_into(values, unit_scale, mean, segment);
+                }
             }
             let mut y = vec![0.0f32; n * cdim];
             basis.apply_rows(&x, &mut y);
@@ -690,7 +693,6 @@ impl CompactIndex {
         // holds no f32 copy of every compressed segment (2.5 GB at 100,000 places).
         let computed;
         let source = match &compact.projection {
-            Some(Projection::Principal(_)) => SegmentSource::Principal,
             Some(Projection::Random(projection)) => {
                 let rows_projected = match projected {
                     Some(given) => {
@@ -726,7 +728,7 @@ impl CompactIndex {
                     mean: projected_mean,
                 }
             }
-            None => SegmentSource::Raw,
+            Some(Projection::Principal(_)) | None => SegmentSource::Raw,
         };
         let fill = |segment: usize, out: &mut [f32]| {
             let (r, j) = (segment / segments_per_row, segment % segments_per_row);
@@ -745,9 +747,7 @@ impl CompactIndex {
                         *o -= b;
                     }
                 }
-                // The principal chunks below go around this one-segment path, which gives the
-                // same values at a matrix-vector product per segment.
-                SegmentSource::Raw | SegmentSource::Principal => {
+                SegmentSource::Raw => {
                     let row = index.row_unchecked(r).to_f32();
                     let values = &row[j * segment_len..(j + 1) * segment_len];
                     compact.reduce_into(values, unit_scale, out);
@@ -842,10 +842,12 @@ impl CompactIndex {
 
     /// Scales by `factor`, centers (if configured) and projects (if configured) one segment.
     fn reduce_into(&self, x: &[f32], factor: f32, out: &mut [f32]) {
-        let centered: Cow<'_, [f32]> = match &self.mean {
-            Some(m) => Cow::Owned(x.iter().zip(m).map(|(a, b)| a * factor - b).collect()),
-            None if factor != 1.0 => Cow::Owned(x.iter().map(|a| a * factor).collect()),
-            None => Cow::Borrowed(x),
+        let centered: Cow<'_, [f32]> = if self.mean.is_none() && factor == 1.0 {
+            Cow::Borrowed(x)
+        } else {
+            let mut v = vec![0.0f32; x.len()];
+            unit_centred_into(x, factor, self.mean.as_deref(), &mut v);
+            Cow::Owned(v)
         };
         match &self.projection {
             Some(p) => p.apply(&centered, out),

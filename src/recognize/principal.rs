@@ -21,9 +21,9 @@ use faer::{Accum, Mat, MatRef, Par, Side};
 use super::compact::SplitMix64;
 use super::kernels::dot;
 
-/// Products with `X^T X` after the random start. Two are enough for a spectrum that decays as
-/// descriptor spectra do (the captured variance moves by under 1e-3 relative after the second on
-/// the test data), and each costs two passes over the sample.
+/// Products with `X^T X` after the random start: each costs two passes over the sample, and with
+/// the oversampled width two reach the exact leading directions within the tests' 1e-3 (the
+/// optimality tests below) and the recall docs/eval measured.
 pub(crate) const POWER_STEPS: usize = 2;
 
 /// Extra directions carried through the iteration beyond the ones kept, so the last kept ones
@@ -58,8 +58,6 @@ pub(crate) struct PrincipalBasis {
     out_dim: usize,
     /// Row-major `out_dim x in_dim`.
     rows: Vec<f32>,
-    /// The sample's variance along each direction (sum of squared projections / samples).
-    variances: Vec<f64>,
 }
 
 impl PrincipalBasis {
@@ -96,7 +94,6 @@ impl PrincipalBasis {
             in_dim,
             out_dim,
             rows: vec![0.0; out_dim * in_dim],
-            variances: vec![0.0; out_dim],
         };
         let width = (out_dim + OVERSAMPLE).min(n).min(in_dim);
         if width == 0 {
@@ -150,12 +147,11 @@ impl PrincipalBasis {
             1.0,
             Par::rayon(0),
         );
-        for (row, &k) in kept.iter().enumerate() {
+        for row in 0..kept.len() {
             let out = &mut basis.rows[row * in_dim..(row + 1) * in_dim];
             for (i, o) in out.iter_mut().enumerate() {
                 *o = directions[(i, row)] as f32;
             }
-            basis.variances[row] = values[k] / n as f64;
         }
         Ok(basis)
     }
@@ -166,12 +162,6 @@ impl PrincipalBasis {
 
     pub(crate) fn out_dim(&self) -> usize {
         self.out_dim
-    }
-
-    /// The sample's variance along each direction, largest first.
-    #[cfg(test)]
-    pub(crate) fn variances(&self) -> &[f64] {
-        &self.variances
     }
 
     /// Direction `k`.
@@ -237,6 +227,20 @@ mod tests {
         out
     }
 
+    /// The sample's variance along each direction of a basis: its mean squared projection.
+    fn variances(basis: &PrincipalBasis, sample: &[f32]) -> Vec<f64> {
+        let n = sample.len() / basis.in_dim();
+        (0..basis.out_dim())
+            .map(|k| {
+                sample
+                    .chunks_exact(basis.in_dim())
+                    .map(|x| f64::from(dot(basis.direction(k), x)).powi(2))
+                    .sum::<f64>()
+                    / n as f64
+            })
+            .collect()
+    }
+
     /// The sample's variance captured by a basis: sum over directions of mean squared projection.
     fn captured(basis: &PrincipalBasis, sample: &[f32]) -> f64 {
         let n = sample.len() / basis.in_dim();
@@ -280,7 +284,7 @@ mod tests {
                 assert!((g - want).abs() < 1e-4, "<u{a}, u{b}> = {g}");
             }
         }
-        let v = basis.variances();
+        let v = variances(&basis, &sample);
         assert!(v.windows(2).all(|w| w[0] >= w[1]), "{v:?}");
     }
 
@@ -295,7 +299,10 @@ mod tests {
         let got = captured(&basis, &sample);
         assert!(got <= best * (1.0 + 1e-5), "{got} > the optimum {best}");
         assert!(got >= best * (1.0 - 1e-3), "{got} < the optimum {best}");
-        for (a, b) in basis.variances().iter().zip(exact_variances(&sample, d)) {
+        for (a, b) in variances(&basis, &sample)
+            .iter()
+            .zip(exact_variances(&sample, d))
+        {
             assert!((a - b).abs() <= 1e-3 * b.max(1e-9), "{a} against {b}");
         }
     }
