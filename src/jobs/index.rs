@@ -9,9 +9,11 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex, RwLock};
 
 use crate::recognize::index::{check_shape_and_finite, stored_form};
+use rayon::prelude::*;
+
 use crate::recognize::{
     hub_levels, CalibrationParams, CompactConfig, FrameProjector, HubConfig, IndexError,
-    LeaveOneOutConfig, MapCalibration, PlaceRows, RowPrecision, TemplateIndex,
+    LeaveOneOutConfig, MapCalibration, PlaceRows, ProjectionBasis, RowPrecision, TemplateIndex,
 };
 
 /// Default of [`CompactPolicy::min_templates`]. The exact scan streams every f32 row: 2,000
@@ -99,8 +101,12 @@ pub struct PreparedPlace(CachedPlace);
 /// read them so that a build copies none; `None` without a projector.
 type PlaceProjections = Option<Arc<PlaceRows>>;
 
-/// An exact index and, when every cached projection is current, one projection block per place.
-type ExactBuild = (TemplateIndex, Option<Vec<Arc<PlaceRows>>>);
+/// An exact index and, when every cached projection is current, the projector that made them
+/// and one projection block per place.
+type ExactBuild = (
+    TemplateIndex,
+    Option<(Arc<FrameProjector>, Vec<Arc<PlaceRows>>)>,
+);
 
 /// A place's kept templates, in the block every index built from the cache shares, and, when
 /// the compact policy projects, their projections (see [`FrameProjector`]), made by the
@@ -116,7 +122,9 @@ struct CachedPlace {
 }
 
 /// The projector of the current compact policy; `generation` changes whenever it does, so a
-/// build can tell whether every cached projection is current.
+/// build can tell whether every cached projection is current. A random projector follows from
+/// the policy; a principal one is fitted by the first build that needs it and kept until the map
+/// has drifted away from it ([`FrameProjector::still_fits`]).
 struct ProjectorSlot {
     projector: Option<Arc<FrameProjector>>,
     generation: u64,
@@ -126,7 +134,9 @@ struct ProjectorSlot {
 ///
 /// Each template's compact projection is computed once, when its place is set (on the training
 /// thread), not at every rebuild: a rebuild of the compact form then only centers and quantises,
-/// which keeps the periodic republishing of a long job cheap even at 10,000 places.
+/// which keeps the periodic republishing of a long job cheap even at 10,000 places. A place set
+/// again to the very rows it holds keeps its projections, so a retrain that changes little
+/// projects little.
 pub struct TemplateCache {
     dim: usize,
     /// The precision rows are kept in (see [`TemplateCache::with_row_precision`]).
@@ -228,21 +238,31 @@ impl TemplateCache {
         if unchanged {
             return;
         }
+        // A principal basis is fitted by the next build that needs it (from the map's rows).
         let projector = FrameProjector::new(&policy.config, self.frame_len).map(Arc::new);
-        let generation = {
-            let mut slot = match self.projector.write() {
-                Ok(guard) => guard,
-                Err(poisoned) => poisoned.into_inner(),
-            };
-            slot.projector = projector.clone();
-            slot.generation += 1;
-            slot.generation
-        };
+        self.install_projector(projector);
+    }
+
+    /// Makes `projector` current and re-projects every cached template with it (none: drops
+    /// them), blocking, on the caller's thread.
+    fn install_projector(&self, projector: Option<Arc<FrameProjector>>) {
+        let generation = self.set_projector_slot(projector.clone());
         let mut places = self.lock();
         for place in places.values_mut() {
             place.projected = project_all(projector.as_deref(), &place.rows, self.precision);
             place.generation = generation;
         }
+    }
+
+    /// Makes `projector` current, leaving every cached projection stale; returns its generation.
+    fn set_projector_slot(&self, projector: Option<Arc<FrameProjector>>) -> u64 {
+        let mut slot = match self.projector.write() {
+            Ok(guard) => guard,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+        slot.projector = projector;
+        slot.generation += 1;
+        slot.generation
     }
 
     fn current_projector(&self) -> (Option<Arc<FrameProjector>>, u64) {
@@ -271,13 +291,15 @@ impl TemplateCache {
         templates: Vec<Template>,
         conditions: &[S],
     ) {
-        self.insert_prepared(place, self.prepare(templates, conditions));
+        self.insert_prepared(place, self.prepare(place, templates, conditions));
     }
 
     /// A place's templates with their projections (the costly part of [`TemplateCache::set`]),
     /// made without the cache's lock so that several training threads can prepare at once.
+    /// When `place` already holds exactly these rows, their current projections are reused.
     pub fn prepare<S: AsRef<str>>(
         &self,
+        place: u64,
         templates: Vec<Template>,
         conditions: &[S],
     ) -> PreparedPlace {
@@ -292,6 +314,19 @@ impl TemplateCache {
             }
             rows.push(*template, &stored_form(vector));
         }
+        if invalid.is_none() && !rows.is_empty() {
+            if let Some((held, projected)) =
+                self.unchanged(place, &rows, generation, projector.is_some())
+            {
+                return PreparedPlace(CachedPlace {
+                    rows: held,
+                    invalid,
+                    conditions,
+                    projected,
+                    generation,
+                });
+            }
+        }
         let projected = if rows.is_empty() || invalid.is_some() {
             None
         } else {
@@ -304,6 +339,30 @@ impl TemplateCache {
             projected,
             generation,
         })
+    }
+
+    /// The rows `place` holds and their projections, if the rows equal `rows` and the
+    /// projections were made by the projector of `generation`.
+    fn unchanged(
+        &self,
+        place: u64,
+        rows: &PlaceRows,
+        generation: u64,
+        projects: bool,
+    ) -> Option<(Arc<PlaceRows>, PlaceProjections)> {
+        let (held, projected) = {
+            let places = self.lock();
+            let cached = places.get(&place)?;
+            let current = cached.invalid.is_none()
+                && cached.generation == generation
+                && (cached.projected.is_some() || !projects);
+            if !current {
+                return None;
+            }
+            (Arc::clone(&cached.rows), cached.projected.clone())
+        };
+        // Compared outside the lock: it reads every value of the place.
+        (*held == *rows).then_some((held, projected))
     }
 
     /// Puts a prepared place in (no templates: removes the place). A projection made before the
@@ -367,14 +426,18 @@ impl TemplateCache {
         let policy = self.compact_policy();
         let hub = self.hub_config();
         let started = std::time::Instant::now();
+        if policy.applies_to(self.template_count()) {
+            self.refresh_projections(&policy.config, measure)?;
+        }
+        let projecting_ms = started.elapsed().as_millis();
         let (index, projected) = self.build_exact(true)?;
-        let exact_ms = started.elapsed().as_millis();
+        let exact_ms = started.elapsed().as_millis() - projecting_ms;
         let index = if !policy.applies_to(index.len()) {
             index
         } else {
             let built = match &projected {
-                Some(projected) => {
-                    index.with_compact_frames_projected(policy.config, self.frame_len, projected)
+                Some((projector, projected)) => {
+                    index.with_compact_frames_projected(policy.config, projector, projected)
                 }
                 None => index.with_compact_frames(policy.config, self.frame_len),
             };
@@ -388,7 +451,7 @@ impl TemplateCache {
                 }
             }
         };
-        let compact_ms = started.elapsed().as_millis() - exact_ms;
+        let compact_ms = started.elapsed().as_millis() - projecting_ms - exact_ms;
         if !hub.enabled() {
             return Ok(index);
         }
@@ -412,7 +475,8 @@ impl TemplateCache {
         tracing::debug!(
             exact_ms,
             compact_ms,
-            hub_ms = started.elapsed().as_millis() - exact_ms - compact_ms,
+            projecting_ms,
+            hub_ms = started.elapsed().as_millis() - projecting_ms - exact_ms - compact_ms,
             measured = measure,
             "index build steps"
         );
@@ -430,6 +494,7 @@ impl TemplateCache {
                 .values()
                 .all(|p| p.generation == generation && p.projected.is_some());
         let mut projected = current.then(|| Vec::with_capacity(places.len()));
+        let projector = projector.filter(|_| current);
         let invalid = places
             .iter()
             .find_map(|(&place, p)| match p.invalid.clone()? {
@@ -464,7 +529,66 @@ impl TemplateCache {
                 .position(|&t| t == template)?;
             cached.conditions.get(i).copied().flatten()
         });
-        Ok((index, projected))
+        Ok((index, projector.zip(projected)))
+    }
+
+    /// Makes the projections of every cached template current before a build: fits a principal
+    /// basis when there is none for `cfg` (or, at a `measure`d build, when the map has drifted
+    /// from it), then projects the places whose projections are missing or were made by an
+    /// earlier projector, in parallel and without holding the cache's lock.
+    fn refresh_projections(&self, cfg: &CompactConfig, measure: bool) -> Result<(), IndexError> {
+        if cfg.basis == ProjectionBasis::Principal && cfg.projection_dim.is_some() {
+            let held = self.current_projector().0;
+            let keep = match &held {
+                Some(p) if !p.matches(cfg, self.frame_len) => false,
+                Some(p) if measure => p.still_fits(cfg, &self.build_exact(false)?.0)?,
+                Some(_) => true,
+                None => false,
+            };
+            if !keep {
+                let fitted = FrameProjector::fit(cfg, &self.build_exact(false)?.0, self.frame_len)?;
+                tracing::info!(
+                    refit = held.is_some(),
+                    "principal directions fitted on the map; re-projecting every template"
+                );
+                self.set_projector_slot(fitted.map(Arc::new));
+            }
+        }
+        let (Some(projector), generation) = self.current_projector() else {
+            return Ok(());
+        };
+        let stale: Vec<(u64, Arc<PlaceRows>)> = self
+            .lock()
+            .iter()
+            .filter(|(_, p)| {
+                p.invalid.is_none()
+                    && !p.rows.is_empty()
+                    && (p.generation != generation || p.projected.is_none())
+            })
+            .map(|(&place, p)| (place, Arc::clone(&p.rows)))
+            .collect();
+        if stale.is_empty() {
+            return Ok(());
+        }
+        // About 64 template rows a product, as a principal build projects them.
+        let projected: Vec<PlaceProjections> = stale
+            .par_chunks(16)
+            .flat_map_iter(|chunk| {
+                let rows: Vec<&PlaceRows> = chunk.iter().map(|(_, rows)| rows.as_ref()).collect();
+                project_places(Some(&projector), &rows, self.precision)
+            })
+            .collect();
+        let mut places = self.lock();
+        for ((place, rows), projected) in stale.into_iter().zip(projected) {
+            // A place set again meanwhile keeps what its own prepare made.
+            if let Some(cached) = places.get_mut(&place) {
+                if Arc::ptr_eq(&cached.rows, &rows) {
+                    cached.projected = projected;
+                    cached.generation = generation;
+                }
+            }
+        }
+        Ok(())
     }
 }
 
@@ -514,17 +638,42 @@ fn project_all(
     rows: &PlaceRows,
     precision: RowPrecision,
 ) -> PlaceProjections {
-    let projector = projector?;
+    project_places(projector, &[rows], precision)
+        .pop()
+        .flatten()
+}
+
+/// [`project_all`] of several places, whose rows are projected together (one matrix product
+/// for a principal basis: its directions are read once for all of them).
+fn project_places(
+    projector: Option<&FrameProjector>,
+    places: &[&PlaceRows],
+    precision: RowPrecision,
+) -> Vec<PlaceProjections> {
+    let Some(projector) = projector else {
+        return vec![None; places.len()];
+    };
     let frame_len = projector.projection_dim();
-    let mut projected = PlaceRows::new(
-        rows.dim() / projector.frame_len() * frame_len,
-        frame_len,
-        precision,
-    );
-    for (i, &template) in rows.templates().iter().enumerate() {
-        projected.push(template, &projector.project(&rows.row_values(i)));
-    }
-    Some(Arc::new(projected))
+    let values: Vec<_> = places
+        .iter()
+        .flat_map(|rows| (0..rows.len()).map(|i| rows.row_values(i)))
+        .collect();
+    let refs: Vec<&[f32]> = values.iter().map(|v| v.as_ref()).collect();
+    let mut projected = projector.project_rows(&refs).into_iter();
+    places
+        .iter()
+        .map(|rows| {
+            let mut block = PlaceRows::new(
+                rows.dim() / projector.frame_len() * frame_len,
+                frame_len,
+                precision,
+            );
+            for &template in rows.templates() {
+                block.push(template, &projected.next().unwrap_or_default());
+            }
+            Some(Arc::new(block))
+        })
+        .collect()
 }
 
 /// What [`crate::recognize::IndexBuilder::add`] would refuse of a template: a wrong length, a
@@ -824,5 +973,119 @@ mod tests {
             )?
         );
         Ok(())
+    }
+
+    /// [`template`] with every frame's values outside six coordinates of one half of the frame
+    /// set to zero: the frames of such a map span six directions, and maps of `first` and of
+    /// second halves vary along different ones.
+    fn half_template(seed: u64, frames: usize, frame_len: usize, first: bool) -> Vec<f32> {
+        let mut values = template(seed, frames, frame_len, 1.0);
+        let start = if first { 0 } else { frame_len / 2 };
+        for frame in values.chunks_exact_mut(frame_len) {
+            for (i, v) in frame.iter_mut().enumerate() {
+                if !(start..start + 6).contains(&i) {
+                    *v = 0.0;
+                }
+            }
+        }
+        values
+    }
+
+    /// The projector a build of `cache` would use now, if its projections are current.
+    fn current_projections(cache: &TemplateCache) -> Option<Arc<FrameProjector>> {
+        cache
+            .build_exact(true)
+            .ok()?
+            .1
+            .map(|(projector, _)| projector)
+    }
+
+    #[test]
+    fn a_principal_cache_fits_once_and_refits_only_when_the_map_drifts() -> Result<(), IndexError> {
+        let (frames, frame_len) = (3, 40);
+        let (cache, mut policy) = compact_cache(frames, frame_len, RowPrecision::Int8);
+        policy.config.basis = ProjectionBasis::Principal;
+        cache.set_compact_policy(policy);
+        let fill = |first: bool, seed: u64| {
+            for place in 0..40u64 {
+                cache.set(
+                    place,
+                    (0..2)
+                        .map(|t| {
+                            (
+                                t,
+                                half_template(seed + place * 2 + t, frames, frame_len, first),
+                            )
+                        })
+                        .collect(),
+                );
+            }
+        };
+        fill(true, 0);
+        assert!(
+            current_projections(&cache).is_none(),
+            "no basis before a build"
+        );
+        let built = cache.build()?;
+        assert_eq!(built.compact_config(), Some(policy.config));
+        let fitted = current_projections(&cache).expect("the build fitted and projected");
+        assert!(fitted.is_principal());
+        // Places set afterwards are projected on the training thread with the kept basis.
+        fill(true, 1000);
+        let kept = current_projections(&cache).expect("projected when set");
+        assert!(Arc::ptr_eq(&fitted, &kept));
+        cache.build()?;
+        assert!(Arc::ptr_eq(&fitted, &current_projections(&cache).unwrap()));
+        // The map now varies along the other half: a build that only republishes keeps the
+        // basis, the measured build at a job's end refits it.
+        fill(false, 2000);
+        cache.build_with_levels(false)?;
+        assert!(Arc::ptr_eq(&fitted, &current_projections(&cache).unwrap()));
+        let built = cache.build()?;
+        let refitted = current_projections(&cache).expect("re-projected");
+        assert!(!Arc::ptr_eq(&fitted, &refitted));
+        // The refitted build ranks as a direct build of the same rows does.
+        let (exact, _) = cache.build_exact(false)?;
+        let direct = exact.with_compact_frames(policy.config, frame_len)?;
+        for seed in 0..20 {
+            let q = half_template(5000 + seed, 1, frame_len, false);
+            let ranked = |index: &TemplateIndex| -> Result<Vec<u64>, IndexError> {
+                let scores = index.score_places_frames_two_stage(&[&q], frame_len)?;
+                Ok(scores.iter().take(3).map(|s| s.place).collect())
+            };
+            assert_eq!(ranked(&built)?, ranked(&direct)?);
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn a_place_set_to_the_rows_it_holds_keeps_its_projections() {
+        let (frames, frame_len) = (3, 40);
+        let (cache, _) = compact_cache(frames, frame_len, RowPrecision::F32);
+        let rows = |seed: u64| -> Vec<Template> {
+            vec![
+                (1, template(seed, frames, frame_len, 1.0)),
+                (2, template(seed + 1, frames, frame_len, 1.0)),
+            ]
+        };
+        let held = |cache: &TemplateCache| {
+            let places = cache.lock();
+            let place = places.get(&7).expect("cached");
+            (
+                Arc::clone(&place.rows),
+                place.projected.clone().expect("projected"),
+            )
+        };
+        cache.set(7, rows(10));
+        let (first_rows, first_projected) = held(&cache);
+        cache.set(7, rows(10));
+        let (same_rows, same_projected) = held(&cache);
+        assert!(Arc::ptr_eq(&first_rows, &same_rows));
+        assert!(Arc::ptr_eq(&first_projected, &same_projected));
+        cache.set(7, rows(20));
+        let (new_rows, new_projected) = held(&cache);
+        assert!(!Arc::ptr_eq(&first_rows, &new_rows));
+        assert!(!Arc::ptr_eq(&first_projected, &new_projected));
+        assert_ne!(*first_projected, *new_projected);
     }
 }

@@ -1134,12 +1134,12 @@ impl Engine {
 
     /// Puts a place's templates into the cache, fused.
     fn set_templates(&self, place: u64, templates: PlaceTemplates) {
-        self.insert_templates(place, self.prepare_templates(templates));
+        self.insert_templates(place, self.prepare_templates(place, templates));
     }
 
     /// The costly half of [`Engine::set_templates`]: fusing and projecting, under no lock, so the
     /// training threads do it side by side.
-    fn prepare_templates(&self, templates: PlaceTemplates) -> PreparedTemplates {
+    fn prepare_templates(&self, place: u64, templates: PlaceTemplates) -> PreparedTemplates {
         let transform = self.transform_snapshot();
         let PlaceTemplates {
             templates,
@@ -1149,7 +1149,7 @@ impl Engine {
         // unfused templates cannot be had back if the fusion changes before the insert.
         let originals = templates.clone();
         let fused = fused_with(transform.as_deref(), templates, self.frame_len);
-        let prepared = self.cache.prepare(fused, &conditions);
+        let prepared = self.cache.prepare(place, fused, &conditions);
         PreparedTemplates {
             transform,
             originals,
@@ -1967,7 +1967,7 @@ impl Engine {
                 match train::train_place(&self.store, place, &params, pool, Some(id), &stop) {
                     Ok(train::Trained::Model(_, templates, cost)) => {
                         let caching = Instant::now();
-                        outcome.cache = Cached::Set(self.prepare_templates(templates));
+                        outcome.cache = Cached::Set(self.prepare_templates(place, templates));
                         outcome.caching = caching.elapsed();
                         outcome.cost = Some(cost);
                     }

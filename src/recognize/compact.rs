@@ -255,37 +255,131 @@ impl SparseProjection {
 /// [`TemplateIndex::with_compact_frames_projected`](super::TemplateIndex::with_compact_frames_projected),
 /// so rebuilding the compact form costs a subtraction and a quantisation per segment instead of a
 /// projection.
+///
+/// A random projector follows from the configuration alone ([`FrameProjector::new`]). A principal
+/// one is fitted on a map ([`FrameProjector::fit`]) and kept across builds for as long as it
+/// still captures the map's variance about as well as when it was fitted
+/// ([`FrameProjector::still_fits`]); the cached projections stay valid for that long.
 #[derive(Clone, Debug)]
 pub struct FrameProjector {
     projection_dim: usize,
     seed: u64,
+    basis: ProjectionBasis,
+    /// Whether a principal basis was fitted on centred segments.
+    center: bool,
     frame_len: usize,
-    projection: SparseProjection,
+    projection: Projection,
+    /// Subtracted from every projected frame: the projection of the map's mean when the basis
+    /// was fitted (principal only; empty for random). It keeps the cached values near zero, so
+    /// an int8 cache spends its 256 levels on what varies between frames.
+    origin: Vec<f32>,
+    /// Share of the centred variance of the map's check sample the directions captured when
+    /// fitted (principal only).
+    fitted_share: f32,
 }
 
+/// A principal basis is refitted once it captures this much less (relative) of the map's
+/// centred variance than when it was fitted. The estimates' error is the variance left outside
+/// the basis, so 2% less captured of, say, 60% leaves 0.43 instead of 0.40 outside: about 4%
+/// more error, small next to what the random basis leaves, while a retrain that keeps the same
+/// kind of frames never pays for a refit and a full re-projection.
+pub const PRINCIPAL_REFIT_SHARE_DROP: f32 = 0.02;
+
 impl FrameProjector {
-    /// The projector of `cfg` for frames of `frame_len`; `None` when `cfg` has no projection (or
-    /// `frame_len` is 0).
+    /// The random projector of `cfg` for frames of `frame_len`; `None` when `cfg` has no
+    /// projection, `frame_len` is 0, or the basis is principal (see [`FrameProjector::fit`]).
     pub fn new(cfg: &CompactConfig, frame_len: usize) -> Option<Self> {
         if cfg.basis == ProjectionBasis::Principal {
-            // Learned at each build from the rows themselves: nothing to project ahead of it.
             return None;
         }
         let projection_dim = cfg.projection_dim.filter(|&p| p > 0)?;
         (frame_len > 0).then(|| FrameProjector {
             projection_dim,
             seed: cfg.seed,
+            basis: ProjectionBasis::Random,
+            center: cfg.center,
             frame_len,
-            projection: SparseProjection::new(frame_len, projection_dim, cfg.seed),
+            projection: Projection::Random(SparseProjection::new(
+                frame_len,
+                projection_dim,
+                cfg.seed,
+            )),
+            origin: Vec::new(),
+            fitted_share: 1.0,
         })
     }
 
-    /// Whether this projector is the one `cfg` uses for frames of `frame_len`.
+    /// The projector of `cfg` for the `frame_len`-long frames of `index`: the random one, or
+    /// the principal basis fitted on `index` exactly as a direct compact build fits it. `None`
+    /// when `cfg` has no projection or `index` has no rows to fit on.
+    pub fn fit(
+        cfg: &CompactConfig,
+        index: &TemplateIndex,
+        frame_len: usize,
+    ) -> Result<Option<Self>, IndexError> {
+        if cfg.basis == ProjectionBasis::Random {
+            return Ok(Self::new(cfg, frame_len));
+        }
+        let Some(projection_dim) = cfg.projection_dim.filter(|&p| p > 0) else {
+            return Ok(None);
+        };
+        let Some(frames) = SegmentFrame::of(index, frame_len)? else {
+            return Ok(None);
+        };
+        let mean = frames.unit_mean(index, cfg.center);
+        let basis = fit_principal(index, &frames, mean.as_deref(), projection_dim, cfg.seed)?;
+        let fitted_share = check_share(&basis, index, &frames, mean.as_deref());
+        let mut origin = vec![0.0f32; projection_dim];
+        if let Some(m) = &mean {
+            basis.apply(m, &mut origin);
+        }
+        Ok(Some(FrameProjector {
+            projection_dim,
+            seed: cfg.seed,
+            basis: ProjectionBasis::Principal,
+            center: cfg.center,
+            frame_len,
+            projection: Projection::Principal(Arc::new(basis)),
+            origin,
+            fitted_share,
+        }))
+    }
+
+    /// Whether this projector is the one `cfg` uses for frames of `frame_len` (a principal one:
+    /// fitted with `cfg`'s dimension, seed and centering).
     pub fn matches(&self, cfg: &CompactConfig, frame_len: usize) -> bool {
-        cfg.basis == ProjectionBasis::Random
+        cfg.basis == self.basis
             && cfg.projection_dim == Some(self.projection_dim)
             && cfg.seed == self.seed
             && frame_len == self.frame_len
+            && (self.basis == ProjectionBasis::Random || cfg.center == self.center)
+    }
+
+    /// Whether a build of `index` with `cfg` may keep using this projector: it matches `cfg`,
+    /// and, if principal, it still captures the map's centred variance within
+    /// [`PRINCIPAL_REFIT_SHARE_DROP`] of what it captured when fitted.
+    pub fn still_fits(
+        &self,
+        cfg: &CompactConfig,
+        index: &TemplateIndex,
+    ) -> Result<bool, IndexError> {
+        if !self.matches(cfg, self.frame_len) {
+            return Ok(false);
+        }
+        let Projection::Principal(basis) = &self.projection else {
+            return Ok(true);
+        };
+        let Some(frames) = SegmentFrame::of(index, self.frame_len)? else {
+            return Ok(true);
+        };
+        let mean = frames.unit_mean(index, self.center);
+        let share = check_share(basis, index, &frames, mean.as_deref());
+        Ok(share >= self.fitted_share * (1.0 - PRINCIPAL_REFIT_SHARE_DROP))
+    }
+
+    /// Whether the directions are the map's principal ones (fitted) rather than random.
+    pub fn is_principal(&self) -> bool {
+        self.basis == ProjectionBasis::Principal
     }
 
     /// The frame length it projects.
@@ -298,22 +392,149 @@ impl FrameProjector {
         self.projection_dim
     }
 
-    /// The uncentered projection of every frame of `row` at unit-frame scale (`sqrt(f)` times
-    /// the stored frame, f = frames in the row): `f * projection_dim` values. A trailing partial
-    /// frame is ignored.
+    /// The projection of every frame of `row` at unit-frame scale (`sqrt(f)` times the stored
+    /// frame, f = frames in the row), less the origin of a principal basis: `f *
+    /// projection_dim` values. A trailing partial frame is ignored.
     pub fn project(&self, row: &[f32]) -> Vec<f32> {
-        let frames = (row.len() / self.frame_len).max(1);
-        let out_dim = self.projection.out_dim;
-        let mut out = vec![0.0f32; row.len() / self.frame_len * out_dim];
-        let mut scaled = vec![0.0f32; self.frame_len];
-        project_row_into(
-            &self.projection,
-            row,
-            (frames as f32).sqrt(),
-            &mut scaled,
-            &mut out,
-        );
-        out
+        self.project_rows(&[row]).pop().unwrap_or_default()
+    }
+
+    /// [`FrameProjector::project`] of each of `rows` (all of one length): a principal basis
+    /// projects them in one matrix product, which reads its directions once for all of them.
+    pub fn project_rows(&self, rows: &[&[f32]]) -> Vec<Vec<f32>> {
+        let Some(first) = rows.first() else {
+            return Vec::new();
+        };
+        let frames = first.len() / self.frame_len;
+        let unit_scale = (frames.max(1) as f32).sqrt();
+        let out_dim = self.projection_dim;
+        match &self.projection {
+            Projection::Random(projection) => {
+                let mut scaled = vec![0.0f32; self.frame_len];
+                rows.iter()
+                    .map(|row| {
+                        let mut out = vec![0.0f32; row.len() / self.frame_len * out_dim];
+                        project_row_into(projection, row, unit_scale, &mut scaled, &mut out);
+                        out
+                    })
+                    .collect()
+            }
+            Projection::Principal(basis) => {
+                let used = frames * self.frame_len;
+                let scaled: Vec<f32> = rows
+                    .iter()
+                    .flat_map(|row| row[..used].iter().map(|v| v * unit_scale))
+                    .collect();
+                let mut out = vec![0.0f32; rows.len() * frames * out_dim];
+                basis.apply_rows(&scaled, &mut out);
+                for frame in out.chunks_exact_mut(out_dim) {
+                    for (o, c) in frame.iter_mut().zip(&self.origin) {
+                        *o -= c;
+                    }
+                }
+                out.chunks(frames * out_dim).map(<[f32]>::to_vec).collect()
+            }
+        }
+    }
+}
+
+/// How an index's rows split into compact segments.
+struct SegmentFrame {
+    segment_len: usize,
+    segments_per_row: usize,
+    /// Segments in the index.
+    segments: usize,
+    /// `sqrt(segments_per_row)`: segments are compressed at the scale of a unit frame, so that
+    /// the mean centers unit query frames as well as stored segments.
+    unit_scale: f32,
+}
+
+impl SegmentFrame {
+    /// The split of `index` into `segment_len`-long segments; `None` for an empty index.
+    fn of(index: &TemplateIndex, segment_len: usize) -> Result<Option<Self>, IndexError> {
+        let dim = index.dim();
+        if dim == 0 {
+            return Err(IndexError::ZeroDim);
+        }
+        if segment_len == 0 || dim % segment_len != 0 {
+            return Err(IndexError::FrameLen {
+                dim,
+                frame_len: segment_len,
+            });
+        }
+        let segments_per_row = dim / segment_len;
+        let segments = index.len() * segments_per_row;
+        Ok((segments > 0).then(|| SegmentFrame {
+            segment_len,
+            segments_per_row,
+            segments,
+            unit_scale: (segments_per_row as f32).sqrt(),
+        }))
+    }
+
+    /// The mean unit-scale segment, when centering.
+    fn unit_mean(&self, index: &TemplateIndex, center: bool) -> Option<Vec<f32>> {
+        center.then(|| {
+            mean_segment(index, self.segment_len, self.segments)
+                .into_iter()
+                .map(|x| x * self.unit_scale)
+                .collect()
+        })
+    }
+
+    /// `n` centred unit-scale segments spread evenly over the index, row-major; `offset` (in
+    /// halves of the spacing, 0 or 1) moves the whole sample, so that two samples of the same
+    /// map share no segment once it holds `2 n` of them.
+    fn sample(
+        &self,
+        index: &TemplateIndex,
+        mean: Option<&[f32]>,
+        n: usize,
+        offset: usize,
+    ) -> Vec<f32> {
+        let segment_len = self.segment_len;
+        let mut sample = vec![0.0f32; n * segment_len];
+        sample
+            .par_chunks_mut(segment_len)
+            .enumerate()
+            .for_each(|(i, out)| {
+                let s = ((2 * i + offset) * self.segments / (2 * n)).min(self.segments - 1);
+                let (r, j) = (s / self.segments_per_row, s % self.segments_per_row);
+                let row = index.row_unchecked(r).to_f32();
+                unit_centred_into(
+                    &row[j * segment_len..(j + 1) * segment_len],
+                    self.unit_scale,
+                    mean,
+                    out,
+                );
+            });
+        sample
+    }
+}
+
+/// Share of the centred variance of the check sample (the segments between those a fit samples)
+/// that `basis` captures.
+fn check_share(
+    basis: &PrincipalBasis,
+    index: &TemplateIndex,
+    frames: &SegmentFrame,
+    mean: Option<&[f32]>,
+) -> f32 {
+    let n = frames.segments.min(PRINCIPAL_SAMPLE);
+    let sample = frames.sample(index, mean, n, 1);
+    let (in_dim, out_dim) = (basis.in_dim(), basis.out_dim());
+    let (captured, total) = sample
+        .par_chunks(PRINCIPAL_CHUNK_ROWS * in_dim)
+        .map(|x| {
+            let mut y = vec![0.0f32; x.len() / in_dim * out_dim];
+            basis.apply_rows(x, &mut y);
+            (f64::from(dot(&y, &y)), f64::from(dot(x, x)))
+        })
+        .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+    if total > 0.0 {
+        (captured / total) as f32
+    } else {
+        1.0
     }
 }
 
@@ -386,7 +607,7 @@ fn project_row_into(
 #[derive(Clone, Debug)]
 enum Projection {
     Random(SparseProjection),
-    Principal(PrincipalBasis),
+    Principal(Arc<PrincipalBasis>),
 }
 
 impl Projection {
@@ -410,31 +631,14 @@ const PRINCIPAL_CHUNK_ROWS: usize = 64;
 /// segments of `index`, fitted on [`PRINCIPAL_SAMPLE`] of them at most.
 fn fit_principal(
     index: &TemplateIndex,
-    segment_len: usize,
-    segments_per_row: usize,
-    unit_scale: f32,
+    frames: &SegmentFrame,
     mean: Option<&[f32]>,
     out_dim: usize,
     seed: u64,
 ) -> Result<PrincipalBasis, IndexError> {
-    let segments = index.len() * segments_per_row;
-    let n = segments.min(PRINCIPAL_SAMPLE);
-    let mut sample = vec![0.0f32; n * segment_len];
-    sample
-        .par_chunks_mut(segment_len)
-        .enumerate()
-        .for_each(|(i, out)| {
-            let s = i * segments / n;
-            let (r, j) = (s / segments_per_row, s % segments_per_row);
-            let row = index.row_unchecked(r).to_f32();
-            unit_centred_into(
-                &row[j * segment_len..(j + 1) * segment_len],
-                unit_scale,
-                mean,
-                out,
-            );
-        });
-    PrincipalBasis::fit(&sample, segment_len, out_dim, seed)
+    let n = frames.segments.min(PRINCIPAL_SAMPLE);
+    let sample = frames.sample(index, mean, n, 0);
+    PrincipalBasis::fit(&sample, frames.segment_len, out_dim, seed)
         .map_err(|e| IndexError::InvalidCompact(format!("principal basis: {e}")))
 }
 
@@ -617,35 +821,28 @@ impl CompactIndex {
     }
 
     /// Compresses every `segment_len`-long segment of every row of `index`. `projected`, if
-    /// given, holds [`FrameProjector::project`] of each row in index order, so the projection
-    /// (the costly part) is not recomputed: by linearity `P(t - m) = Pt - Pm`.
+    /// given, holds [`FrameProjector::project`] of each row in index order, made by the given
+    /// projector (which must match `cfg`), so the projection (the costly part) is not
+    /// recomputed: by linearity `P(t - m) = Pt - Pm`.
     pub(crate) fn build(
         index: &TemplateIndex,
         cfg: CompactConfig,
         segment_len: usize,
-        projected: Option<&[Arc<PlaceRows>]>,
+        projected: Option<(&FrameProjector, &[Arc<PlaceRows>])>,
     ) -> Result<Self, IndexError> {
         cfg.validate()?;
         let dim = index.dim();
-        if dim == 0 {
-            return Err(IndexError::ZeroDim);
-        }
-        if segment_len == 0 || dim % segment_len != 0 {
-            return Err(IndexError::FrameLen {
-                dim,
-                frame_len: segment_len,
-            });
-        }
-        let segments_per_row = dim / segment_len;
-        let segments = index.len() * segments_per_row;
-        let rows = index.len();
-        // Segments are compressed at the scale of a unit frame (see `unit_scale`), so that the
-        // mean centers unit query frames as well as stored segments.
-        let unit_scale = (segments_per_row as f32).sqrt();
-        let mean = (cfg.center && segments > 0).then(|| {
-            let m = mean_segment(index, segment_len, segments);
-            m.into_iter().map(|x| x * unit_scale).collect::<Vec<f32>>()
+        // An empty index still gets an (empty) compact form, so split it by hand.
+        let frames = SegmentFrame::of(index, segment_len)?.unwrap_or(SegmentFrame {
+            segment_len,
+            segments_per_row: dim / segment_len,
+            segments: 0,
+            unit_scale: ((dim / segment_len) as f32).sqrt(),
         });
+        let (segments_per_row, segments, unit_scale) =
+            (frames.segments_per_row, frames.segments, frames.unit_scale);
+        let rows = index.len();
+        let mean = frames.unit_mean(index, cfg.center && segments > 0);
         let segment_offsets: Vec<f32> = match &mean {
             Some(m) => (0..rows)
                 .into_par_iter()
@@ -657,22 +854,26 @@ impl CompactIndex {
                 .collect(),
             None => vec![0.0; segments],
         };
-        let projection = match (cfg.projection_dim, cfg.basis) {
-            (Some(p), ProjectionBasis::Random) => Some(Projection::Random(SparseProjection::new(
-                segment_len,
-                p,
-                cfg.seed,
+        let given = match (cfg.projection_dim, projected) {
+            (Some(_), Some((projector, blocks))) => {
+                if !projector.matches(&cfg, segment_len) {
+                    return Err(IndexError::InvalidCompact(
+                        "the precomputed projections were made by another projection".into(),
+                    ));
+                }
+                Some((projector, blocks))
+            }
+            _ => None,
+        };
+        let projection = match (given, cfg.projection_dim, cfg.basis) {
+            (Some((projector, _)), _, _) => Some(projector.projection.clone()),
+            (None, Some(p), ProjectionBasis::Random) => Some(Projection::Random(
+                SparseProjection::new(segment_len, p, cfg.seed),
+            )),
+            (None, Some(p), ProjectionBasis::Principal) => Some(Projection::Principal(Arc::new(
+                fit_principal(index, &frames, mean.as_deref(), p, cfg.seed)?,
             ))),
-            (Some(p), ProjectionBasis::Principal) => Some(Projection::Principal(fit_principal(
-                index,
-                segment_len,
-                segments_per_row,
-                unit_scale,
-                mean.as_deref(),
-                p,
-                cfg.seed,
-            )?)),
-            (None, _) => None,
+            (None, None, _) => None,
         };
         let cdim = cfg.projection_dim.unwrap_or(segment_len);
         let mut compact = CompactIndex {
@@ -692,43 +893,47 @@ impl CompactIndex {
         // Each segment's compressed values are made and quantised one at a time, so a build
         // holds no f32 copy of every compressed segment (2.5 GB at 100,000 places).
         let computed;
-        let source = match &compact.projection {
-            Some(Projection::Random(projection)) => {
-                let rows_projected = match projected {
-                    Some(given) => {
-                        let row_values = segments_per_row * cdim;
-                        let fits = given.len() == index.places()
-                            && given.iter().enumerate().all(|(p, block)| {
-                                block.dim() == row_values
-                                    && block.len() == index.place_rows(p).len()
-                            });
-                        if !fits {
-                            return Err(IndexError::InvalidCompact(format!(
-                                "precomputed projections of {} places for {} places of {rows} \
-                                 rows of {row_values} values",
-                                given.len(),
-                                index.places()
-                            )));
-                        }
-                        Projections::Blocks(given)
-                    }
-                    None => {
-                        computed =
-                            project_segments(projection, index, segment_len, segments_per_row);
-                        Projections::Rows(computed.chunks(segments_per_row * cdim).collect())
-                    }
-                };
+        let source = match (&compact.projection, given) {
+            (Some(projection), Some((projector, blocks))) => {
+                let row_values = segments_per_row * cdim;
+                let fits = blocks.len() == index.places()
+                    && blocks.iter().enumerate().all(|(p, block)| {
+                        block.dim() == row_values && block.len() == index.place_rows(p).len()
+                    });
+                if !fits {
+                    return Err(IndexError::InvalidCompact(format!(
+                        "precomputed projections of {} places for {} places of {rows} rows of \
+                         {row_values} values",
+                        blocks.len(),
+                        index.places()
+                    )));
+                }
+                // P(t - m) = (Pt - o) - (Pm - o), o the origin the cached values are taken from.
+                let mut projected_mean = vec![0.0f32; cdim];
+                if let Some(m) = &compact.mean {
+                    projection.apply(m, &mut projected_mean);
+                }
+                for (b, o) in projected_mean.iter_mut().zip(&projector.origin) {
+                    *b -= o;
+                }
+                SegmentSource::Projected {
+                    rows: Projections::Blocks(blocks),
+                    mean: projected_mean,
+                }
+            }
+            (Some(Projection::Random(projection)), None) => {
+                computed = project_segments(projection, index, segment_len, segments_per_row);
                 // P(t - m) = Pt - Pm: centering after the projection costs one projection.
                 let mut projected_mean = vec![0.0f32; cdim];
                 if let Some(m) = &compact.mean {
                     projection.apply(m, &mut projected_mean);
                 }
                 SegmentSource::Projected {
-                    rows: rows_projected,
+                    rows: Projections::Rows(computed.chunks(segments_per_row * cdim).collect()),
                     mean: projected_mean,
                 }
             }
-            Some(Projection::Principal(_)) | None => SegmentSource::Raw,
+            (Some(Projection::Principal(_)), None) | (None, _) => SegmentSource::Raw,
         };
         let fill = |segment: usize, out: &mut [f32]| {
             let (r, j) = (segment / segments_per_row, segment % segments_per_row);
@@ -754,8 +959,9 @@ impl CompactIndex {
                 }
             }
         };
-        let principal = match &compact.projection {
-            Some(Projection::Principal(basis)) => Some(basis),
+        // A principal build without cached projections projects chunks of rows densely.
+        let principal = match (&compact.projection, &source) {
+            (Some(Projection::Principal(basis)), SegmentSource::Raw) => Some(basis.as_ref()),
             _ => None,
         };
         compact.rows = if cfg.int8 {
@@ -1478,11 +1684,25 @@ mod principal_tests {
     /// background plus a mix of `rank` directions (noise-free: the centred frames span at most
     /// `rank` dimensions).
     fn low_rank_map(seed: u64, frame_len: usize, rank: usize) -> TemplateIndex {
-        let mut rng = SplitMix64::new(seed);
+        low_rank_map_with(seed, seed, frame_len, rank)
+    }
+
+    /// [`low_rank_map`] whose background and directions come from `shape_seed` and whose
+    /// templates and weights come from `weight_seed`.
+    fn low_rank_map_with(
+        shape_seed: u64,
+        weight_seed: u64,
+        frame_len: usize,
+        rank: usize,
+    ) -> TemplateIndex {
+        let mut rng = SplitMix64::new(shape_seed);
         let background: Vec<f32> = (0..frame_len).map(|_| 1.0 + rng.unit_f32()).collect();
         let directions: Vec<Vec<f32>> = (0..rank)
             .map(|_| (0..frame_len).map(|_| rng.normal()).collect())
             .collect();
+        if weight_seed != shape_seed {
+            rng = SplitMix64::new(weight_seed);
+        }
         let mut builder = IndexBuilder::new(frame_len * 3);
         for place in 0..60u64 {
             for template in 0..1 + rng.below(3) as u64 {
@@ -1623,14 +1843,110 @@ mod principal_tests {
     }
 
     #[test]
-    fn a_principal_basis_is_never_projected_ahead_of_a_build() {
+    fn a_principal_projector_comes_only_from_a_fit_on_rows() {
         let cfg = CompactConfig {
             basis: ProjectionBasis::Principal,
             ..CompactConfig::default()
         };
         assert!(FrameProjector::new(&cfg, 96).is_none());
+        let empty = IndexBuilder::new(96 * 3).build();
+        assert!(FrameProjector::fit(&cfg, &empty, 96).unwrap().is_none());
+        let fitted = FrameProjector::fit(&cfg, &low_rank_map(3, 96, 8), 96)
+            .unwrap()
+            .unwrap();
+        assert!(fitted.is_principal() && fitted.matches(&cfg, 96));
+        let uncentred = CompactConfig {
+            center: false,
+            ..cfg
+        };
+        assert!(!fitted.matches(&uncentred, 96));
         let random = FrameProjector::new(&CompactConfig::default(), 96).unwrap();
         assert!(!random.matches(&cfg, 96));
         assert!(random.matches(&CompactConfig::default(), 96));
+    }
+
+    #[test]
+    fn cached_principal_projections_build_what_a_direct_build_builds() {
+        let frame_len = 64;
+        let index = low_rank_map(8, frame_len, 40);
+        for int8 in [false, true] {
+            let cfg = CompactConfig {
+                projection_dim: Some(24),
+                int8,
+                basis: ProjectionBasis::Principal,
+                ..CompactConfig::default()
+            };
+            let projector = FrameProjector::fit(&cfg, &index, frame_len)
+                .unwrap()
+                .unwrap();
+            let blocks: Vec<Arc<PlaceRows>> = (0..index.places())
+                .map(|p| {
+                    let mut block = PlaceRows::new(3 * 24, 24, crate::recognize::RowPrecision::F32);
+                    for r in index.place_rows(p) {
+                        let row = index.row_unchecked(r).to_f32();
+                        block.push(r as u64, &projector.project(&row));
+                    }
+                    Arc::new(block)
+                })
+                .collect();
+            let cached =
+                CompactIndex::build(&index, cfg, frame_len, Some((&projector, &blocks))).unwrap();
+            let direct = CompactIndex::build(&index, cfg, frame_len, None).unwrap();
+            // The same sample and seed give the same basis; only the order of the subtractions
+            // (P(t - m) against (Pt - Pm_fit) - (Pm - Pm_fit)) and int8 rounding differ.
+            let values = |c: &CompactIndex| -> Vec<f32> {
+                match &c.rows {
+                    CompactRows::F32(rows) => rows.clone(),
+                    CompactRows::I8 { codes, scales } => codes
+                        .chunks_exact(24)
+                        .zip(scales)
+                        .flat_map(|(c, s)| c.iter().map(move |&v| f32::from(v) * s))
+                        .collect(),
+                }
+            };
+            let (a, b) = (values(&cached), values(&direct));
+            assert_eq!(a.len(), b.len());
+            let largest = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let tolerance = if int8 {
+                largest / 127.0
+            } else {
+                1e-4 * largest
+            };
+            for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+                assert!((x - y).abs() <= tolerance, "value {i}: {x} against {y}");
+            }
+            let other_seed = CompactConfig { seed: 99, ..cfg };
+            assert!(matches!(
+                CompactIndex::build(&index, other_seed, frame_len, Some((&projector, &blocks))),
+                Err(IndexError::InvalidCompact(_))
+            ));
+        }
+    }
+
+    #[test]
+    fn a_principal_projector_still_fits_its_map_but_not_a_different_one() {
+        let frame_len = 96;
+        let cfg = CompactConfig {
+            projection_dim: Some(16),
+            basis: ProjectionBasis::Principal,
+            ..CompactConfig::default()
+        };
+        let map = low_rank_map(5, frame_len, 12);
+        let projector = FrameProjector::fit(&cfg, &map, frame_len).unwrap().unwrap();
+        assert!(projector.fitted_share > 0.99, "{}", projector.fitted_share);
+        assert!(projector.still_fits(&cfg, &map).unwrap());
+        // The same kind of frames with new weights: the directions still span them.
+        let resampled = low_rank_map_with(5, 6, frame_len, 12);
+        assert!(projector.still_fits(&cfg, &resampled).unwrap());
+        // Frames that vary along other directions have drifted away from the basis.
+        let other = low_rank_map(6, frame_len, 12);
+        assert!(!projector.still_fits(&cfg, &other).unwrap());
+        assert!(!projector
+            .still_fits(&CompactConfig { seed: 1, ..cfg }, &map)
+            .unwrap());
+        let random = FrameProjector::new(&CompactConfig::default(), frame_len).unwrap();
+        assert!(random
+            .still_fits(&CompactConfig::default(), &other)
+            .unwrap());
     }
 }

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::alignment::alignment_at;
 use super::answer::MapCalibration;
-use super::compact::{CompactConfig, CompactIndex};
+use super::compact::{CompactConfig, CompactIndex, FrameProjector};
 use super::policy::{MatchPolicy, PlaceScore, Recognition};
 use super::rerank::RerankModels;
 use super::rows::{PlaceRows, RowRef};
@@ -676,19 +676,25 @@ impl TemplateIndex {
     }
 
     /// [`TemplateIndex::with_compact_frames`] from projections computed ahead of time:
-    /// `projected[p]` holds [`FrameProjector::project`](super::compact::FrameProjector) of
-    /// each row of place index `p`, in row order, one projected frame per `frame_len` of the
-    /// block. With f32 blocks the result equals `with_compact_frames` (both project through the
-    /// same routine); int8 blocks add their rounding to the first stage only. A shape mismatch
-    /// is an [`IndexError::InvalidCompact`]. Without a projection in `cfg`, `projected` is
-    /// ignored.
+    /// `projected[p]` holds [`FrameProjector::project`] by `projector` of each row of place
+    /// index `p`, in row order, one projected frame per frame of the block (frames of
+    /// `projector.frame_len()`). With f32 blocks and a random projector the result equals
+    /// `with_compact_frames` (both project through the same routine); int8 blocks add their
+    /// rounding to the first stage only. A shape mismatch, or a projector other than the one
+    /// `cfg` names, is an [`IndexError::InvalidCompact`]. Without a projection in `cfg`,
+    /// `projected` is ignored.
     pub fn with_compact_frames_projected(
         mut self,
         cfg: CompactConfig,
-        frame_len: usize,
+        projector: &FrameProjector,
         projected: &[Arc<PlaceRows>],
     ) -> Result<Self, IndexError> {
-        let compact = CompactIndex::build(&self, cfg, frame_len, Some(projected))?;
+        let compact = CompactIndex::build(
+            &self,
+            cfg,
+            projector.frame_len(),
+            Some((projector, projected)),
+        )?;
         self.compact = Some(compact);
         Ok(self)
     }

@@ -1091,7 +1091,7 @@ fn precomputed_projections_give_the_same_compact_form() {
     let direct = idx.clone().with_compact_frames(cfg, frame_len).unwrap();
     let cached = idx
         .clone()
-        .with_compact_frames_projected(cfg, frame_len, &projected)
+        .with_compact_frames_projected(cfg, &projector, &projected)
         .unwrap();
     assert_eq!(cached.compact_bytes(), direct.compact_bytes());
     // Both builds project through the same routine, so the shortlists are the same.
@@ -1108,13 +1108,13 @@ fn precomputed_projections_give_the_same_compact_form() {
     }
     assert!(matches!(
         idx.clone()
-            .with_compact_frames_projected(cfg, frame_len, &projected[1..]),
+            .with_compact_frames_projected(cfg, &projector, &projected[1..]),
         Err(IndexError::InvalidCompact(_))
     ));
     let short = blocks_of(&|p| idx.place_rows(p).skip(1).collect());
     assert!(matches!(
         idx.clone()
-            .with_compact_frames_projected(cfg, frame_len, &short),
+            .with_compact_frames_projected(cfg, &projector, &short),
         Err(IndexError::InvalidCompact(_))
     ));
     let no_projection = CompactConfig {
@@ -1124,7 +1124,7 @@ fn precomputed_projections_give_the_same_compact_form() {
     assert!(FrameProjector::new(&no_projection, frame_len).is_none());
     // Without a projection the precomputed values are not needed and are ignored.
     assert!(idx
-        .with_compact_frames_projected(no_projection, frame_len, &[])
+        .with_compact_frames_projected(no_projection, &projector, &[])
         .is_ok());
 }
 
