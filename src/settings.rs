@@ -414,10 +414,11 @@ pub struct IndexSettings {
     pub compact_ivf_lists: usize,
     /// Lists a one-frame query reads (1..=`compact_ivf_lists`). Default 16.
     pub compact_ivf_probe: usize,
-    /// The compact projection's directions: `random` (default; a seeded sparse matrix the
-    /// template cache applies once a row) or `principal` (the map's own leading principal
-    /// directions, refitted at every index build; measured in docs/eval, "Principal directions
-    /// for the compact stage").
+    /// The compact projection's directions: `principal` (default; the map's own leading
+    /// principal directions, fitted by the first index build that needs them and refitted when
+    /// the map drifts from them) or `random` (a seeded sparse matrix). Either way each stored
+    /// frame is projected once and cached. Measured in docs/eval, "Principal directions for the
+    /// compact stage". Without a projection (`compact_projection_dim = 0`) it has no effect.
     pub compact_basis: ProjectionBasis,
     /// Precision of the exact rows every query is decided on: `f32` (default) or `int8`, one
     /// byte a value with a scale per frame, a quarter of the memory (issue 12; the recall cost
@@ -542,7 +543,10 @@ impl Default for IndexSettings {
             compact_coarse_bits: compact.coarse_bits,
             compact_ivf_lists: compact.ivf_lists,
             compact_ivf_probe: compact.ivf_probe,
-            compact_basis: compact.basis,
+            // Not the recognize default (random, which needs no map to fit on): the service
+            // always has its map, and there the principal basis keeps the exact scan's recall
+            // at the random one's cost (docs/eval and loadtest/README.md, "Principal directions").
+            compact_basis: ProjectionBasis::Principal,
             exact_rows: RowPrecision::F32,
         }
     }
@@ -760,15 +764,6 @@ impl Settings {
                 )
             }
             _ => return invalid("index.compact_coarse_bits must be 8 or 4".into()),
-        }
-        if self.index.compact_basis == ProjectionBasis::Principal
-            && self.index.compact_projection_dim == 0
-        {
-            return invalid(
-                "index.compact_basis = \"principal\" needs an index.compact_projection_dim above 0 \
-                 (the number of directions it keeps)"
-                    .into(),
-            );
         }
         if self.index.compact_ivf_lists > 0
             && !(1..=self.index.compact_ivf_lists).contains(&self.index.compact_ivf_probe)
@@ -1171,11 +1166,12 @@ mod tests {
     fn index_settings_default_to_the_recognize_defaults() -> Result<(), SettingsError> {
         let s = Settings::load(None, Vec::new(), &[])?;
         let policy = s.index.compact_policy();
-        // The library default plus the service's coarse prefix stage.
+        // The library default plus the service's coarse prefix stage and principal basis.
         assert_eq!(
             policy.config,
             CompactConfig {
                 coarse_dim: Some(DEFAULT_COMPACT_COARSE_DIM),
+                basis: ProjectionBasis::Principal,
                 ..CompactConfig::default()
             }
         );
@@ -1220,13 +1216,13 @@ mod tests {
         }
         let unknown = env(&[("PLACEREC_INDEX__COMPACT_BASIS", "pca")]);
         assert!(Settings::load(None, unknown, &[]).is_err(), "unknown basis");
-        let nothing_to_keep = env(&[
-            ("PLACEREC_INDEX__COMPACT_BASIS", "principal"),
-            ("PLACEREC_INDEX__COMPACT_PROJECTION_DIM", "0"),
-        ]);
-        assert!(
-            Settings::load(None, nothing_to_keep, &[]).is_err(),
-            "principal basis without directions"
+        assert_eq!(s.index.compact_basis, ProjectionBasis::Principal);
+        // The default basis must not stand in the way of turning the projection off.
+        let no_projection = env(&[("PLACEREC_INDEX__COMPACT_PROJECTION_DIM", "0")]);
+        let unprojected = Settings::load(None, no_projection, &[])?;
+        assert_eq!(
+            unprojected.index.compact_policy().config.projection_dim,
+            None
         );
         Ok(())
     }

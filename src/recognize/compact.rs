@@ -10,10 +10,11 @@
 //! term is estimated from the compact rows (its error scales with the small `|q - m| |x - m|`),
 //! the second is an exact per-row constant stored alongside, the third does not depend on `x`.
 //!
-//! The projection is data-independent: a seeded very sparse random matrix (each output coordinate
-//! sums about sqrt(d) randomly chosen input coordinates with random signs), scaled so that inner
-//! products are preserved in expectation. The mean is the only thing learned from the data and is
-//! recomputed whenever an index snapshot is built.
+//! The random projection is data-independent: a seeded very sparse random matrix (each output
+//! coordinate sums about sqrt(d) randomly chosen input coordinates with random signs), scaled so
+//! that inner products are preserved in expectation; the mean is then the only thing learned from
+//! the data, recomputed whenever an index snapshot is built. The principal projection
+//! ([`ProjectionBasis::Principal`]) is learned from the map as well, and loses less.
 
 use std::borrow::Cow;
 use std::ops::Range;
@@ -32,12 +33,13 @@ use super::rows::PlaceRows;
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum ProjectionBasis {
-    /// The seeded very sparse random matrix of the module docs: data-independent, so a caller
-    /// can project each row once, ahead of every build ([`FrameProjector`]).
+    /// The seeded very sparse random matrix of the module docs: data-independent, so it needs
+    /// no map to be made ([`FrameProjector::new`]).
     #[default]
     Random,
-    /// The map's own leading principal directions ([`super::principal`]), refitted at every
-    /// build from a sample of the centred segments; every row is projected at every build.
+    /// The map's own leading principal directions ([`super::principal`]), fitted on a sample
+    /// of the centred segments ([`FrameProjector::fit`]); a direct build fits them afresh, the
+    /// service's template cache keeps them while the map holds them.
     Principal,
 }
 
