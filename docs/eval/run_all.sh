@@ -8,6 +8,11 @@ SYNTH=${SYNTH:-/tmp/placerec-synth500}
 OUT=docs/eval
 cargo build --release
 B=target/release/placerec
+# Every service row before the "Principal directions" block at the end was measured while the service's
+# compact basis defaulted to random; where a run reaches the compact path (Nordland-tiny's 3,576 places, or
+# a forced one), adding --service-set index.compact_basis=random reproduces those figures. With the principal
+# default they move by at most 0.008 R@5 and 0.001 in R@1, PR-AUC and ECE (docs/eval/README.md, "Kept
+# across builds, and the service default").
 
 rm -rf "$SYNTH"
 $B synth --out "$SYNTH" --places 500 --conditions summer,autumn,winter,dusk,fog --size 160x120 --seed 1
@@ -213,19 +218,21 @@ done
 # places passed on). SYNTH10K: placerec synth --out /tmp/synth10k --places 10000
 #   --conditions summer,winter,dusk,fog --size 160x120 --seed 1 (each of its runs takes 10-16 minutes).
 PCA="--service-set index.compact_basis=principal"
+# principal is the service default since it is kept across builds; the random basis needs naming.
+RANDOM="--service-set index.compact_basis=random"
 LEAN="--service-set index.exact_rows=int8 --service-set index.compact_coarse_bits=4"
 FORCE="--service-set index.compact_min_templates=100 --service-set index.compact_coarse_shortlist=100"
 EXACT="--service-set index.compact_min_templates=1000000000"
 for q in fog dusk; do
   train=$(echo summer,winter,dusk,fog | tr , '\n' | grep -vx $q | paste -sd,)
-  for set in "exact:$EXACT" "random:" "principal:$PCA" "principal4:$PCA --service-set index.compact_coarse_bits=4" \
+  for set in "exact:$EXACT" "random:$RANDOM" "principal:$PCA" "principal4:$PCA --service-set index.compact_coarse_bits=4" \
       "principal-lean:$PCA $LEAN" "principal256-lean:$PCA $LEAN --service-set index.compact_projection_dim=256"; do
     $B eval --dataset "$SYNTH" --train $train --query $q --seq-len 1 --descriptors hog --tolerance 1 --stride 1 \
       --no-study $FORCE ${set#*:} --out /tmp/ev/pca-synth-$q-${set%%:*} > /dev/null
   done
 done
 for f in 1 5; do
-  for set in "exact:$EXACT" "random:" "principal-lean:$PCA $LEAN" \
+  for set in "exact:$EXACT" "random:$RANDOM" "principal-lean:$PCA $LEAN" \
       "principal256-lean:$PCA $LEAN --service-set index.compact_projection_dim=256"; do
     $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len $f --lambda 1 --gamma 1.0 \
       --descriptors hog --hog-size 128x64 --tolerance 1 --stride 1 --no-study ${set#*:} \
@@ -234,7 +241,14 @@ for f in 1 5; do
 done
 # Nordland-tiny, f = 1, 50 places passed on: add --service-set index.compact_coarse_shortlist=50.
 SYNTH10K=${SYNTH10K:-/tmp/synth10k}
-for set in "exact:$EXACT" "random:" "principal:$PCA"; do
+for set in "exact:$EXACT" "random:$RANDOM" "principal:$PCA"; do
   $B eval --dataset "$SYNTH10K" --train summer,winter,dusk --query fog --seq-len 1 --gamma 1.0 --descriptors hog \
     --tolerance 1 --stride 1 --no-study ${set#*:} --out /tmp/ev/pca-synth10k-fog-${set%%:*} > /dev/null
+done
+# The service default, principal against random (docs/eval/README.md, "Kept across builds, and the service default").
+for f in 1 5; do
+  for set in "principal:" "random:$RANDOM"; do
+    $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len $f --lambda 1 --gamma 1.0 --descriptors hog \
+      --hog-size 128x64 --tolerance 1 --stride 1 --no-study ${set#*:} --out /tmp/ev/default-nordland-f$f-${set%%:*} > /dev/null
+  done
 done
