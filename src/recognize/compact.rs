@@ -1800,17 +1800,22 @@ mod principal_tests {
         );
     }
 
+    /// 24 principal directions, in int8 or f32.
+    fn principal_24(int8: bool) -> CompactConfig {
+        CompactConfig {
+            projection_dim: Some(24),
+            int8,
+            basis: ProjectionBasis::Principal,
+            ..CompactConfig::default()
+        }
+    }
+
     #[test]
     fn the_chunked_principal_build_equals_one_segment_at_a_time() {
         let frame_len = 64;
         let index = low_rank_map(8, frame_len, 40);
         for int8 in [false, true] {
-            let cfg = CompactConfig {
-                projection_dim: Some(24),
-                int8,
-                basis: ProjectionBasis::Principal,
-                ..CompactConfig::default()
-            };
+            let cfg = principal_24(int8);
             let compact = CompactIndex::build(&index, cfg, frame_len, None).unwrap();
             let spr = compact.segments_per_row;
             let unit_scale = (spr as f32).sqrt();
@@ -1872,12 +1877,7 @@ mod principal_tests {
         let frame_len = 64;
         let index = low_rank_map(8, frame_len, 40);
         for int8 in [false, true] {
-            let cfg = CompactConfig {
-                projection_dim: Some(24),
-                int8,
-                basis: ProjectionBasis::Principal,
-                ..CompactConfig::default()
-            };
+            let cfg = principal_24(int8);
             let projector = FrameProjector::fit(&cfg, &index, frame_len)
                 .unwrap()
                 .unwrap();
