@@ -8,9 +8,9 @@
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex, RwLock};
 
-use crate::recognize::index::{check_shape_and_finite, stored_form};
 use rayon::prelude::*;
 
+use crate::recognize::index::{check_shape_and_finite, stored_form};
 use crate::recognize::{
     hub_levels, CalibrationParams, CompactConfig, FrameProjector, HubConfig, IndexError,
     LeaveOneOutConfig, MapCalibration, PlaceRows, ProjectionBasis, RowPrecision, TemplateIndex,
@@ -540,18 +540,35 @@ impl TemplateCache {
         if cfg.basis == ProjectionBasis::Principal && cfg.projection_dim.is_some() {
             let held = self.current_projector().0;
             let keep = match &held {
-                Some(p) if !p.matches(cfg, self.frame_len) => false,
-                Some(p) if measure => p.still_fits(cfg, &self.build_exact(false)?.0)?,
-                Some(_) => true,
-                None => false,
+                Some(p) if !p.matches(cfg, self.frame_len) => Ok(false),
+                Some(p) if measure => p.still_fits(cfg, &self.build_exact(false)?.0),
+                Some(_) => Ok(true),
+                None => Ok(false),
             };
-            if !keep {
-                let fitted = FrameProjector::fit(cfg, &self.build_exact(false)?.0, self.frame_len)?;
-                tracing::info!(
-                    refit = held.is_some(),
-                    "principal directions fitted on the map; re-projecting every template"
-                );
-                self.set_projector_slot(fitted.map(Arc::new));
+            let fitted = match keep {
+                Ok(true) => None,
+                Ok(false) => Some(FrameProjector::fit(
+                    cfg,
+                    &self.build_exact(false)?.0,
+                    self.frame_len,
+                )),
+                Err(e) => Some(Err(e)),
+            };
+            match fitted {
+                None => {}
+                Some(Ok(fitted)) => {
+                    tracing::info!(
+                        refit = held.is_some(),
+                        "principal directions fitted on the map; re-projecting every template"
+                    );
+                    self.set_projector_slot(fitted.map(Arc::new));
+                }
+                // As with any bad compact form, the build goes on: without current projections
+                // it builds the compact form directly, or falls back to the exact scan.
+                Some(Err(e)) => {
+                    tracing::warn!(error = %e, "principal directions not fitted");
+                    return Ok(());
+                }
             }
         }
         let (Some(projector), generation) = self.current_projector() else {
