@@ -539,35 +539,32 @@ impl TemplateCache {
     fn refresh_projections(&self, cfg: &CompactConfig, measure: bool) -> Result<(), IndexError> {
         if cfg.basis == ProjectionBasis::Principal && cfg.projection_dim.is_some() {
             let held = self.current_projector().0;
-            let keep = match &held {
-                Some(p) if !p.matches(cfg, self.frame_len) => Ok(false),
-                Some(p) if measure => p.still_fits(cfg, &self.build_exact(false)?.0),
-                Some(_) => Ok(true),
-                None => Ok(false),
-            };
-            let fitted = match keep {
-                Ok(true) => None,
-                Ok(false) => Some(FrameProjector::fit(
-                    cfg,
-                    &self.build_exact(false)?.0,
-                    self.frame_len,
-                )),
-                Err(e) => Some(Err(e)),
-            };
-            match fitted {
-                None => {}
-                Some(Ok(fitted)) => {
-                    tracing::info!(
-                        refit = held.is_some(),
-                        "principal directions fitted on the map; re-projecting every template"
-                    );
-                    self.set_projector_slot(fitted.map(Arc::new));
-                }
-                // As with any bad compact form, the build goes on: without current projections
-                // it builds the compact form directly, or falls back to the exact scan.
-                Some(Err(e)) => {
-                    tracing::warn!(error = %e, "principal directions not fitted");
-                    return Ok(());
+            let current = held.as_ref().filter(|p| p.matches(cfg, self.frame_len));
+            // Only a missing basis, or the drift check of a measured build, needs the map.
+            if current.is_none() || measure {
+                let map = self.build_exact(false)?.0;
+                let fitted = match current.map(|p| p.still_fits(cfg, &map)) {
+                    Some(Ok(true)) => Ok(None),
+                    Some(Err(e)) => Err(e),
+                    Some(Ok(false)) | None => {
+                        FrameProjector::fit(cfg, &map, self.frame_len).map(Some)
+                    }
+                };
+                match fitted {
+                    Ok(None) => {}
+                    Ok(Some(fitted)) => {
+                        tracing::info!(
+                            refit = held.is_some(),
+                            "principal directions fitted on the map; re-projecting every template"
+                        );
+                        self.set_projector_slot(fitted.map(Arc::new));
+                    }
+                    // As with any bad compact form, the build goes on: without current
+                    // projections it builds the compact form directly, or scans exactly.
+                    Err(e) => {
+                        tracing::warn!(error = %e, "principal directions not fitted");
+                        return Ok(());
+                    }
                 }
             }
         }

@@ -266,7 +266,6 @@ impl SparseProjection {
 pub struct FrameProjector {
     projection_dim: usize,
     seed: u64,
-    basis: ProjectionBasis,
     /// Whether a principal basis was fitted on centred segments.
     center: bool,
     frame_len: usize,
@@ -298,7 +297,6 @@ impl FrameProjector {
         (frame_len > 0).then(|| FrameProjector {
             projection_dim,
             seed: cfg.seed,
-            basis: ProjectionBasis::Random,
             center: cfg.center,
             frame_len,
             projection: Projection::Random(SparseProjection::new(
@@ -338,7 +336,6 @@ impl FrameProjector {
         Ok(Some(FrameProjector {
             projection_dim,
             seed: cfg.seed,
-            basis: ProjectionBasis::Principal,
             center: cfg.center,
             frame_len,
             projection: Projection::Principal(Arc::new(basis)),
@@ -350,11 +347,11 @@ impl FrameProjector {
     /// Whether this projector is the one `cfg` uses for frames of `frame_len` (a principal one:
     /// fitted with `cfg`'s dimension, seed and centering).
     pub fn matches(&self, cfg: &CompactConfig, frame_len: usize) -> bool {
-        cfg.basis == self.basis
+        cfg.basis == self.basis()
             && cfg.projection_dim == Some(self.projection_dim)
             && cfg.seed == self.seed
             && frame_len == self.frame_len
-            && (self.basis == ProjectionBasis::Random || cfg.center == self.center)
+            && (!self.is_principal() || cfg.center == self.center)
     }
 
     /// Whether a build of `index` with `cfg` may keep using this projector: it matches `cfg`,
@@ -381,7 +378,15 @@ impl FrameProjector {
 
     /// Whether the directions are the map's principal ones (fitted) rather than random.
     pub fn is_principal(&self) -> bool {
-        self.basis == ProjectionBasis::Principal
+        matches!(self.projection, Projection::Principal(_))
+    }
+
+    fn basis(&self) -> ProjectionBasis {
+        if self.is_principal() {
+            ProjectionBasis::Principal
+        } else {
+            ProjectionBasis::Random
+        }
     }
 
     /// The frame length it projects.
