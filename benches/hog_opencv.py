@@ -41,6 +41,11 @@ print('CPU-time medians:')
 print('cpu cv2.imdecode 640x480 ms', round(med_cpu(lambda: cv2.imdecode(buf, cv2.IMREAD_COLOR), 300), 3))
 # libjpeg-turbo straight to gray (it too skips chroma): the like-for-like of decode_gray.
 print('cpu cv2.imdecode 640x480 gray ms', round(med_cpu(lambda: cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), 300), 3))
+# libjpeg-turbo's DCT-domain downscaling to gray (1/2, 1/4, 1/8): what issue 12's decode target would
+# need from the decoder; 1/4 (160x120) is the smallest that still covers the 128x64 working frame.
+for scale, flag in [(2, cv2.IMREAD_REDUCED_GRAYSCALE_2), (4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
+                    (8, cv2.IMREAD_REDUCED_GRAYSCALE_8)]:
+    print(f'cpu cv2.imdecode 640x480 gray 1/{scale} ms', round(med_cpu(lambda: cv2.imdecode(buf, flag), 300), 3))
 for (w, h) in [(640, 480), (320, 240)]:
     g = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
     hog = cv2.HOGDescriptor((w, h), (16, 16), (8, 8), (8, 8), 9)

@@ -243,13 +243,15 @@ impl TemplateCache {
         self.install_projector(projector);
     }
 
-    /// Makes `projector` current and re-projects every cached template with it (none: drops
-    /// them), blocking, on the caller's thread.
+    /// Makes `projector` current and drops every cached projection, which the next build that
+    /// applies the policy makes again on the training pool (16 places a product, both cores),
+    /// instead of the caller's thread projecting every template one place at a time; a map
+    /// that stays below the policy's threshold is never projected.
     fn install_projector(&self, projector: Option<Arc<FrameProjector>>) {
-        let generation = self.set_projector_slot(projector.clone());
+        let generation = self.set_projector_slot(projector);
         let mut places = self.lock();
         for place in places.values_mut() {
-            place.projected = project_all(projector.as_deref(), &place.rows, self.precision);
+            place.projected = None;
             place.generation = generation;
         }
     }
@@ -961,11 +963,19 @@ mod tests {
             "projections are current"
         );
         same_two_stage(&cache, policy, frame_len)?;
-        // A new projection re-projects every cached template.
+        // A new projection: the next build re-projects every cached template.
         policy.config.seed = 77;
         policy.config.projection_dim = Some(24);
         cache.set_compact_policy(policy);
+        assert!(
+            cache.build_exact(true)?.1.is_none(),
+            "the policy change leaves the projecting to the next build"
+        );
         same_two_stage(&cache, policy, frame_len)?;
+        assert!(
+            cache.build_exact(true)?.1.is_some(),
+            "that build made every projection current"
+        );
         assert_eq!(cache.template_count(), 60);
         let built = cache.build()?;
         let q = template(5, 1, frame_len, 1.0);
