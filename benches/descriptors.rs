@@ -3,7 +3,7 @@
 //! Run: `cargo bench --bench descriptors -- --warm-up-time 1 --measurement-time 3`
 //!
 //! Two clocks: the usual wall-clock group, and a `cpu_*` group for the headline figures measured in this
-//! thread's CPU time (from /proc/thread-self/schedstat), which stays meaningful on a shared, loaded machine
+//! thread's CPU time (clock_gettime's per-thread clock), which stays meaningful on a shared, loaded machine
 //! where wall-clock figures swing with everyone else's builds.
 //!
 //! The 640x480 test image is procedural (smooth shading, edges, texture and noise, so the JPEG has realistic
@@ -121,14 +121,21 @@ fn bench_descriptors(c: &mut Criterion) {
     });
 }
 
-/// CPU time consumed by the calling thread, in nanoseconds (Linux scheduler statistics).
+/// CPU time consumed by the calling thread, in nanoseconds.
 struct ThreadCpuTime;
 
 fn thread_cpu_ns() -> u64 {
-    std::fs::read_to_string("/proc/thread-self/schedstat")
-        .ok()
-        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
-        .expect("/proc/thread-self/schedstat (Linux) is needed for the cpu_* benches")
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec through a pointer to a live, writable one.
+    let status = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut now) };
+    assert_eq!(
+        status, 0,
+        "clock_gettime(CLOCK_THREAD_CPUTIME_ID) is needed for the cpu_* benches"
+    );
+    now.tv_sec as u64 * 1_000_000_000 + now.tv_nsec as u64
 }
 
 impl Measurement for ThreadCpuTime {
@@ -193,7 +200,7 @@ fn bench_cpu_time(c: &mut Criterion<ThreadCpuTime>) {
     c.bench_function("cpu_decode_jpeg_640x480_to_gray", |b| {
         b.iter(|| decode_gray(black_box(&jpeg), &limits).expect("decode"))
     });
-    // The decoder's own share of that: zune-jpeg's luma plane alone, no frame built from it.
+    // The decoder gray queries used before (zune-jpeg, pure Rust): its full-size luma plane alone.
     c.bench_function("cpu_decode_jpeg_640x480_zune_luma_plane_only", |b| {
         b.iter(|| {
             let options = zune_jpeg::zune_core::options::DecoderOptions::default()
@@ -206,6 +213,22 @@ fn bench_cpu_time(c: &mut Criterion<ThreadCpuTime>) {
             .expect("decode")
         })
     });
+    // The decoder's own share of a query: libjpeg-turbo's luma plane at the DCT scale a 128x64
+    // working frame takes from 640x480 (2/8, 160x120), no frame built from it.
+    c.bench_function(
+        "cpu_decode_jpeg_640x480_luma_plane_at_quarter_scale_only",
+        |b| {
+            b.iter(|| {
+                let mut decompress =
+                    mozjpeg::Decompress::new_mem(black_box(&jpeg)).expect("header");
+                decompress.scale(2);
+                let mut started = decompress.grayscale().expect("start");
+                let plane: Vec<u8> = started.read_scanlines().expect("decode");
+                started.finish().expect("finish");
+                plane
+            })
+        },
+    );
     // What the default query pays: luma resampled straight to HOG's 128x64 working frame.
     let working = DescriptorConfig::default().shared_gray_size();
     c.bench_function("cpu_decode_jpeg_640x480_to_working_gray", |b| {

@@ -252,3 +252,23 @@ for f in 1 5; do
       --hog-size 128x64 --tolerance 1 --stride 1 --no-study ${set#*:} --out /tmp/ev/default-nordland-f$f-${set%%:*} > /dev/null
   done
 done
+
+# DCT-scaled gray decode (issue 12): enlarged JPEG copies (camera-sized frames), each decoded to 128x64 as the
+# service decodes a query, by the binary of commit a9141bd (zune-jpeg; build it into $B_ZUNE) and by this one.
+if [ -n "${B_ZUNE:-}" ]; then
+  $PY $OUT/gray-decode/to_jpeg.py "$NORDLAND" /tmp/nordland-jpg-x10 90 10 > /dev/null
+  $PY $OUT/gray-decode/to_jpeg.py "$SYNTH" /tmp/synth500-jpg-x4 90 4 > /dev/null
+  for pair in "zune:$B_ZUNE" "libjpeg:$B"; do
+    name=${pair%%:*}; bin=${pair#*:}
+    $bin eval --dataset /tmp/synth500-jpg-x4 --train summer,autumn,winter,dusk --query fog --seq-len 1 --lambda 1 \
+      --gamma 0.5,0.9,1.0 --descriptors hog --tolerance 1 --stride 1 --no-study --gray-decode --size 128x64 \
+      --out $OUT/dct-decode/synth-fog-$name > /dev/null
+    $bin eval --dataset /tmp/synth500-jpg-x4 --train summer,autumn,winter,fog --query dusk --seq-len 1 --lambda 1 \
+      --gamma 0.5,0.9,1.0 --descriptors hog --tolerance 1 --stride 1 --no-study --gray-decode --size 128x64 \
+      --out $OUT/dct-decode/synth-dusk-$name > /dev/null
+    $bin eval --dataset /tmp/nordland-jpg-x10 --train summer --query winter --seq-len 1 --lambda 1 --gamma 0.5,1.0 \
+      --descriptors hog --tolerance 1 --stride 1 --no-study --gray-decode --size 128x64 \
+      --out $OUT/dct-decode/nordland-f1-$name > /dev/null
+  done
+  (cd $OUT/dct-decode && python3 ../gray-decode/compare.py --pair zune libjpeg synth-fog synth-dusk nordland-f1 > compare.md)
+fi

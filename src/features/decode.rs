@@ -148,9 +148,11 @@ pub fn decode_gray(bytes: &[u8], limits: &DecodeLimits) -> Result<Frame, DecodeE
     decode_gray_at(bytes, limits, None)
 }
 
-/// [`decode_gray`], resampled to `size` when given. A JPEG's 8-bit luma plane is resampled
-/// straight to `size`, so a query whose descriptors all read one working size never holds its
-/// full-size frame as f32; the values are those of resizing [`decode_gray`]'s frame.
+/// [`decode_gray`], resampled to `size` when given. A JPEG's luma plane is decoded at the
+/// smallest DCT scale that covers `size` and its 8-bit samples resampled straight to `size`, so
+/// a query whose descriptors all read one working size neither inverse-transforms nor holds its
+/// full-size frame. The values are close to, not equal to, resizing [`decode_gray`]'s frame: the
+/// scaled inverse DCT low-passes differently from the area filter (tests bound the difference).
 pub fn decode_gray_at(
     bytes: &[u8],
     limits: &DecodeLimits,
@@ -168,7 +170,7 @@ pub fn decode_gray_at(
     if !bytes.starts_with(&[0xFF, 0xD8]) {
         return through_colour();
     }
-    match catch_unwind(AssertUnwindSafe(|| decode_jpeg_luma(bytes, limits))) {
+    match catch_unwind(AssertUnwindSafe(|| decode_jpeg_luma(bytes, limits, size))) {
         Ok(Ok(luma)) => Ok(match size {
             Some((width, height)) if (width, height) != (luma.width, luma.height) => {
                 resize_gray8(&luma.samples, luma.width, luma.height, width, height)
@@ -194,28 +196,21 @@ struct LumaPlane {
     samples: Vec<u8>,
 }
 
-fn decode_jpeg_luma(bytes: &[u8], limits: &DecodeLimits) -> Result<LumaPlane, DecodeError> {
-    use zune_jpeg::zune_core::bytestream::ZCursor;
-    use zune_jpeg::zune_core::colorspace::ColorSpace;
-    use zune_jpeg::zune_core::options::DecoderOptions;
+/// The libjpeg DCT scales 1/8, 2/8, 4/8 and 8/8: the ones libjpeg-turbo has SIMD inverse DCTs for.
+const DCT_SCALES: [u8; 4] = [1, 2, 4, 8];
 
-    let options = DecoderOptions::default()
-        .set_strict_mode(false)
-        .set_max_width(limits.max_width as usize)
-        .set_max_height(limits.max_height as usize)
-        .jpeg_set_out_colorspace(ColorSpace::Luma);
-    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
-    decoder
-        .decode_headers()
-        .map_err(|e| match claimed_dimensions(bytes) {
-            Some((width, height)) if width > limits.max_width || height > limits.max_height => {
-                DecodeError::TooLarge { width, height }
-            }
-            _ => DecodeError::Corrupt(e.to_string()),
-        })?;
-    let (width, height) = decoder
-        .dimensions()
-        .ok_or_else(|| DecodeError::Corrupt("no frame header".into()))?;
+/// Decodes a JPEG's luma plane with libjpeg-turbo (the `mozjpeg` crate), at the smallest DCT scale
+/// whose output still covers `target` in both dimensions (full size without one). Scaling in the
+/// DCT domain skips most of the inverse transform's work: a 640x480 query for HOG's 128x64 frame
+/// is decoded at 160x120. Errors from libjpeg arrive as unwinds, caught by the caller.
+fn decode_jpeg_luma(
+    bytes: &[u8],
+    limits: &DecodeLimits,
+    target: Option<(u32, u32)>,
+) -> Result<LumaPlane, DecodeError> {
+    let corrupt = |e: std::io::Error| DecodeError::Corrupt(e.to_string());
+    let mut decompress = mozjpeg::Decompress::new_mem(bytes).map_err(corrupt)?;
+    let (width, height) = decompress.size();
     let (width, height) = (
         u32::try_from(width).map_err(|_| DecodeError::Corrupt("width".into()))?,
         u32::try_from(height).map_err(|_| DecodeError::Corrupt("height".into()))?,
@@ -232,19 +227,29 @@ fn decode_jpeg_luma(bytes: &[u8], limits: &DecodeLimits) -> Result<LumaPlane, De
     {
         return Err(DecodeError::TooLarge { width, height });
     }
-    let luma = decoder
-        .decode()
-        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
-    if luma.len() != pixels as usize {
+    // libjpeg's scaled size is ceil(size * n / 8).
+    let scaled = |size: u32, n: u8| (u64::from(size) * u64::from(n)).div_ceil(8);
+    let numerator = target.map_or(8, |(tw, th)| {
+        DCT_SCALES
+            .into_iter()
+            .find(|&n| scaled(width, n) >= u64::from(tw) && scaled(height, n) >= u64::from(th))
+            .unwrap_or(8)
+    });
+    decompress.scale(numerator);
+    let mut started = decompress.grayscale().map_err(corrupt)?;
+    let (out_width, out_height) = (started.width(), started.height());
+    let samples: Vec<u8> = started.read_scanlines().map_err(corrupt)?;
+    started.finish().map_err(corrupt)?;
+    if samples.len() != out_width * out_height {
         return Err(DecodeError::Corrupt(format!(
-            "luma plane of {} samples for {width}x{height}",
-            luma.len()
+            "luma plane of {} samples for {out_width}x{out_height}",
+            samples.len()
         )));
     }
     Ok(LumaPlane {
-        width,
-        height,
-        samples: luma,
+        width: u32::try_from(out_width).map_err(|_| DecodeError::Corrupt("width".into()))?,
+        height: u32::try_from(out_height).map_err(|_| DecodeError::Corrupt("height".into()))?,
+        samples,
     })
 }
 
@@ -611,6 +616,44 @@ mod tests {
         }
     }
 
+    /// Measured: at the DCT's own sizes (2/8 and 4/8) the scaled decode is within 0.3 grey
+    /// levels on average of area-resizing the full frame; resized on to 128x64 the noisy texture
+    /// differs by 3.7 levels (the two filters pass its fine grain differently), with the HOG
+    /// descriptors at cosine 0.991. A wrong scale, offset or orientation is tens of levels.
+    #[test]
+    fn a_dct_scaled_decode_stays_close_to_resizing_the_full_frame() {
+        let limits = DecodeLimits::default();
+        let cfg = crate::features::DescriptorConfig::default();
+        for image in [textured_rgb(640, 480), gradient_rgb(640, 480)] {
+            let jpeg = encode_jpeg_rgb(&image, 90);
+            let full = decode_gray(&jpeg, &limits).unwrap();
+            for (size, levels) in [((128, 64), 5.0), ((320, 240), 0.5), ((160, 120), 0.5)] {
+                let scaled = decode_gray_at(&jpeg, &limits, Some(size)).unwrap();
+                let resized = full.resize(size.0, size.1);
+                assert_eq!(
+                    (scaled.width, scaled.height, scaled.channels),
+                    (size.0, size.1, 1)
+                );
+                let mean = scaled
+                    .data
+                    .iter()
+                    .zip(&resized.data)
+                    .map(|(a, b)| (a - b).abs())
+                    .sum::<f32>()
+                    / scaled.data.len() as f32;
+                assert!(mean * 255.0 < levels, "{size:?}: mean difference {mean}");
+                let hog =
+                    |frame: &Frame| crate::features::describe_frame(&frame.resize(128, 64), &cfg);
+                let cosine: f32 = hog(&scaled)
+                    .iter()
+                    .zip(&hog(&resized))
+                    .map(|(x, y)| x * y)
+                    .sum();
+                assert!(cosine > 0.985, "{size:?}: descriptor cosine {cosine}");
+            }
+        }
+    }
+
     #[test]
     fn decoding_straight_to_a_working_size_matches_resizing_the_gray_frame() {
         let limits = DecodeLimits::default();
@@ -618,7 +661,8 @@ mod tests {
         let png = encode_png(&DynamicImage::ImageRgb8(textured_rgb(200, 150)));
         for bytes in [&jpeg, &png] {
             let full = decode_gray(bytes, &limits).unwrap();
-            for size in [(128, 64), (full.width, full.height), (700, 500)] {
+            // Sizes no smaller DCT scale covers: decoded at full size, then resized.
+            for size in [(600, 460), (full.width, full.height), (700, 500)] {
                 let direct = decode_gray_at(bytes, &limits, Some(size)).unwrap();
                 let resized = full.resize(size.0, size.1);
                 assert_eq!(
@@ -631,7 +675,7 @@ mod tests {
             }
             assert_eq!(decode_gray_at(bytes, &limits, None).unwrap(), full);
         }
-        // The limits apply to the encoded size, not the working size.
+        // The limits apply to the encoded size, not the working (or DCT-scaled) size.
         let small = DecodeLimits {
             max_width: 320,
             ..DecodeLimits::default()

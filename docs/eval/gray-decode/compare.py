@@ -1,13 +1,19 @@
 """Colour decode against luma-only decode (`--gray-decode`) on the same JPEG copies, per run and
-method: python3 compare.py RUN... from this folder (each RUN has RUN-colour/ and RUN-gray/)."""
+method: python3 compare.py RUN... from this folder (each RUN has RUN-colour/ and RUN-gray/).
+`python3 compare.py --pair A B RUN...` compares RUN-A/ against RUN-B/ instead."""
 import json, sys
 rows = []
-print("| run | method | R@1 colour | R@1 luma | Δ R@1 | PR-AUC colour | PR-AUC luma | Δ PR-AUC |")
+args = sys.argv[1:]
+first, second = "colour", "gray"
+if args[:1] == ["--pair"]:
+    first, second, args = args[1], args[2], args[3:]
+label = {"gray": "luma"}.get(second, second)
+print(f"| run | method | R@1 {first} | R@1 {label} | Δ R@1 | PR-AUC {first} | PR-AUC {label} | Δ PR-AUC |")
 print("|---|---|---:|---:|---:|---:|---:|---:|")
 worst = 0
-for run in sys.argv[1:]:
-    a = json.load(open(f"{run}-colour/results.json"))
-    b = json.load(open(f"{run}-gray/results.json"))
+for run in args:
+    a = json.load(open(f"{run}-{first}/results.json"))
+    b = json.load(open(f"{run}-{second}/results.json"))
     bm = {m['name']: m for m in b['methods']}
     for m in a['methods']:
         n = bm.get(m['name'])
