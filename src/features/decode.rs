@@ -409,13 +409,7 @@ mod tests {
         let frame = decode_image(&bytes, &DecodeLimits::default()).unwrap();
         assert_eq!((frame.width, frame.height, frame.channels), (64, 48, 3));
         let source = Frame::from_rgb8(&rgb);
-        let mean_abs = frame
-            .data
-            .iter()
-            .zip(&source.data)
-            .map(|(a, b)| (a - b).abs())
-            .sum::<f32>()
-            / frame.data.len() as f32;
+        let mean_abs = crate::features::resize::tests::mean_difference(&frame.data, &source.data);
         assert!(mean_abs < 0.02, "mean abs error {mean_abs}");
     }
 
@@ -634,13 +628,8 @@ mod tests {
                     (scaled.width, scaled.height, scaled.channels),
                     (size.0, size.1, 1)
                 );
-                let mean = scaled
-                    .data
-                    .iter()
-                    .zip(&resized.data)
-                    .map(|(a, b)| (a - b).abs())
-                    .sum::<f32>()
-                    / scaled.data.len() as f32;
+                let mean =
+                    crate::features::resize::tests::mean_difference(&scaled.data, &resized.data);
                 assert!(mean * 255.0 < levels, "{size:?}: mean difference {mean}");
                 let hog =
                     |frame: &Frame| crate::features::describe_frame(&frame.resize(128, 64), &cfg);

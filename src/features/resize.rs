@@ -250,6 +250,11 @@ pub(crate) mod tests {
             .fold(0.0f32, f32::max)
     }
 
+    /// The mean absolute difference between two equally long sample runs.
+    pub(crate) fn mean_difference(a: &[f32], b: &[f32]) -> f32 {
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f32>() / a.len().max(1) as f32
+    }
+
     #[test]
     fn resizing_8_bit_samples_matches_resizing_their_frame() {
         let (w, h) = (61u32, 47u32);
