@@ -121,19 +121,13 @@ fn decode_unguarded(bytes: &[u8], limits: &DecodeLimits) -> Result<Frame, Decode
     };
 
     let (width, height) = decoder.dimensions();
-    if width == 0 || height == 0 {
-        return Err(DecodeError::ZeroSize);
-    }
-    let pixels = u64::from(width) * u64::from(height);
-    let frame_bytes = pixels * 3 * std::mem::size_of::<f32>() as u64;
-    let needed = decoder.total_bytes().saturating_add(frame_bytes);
-    if width > limits.max_width
-        || height > limits.max_height
-        || pixels > limits.max_pixels
-        || needed > limits.max_alloc_bytes
-    {
-        return Err(DecodeError::TooLarge { width, height });
-    }
+    let frame_bytes = u64::from(width) * u64::from(height) * 3 * std::mem::size_of::<f32>() as u64;
+    check_size(
+        width,
+        height,
+        decoder.total_bytes().saturating_add(frame_bytes),
+        limits,
+    )?;
 
     let image = DynamicImage::from_decoder(decoder).map_err(map_image_error)?;
     Ok(Frame::from_dynamic(&image))
@@ -209,24 +203,15 @@ fn decode_jpeg_luma(
     target: Option<(u32, u32)>,
 ) -> Result<LumaPlane, DecodeError> {
     let corrupt = |e: std::io::Error| DecodeError::Corrupt(e.to_string());
+    let pixels = |(w, h): (usize, usize)| -> Result<(u32, u32), DecodeError> {
+        let side = |v: usize| u32::try_from(v).map_err(|_| DecodeError::Corrupt("size".into()));
+        Ok((side(w)?, side(h)?))
+    };
     let mut decompress = mozjpeg::Decompress::new_mem(bytes).map_err(corrupt)?;
-    let (width, height) = decompress.size();
-    let (width, height) = (
-        u32::try_from(width).map_err(|_| DecodeError::Corrupt("width".into()))?,
-        u32::try_from(height).map_err(|_| DecodeError::Corrupt("height".into()))?,
-    );
-    if width == 0 || height == 0 {
-        return Err(DecodeError::ZeroSize);
-    }
-    let pixels = u64::from(width) * u64::from(height);
-    let needed = pixels * (1 + std::mem::size_of::<f32>() as u64);
-    if width > limits.max_width
-        || height > limits.max_height
-        || pixels > limits.max_pixels
-        || needed > limits.max_alloc_bytes
-    {
-        return Err(DecodeError::TooLarge { width, height });
-    }
+    let (width, height) = pixels(decompress.size())?;
+    // The 8-bit plane and the f32 frame at the encoded size bound what any scale allocates.
+    let needed = u64::from(width) * u64::from(height) * (1 + std::mem::size_of::<f32>() as u64);
+    check_size(width, height, needed, limits)?;
     // libjpeg's scaled size is ceil(size * n / 8).
     let scaled = |size: u32, n: u8| (u64::from(size) * u64::from(n)).div_ceil(8);
     let numerator = target.map_or(8, |(tw, th)| {
@@ -237,20 +222,41 @@ fn decode_jpeg_luma(
     });
     decompress.scale(numerator);
     let mut started = decompress.grayscale().map_err(corrupt)?;
-    let (out_width, out_height) = (started.width(), started.height());
+    let (out_width, out_height) = pixels((started.width(), started.height()))?;
     let samples: Vec<u8> = started.read_scanlines().map_err(corrupt)?;
     started.finish().map_err(corrupt)?;
-    if samples.len() != out_width * out_height {
+    if samples.len() as u64 != u64::from(out_width) * u64::from(out_height) {
         return Err(DecodeError::Corrupt(format!(
             "luma plane of {} samples for {out_width}x{out_height}",
             samples.len()
         )));
     }
     Ok(LumaPlane {
-        width: u32::try_from(out_width).map_err(|_| DecodeError::Corrupt("width".into()))?,
-        height: u32::try_from(out_height).map_err(|_| DecodeError::Corrupt("height".into()))?,
+        width: out_width,
+        height: out_height,
         samples,
     })
+}
+
+/// Refuses a zero-sized image, and one whose dimensions, pixel count or `needed` bytes exceed
+/// `limits`, before anything image-sized is allocated.
+fn check_size(
+    width: u32,
+    height: u32,
+    needed: u64,
+    limits: &DecodeLimits,
+) -> Result<(), DecodeError> {
+    if width == 0 || height == 0 {
+        return Err(DecodeError::ZeroSize);
+    }
+    if width > limits.max_width
+        || height > limits.max_height
+        || u64::from(width) * u64::from(height) > limits.max_pixels
+        || needed > limits.max_alloc_bytes
+    {
+        return Err(DecodeError::TooLarge { width, height });
+    }
+    Ok(())
 }
 
 fn map_image_error(err: ImageError) -> DecodeError {
@@ -610,6 +616,17 @@ mod tests {
         }
     }
 
+    /// `bytes` decoded straight to `size` (checked to be a one-channel frame of that size), and
+    /// `full`, its full-size gray decode, resized to it.
+    fn decoded_at_and_resized(bytes: &[u8], full: &Frame, size: (u32, u32)) -> (Frame, Frame) {
+        let direct = decode_gray_at(bytes, &DecodeLimits::default(), Some(size)).unwrap();
+        assert_eq!(
+            (direct.width, direct.height, direct.channels),
+            (size.0, size.1, 1)
+        );
+        (direct, full.resize(size.0, size.1))
+    }
+
     /// Measured: at the DCT's own sizes (2/8 and 4/8) the scaled decode is within 0.3 grey
     /// levels on average of area-resizing the full frame; resized on to 128x64 the noisy texture
     /// differs by 3.7 levels (the two filters pass its fine grain differently), with the HOG
@@ -622,12 +639,7 @@ mod tests {
             let jpeg = encode_jpeg_rgb(&image, 90);
             let full = decode_gray(&jpeg, &limits).unwrap();
             for (size, levels) in [((128, 64), 5.0), ((320, 240), 0.5), ((160, 120), 0.5)] {
-                let scaled = decode_gray_at(&jpeg, &limits, Some(size)).unwrap();
-                let resized = full.resize(size.0, size.1);
-                assert_eq!(
-                    (scaled.width, scaled.height, scaled.channels),
-                    (size.0, size.1, 1)
-                );
+                let (scaled, resized) = decoded_at_and_resized(&jpeg, &full, size);
                 let mean =
                     crate::features::resize::tests::mean_difference(&scaled.data, &resized.data);
                 assert!(mean * 255.0 < levels, "{size:?}: mean difference {mean}");
@@ -639,6 +651,11 @@ mod tests {
                     .map(|(x, y)| x * y)
                     .sum();
                 assert!(cosine > 0.985, "{size:?}: descriptor cosine {cosine}");
+                // The figures README "Descriptors" quotes: `cargo test --lib a_dct_scaled -- --nocapture`.
+                eprintln!(
+                    "{size:?}: mean difference {:.2} grey levels, HOG cosine {cosine:.3}",
+                    mean * 255.0
+                );
             }
         }
     }
@@ -652,12 +669,7 @@ mod tests {
             let full = decode_gray(bytes, &limits).unwrap();
             // Sizes no smaller DCT scale covers: decoded at full size, then resized.
             for size in [(600, 460), (full.width, full.height), (700, 500)] {
-                let direct = decode_gray_at(bytes, &limits, Some(size)).unwrap();
-                let resized = full.resize(size.0, size.1);
-                assert_eq!(
-                    (direct.width, direct.height, direct.channels),
-                    (size.0, size.1, 1)
-                );
+                let (direct, resized) = decoded_at_and_resized(bytes, &full, size);
                 let worst =
                     crate::features::resize::tests::largest_difference(&direct.data, &resized.data);
                 assert!(worst < 1e-5, "{size:?}: {worst}");
