@@ -158,6 +158,10 @@ fn synth_then_eval_writes_reports_and_beats_chance() {
     );
     let ece = report["ece"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&ece));
+    assert!(
+        report["open_set"].is_null(),
+        "19 places are too few to leave a block of 20 out"
+    );
     assert_eq!(report["reliability"].as_array().unwrap().len(), 10);
     let svg = std::fs::read_to_string(results.join("reliability.svg")).unwrap();
     assert!(svg.contains("<svg") && svg.contains("perfect calibration"));
@@ -179,6 +183,62 @@ fn synth_then_eval_writes_reports_and_beats_chance() {
         hog_alone["metrics"]["recall_at_1"], all["metrics"]["recall_at_1"],
         "HOG alone over all templates is the all-templates row, computed another way"
     );
+}
+
+/// The service row's open-set measurement: a map without places 80..100 is queried from every
+/// place; the queries of 81..100 (none of their neighbours held) have no right answer.
+#[test]
+fn the_service_row_says_unknown_to_places_the_map_does_not_hold() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let results = tmp.path().join("results");
+    synth(&data, "100", "summer,winter,autumn");
+    let out = placerec(&[
+        "eval",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--train",
+        "summer,winter",
+        "--query",
+        "autumn",
+        "--seq-len",
+        "1",
+        "--gamma",
+        "1.0",
+        "--tolerance",
+        "1",
+        "--no-study",
+        "--out",
+        results.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "eval failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("results.json")).unwrap())
+            .unwrap();
+    let open = &json["service"]["open_set"];
+    let count = |k: &str| open[k].as_u64().unwrap_or_else(|| panic!("{k} in {open}"));
+    assert_eq!(count("mapped_places"), 80, "{open}");
+    assert_eq!(count("unmapped_queries"), 19, "{open}");
+    let (accepted, right) = (count("mapped_accepted"), count("mapped_accepted_right"));
+    let false_accepts = count("unmapped_accepted");
+    assert!(right <= accepted && accepted <= 80);
+    let rate = open["false_accept_rate"].as_f64().unwrap();
+    assert!((rate - false_accepts as f64 / 19.0).abs() < 1e-12);
+    // Mapped places are found and accepted; a place the map lacks is far less often accepted
+    // (its best answer is a stranger, with no lead over the rest).
+    assert!(right >= 40, "{open}");
+    assert!(
+        rate < 0.5 * accepted as f64 / 80.0,
+        "unmapped queries accepted nearly as often as mapped ones: {open}"
+    );
+    let precision = open["precision_at_acceptance"].as_f64().unwrap();
+    assert!((precision - right as f64 / (accepted + false_accepts) as f64).abs() < 1e-12);
+    let md = std::fs::read_to_string(results.join("results.md")).unwrap();
+    assert!(md.contains("Open set"), "{md}");
 }
 
 #[test]

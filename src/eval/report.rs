@@ -314,6 +314,36 @@ fn service_markdown(md: &mut String, service: &super::service_row::ServiceReport
         service.recall_at_acceptance,
         service.precision_over_target
     );
+    match &service.open_set {
+        Some(o) => {
+            let _ = writeln!(
+                md,
+                "\nOpen set: the same pipeline on a map without every {}th block of {} places ({} places held), queried from every place. \
+                 A query of a left-out place with no held place near has no right answer.\n\n\
+                 | mapped places | accepted | right | unmapped queries | accepted (false) | false-accept rate | precision over the stream | unmapped share | ECE over the stream |\n\
+                 |---:|---:|---:|---:|---:|---:|---:|---:|---:|\n\
+                 | {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                super::service_row::OPEN_SET_EVERY,
+                super::service_row::OPEN_SET_BLOCK,
+                o.mapped_places,
+                o.mapped_places,
+                o.mapped_accepted,
+                o.mapped_accepted_right,
+                o.unmapped_queries,
+                o.unmapped_accepted,
+                o.false_accept_rate,
+                o.precision_at_acceptance,
+                o.unmapped_share,
+                o.ece
+            );
+        }
+        None => {
+            let _ = writeln!(
+                md,
+                "\nOpen set: not measured (too few places to leave a block out)."
+            );
+        }
+    }
 }
 
 fn study_markdown(md: &mut String, study: &super::study::StudyReport) {

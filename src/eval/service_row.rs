@@ -31,6 +31,13 @@ use crate::settings::Settings;
 /// Reliability bins of the service row's confidence.
 pub const RELIABILITY_BINS: usize = 10;
 
+/// The open-set map leaves out every [`OPEN_SET_EVERY`]-th block of [`OPEN_SET_BLOCK`]
+/// consecutive places (20% of a route). Blocks, not single places, because neighbouring places
+/// of a route look alike and count as right within the tolerance: only a block's inner places
+/// have no held place near them.
+pub const OPEN_SET_BLOCK: usize = 20;
+pub const OPEN_SET_EVERY: usize = 5;
+
 /// What the service row kept, and how well its confidence and acceptance did on the query
 /// condition.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -51,6 +58,38 @@ pub struct ServiceReport {
     pub recall_at_acceptance: f64,
     /// `precision_at_acceptance / target_precision`.
     pub precision_over_target: f64,
+    /// The same pipeline on a map that lacks some places, queried from those places too; `None`
+    /// when the run has too few places to leave a block out.
+    pub open_set: Option<OpenSetReport>,
+}
+
+/// Queries from places the map does not hold, where every accepted answer is wrong: how often
+/// the service says "unknown" to them, as it should.
+///
+/// The map is trained as the service row's, without the places of every [`OPEN_SET_EVERY`]-th
+/// block of [`OPEN_SET_BLOCK`]. A left-out place's query counts as unmapped when no held place
+/// shares a frame with it or lies within the tolerance; the others of its block are not counted.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct OpenSetReport {
+    /// Places held (each queried once), how many of their queries were accepted, and how many of
+    /// those were right.
+    pub mapped_places: usize,
+    pub mapped_accepted: usize,
+    pub mapped_accepted_right: usize,
+    /// Queries of left-out places with no held place near, and how many were accepted.
+    pub unmapped_queries: usize,
+    pub unmapped_accepted: usize,
+    /// `unmapped_accepted / unmapped_queries`.
+    pub false_accept_rate: f64,
+    /// For each accepted unmapped query, how many places away the answer lies (a route's
+    /// neighbouring places look alike, so a short distance is the place next to the gap).
+    pub false_accept_distances: Vec<usize>,
+    /// Precision over every accepted answer of the whole stream (mapped and unmapped queries).
+    pub precision_at_acceptance: f64,
+    /// `unmapped_queries` over all queries counted.
+    pub unmapped_share: f64,
+    /// Expected calibration error over the whole stream (an unmapped query's answer is wrong).
+    pub ece: f64,
 }
 
 /// One fitted calibration, without its knots.
@@ -148,32 +187,13 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
     let train_total_s = started.elapsed().as_secs_f64();
 
     let policy = runtime.answer_policy();
-    let mut outcomes = Vec::with_capacity(input.places);
-    let mut pairs = Vec::with_capacity(input.places);
-    let mut micros = Vec::with_capacity(input.places);
-    let (mut accepted, mut accepted_right, mut calibrated) = (0usize, 0usize, false);
-    for q in 0..input.places {
-        let descriptors: Vec<Vec<f32>> = window(s, q).to_vec();
-        let t = Instant::now();
-        let answer = answer_burst(&index, &descriptors, None, frame_len, f, 5, &policy)
-            .map_err(EvalError::Index)?;
-        micros.push(t.elapsed().as_secs_f64() * 1e6);
-        let ranked: Vec<(usize, f32)> = answer
-            .ranked
-            .iter()
-            .map(|r| (r.place as usize, r.score))
-            .collect();
-        let right = ranked
-            .first()
-            .is_some_and(|&(p, _)| input.tolerance.is_correct(q, p));
-        calibrated |= answer.calibrated;
-        pairs.push((answer.confidence, right));
-        if answer.decision == Decision::Accepted {
-            accepted += 1;
-            accepted_right += usize::from(right);
-        }
-        outcomes.push(QueryOutcome { truth: q, ranked });
-    }
+    let answered = answer_all(input, &index, &policy, frame_len)?;
+    let outcomes: Vec<QueryOutcome> = answered.iter().map(|a| a.outcome.clone()).collect();
+    let micros: Vec<f64> = answered.iter().map(|a| a.micros).collect();
+    let pairs: Vec<(f32, bool)> = answered.iter().map(|a| (a.confidence, a.right)).collect();
+    let calibrated = answered.iter().any(|a| a.calibrated);
+    let accepted = answered.iter().filter(|a| a.accepted).count();
+    let accepted_right = answered.iter().filter(|a| a.accepted && a.right).count();
     let metrics = evaluate(&outcomes, input.tolerance);
     let precision = if accepted > 0 {
         accepted_right as f64 / accepted as f64
@@ -191,6 +211,14 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
         precision_at_acceptance: precision,
         recall_at_acceptance: accepted_right as f64 / input.places.max(1) as f64,
         precision_over_target: precision / runtime.target_precision,
+        open_set: open_set(
+            input,
+            &cache,
+            frame_len,
+            &config.calibration,
+            &policy,
+            &pool,
+        )?,
     };
     let total = input.places * s;
     let row = MethodResult {
@@ -231,4 +259,177 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
         metrics,
     };
     Ok((row, report))
+}
+
+/// One query of the service row, answered.
+struct Answered {
+    outcome: QueryOutcome,
+    micros: f64,
+    confidence: f32,
+    calibrated: bool,
+    /// Right at rank 1 within the tolerance.
+    right: bool,
+    accepted: bool,
+}
+
+/// Every place's query window answered by `index`, as `POST /v1/query` answers a burst.
+fn answer_all(
+    input: &ServiceInput<'_>,
+    index: &crate::recognize::TemplateIndex,
+    policy: &crate::recognize::AnswerPolicy,
+    frame_len: usize,
+) -> Result<Vec<Answered>, EvalError> {
+    let (s, f) = (input.train.len(), input.seq_len);
+    (0..input.places)
+        .map(|q| {
+            let descriptors = &input.frames[s][q * input.stride..q * input.stride + f];
+            let t = Instant::now();
+            let answer = answer_burst(index, descriptors, None, frame_len, f, 5, policy)
+                .map_err(EvalError::Index)?;
+            let micros = t.elapsed().as_secs_f64() * 1e6;
+            let ranked: Vec<(usize, f32)> = answer
+                .ranked
+                .iter()
+                .map(|r| (r.place as usize, r.score))
+                .collect();
+            let right = ranked
+                .first()
+                .is_some_and(|&(p, _)| input.tolerance.is_correct(q, p));
+            Ok(Answered {
+                outcome: QueryOutcome { truth: q, ranked },
+                micros,
+                confidence: answer.confidence,
+                calibrated: answer.calibrated,
+                right,
+                accepted: answer.decision == Decision::Accepted,
+            })
+        })
+        .collect()
+}
+
+/// Whether place `p` is in a left-out block of the open-set map.
+fn left_out(p: usize) -> bool {
+    (p / OPEN_SET_BLOCK) % OPEN_SET_EVERY == OPEN_SET_EVERY - 1
+}
+
+/// The places the open-set map holds, and the left-out places whose queries count as unmapped:
+/// no held place shares a frame with them (window starts closer than the window length) or lies
+/// within the tolerance.
+fn open_set_split(
+    places: usize,
+    stride: usize,
+    seq_len: usize,
+    tolerance: Tolerance,
+) -> (Vec<usize>, Vec<usize>) {
+    let mapped: Vec<usize> = (0..places).filter(|&p| !left_out(p)).collect();
+    let near = |q: usize, p: usize| {
+        tolerance.is_correct(q, p) || q.abs_diff(p).saturating_mul(stride.max(1)) < seq_len
+    };
+    let unmapped = (0..places)
+        .filter(|&q| left_out(q) && !mapped.iter().any(|&p| near(q, p)))
+        .collect();
+    (mapped, unmapped)
+}
+
+/// The open-set measurement (see [`OpenSetReport`]): `cache` loses the left-out places.
+fn open_set(
+    input: &ServiceInput<'_>,
+    cache: &TemplateCache,
+    frame_len: usize,
+    calibration: &crate::recognize::LeaveOneOutConfig,
+    policy: &crate::recognize::AnswerPolicy,
+    pool: &rayon::ThreadPool,
+) -> Result<Option<OpenSetReport>, EvalError> {
+    let (mapped, unmapped) =
+        open_set_split(input.places, input.stride, input.seq_len, input.tolerance);
+    if unmapped.is_empty() {
+        return Ok(None);
+    }
+    for p in (0..input.places).filter(|&p| left_out(p)) {
+        cache.remove(p as u64);
+    }
+    let (index, _) = pool
+        .install(|| build_calibrated(cache, frame_len, input.seq_len, calibration))
+        .map_err(EvalError::Index)?;
+    let answered = answer_all(input, &index, policy, frame_len)?;
+    let counted = |q: &usize| !left_out(*q) || unmapped.contains(q);
+    let in_map = |a: &&Answered| !left_out(a.outcome.truth);
+    let mapped_accepted = answered
+        .iter()
+        .filter(in_map)
+        .filter(|a| a.accepted)
+        .count();
+    let mapped_accepted_right = answered
+        .iter()
+        .filter(in_map)
+        .filter(|a| a.accepted && a.right)
+        .count();
+    let false_accept_distances: Vec<usize> = unmapped
+        .iter()
+        .filter(|&&q| answered[q].accepted)
+        .filter_map(|&q| {
+            answered[q]
+                .outcome
+                .ranked
+                .first()
+                .map(|&(p, _)| p.abs_diff(q))
+        })
+        .collect();
+    let unmapped_accepted = unmapped.iter().filter(|&&q| answered[q].accepted).count();
+    let stream: Vec<(f32, bool)> = answered
+        .iter()
+        .filter(|a| counted(&a.outcome.truth))
+        .map(|a| (a.confidence, a.right && !left_out(a.outcome.truth)))
+        .collect();
+    let all_accepted = mapped_accepted + unmapped_accepted;
+    Ok(Some(OpenSetReport {
+        mapped_places: mapped.len(),
+        mapped_accepted,
+        mapped_accepted_right,
+        unmapped_queries: unmapped.len(),
+        unmapped_accepted,
+        false_accept_rate: unmapped_accepted as f64 / unmapped.len() as f64,
+        false_accept_distances,
+        precision_at_acceptance: if all_accepted > 0 {
+            mapped_accepted_right as f64 / all_accepted as f64
+        } else {
+            0.0
+        },
+        unmapped_share: unmapped.len() as f64 / (unmapped.len() + mapped.len()) as f64,
+        ece: expected_calibration_error(&stream, RELIABILITY_BINS),
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_open_set_leaves_out_every_fifth_block_and_counts_only_its_far_places() {
+        let tol = Tolerance {
+            frames: 1,
+            stride: 1,
+        };
+        // Fewer than five blocks: nothing is left out.
+        let (mapped, unmapped) = open_set_split(80, 1, 1, tol);
+        assert_eq!((mapped.len(), unmapped.len()), (80, 0));
+        // Single frames, tolerance 1: block 80..100 is left out, 80 is within 1 of held 79.
+        let (mapped, unmapped) = open_set_split(100, 1, 1, tol);
+        assert_eq!(mapped, (0..80).collect::<Vec<_>>());
+        assert_eq!(unmapped, (81..100).collect::<Vec<_>>());
+        // Windows of 3 frames share frames with places up to 2 away: 82..98 of the first
+        // left-out block (held 79 and 100 on either side), 182.. of the second (179 only).
+        let (mapped, unmapped) = open_set_split(200, 1, 3, tol);
+        assert_eq!(mapped.len(), 160);
+        let expected: Vec<usize> = (82..98).chain(182..200).collect();
+        assert_eq!(unmapped, expected);
+        // A stride of 5 frames: windows of 3 never overlap, but tolerance 10 frames reaches two
+        // places on either side.
+        let wide = Tolerance {
+            frames: 10,
+            stride: 5,
+        };
+        let (_, unmapped) = open_set_split(100, 5, 3, wide);
+        assert_eq!(unmapped, (82..100).collect::<Vec<_>>());
+    }
 }
