@@ -272,3 +272,16 @@ if [ -n "${B_ZUNE:-}" ]; then
   done
   (cd $OUT/dct-decode && python3 ../gray-decode/compare.py --pair zune libjpeg synth-fog synth-dusk nordland-f1 > compare.md)
 fi
+# Open set (docs/eval/README.md, "Queries from places the map does not hold"): every service row
+# carries it; these runs skip the study. Table: python3 docs/eval/open_set_table.py docs/eval/open-set-*/results.json
+$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 1 --gamma 1.0 $Q --no-study \
+  --out $OUT/open-set-nordland-f1 > /dev/null
+$B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 5 --gamma 1.0 $Q --no-study \
+  --out $OUT/open-set-nordland-f5 > /dev/null
+for query in fog dusk; do
+  train=$(echo summer,autumn,winter,dusk,fog | tr ',' '\n' | grep -vx "$query" | paste -sd,)
+  for f in 1 3; do
+    $B eval --dataset "$SYNTH" --train "$train" --query $query --seq-len $f --gamma 0.9 $Q --no-study \
+      --out $OUT/open-set-synth-$query-f$f > /dev/null
+  done
+done
