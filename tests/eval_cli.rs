@@ -36,6 +36,41 @@ fn synth_sized(dir: &Path, places: &str, conditions: &str, size: &str) {
     );
 }
 
+/// `placerec eval --dataset <data> <args> --out <results>`, which must succeed: its stdout and
+/// its `results.json`.
+fn eval_ok(data: &Path, results: &Path, args: &[&str]) -> (String, serde_json::Value) {
+    let mut all = vec!["eval", "--dataset", data.to_str().unwrap()];
+    all.extend_from_slice(args);
+    all.extend_from_slice(&["--out", results.to_str().unwrap()]);
+    let out = placerec(&all);
+    assert!(
+        out.status.success(),
+        "eval failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json =
+        serde_json::from_str(&std::fs::read_to_string(results.join("results.json")).unwrap())
+            .unwrap();
+    (String::from_utf8_lossy(&out.stdout).into_owned(), json)
+}
+
+/// A synthetic dataset of `places` in `conditions` (64x48) evaluated with `args` and summer and
+/// winter as training conditions: the temporary folder (results in `results/`), stdout and
+/// `results.json`.
+fn eval_summer_winter(
+    places: &str,
+    conditions: &str,
+    args: &[&str],
+) -> (tempfile::TempDir, String, serde_json::Value) {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data, places, conditions);
+    let mut all = vec!["--train", "summer,winter"];
+    all.extend_from_slice(args);
+    let (stdout, json) = eval_ok(&data, &tmp.path().join("results"), &all);
+    (tmp, stdout, json)
+}
+
 #[test]
 fn synth_then_eval_writes_reports_and_beats_chance() {
     let tmp = tempfile::tempdir().unwrap();
@@ -189,36 +224,21 @@ fn synth_then_eval_writes_reports_and_beats_chance() {
 /// place; the queries of 81..100 (none of their neighbours held) have no right answer.
 #[test]
 fn the_service_row_says_unknown_to_places_the_map_does_not_hold() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    let results = tmp.path().join("results");
-    synth(&data, "100", "summer,winter,autumn");
-    let out = placerec(&[
-        "eval",
-        "--dataset",
-        data.to_str().unwrap(),
-        "--train",
-        "summer,winter",
-        "--query",
-        "autumn",
-        "--seq-len",
-        "1",
-        "--gamma",
-        "1.0",
-        "--tolerance",
-        "1",
-        "--no-study",
-        "--out",
-        results.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "eval failed: {}",
-        String::from_utf8_lossy(&out.stderr)
+    let (tmp, _, json) = eval_summer_winter(
+        "100",
+        "summer,winter,autumn",
+        &[
+            "--query",
+            "autumn",
+            "--seq-len",
+            "1",
+            "--gamma",
+            "1.0",
+            "--tolerance",
+            "1",
+            "--no-study",
+        ],
     );
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(results.join("results.json")).unwrap())
-            .unwrap();
     let open = &json["service"]["open_set"];
     let count = |k: &str| open[k].as_u64().unwrap_or_else(|| panic!("{k} in {open}"));
     assert_eq!(count("mapped_places"), 80, "{open}");
@@ -237,7 +257,7 @@ fn the_service_row_says_unknown_to_places_the_map_does_not_hold() {
     );
     let precision = open["precision_at_acceptance"].as_f64().unwrap();
     assert!((precision - right as f64 / (accepted + false_accepts) as f64).abs() < 1e-12);
-    let md = std::fs::read_to_string(results.join("results.md")).unwrap();
+    let md = std::fs::read_to_string(tmp.path().join("results/results.md")).unwrap();
     assert!(md.contains("Open set"), "{md}");
 }
 
@@ -331,42 +351,26 @@ fn method_named<'a>(rows: &'a [serde_json::Value], name: &str) -> &'a serde_json
 
 #[test]
 fn eval_two_stage_rows_match_exact_when_every_place_is_shortlisted() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    let results = tmp.path().join("results");
-    synth(&data, "16", "summer,autumn,winter");
-    let out = placerec(&[
-        "eval",
-        "--dataset",
-        data.to_str().unwrap(),
-        "--train",
-        "summer,winter",
-        "--query",
-        "autumn",
-        "--seq-len",
-        "2",
-        "--gamma",
-        "0.5",
-        "--seqslam-reference",
-        "none",
-        "--two-stage",
-        "32:int8,0:int8",
-        "--shortlist",
-        "2,50",
-        "--two-stage-single-frame",
-        "--out",
-        results.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "eval failed: {}",
-        String::from_utf8_lossy(&out.stderr)
+    let (_tmp, stdout, json) = eval_summer_winter(
+        "16",
+        "summer,autumn,winter",
+        &[
+            "--query",
+            "autumn",
+            "--seq-len",
+            "2",
+            "--gamma",
+            "0.5",
+            "--seqslam-reference",
+            "none",
+            "--two-stage",
+            "32:int8,0:int8",
+            "--shortlist",
+            "2,50",
+            "--two-stage-single-frame",
+        ],
     );
-    let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("Two-stage search") && stdout.contains("**exact** (f32)"));
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(results.join("results.json")).unwrap())
-            .unwrap();
     let places = json["dataset"]["places"].as_u64().unwrap();
     assert_eq!(places, 15);
     let methods = json["methods"].as_array().unwrap();
