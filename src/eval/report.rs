@@ -318,14 +318,13 @@ fn service_markdown(md: &mut String, service: &super::service_row::ServiceReport
         Some(o) => {
             let _ = writeln!(
                 md,
-                "\nOpen set: the same pipeline on a map without every {}th block of {} places ({} places held), queried from every place. \
+                "\nOpen set: the same pipeline on a map without every {}th block of {} places, queried from the places it holds and from those it lacks. \
                  A query of a left-out place with no held place near has no right answer.\n\n\
                  | mapped places | accepted | right | unmapped queries | accepted (false) | false-accept rate | precision over the stream | unmapped share | ECE over the stream |\n\
                  |---:|---:|---:|---:|---:|---:|---:|---:|---:|\n\
                  | {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
                 super::service_row::OPEN_SET_EVERY,
                 super::service_row::OPEN_SET_BLOCK,
-                o.mapped_places,
                 o.mapped_places,
                 o.mapped_accepted,
                 o.mapped_accepted_right,

@@ -187,7 +187,7 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
     let train_total_s = started.elapsed().as_secs_f64();
 
     let policy = runtime.answer_policy();
-    let answered = answer_all(input, &index, &policy, frame_len)?;
+    let answered = answer_places(input, &index, &policy, frame_len, 0..input.places)?;
     let outcomes: Vec<QueryOutcome> = answered.iter().map(|a| a.outcome.clone()).collect();
     let micros: Vec<f64> = answered.iter().map(|a| a.micros).collect();
     let pairs: Vec<(f32, bool)> = answered.iter().map(|a| (a.confidence, a.right)).collect();
@@ -272,15 +272,17 @@ struct Answered {
     accepted: bool,
 }
 
-/// Every place's query window answered by `index`, as `POST /v1/query` answers a burst.
-fn answer_all(
+/// The query windows of `places` answered by `index`, in that order, as `POST /v1/query`
+/// answers a burst.
+fn answer_places(
     input: &ServiceInput<'_>,
     index: &crate::recognize::TemplateIndex,
     policy: &crate::recognize::AnswerPolicy,
     frame_len: usize,
+    places: impl Iterator<Item = usize>,
 ) -> Result<Vec<Answered>, EvalError> {
     let (s, f) = (input.train.len(), input.seq_len);
-    (0..input.places)
+    places
         .map(|q| {
             let descriptors = &input.frames[s][q * input.stride..q * input.stride + f];
             let t = Instant::now();
@@ -351,35 +353,26 @@ fn open_set(
     let (index, _) = pool
         .install(|| build_calibrated(cache, frame_len, input.seq_len, calibration))
         .map_err(EvalError::Index)?;
-    let answered = answer_all(input, &index, policy, frame_len)?;
-    let counted = |q: &usize| !left_out(*q) || unmapped.contains(q);
-    let in_map = |a: &&Answered| !left_out(a.outcome.truth);
-    let mapped_accepted = answered
+    // Only the counted places are queried: a left-out place near a held one is neither mapped
+    // nor clearly unmapped.
+    let held = answer_places(input, &index, policy, frame_len, mapped.iter().copied())?;
+    let lacking = answer_places(input, &index, policy, frame_len, unmapped.iter().copied())?;
+    let mapped_accepted = held.iter().filter(|a| a.accepted).count();
+    let mapped_accepted_right = held.iter().filter(|a| a.accepted && a.right).count();
+    let false_accept_distances: Vec<usize> = lacking
         .iter()
-        .filter(in_map)
         .filter(|a| a.accepted)
-        .count();
-    let mapped_accepted_right = answered
-        .iter()
-        .filter(in_map)
-        .filter(|a| a.accepted && a.right)
-        .count();
-    let false_accept_distances: Vec<usize> = unmapped
-        .iter()
-        .filter(|&&q| answered[q].accepted)
-        .filter_map(|&q| {
-            answered[q]
-                .outcome
-                .ranked
-                .first()
-                .map(|&(p, _)| p.abs_diff(q))
+        .filter_map(|a| {
+            let truth = a.outcome.truth;
+            a.outcome.ranked.first().map(|&(p, _)| p.abs_diff(truth))
         })
         .collect();
-    let unmapped_accepted = unmapped.iter().filter(|&&q| answered[q].accepted).count();
-    let stream: Vec<(f32, bool)> = answered
+    let unmapped_accepted = lacking.iter().filter(|a| a.accepted).count();
+    // An unmapped query's answer is wrong whatever the tolerance says of it.
+    let stream: Vec<(f32, bool)> = held
         .iter()
-        .filter(|a| counted(&a.outcome.truth))
-        .map(|a| (a.confidence, a.right && !left_out(a.outcome.truth)))
+        .map(|a| (a.confidence, a.right))
+        .chain(lacking.iter().map(|a| (a.confidence, false)))
         .collect();
     let all_accepted = mapped_accepted + unmapped_accepted;
     Ok(Some(OpenSetReport {
