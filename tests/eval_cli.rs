@@ -259,6 +259,25 @@ fn the_service_row_says_unknown_to_places_the_map_does_not_hold() {
     assert!((precision - right as f64 / (accepted + false_accepts) as f64).abs() < 1e-12);
     let md = std::fs::read_to_string(tmp.path().join("results/results.md")).unwrap();
     assert!(md.contains("Open set"), "{md}");
+    // The transfer check: each training condition's leave-one-out samples under the curve of
+    // the others, named, with the mean and worst of their ECEs.
+    let fitted = json["service"]["fitted"].as_array().unwrap();
+    assert!(fitted.iter().any(|f| f["fallback"].is_null()), "{fitted:?}");
+    for f in fitted.iter().filter(|f| f["fallback"].is_null()) {
+        let rows = f["transfer"].as_array().unwrap();
+        assert!(rows.len() >= 2, "{f}");
+        let eces: Vec<f64> = rows.iter().map(|r| r["ece"].as_f64().unwrap()).collect();
+        for r in rows {
+            let name = r["condition"].as_str().unwrap_or("");
+            assert!(["summer", "winter", "autumn"].contains(&name), "{r}");
+            assert!(r["samples"].as_u64().unwrap() >= 20, "{r}");
+        }
+        let mean = eces.iter().sum::<f64>() / eces.len() as f64;
+        let worst = eces.iter().copied().fold(0.0, f64::max);
+        assert!((f["transfer_ece_mean"].as_f64().unwrap() - mean).abs() < 1e-12);
+        assert_eq!(f["transfer_ece_worst"].as_f64().unwrap(), worst);
+    }
+    assert!(md.contains("transfer check"), "{md}");
 }
 
 #[test]

@@ -3009,3 +3009,35 @@ async fn a_query_position_filters_and_breaks_ties_between_look_alike_places() ->
     assert_eq!(both["geo"]["places"], 2, "{both}");
     ts.stop().await
 }
+
+/// A map of several conditions tells its admin, in the stats, how far its confidence moved
+/// between its own conditions: each held-out condition scored by the curve fitted without it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_stats_say_how_far_the_confidence_may_be_off_on_a_new_condition() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let (ts, keys) = TestServer::start(test_settings(dir.path())).await?;
+    let keys = keys.ok_or("keys")?;
+    // 30 places of 3 conditions: 30 leave-one-out samples per condition (>= 20 to be judged),
+    // 60 of the other two (>= the 50 a fit needs).
+    seed(&ts, &keys, 30, &["summer", "winter", "dusk"]).await?;
+    ts.wait_trained(&keys.admin).await?;
+    let (status, stats) = ts.get("/v1/admin/stats", &keys.admin).await?;
+    assert_eq!(status, StatusCode::OK);
+    let calibration = stats["calibration"].as_array().ok_or("calibration")?;
+    let calibrated: Vec<&Value> = calibration
+        .iter()
+        .filter(|c| c["status"] == "calibrated")
+        .collect();
+    assert!(!calibrated.is_empty(), "{stats}");
+    for c in calibrated {
+        eprintln!("calibration of {} frames: {c}", c["frames"]);
+        assert_eq!(c["transfer_conditions"], 3, "{c}");
+        let mean = c["transfer_ece_mean"].as_f64().ok_or("mean")?;
+        let worst = c["transfer_ece_worst"].as_f64().ok_or("worst")?;
+        assert!(
+            (0.0..=1.0).contains(&mean) && mean <= worst && worst <= 1.0,
+            "{c}"
+        );
+    }
+    ts.stop().await
+}

@@ -273,6 +273,16 @@ pub struct CalibrationStats {
     /// Precision and recall of the samples at that threshold.
     pub expected_precision: Option<f64>,
     pub expected_recall: Option<f64>,
+    /// How far the map's own conditions disagree on what a lead share is worth: each held-out
+    /// condition's samples scored by the curve fitted without them, as expected calibration
+    /// error; the mean and the worst over the conditions judged (absent with fewer than two
+    /// conditions of 20 samples). A warning, not a forecast: the confidence on a condition the
+    /// map has never seen can be off by as much, in either direction (docs/eval, "The map's
+    /// own transfer check").
+    pub transfer_ece_mean: Option<f64>,
+    pub transfer_ece_worst: Option<f64>,
+    /// Held-out conditions the transfer check judged.
+    pub transfer_conditions: usize,
 }
 
 /// A new API key request.
@@ -730,6 +740,7 @@ pub async fn stats(
                                 .calibration
                                 .as_ref()
                                 .and_then(|c| c.threshold_for_precision(target).ok());
+                            let transfer = f.calibration.as_ref().and_then(|c| c.transfer_ece());
                             CalibrationStats {
                                 frames: f.frames,
                                 samples: f.samples,
@@ -745,6 +756,12 @@ pub async fn stats(
                                 min_confidence: rule.map(|r| r.min_confidence),
                                 expected_precision: rule.map(|r| r.expected_precision),
                                 expected_recall: rule.map(|r| r.expected_recall),
+                                transfer_ece_mean: transfer.map(|t| t.0),
+                                transfer_ece_worst: transfer.map(|t| t.1),
+                                transfer_conditions: f
+                                    .calibration
+                                    .as_ref()
+                                    .map_or(0, |c| c.transfer().len()),
                             }
                         })
                         .collect()

@@ -302,6 +302,27 @@ fn service_markdown(md: &mut String, service: &super::service_row::ServiceReport
                 .map(|r| format!("; fallback to threshold and margin: {r}"))
                 .unwrap_or_default()
         );
+        if let (Some(mean), Some(worst)) = (f.transfer_ece_mean, f.transfer_ece_worst) {
+            let each: Vec<String> = f
+                .transfer
+                .iter()
+                .map(|t| {
+                    format!(
+                        "{} ({} samples): confidence {:.2} for accuracy {:.2}, ECE {:.3}",
+                        t.condition.as_deref().unwrap_or("unknown"),
+                        t.samples,
+                        t.mean_confidence,
+                        t.accuracy,
+                        t.ece
+                    )
+                })
+                .collect();
+            let _ = writeln!(
+                md,
+                "  - transfer check (each held-out condition under the curve of the others): ECE mean {mean:.3}, worst {worst:.3} ({})",
+                each.join("; ")
+            );
+        }
     }
     let _ = writeln!(
         md,

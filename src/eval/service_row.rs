@@ -23,8 +23,8 @@ use super::protocol::{EvalError, MethodResult};
 use crate::jobs::train::{learn_templates, scene_feature, TrainParams};
 use crate::jobs::{build_calibrated, TemplateCache};
 use crate::recognize::{
-    answer_burst, expected_calibration_error, reliability_bins, Decision, FrameCalibration,
-    ReliabilityBin,
+    answer_burst, expected_calibration_error, reliability_bins, ConditionTransfer, Decision,
+    FrameCalibration, ReliabilityBin,
 };
 use crate::settings::Settings;
 
@@ -100,16 +100,51 @@ pub struct FittedCalibration {
     pub correct: usize,
     pub two_stage: bool,
     pub fallback: Option<String>,
+    /// How well each held-out condition is calibrated by the curve of the others
+    /// ([`ConditionTransfer`]), and their mean and worst ECE: how far the map's own conditions
+    /// disagree, to set beside the query condition's `ece`.
+    #[serde(default)]
+    pub transfer: Vec<TransferRow>,
+    pub transfer_ece_mean: Option<f64>,
+    pub transfer_ece_worst: Option<f64>,
 }
 
-impl From<&FrameCalibration> for FittedCalibration {
-    fn from(f: &FrameCalibration) -> Self {
+/// A [`ConditionTransfer`] with its condition's name.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TransferRow {
+    pub condition: Option<String>,
+    pub samples: usize,
+    pub mean_confidence: f64,
+    pub accuracy: f64,
+    pub ece: f64,
+}
+
+impl FittedCalibration {
+    /// `f` as reported, its condition ids named by the `cache` that built its index.
+    fn of(f: &FrameCalibration, cache: &TemplateCache) -> Self {
+        let transfer_ece = f.calibration.as_ref().and_then(|c| c.transfer_ece());
+        let transfer = f
+            .calibration
+            .as_ref()
+            .map_or(&[][..], |c| c.transfer())
+            .iter()
+            .map(|t: &ConditionTransfer| TransferRow {
+                condition: t.condition.and_then(|id| cache.condition_name(id)),
+                samples: t.samples,
+                mean_confidence: t.mean_confidence,
+                accuracy: t.accuracy,
+                ece: t.ece,
+            })
+            .collect();
         FittedCalibration {
             frames: f.frames,
             samples: f.samples,
             correct: f.correct,
             two_stage: f.two_stage,
             fallback: f.fallback.clone(),
+            transfer,
+            transfer_ece_mean: transfer_ece.map(|t| t.0),
+            transfer_ece_worst: transfer_ece.map(|t| t.1),
         }
     }
 }
@@ -202,7 +237,11 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
     };
     let report = ServiceReport {
         kept_by_condition,
-        fitted: calibration.by_frames.iter().map(Into::into).collect(),
+        fitted: calibration
+            .by_frames
+            .iter()
+            .map(|f| FittedCalibration::of(f, &cache))
+            .collect(),
         calibrated,
         ece: expected_calibration_error(&pairs, RELIABILITY_BINS),
         reliability: reliability_bins(&pairs, RELIABILITY_BINS),

@@ -395,6 +395,14 @@ impl TemplateCache {
             .collect()
     }
 
+    /// The name a condition id stands for (ids are this cache's, from the names it was given).
+    pub fn condition_name(&self, id: u32) -> Option<String> {
+        super::lock(&self.condition_ids)
+            .iter()
+            .find(|(_, &v)| v == id)
+            .map(|(name, _)| name.clone())
+    }
+
     /// The places held, by id.
     pub fn place_ids(&self) -> Vec<u64> {
         self.lock().keys().copied().collect()

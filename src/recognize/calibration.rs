@@ -38,6 +38,14 @@ pub const LEAD_SHARE_RANKS: usize = 10;
 /// where 10 and 20 do not.
 pub const MIN_JUDGED_PER_CONDITION: usize = 5;
 
+/// Samples a held-out condition needs before [`fit_calibration`] measures how well a curve
+/// fitted without it calibrates it ([`ConditionTransfer`]). With fewer, a 10-bin ECE is mostly
+/// sampling noise (about 0.1 at 20 samples of a perfectly calibrated curve).
+pub const MIN_TRANSFER_SAMPLES: usize = 20;
+
+/// Equal-width bins of the transfer check's ECE, as the evaluation's reliability diagrams use.
+pub const TRANSFER_BINS: usize = 10;
+
 /// `min_confidence` of an [`AcceptanceRule`] that accepts nothing: above every confidence (which
 /// lie in (0, 1)) yet finite, so the rule survives a JSON round trip.
 pub const ACCEPT_NOTHING: f32 = f32::MAX;
@@ -152,6 +160,25 @@ pub enum CalibrationInput {
     LeadShare,
 }
 
+/// How well the curve calibrates a condition it was not fitted on: the samples of one held-out
+/// condition, scored by the curve fitted to the samples of all the others.
+///
+/// The map's conditions stand in for a condition it has never seen, as the leave-one-out
+/// samples stand in for queries: a large error here says that the confidence on a new condition
+/// may be off by as much, in the direction `mean_confidence - accuracy` shows (positive:
+/// over-confident). It is the map's own estimate of what an unseen condition's ECE will be.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
+pub struct ConditionTransfer {
+    /// The held-out condition (`None`: the samples of unknown condition).
+    pub condition: Option<u32>,
+    pub samples: usize,
+    /// Mean confidence the other conditions' curve gives its samples, and their accuracy.
+    pub mean_confidence: f64,
+    pub accuracy: f64,
+    /// Expected calibration error of its samples under that curve ([`TRANSFER_BINS`] bins).
+    pub ece: f64,
+}
+
 /// A fitted calibration: the lead share of an answer to the probability that it is right.
 ///
 /// Holds one [`OperatingPoint`] per distinct confidence of the fitted samples (at most one per
@@ -167,6 +194,11 @@ pub struct Calibration {
     /// The same curve for the samples of each held-out condition (those of unknown condition
     /// form one group), for [`Calibration::threshold_for_precision`].
     by_condition: Vec<Vec<OperatingPoint>>,
+    /// One [`ConditionTransfer`] per held-out condition with [`MIN_TRANSFER_SAMPLES`] samples
+    /// and `min_samples` samples of other conditions; empty with fewer than two such conditions (and in
+    /// calibrations stored before the check existed).
+    #[serde(default)]
+    transfer: Vec<ConditionTransfer>,
     samples: usize,
     correct: usize,
 }
@@ -263,28 +295,13 @@ pub fn fit_calibration(
     if let Some(index) = samples.iter().position(|s| !s.lead_share.is_finite()) {
         return Err(CalibrationError::NonFinite { index });
     }
-    let correct = samples.iter().filter(|s| s.correct).count();
-    let wrong = samples.len() - correct;
-    if samples.len() < params.min_samples
-        || correct < params.min_each
-        || wrong < params.min_each
-        // Whatever the parameters, a curve that can tell right from wrong needs both classes.
-        || correct == 0
-        || wrong == 0
-    {
-        return Err(CalibrationError::TooFewSamples {
-            samples: samples.len(),
-            correct,
-            wrong,
-            min_samples: params.min_samples,
-            min_each: params.min_each,
-        });
-    }
+    let correct = enough_samples(samples.iter(), params)?;
     let mut calibration = Calibration {
         input: CalibrationInput::LeadShare,
         knots: isotonic_knots(samples),
         curve: Vec::new(),
         by_condition: Vec::new(),
+        transfer: Vec::new(),
         samples: samples.len(),
         correct,
     };
@@ -296,7 +313,82 @@ pub fn fit_calibration(
         .iter()
         .map(|&c| operating_curve(&calibration, samples.iter().filter(|s| s.condition == c)))
         .collect();
+    calibration.transfer = transfer_check(samples, &conditions, params);
     Ok(calibration)
+}
+
+/// The number of correct samples, or why they are too few to fit.
+fn enough_samples<'a>(
+    samples: impl Iterator<Item = &'a CalibrationSample>,
+    params: &CalibrationParams,
+) -> Result<usize, CalibrationError> {
+    let (mut total, mut correct) = (0usize, 0usize);
+    for s in samples {
+        total += 1;
+        correct += usize::from(s.correct);
+    }
+    let wrong = total - correct;
+    if total < params.min_samples
+        || correct < params.min_each
+        || wrong < params.min_each
+        // Whatever the parameters, a curve that can tell right from wrong needs both classes.
+        || correct == 0
+        || wrong == 0
+    {
+        return Err(CalibrationError::TooFewSamples {
+            samples: total,
+            correct,
+            wrong,
+            min_samples: params.min_samples,
+            min_each: params.min_each,
+        });
+    }
+    Ok(correct)
+}
+
+/// Each held-out condition with [`MIN_TRANSFER_SAMPLES`] samples, scored by the curve of the
+/// other conditions' samples (when they are at least `params.min_samples`); nothing unless two conditions can
+/// be judged, since one judged condition says nothing about the spread between conditions.
+fn transfer_check(
+    samples: &[CalibrationSample],
+    conditions: &[Option<u32>],
+    params: &CalibrationParams,
+) -> Vec<ConditionTransfer> {
+    let checks: Vec<ConditionTransfer> = conditions
+        .iter()
+        .filter_map(|&held| {
+            let (own, others): (Vec<CalibrationSample>, Vec<CalibrationSample>) =
+                samples.iter().partition(|s| s.condition == held);
+            // The others need not hold both classes: conditions that are always right give a
+            // curve near 1, and the hard condition's error under it is exactly what to report.
+            if own.len() < MIN_TRANSFER_SAMPLES || others.len() < params.min_samples {
+                return None;
+            }
+            let knots = isotonic_knots(&others);
+            let pairs: Vec<(f32, bool)> = own
+                .iter()
+                .map(|s| {
+                    (
+                        clamp_confidence(interpolate(&knots, f64::from(s.lead_share))),
+                        s.correct,
+                    )
+                })
+                .collect();
+            let n = pairs.len() as f64;
+            Some(ConditionTransfer {
+                condition: held,
+                samples: own.len(),
+                mean_confidence: pairs.iter().map(|p| f64::from(p.0)).sum::<f64>() / n,
+                accuracy: pairs.iter().filter(|p| p.1).count() as f64 / n,
+                ece: expected_calibration_error(&pairs, TRANSFER_BINS),
+            })
+        })
+        .collect();
+    if checks.len() >= 2 {
+        checks
+    } else {
+        Vec::new()
+    }
 }
 
 /// Isotonic regression of `correct` on `z`, smoothed and re-pooled, as knots at block centres.
@@ -378,33 +470,39 @@ fn operating_curve<'a>(
     curve
 }
 
+/// The isotonic curve through `knots` at `z`: piecewise linear between knots, flat beyond the
+/// ends, the lowest confidence for NaN (the conservative end), 0.5 without knots.
+fn interpolate(knots: &[IsotonicKnot], z: f64) -> f64 {
+    let (Some(first), Some(last)) = (knots.first(), knots.last()) else {
+        return 0.5;
+    };
+    if z.is_nan() || z <= first.z {
+        return first.confidence;
+    }
+    if z >= last.z {
+        return last.confidence;
+    }
+    // First knot strictly above z; 1 <= upper < len because first.z < z < last.z.
+    let upper = knots.partition_point(|k| k.z <= z);
+    let (lo, hi) = (knots[upper - 1], knots[upper]);
+    let t = (z - lo.z) / (hi.z - lo.z);
+    // Clamped so that rounding never lets a segment end above the next one's start.
+    (lo.confidence + (hi.confidence - lo.confidence) * t).clamp(lo.confidence, hi.confidence)
+}
+
+/// An interpolated confidence as an answer's: f32 rounding must not reach 0 or 1 (clamping is
+/// monotone, so order is kept).
+fn clamp_confidence(value: f64) -> f32 {
+    (value as f32).clamp(f32::MIN_POSITIVE, 1.0 - f32::EPSILON)
+}
+
 impl Calibration {
     /// The probability that an answer of this [`lead_share`] is right, in (0, 1).
     ///
     /// Non-decreasing in `lead_share`. A NaN input gives the lowest confidence of the curve (the
     /// conservative end).
     pub fn confidence(&self, lead_share: f32) -> f32 {
-        let value = self.interpolate(f64::from(lead_share));
-        // f32 rounding must not reach 0 or 1; clamping is monotone so order is kept.
-        (value as f32).clamp(f32::MIN_POSITIVE, 1.0 - f32::EPSILON)
-    }
-
-    fn interpolate(&self, z: f64) -> f64 {
-        let (Some(first), Some(last)) = (self.knots.first(), self.knots.last()) else {
-            return 0.5;
-        };
-        if z.is_nan() || z <= first.z {
-            return first.confidence;
-        }
-        if z >= last.z {
-            return last.confidence;
-        }
-        // First knot strictly above z; 1 <= upper < len because first.z < z < last.z.
-        let upper = self.knots.partition_point(|k| k.z <= z);
-        let (lo, hi) = (self.knots[upper - 1], self.knots[upper]);
-        let t = (z - lo.z) / (hi.z - lo.z);
-        // Clamped so that rounding never lets a segment end above the next one's start.
-        (lo.confidence + (hi.confidence - lo.confidence) * t).clamp(lo.confidence, hi.confidence)
+        clamp_confidence(interpolate(&self.knots, f64::from(lead_share)))
     }
 
     /// The rule accepting the largest set `{confidence >= t}` of fitted samples whose empirical
@@ -477,6 +575,24 @@ impl Calibration {
     /// The fitted samples' precision/recall curve, by confidence descending.
     pub fn operating_curve(&self) -> &[OperatingPoint] {
         &self.curve
+    }
+
+    /// How well curves fitted without each held-out condition calibrate it (empty when fewer
+    /// than two conditions could be judged).
+    pub fn transfer(&self) -> &[ConditionTransfer] {
+        &self.transfer
+    }
+
+    /// The transfer check's ECE averaged over the judged conditions (each weighing the same, as
+    /// an unseen condition could be like any of them) and its worst condition's; `None` when no
+    /// condition could be judged.
+    pub fn transfer_ece(&self) -> Option<(f64, f64)> {
+        if self.transfer.is_empty() {
+            return None;
+        }
+        let mean = self.transfer.iter().map(|t| t.ece).sum::<f64>() / self.transfer.len() as f64;
+        let worst = self.transfer.iter().map(|t| t.ece).fold(0.0, f64::max);
+        Some((mean, worst))
     }
 
     /// Number of samples fitted.
@@ -1002,6 +1118,122 @@ mod tests {
         let hard_precision =
             hard_at_pooled.iter().filter(|&&ok| ok).count() as f64 / hard_at_pooled.len() as f64;
         assert!(hard_precision < target, "{hard_precision}");
+    }
+
+    /// `draw`, all of condition `c`.
+    fn of_condition(mut samples: Vec<CalibrationSample>, c: u32) -> Vec<CalibrationSample> {
+        for s in &mut samples {
+            s.condition = Some(c);
+        }
+        samples
+    }
+
+    #[test]
+    fn conditions_alike_transfer_well_and_a_hard_one_does_not() {
+        let mut rng = StdRng::seed_from_u64(21);
+        let mut alike = of_condition(draw(&mut rng, 400, well_specified), 0);
+        alike.extend(of_condition(draw(&mut rng, 400, well_specified), 1));
+        let cal = fit_calibration(&alike, &CalibrationParams::default()).unwrap();
+        assert_eq!(cal.transfer().len(), 2);
+        for t in cal.transfer() {
+            assert!(t.ece < 0.08, "{t:?}");
+            assert!((t.mean_confidence - t.accuracy).abs() < 0.06, "{t:?}");
+        }
+        // A third condition, right only at the highest lead shares: the curve of the other two
+        // over-states it, and it under-states them less (they are two of three in its fit).
+        let mut with_hard = alike.clone();
+        with_hard.extend(of_condition(draw(&mut rng, 300, |r| 20.0 * (r - 0.9)), 2));
+        let cal = fit_calibration(&with_hard, &CalibrationParams::default()).unwrap();
+        let hard = cal
+            .transfer()
+            .iter()
+            .find(|t| t.condition == Some(2))
+            .copied()
+            .unwrap();
+        assert!(hard.ece > 0.25, "{hard:?}");
+        assert!(hard.mean_confidence > hard.accuracy + 0.25, "{hard:?}");
+        let easy_worst = cal
+            .transfer()
+            .iter()
+            .filter(|t| t.condition != Some(2))
+            .map(|t| t.ece)
+            .fold(0.0, f64::max);
+        assert!(easy_worst < hard.ece, "{:?}", cal.transfer());
+        let (mean, worst) = cal.transfer_ece().unwrap();
+        assert_eq!(worst, hard.ece);
+        let by_hand = cal.transfer().iter().map(|t| t.ece).sum::<f64>() / 3.0;
+        assert!((mean - by_hand).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_transfer_check_is_the_fit_of_the_other_conditions() {
+        // Computed again through the public API: fit the complement, score the condition with
+        // `confidence`, take the ECE of those pairs.
+        let mut rng = StdRng::seed_from_u64(22);
+        let mut samples = of_condition(draw(&mut rng, 250, well_specified), 0);
+        samples.extend(of_condition(draw(&mut rng, 150, |r| 6.0 * (r - 0.6)), 1));
+        samples.extend(of_condition(draw(&mut rng, 100, |r| 12.0 * (r - 0.2)), 7));
+        let params = CalibrationParams::default();
+        let cal = fit_calibration(&samples, &params).unwrap();
+        assert_eq!(cal.transfer().len(), 3);
+        for t in cal.transfer() {
+            let (own, others): (Vec<_>, Vec<_>) =
+                samples.iter().partition(|s| s.condition == t.condition);
+            let fitted = fit_calibration(&others, &params).unwrap();
+            let pairs: Vec<(f32, bool)> = own
+                .iter()
+                .map(|s| (fitted.confidence(s.lead_share), s.correct))
+                .collect();
+            assert_eq!(t.samples, own.len());
+            assert!((t.ece - expected_calibration_error(&pairs, TRANSFER_BINS)).abs() < 1e-12);
+            let accuracy = pairs.iter().filter(|p| p.1).count() as f64 / pairs.len() as f64;
+            assert!((t.accuracy - accuracy).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn the_transfer_check_needs_two_judged_conditions() {
+        let mut rng = StdRng::seed_from_u64(23);
+        let params = CalibrationParams::default();
+        // One condition (or none known): nothing to transfer to.
+        let one = of_condition(draw(&mut rng, 300, well_specified), 0);
+        let cal = fit_calibration(&one, &params).unwrap();
+        assert!(cal.transfer().is_empty() && cal.transfer_ece().is_none());
+        let unknown = draw(&mut rng, 300, well_specified);
+        assert!(fit_calibration(&unknown, &params)
+            .unwrap()
+            .transfer()
+            .is_empty());
+        // A second condition below MIN_TRANSFER_SAMPLES is not judged, so neither is the first.
+        let mut small_second = one.clone();
+        small_second.extend(of_condition(
+            draw(&mut rng, MIN_TRANSFER_SAMPLES - 1, well_specified),
+            1,
+        ));
+        assert!(fit_calibration(&small_second, &params)
+            .unwrap()
+            .transfer()
+            .is_empty());
+        // Conditions that are always right still give the hard one a curve (near 1) to be judged
+        // by, although alone they could not be fitted.
+        let mut always_right = of_condition(draw(&mut rng, 200, |_| 50.0), 0);
+        always_right.extend(of_condition(draw(&mut rng, 200, |_| 50.0), 1));
+        always_right.extend(of_condition(draw(&mut rng, 100, |r| 10.0 * (r - 0.7)), 2));
+        let cal = fit_calibration(&always_right, &params).unwrap();
+        let hard = cal
+            .transfer()
+            .iter()
+            .find(|t| t.condition == Some(2))
+            .copied()
+            .unwrap();
+        assert!(hard.mean_confidence > 0.98 && hard.ece > 0.5, "{hard:?}");
+        // A calibration stored before the check existed reads, with no check.
+        let mut old = serde_json::to_value(&cal).unwrap();
+        if let Some(fields) = old.as_object_mut() {
+            assert!(fields.remove("transfer").is_some());
+        }
+        let back: Calibration = serde_json::from_value(old).unwrap();
+        assert!(back.transfer().is_empty() && back.transfer_ece().is_none());
     }
 
     #[test]

@@ -30,8 +30,8 @@ pub use answer::{
 };
 pub use calibration::{
     expected_calibration_error, fit_calibration, reliability_bins, AcceptanceRule, Calibration,
-    CalibrationError, CalibrationParams, CalibrationSample, CalibrationSummary, IsotonicKnot,
-    OperatingPoint, ReliabilityBin, ACCEPT_NOTHING,
+    CalibrationError, CalibrationParams, CalibrationSample, CalibrationSummary, ConditionTransfer,
+    IsotonicKnot, OperatingPoint, ReliabilityBin, ACCEPT_NOTHING,
 };
 pub use compact::{CompactConfig, FrameProjector, ProjectionBasis};
 pub use hubness::{hub_levels, HubConfig, DEFAULT_HUB_K};
