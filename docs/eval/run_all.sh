@@ -274,6 +274,8 @@ if [ -n "${B_ZUNE:-}" ]; then
 fi
 # Open set (docs/eval/README.md, "Queries from places the map does not hold"): every service row
 # carries it; these runs skip the study. Table: python3 docs/eval/open_set_table.py docs/eval/open-set-*/results.json
+# Their results.md also give the transfer check ("The map's own transfer check"); the labelled-queries
+# simulation there reads the quality-synth-* runs: docs/eval/labelled_queries_sim.py (needs numpy).
 $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 1 --gamma 1.0 $Q --no-study \
   --out $OUT/open-set-nordland-f1 > /dev/null
 $B eval --dataset "$NORDLAND" --train summer --query winter --seq-len 5 --gamma 1.0 $Q --no-study \
