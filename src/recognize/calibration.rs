@@ -39,8 +39,9 @@ pub const LEAD_SHARE_RANKS: usize = 10;
 pub const MIN_JUDGED_PER_CONDITION: usize = 5;
 
 /// Samples a held-out condition needs before [`fit_calibration`] measures how well a curve
-/// fitted without it calibrates it ([`ConditionTransfer`]). With fewer, a 10-bin ECE is mostly
-/// sampling noise (about 0.1 at 20 samples of a perfectly calibrated curve).
+/// fitted without it calibrates it ([`ConditionTransfer`]). Below that a 10-bin ECE is mostly
+/// sampling noise: a perfectly calibrated confidence shows 0.10-0.22 at 20 samples and 0.05-0.10
+/// at 100 (simulated; docs/eval, "How small an ECE a run can show").
 pub const MIN_TRANSFER_SAMPLES: usize = 20;
 
 /// Equal-width bins of the transfer check's ECE, as the evaluation's reliability diagrams use.
@@ -164,9 +165,10 @@ pub enum CalibrationInput {
 /// condition, scored by the curve fitted to the samples of all the others.
 ///
 /// The map's conditions stand in for a condition it has never seen, as the leave-one-out
-/// samples stand in for queries: a large error here says that the confidence on a new condition
-/// may be off by as much, in the direction `mean_confidence - accuracy` shows (positive:
-/// over-confident). It is the map's own estimate of what an unseen condition's ECE will be.
+/// samples stand in for queries: a large error says that the map's conditions disagree on what
+/// a lead share is worth (`mean_confidence - accuracy` positive: over-confident), so the
+/// confidence may be as far off on a new one. A warning, not a forecast: on the synthetic runs
+/// the unseen condition's own ECE fell outside the held-out conditions' range (docs/eval).
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
 pub struct ConditionTransfer {
     /// The held-out condition (`None`: the samples of unknown condition).
@@ -195,8 +197,8 @@ pub struct Calibration {
     /// form one group), for [`Calibration::threshold_for_precision`].
     by_condition: Vec<Vec<OperatingPoint>>,
     /// One [`ConditionTransfer`] per held-out condition with [`MIN_TRANSFER_SAMPLES`] samples
-    /// and `min_samples` samples of other conditions; empty with fewer than two such conditions (and in
-    /// calibrations stored before the check existed).
+    /// and `min_samples` samples of other conditions; empty with fewer than two such conditions
+    /// (and in calibrations stored before the check existed).
     #[serde(default)]
     transfer: Vec<ConditionTransfer>,
     samples: usize,
@@ -347,8 +349,8 @@ fn enough_samples<'a>(
 }
 
 /// Each held-out condition with [`MIN_TRANSFER_SAMPLES`] samples, scored by the curve of the
-/// other conditions' samples (when they are at least `params.min_samples`); nothing unless two conditions can
-/// be judged, since one judged condition says nothing about the spread between conditions.
+/// other conditions' samples (when they are at least `params.min_samples`); nothing unless two
+/// conditions can be judged, since one says nothing about the spread between conditions.
 fn transfer_check(
     samples: &[CalibrationSample],
     conditions: &[Option<u32>],
