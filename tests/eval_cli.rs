@@ -193,6 +193,12 @@ fn synth_then_eval_writes_reports_and_beats_chance() {
     );
     let ece = report["ece"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&ece));
+    // What a perfect confidence would show on these few queries: well above 0, below 1.
+    let (floor, floor_p90) = (
+        report["ece_floor_mean"].as_f64().unwrap(),
+        report["ece_floor_p90"].as_f64().unwrap(),
+    );
+    assert!(0.0 < floor && floor <= floor_p90 && floor_p90 < 1.0, "{report}");
     assert!(
         report["open_set"].is_null(),
         "19 places are too few to leave a block of 20 out"

@@ -326,9 +326,11 @@ fn service_markdown(md: &mut String, service: &super::service_row::ServiceReport
     }
     let _ = writeln!(
         md,
-        "\n| confidence | ECE | target precision | accepted | precision at acceptance | recall at acceptance | precision / target |\n|---|---:|---:|---:|---:|---:|---:|\n| {} | {:.3} | {:.2} | {} | {:.3} | {:.3} | {:.3} |",
+        "\n| confidence | ECE | ECE of a perfect confidence here (mean / p90) | target precision | accepted | precision at acceptance | recall at acceptance | precision / target |\n|---|---:|---|---:|---:|---:|---:|---:|\n| {} | {:.3} | {:.3} / {:.3} | {:.2} | {} | {:.3} | {:.3} | {:.3} |",
         if service.calibrated { "calibrated" } else { "heuristic (no calibration)" },
         service.ece,
+        service.ece_floor_mean,
+        service.ece_floor_p90,
         service.target_precision,
         service.accepted,
         service.precision_at_acceptance,

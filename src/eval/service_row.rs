@@ -23,13 +23,17 @@ use super::protocol::{EvalError, MethodResult};
 use crate::jobs::train::{learn_templates, scene_feature, TrainParams};
 use crate::jobs::{build_calibrated, TemplateCache};
 use crate::recognize::{
-    answer_burst, expected_calibration_error, reliability_bins, ConditionTransfer, Decision,
-    FrameCalibration, ReliabilityBin,
+    answer_burst, ece_noise_floor, expected_calibration_error, reliability_bins, ConditionTransfer,
+    Decision, FrameCalibration, ReliabilityBin,
 };
 use crate::settings::Settings;
 
 /// Reliability bins of the service row's confidence.
 pub const RELIABILITY_BINS: usize = 10;
+
+/// Draws of [`ece_noise_floor`] (seeded, so a run's report is reproducible): enough for the mean
+/// to two decimals.
+pub const ECE_FLOOR_DRAWS: usize = 1000;
 
 /// The open-set map leaves out every [`OPEN_SET_EVERY`]-th block of [`OPEN_SET_BLOCK`]
 /// consecutive places (20% of a route). Blocks, not single places, because neighbouring places
@@ -50,6 +54,11 @@ pub struct ServiceReport {
     pub calibrated: bool,
     /// Expected calibration error of the confidence against correctness at rank 1.
     pub ece: f64,
+    /// The ECE a perfect confidence would show on these queries' confidences (outcomes drawn
+    /// from them, [`ECE_FLOOR_DRAWS`] times): mean and 90th percentile. A measured `ece` near the
+    /// mean is sampling noise, not miscalibration.
+    pub ece_floor_mean: f64,
+    pub ece_floor_p90: f64,
     pub reliability: Vec<ReliabilityBin>,
     pub target_precision: f64,
     /// Queries accepted by the service's decision, and the precision and recall reached.
@@ -227,6 +236,8 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
     let micros: Vec<f64> = answered.iter().map(|a| a.micros).collect();
     let pairs: Vec<(f32, bool)> = answered.iter().map(|a| (a.confidence, a.right)).collect();
     let calibrated = answered.iter().any(|a| a.calibrated);
+    let confidences: Vec<f32> = pairs.iter().map(|p| p.0).collect();
+    let floor = ece_noise_floor(&confidences, RELIABILITY_BINS, ECE_FLOOR_DRAWS, 7);
     let accepted = answered.iter().filter(|a| a.accepted).count();
     let accepted_right = answered.iter().filter(|a| a.accepted && a.right).count();
     let metrics = evaluate(&outcomes, input.tolerance);
@@ -244,6 +255,8 @@ pub fn service_row(input: &ServiceInput<'_>) -> Result<(MethodResult, ServiceRep
             .collect(),
         calibrated,
         ece: expected_calibration_error(&pairs, RELIABILITY_BINS),
+        ece_floor_mean: floor.0,
+        ece_floor_p90: floor.1,
         reliability: reliability_bins(&pairs, RELIABILITY_BINS),
         target_precision: runtime.target_precision,
         accepted,

@@ -684,6 +684,41 @@ pub fn expected_calibration_error(pairs: &[(f32, bool)], bins: usize) -> f64 {
         .sum()
 }
 
+/// What [`expected_calibration_error`] a perfect confidence would show on these confidences: each
+/// pair's outcome drawn as Bernoulli(confidence), `draws` times from `seed`.
+///
+/// ECE over a finite set is not 0 even when every confidence is exactly P(right), since each bin's
+/// accuracy is a sample; this is the floor a measured ECE should be read against (0.036-0.042 on
+/// the synthetic evaluation runs' 500 queries, 0.052-0.067 on 200 like them: docs/eval, "How
+/// small an ECE a run can show"). Returns the mean and the 90th percentile over the
+/// draws; (0, 0) without confidences or draws. NaN confidences are skipped, others are clamped to
+/// [0, 1].
+pub fn ece_noise_floor(confidences: &[f32], bins: usize, draws: usize, seed: u64) -> (f64, f64) {
+    use rand::{Rng, SeedableRng};
+    let confidences: Vec<f32> = confidences
+        .iter()
+        .filter(|c| !c.is_nan())
+        .map(|c| c.clamp(0.0, 1.0))
+        .collect();
+    if confidences.is_empty() || draws == 0 {
+        return (0.0, 0.0);
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut errors: Vec<f64> = (0..draws)
+        .map(|_| {
+            let pairs: Vec<(f32, bool)> = confidences
+                .iter()
+                .map(|&c| (c, rng.random::<f64>() < f64::from(c)))
+                .collect();
+            expected_calibration_error(&pairs, bins)
+        })
+        .collect();
+    errors.sort_by(f64::total_cmp);
+    let mean = errors.iter().sum::<f64>() / draws as f64;
+    let p90 = errors[((draws - 1) as f64 * 0.9).round() as usize];
+    (mean, p90)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1236,6 +1271,33 @@ mod tests {
         }
         let back: Calibration = serde_json::from_value(old).unwrap();
         assert!(back.transfer().is_empty() && back.transfer_ece().is_none());
+    }
+
+    #[test]
+    fn the_noise_floor_is_the_ece_of_outcomes_drawn_from_the_confidences() {
+        // Two answers at 0.5 in one bin: the ECE is |k / 2 - 0.5| for k ~ Binomial(2, 0.5), so
+        // 0.5 with probability 1/2 and 0 otherwise: mean 0.25, 90th percentile 0.5.
+        let (mean, p90) = ece_noise_floor(&[0.5, 0.5], 10, 20_000, 1);
+        assert!((mean - 0.25).abs() < 0.01, "{mean}");
+        assert_eq!(p90, 0.5);
+        // Certain answers are never off.
+        assert_eq!(ece_noise_floor(&[1.0, 0.0, 1.0], 10, 100, 2), (0.0, 0.0));
+        assert_eq!(ece_noise_floor(&[], 10, 100, 2), (0.0, 0.0));
+        assert_eq!(ece_noise_floor(&[0.5], 10, 0, 2), (0.0, 0.0));
+        // The same seed gives the same floor; more answers give a lower one (about 1 / sqrt(n)).
+        let spread =
+            |n: usize| -> Vec<f32> { (0..n).map(|i| (i as f32 + 0.5) / n as f32).collect() };
+        assert_eq!(
+            ece_noise_floor(&spread(200), 10, 300, 3),
+            ece_noise_floor(&spread(200), 10, 300, 3)
+        );
+        let (small, _) = ece_noise_floor(&spread(100), 10, 500, 4);
+        let (large, large_p90) = ece_noise_floor(&spread(1600), 10, 500, 4);
+        assert!(
+            large < small / 3.0 && large > small / 5.0,
+            "{small} {large}"
+        );
+        assert!(large_p90 >= large);
     }
 
     #[test]

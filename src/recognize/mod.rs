@@ -29,9 +29,9 @@ pub use answer::{
     AnswerPolicy, FrameCalibration, GeoConstraint, MapCalibration, Scan, DEFAULT_TARGET_PRECISION,
 };
 pub use calibration::{
-    expected_calibration_error, fit_calibration, reliability_bins, AcceptanceRule, Calibration,
-    CalibrationError, CalibrationParams, CalibrationSample, CalibrationSummary, ConditionTransfer,
-    IsotonicKnot, OperatingPoint, ReliabilityBin, ACCEPT_NOTHING,
+    ece_noise_floor, expected_calibration_error, fit_calibration, reliability_bins, AcceptanceRule,
+    Calibration, CalibrationError, CalibrationParams, CalibrationSample, CalibrationSummary,
+    ConditionTransfer, IsotonicKnot, OperatingPoint, ReliabilityBin, ACCEPT_NOTHING,
 };
 pub use compact::{CompactConfig, FrameProjector, ProjectionBasis};
 pub use hubness::{hub_levels, HubConfig, DEFAULT_HUB_K};
