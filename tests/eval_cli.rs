@@ -198,7 +198,10 @@ fn synth_then_eval_writes_reports_and_beats_chance() {
         report["ece_floor_mean"].as_f64().unwrap(),
         report["ece_floor_p90"].as_f64().unwrap(),
     );
-    assert!(0.0 < floor && floor <= floor_p90 && floor_p90 < 1.0, "{report}");
+    assert!(
+        0.0 < floor && floor <= floor_p90 && floor_p90 < 1.0,
+        "{report}"
+    );
     assert!(
         report["open_set"].is_null(),
         "19 places are too few to leave a block of 20 out"

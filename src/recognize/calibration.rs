@@ -1165,6 +1165,14 @@ mod tests {
         samples
     }
 
+    /// The transfer check of condition `c`.
+    fn transfer_of(cal: &Calibration, c: u32) -> ConditionTransfer {
+        *cal.transfer()
+            .iter()
+            .find(|t| t.condition == Some(c))
+            .unwrap_or_else(|| panic!("condition {c} not judged: {:?}", cal.transfer()))
+    }
+
     #[test]
     fn conditions_alike_transfer_well_and_a_hard_one_does_not() {
         let mut rng = StdRng::seed_from_u64(21);
@@ -1181,12 +1189,7 @@ mod tests {
         let mut with_hard = alike.clone();
         with_hard.extend(of_condition(draw(&mut rng, 300, |r| 20.0 * (r - 0.9)), 2));
         let cal = fit_calibration(&with_hard, &CalibrationParams::default()).unwrap();
-        let hard = cal
-            .transfer()
-            .iter()
-            .find(|t| t.condition == Some(2))
-            .copied()
-            .unwrap();
+        let hard = transfer_of(&cal, 2);
         assert!(hard.ece > 0.25, "{hard:?}");
         assert!(hard.mean_confidence > hard.accuracy + 0.25, "{hard:?}");
         let easy_worst = cal
@@ -1257,12 +1260,7 @@ mod tests {
         always_right.extend(of_condition(draw(&mut rng, 200, |_| 50.0), 1));
         always_right.extend(of_condition(draw(&mut rng, 100, |r| 10.0 * (r - 0.7)), 2));
         let cal = fit_calibration(&always_right, &params).unwrap();
-        let hard = cal
-            .transfer()
-            .iter()
-            .find(|t| t.condition == Some(2))
-            .copied()
-            .unwrap();
+        let hard = transfer_of(&cal, 2);
         assert!(hard.mean_confidence > 0.98 && hard.ece > 0.5, "{hard:?}");
         // A calibration stored before the check existed reads, with no check.
         let mut old = serde_json::to_value(&cal).unwrap();
