@@ -297,7 +297,23 @@ pub fn fit_calibration(
     if let Some(index) = samples.iter().position(|s| !s.lead_share.is_finite()) {
         return Err(CalibrationError::NonFinite { index });
     }
-    let correct = enough_samples(samples.iter(), params)?;
+    let correct = samples.iter().filter(|s| s.correct).count();
+    let wrong = samples.len() - correct;
+    if samples.len() < params.min_samples
+        || correct < params.min_each
+        || wrong < params.min_each
+        // Whatever the parameters, a curve that can tell right from wrong needs both classes.
+        || correct == 0
+        || wrong == 0
+    {
+        return Err(CalibrationError::TooFewSamples {
+            samples: samples.len(),
+            correct,
+            wrong,
+            min_samples: params.min_samples,
+            min_each: params.min_each,
+        });
+    }
     let mut calibration = Calibration {
         input: CalibrationInput::LeadShare,
         knots: isotonic_knots(samples),
@@ -317,35 +333,6 @@ pub fn fit_calibration(
         .collect();
     calibration.transfer = transfer_check(samples, &conditions, params);
     Ok(calibration)
-}
-
-/// The number of correct samples, or why they are too few to fit.
-fn enough_samples<'a>(
-    samples: impl Iterator<Item = &'a CalibrationSample>,
-    params: &CalibrationParams,
-) -> Result<usize, CalibrationError> {
-    let (mut total, mut correct) = (0usize, 0usize);
-    for s in samples {
-        total += 1;
-        correct += usize::from(s.correct);
-    }
-    let wrong = total - correct;
-    if total < params.min_samples
-        || correct < params.min_each
-        || wrong < params.min_each
-        // Whatever the parameters, a curve that can tell right from wrong needs both classes.
-        || correct == 0
-        || wrong == 0
-    {
-        return Err(CalibrationError::TooFewSamples {
-            samples: total,
-            correct,
-            wrong,
-            min_samples: params.min_samples,
-            min_each: params.min_each,
-        });
-    }
-    Ok(correct)
 }
 
 /// Each held-out condition with [`MIN_TRANSFER_SAMPLES`] samples, scored by the curve of the
@@ -704,12 +691,13 @@ pub fn ece_noise_floor(confidences: &[f32], bins: usize, draws: usize, seed: u64
         return (0.0, 0.0);
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    // One buffer for every draw: only the outcomes change.
+    let mut pairs: Vec<(f32, bool)> = confidences.iter().map(|&c| (c, false)).collect();
     let mut errors: Vec<f64> = (0..draws)
         .map(|_| {
-            let pairs: Vec<(f32, bool)> = confidences
-                .iter()
-                .map(|&c| (c, rng.random::<f64>() < f64::from(c)))
-                .collect();
+            for pair in &mut pairs {
+                pair.1 = rng.random::<f64>() < f64::from(pair.0);
+            }
             expected_calibration_error(&pairs, bins)
         })
         .collect();
